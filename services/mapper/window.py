@@ -53,8 +53,9 @@ def window_cell_centers(xy: tuple[float, float] | np.ndarray, yaw: float, spec: 
     return pts
 
 
-def world_to_window(points: np.ndarray, xy: tuple[float, float] | np.ndarray, yaw: float,
-                    spec: WindowSpec) -> np.ndarray:
+def world_to_window(
+    points: np.ndarray, xy: tuple[float, float] | np.ndarray, yaw: float, spec: WindowSpec
+) -> np.ndarray:
     """World points ``(N, 3)`` (x, y, z metres) to window coordinates ``(N, 3)`` (u, v, h)."""
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
@@ -66,13 +67,16 @@ def world_to_window(points: np.ndarray, xy: tuple[float, float] | np.ndarray, ya
     return np.stack([u, v, p[:, 2]], axis=1)
 
 
-def window_to_world(uvh: np.ndarray, xy: tuple[float, float] | np.ndarray, yaw: float,
-                    spec: WindowSpec) -> np.ndarray:
+def window_to_world(
+    uvh: np.ndarray, xy: tuple[float, float] | np.ndarray, yaw: float, spec: WindowSpec
+) -> np.ndarray:
     """Inverse of :func:`world_to_window`: ``(N, 3)`` (u, v, h) to world ``(N, 3)``."""
     q = np.asarray(uvh, dtype=np.float64)
     fwd, right = _axes(yaw)
     xy0 = np.asarray(xy, dtype=np.float64)
-    world_xy = xy0[None, :] + (q[:, 1:2] * spec.cell) * fwd + ((q[:, 0:1] - spec.size / 2) * spec.cell) * right
+    world_xy = (
+        xy0[None, :] + (q[:, 1:2] * spec.cell) * fwd + ((q[:, 0:1] - spec.size / 2) * spec.cell) * right
+    )
     return np.concatenate([world_xy, q[:, 2:3]], axis=1)
 
 
@@ -84,9 +88,15 @@ def world_to_grid(xy: np.ndarray, origin: tuple[float, float], res: float) -> np
     return np.stack([row, col], axis=-1)
 
 
-def cut_window(heights: np.ndarray, origin: tuple[float, float], res: float,
-               xy: tuple[float, float] | np.ndarray, yaw: float, spec: WindowSpec,
-               fill: float = np.nan) -> np.ndarray:
+def cut_window(
+    heights: np.ndarray,
+    origin: tuple[float, float],
+    res: float,
+    xy: tuple[float, float] | np.ndarray,
+    yaw: float,
+    spec: WindowSpec,
+    fill: float = np.nan,
+) -> np.ndarray:
     """Sample the global map at the window's cell centres (nearest cell): float32 ``(W, W)``.
 
     Window cells whose centre falls outside the global map get ``fill``.
@@ -101,9 +111,14 @@ def cut_window(heights: np.ndarray, origin: tuple[float, float], res: float,
     return out
 
 
-def window_footprint(shape: tuple[int, int], origin: tuple[float, float], res: float,
-                     xy: tuple[float, float] | np.ndarray, yaw: float,
-                     spec: WindowSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def window_footprint(
+    shape: tuple[int, int],
+    origin: tuple[float, float],
+    res: float,
+    xy: tuple[float, float] | np.ndarray,
+    yaw: float,
+    spec: WindowSpec,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Global cells whose centre lies inside the window, and the window cell that covers each.
 
     Returns ``(rows, cols, i, j)``: int64 arrays of equal length. Used to write a refined window back.
@@ -129,8 +144,13 @@ def window_footprint(shape: tuple[int, int], origin: tuple[float, float], res: f
     return rr.ravel()[ok], cc.ravel()[ok], i[ok], j[ok]
 
 
-def carry_index(prev_xy: tuple[float, float] | np.ndarray, prev_yaw: float,
-                xy: tuple[float, float] | np.ndarray, yaw: float, spec: WindowSpec) -> np.ndarray:
+def carry_index(
+    prev_xy: tuple[float, float] | np.ndarray,
+    prev_yaw: float,
+    xy: tuple[float, float] | np.ndarray,
+    yaw: float,
+    spec: WindowSpec,
+) -> np.ndarray:
     """Map memory from the previous window to the current one: int32 ``(W, W)``.
 
     Entry ``[i, j]`` is the flat index ``i' * W + j'`` of the previous window's cell that covers the
@@ -139,8 +159,9 @@ def carry_index(prev_xy: tuple[float, float] | np.ndarray, prev_yaw: float,
     the window of moment ``t``.
     """
     centers = window_cell_centers(xy, yaw, spec).reshape(-1, 2)
-    uvh = world_to_window(np.concatenate([centers, np.zeros((centers.shape[0], 1))], axis=1),
-                          prev_xy, prev_yaw, spec)
+    uvh = world_to_window(
+        np.concatenate([centers, np.zeros((centers.shape[0], 1))], axis=1), prev_xy, prev_yaw, spec
+    )
     j = np.floor(uvh[:, 0]).astype(np.int64)
     i = np.floor(uvh[:, 1]).astype(np.int64)
     ok = (i >= 0) & (i < spec.size) & (j >= 0) & (j < spec.size)

@@ -1,0 +1,459 @@
+"""The message types of the wire contract (see ``proto/README.md`` for the wire spec).
+
+Every class is a frozen, keyword-only dataclass that validates itself on construction and raises
+:class:`proto.errors.ProtoError` (message type, field, reason) on any bad value. Arrays are converted
+to the declared dtype on construction (``points=[[0, 0, 1]]`` becomes float32); decoded arrays are
+fresh, writable copies.
+
+Units: metres, seconds, radians. World frame: x east, y north, z up, ground at 0. Camera: OpenCV
+pinhole (x right, y down, z forward); ``world_T_camera`` maps camera to world coordinates.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+
+from proto.errors import ProtoError
+from proto.schema import (
+    Arr,
+    Bad,
+    Bytes,
+    Dict,
+    DroneId,
+    Enum,
+    Float,
+    Int,
+    Message,
+    Nested,
+    Opt,
+    Spec,
+    Str,
+    Struct,
+)
+
+IMAGE_ENCODINGS = ("jpeg", "png", "rgb8")
+PATH_STATUSES = ("ok", "no-path", "replanning")
+SERVICE_STATES = ("ok", "degraded", "error")
+
+_JPEG_MAGIC = b"\xff\xd8\xff"
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+_DRONE = DroneId()
+_STAMP = Float(lo=0.0)
+_SEQ = Int(0)
+_XY = Float()
+
+
+def _stamp() -> float:
+    return time.time()
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class Image(Struct):
+    """A camera image: raw ``rgb8`` (H*W*3 bytes, row-major, R G B) or a compressed ``jpeg`` / ``png``.
+
+    Use :func:`proto.image.encode_image` / :func:`proto.image.decode_image` to convert from / to numpy.
+    """
+
+    encoding: str
+    """``"jpeg"``, ``"png"`` or ``"rgb8"``."""
+    width: int
+    """Pixels."""
+    height: int
+    """Pixels."""
+    data: bytes
+    """The pixels (rgb8) or the compressed file bytes (jpeg, png)."""
+
+    SCHEMA: ClassVar[dict[str, Spec]] = {
+        "encoding": Enum(*IMAGE_ENCODINGS),
+        "width": Int(1, 1 << 16),
+        "height": Int(1, 1 << 16),
+        "data": Bytes(),
+    }
+
+    @classmethod
+    def _from_wire(cls, w, limits, skip=()):  # type: ignore[no-untyped-def]
+        if isinstance(w, dict):
+            for side in ("width", "height"):
+                v = w.get(side)
+                if isinstance(v, int) and v > limits.max_image_side:
+                    raise ProtoError("Image", side, f"{v} exceeds the limit {limits.max_image_side} pixels")
+        return super()._from_wire(w, limits, skip)
+
+    def _check(self) -> None:
+        if self.encoding == "rgb8":
+            want = self.width * self.height * 3
+            if len(self.data) != want:
+                raise Bad("data", f"rgb8 {self.width}x{self.height} needs {want} bytes, got {len(self.data)}")
+        elif self.encoding == "jpeg" and not self.data.startswith(_JPEG_MAGIC):
+            raise Bad("data", "not a JPEG (missing FF D8 FF start)")
+        elif self.encoding == "png" and not self.data.startswith(_PNG_MAGIC):
+            raise Bad("data", "not a PNG (missing signature)")
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class Intrinsics(Struct):
+    """Pinhole intrinsics of the image they travel with, pixels."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    SCHEMA: ClassVar[dict[str, Spec]] = {
+        "fx": Float(0.0, lo_open=True),
+        "fy": Float(0.0, lo_open=True),
+        "cx": Float(),
+        "cy": Float(),
+    }
+
+    def matrix(self) -> np.ndarray:
+        """float64 (3, 3) camera matrix K."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+def _check_rigid(T: np.ndarray, field_name: str) -> None:
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
+        raise Bad(field_name, "last row must be [0, 0, 0, 1]")
+    R = T[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+        raise Bad(field_name, "rotation part is not orthonormal with det +1 (tolerance 1e-4)")
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class Frame(Message):
+    """One camera frame with its pose. Key: ``vgf/<drone>/camera/frame``."""
+
+    drone_id: str
+    seq: int
+    """Frame counter of this drone, increasing."""
+    image: Image
+    """The image the mapper uses (224 x 224 by default)."""
+    intrinsics: Intrinsics
+    """Intrinsics of ``image``."""
+    world_T_camera: np.ndarray
+    """float64 (4, 4): camera to world, rigid."""
+    stamp: float = field(default_factory=_stamp)
+    """Capture time, seconds (Unix epoch)."""
+    depth: np.ndarray | None = None
+    """Optional float32 (height, width) of ``image``: depth along the optical axis, metres; +inf = none."""
+    slam_image: Image | None = None
+    """Optional larger image for SLAM, same pose; needs ``slam_intrinsics``."""
+    slam_intrinsics: Intrinsics | None = None
+    """Intrinsics of ``slam_image``."""
+    drone_pose: np.ndarray | None = None
+    """Optional float64 (4,): drone body x, y, z (metres), yaw (radians, CCW from east)."""
+
+    SCHEMA: ClassVar[dict[str, Spec]] = {
+        "drone_id": _DRONE,
+        "seq": _SEQ,
+        "stamp": _STAMP,
+        "image": Nested(Image),
+        "intrinsics": Nested(Intrinsics),
+        "world_T_camera": Arr("float64", (4, 4)),
+        "depth": Opt(Arr("float32", (None, None), posinf=True, lo=0.0)),
+        "slam_image": Opt(Nested(Image)),
+        "slam_intrinsics": Opt(Nested(Intrinsics)),
+        "drone_pose": Opt(Arr("float64", (4,))),
+    }
+
+    def _check(self) -> None:
+        _check_rigid(self.world_T_camera, "world_T_camera")
+        if self.depth is not None and self.depth.shape != (self.image.height, self.image.width):
+            raise Bad(
+                "depth",
+                f"shape {list(self.depth.shape)} != image [height, width] "
+                f"[{self.image.height}, {self.image.width}]",
+            )
+        if (self.slam_image is None) != (self.slam_intrinsics is None):
+            raise Bad("slam_intrinsics", "slam_image and slam_intrinsics come together or not at all")
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class Pose(Message):
+    """Drone body pose in the world. Key: ``vgf/<drone>/pose``."""
+
+    drone_id: str
+    seq: int
+    x: float
+    """Metres east."""
+    y: float
+    """Metres north."""
+    z: float
+    """Metres above ground."""
+    yaw: float
+    """Radians, counter-clockwise from east."""
+    stamp: float = field(default_factory=_stamp)
+
+    SCHEMA: ClassVar[dict[str, Spec]] = {
+        "drone_id": _DRONE,
+        "seq": _SEQ,
+        "stamp": _STAMP,
+        "x": _XY,
+        "y": _XY,
+        "z": _XY,
+        "yaw": Float(),
+    }
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class Keypoints(Message):
+    """Sparse SLAM keypoints of one frame, world frame. Key: ``vgf/<drone>/slam/keypoints``."""
+
+    drone_id: str
+    frame_seq: int
+    """``seq`` of the Frame they were computed from."""
+    points: np.ndarray
+    """float32 (N, 3) world x, y, z, metres."""
+    track_ids: np.ndarray
+    """int64 (N,) stable id of each map point."""
+    obs_counts: np.ndarray
+    """int32 (N,) >= 1: number of frames that observed the point."""
+    sigma: np.ndarray
+    """float32 (N,) >= 0: position uncertainty (1 sigma), metres."""
+    stamp: float = field(default_factory=_stamp)
+
+    SCHEMA: ClassVar[dict[str, Spec]] = {
+        "drone_id": _DRONE,
+        "frame_seq": _SEQ,
+        "stamp": _STAMP,
+        "points": Arr("float32", (None, 3)),
+        "track_ids": Arr("int64", (None,)),
+        "obs_counts": Arr("int32", (None,), lo=1),
+        "sigma": Arr("float32", (None,), lo=0.0),
+    }
+
+    def _check(self) -> None:
+        n = self.points.shape[0]
+        for name in ("track_ids", "obs_counts", "sigma"):
+            if getattr(self, name).shape[0] != n:
+                raise Bad(name, f"length {getattr(self, name).shape[0]} != points N={n}")
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+_HEIGHTS = Arr("float32", (None, None), nan=True)
+_CONF = Arr("float32", (None, None), lo=0.0, hi=1.0)
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class HeightMap(Message):
+    """A whole 2.5D height map. Keys: ``vgf/<drone>/map/prior`` (put), ``vgf/<drone>/map/height`` (reply).
+
+    Cell ``(r, c)`` has its centre at ``(x0 + (c + 0.5) * res, y0 + (r + 0.5) * res)``; rows grow with y.
+    """
+
+    drone_id: str
+    version: int
+    """Map version, increases with every change."""
+    x0: float
+    """World x of the grid's corner (column 0 edge), metres."""
+    y0: float
+    """World y of the grid's corner (row 0 edge), metres."""
+    res: float
+    """Cell size, metres, > 0."""
+    heights: np.ndarray
+    """float32 (H, W) metres above ground; NaN = unknown."""
+    confidence: np.ndarray
+    """float32 (H, W) in [0, 1]; 0 where unknown."""
+    stamp: float = field(default_factory=_stamp)
+
+    SCHEMA: ClassVar[dict[str, Spec]] = {
+        "drone_id": _DRONE,
+        "version": _SEQ,
+        "stamp": _STAMP,
+        "x0": _XY,
+        "y0": _XY,
+        "res": Float(0.0, lo_open=True),
+        "heights": _HEIGHTS,
+        "confidence": _CONF,
+    }
+
+    def _check(self) -> None:
+        if self.confidence.shape != self.heights.shape:
+            raise Bad(
+                "confidence", f"shape {list(self.confidence.shape)} != heights {list(self.heights.shape)}"
+            )
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (int(self.heights.shape[0]), int(self.heights.shape[1]))
+
+
+Prior = HeightMap
+"""A prior map is a HeightMap put on ``vgf/<drone>/map/prior``."""
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class HeightMapTile(Message):
+    """A changed window of the global map. Key: ``vgf/<drone>/map/update``.
+
+    The tile covers global rows ``row0 .. row0 + h - 1`` and columns ``col0 .. col0 + w - 1`` of a grid of
+    ``grid_rows x grid_cols`` cells with corner ``(x0, y0)`` and cell size ``res`` (the global grid's).
+    """
+
+    drone_id: str
+    version: int
+    """Global map version after this change; all tiles of one update share it."""
+    x0: float
+    y0: float
+    res: float
+    grid_rows: int
+    """Global grid height H, cells."""
+    grid_cols: int
+    """Global grid width W, cells."""
+    row0: int
+    col0: int
+    heights: np.ndarray
+    """float32 (h, w) metres; NaN = unknown."""
+    confidence: np.ndarray
+    """float32 (h, w) in [0, 1]."""
+    stamp: float = field(default_factory=_stamp)
+
+    SCHEMA: ClassVar[dict[str, Spec]] = {
+        "drone_id": _DRONE,
+        "version": _SEQ,
+        "stamp": _STAMP,
+        "x0": _XY,
+        "y0": _XY,
+        "res": Float(0.0, lo_open=True),
+        "grid_rows": Int(1),
+        "grid_cols": Int(1),
+        "row0": Int(0),
+        "col0": Int(0),
+        "heights": _HEIGHTS,
+        "confidence": _CONF,
+    }
+
+    def _check(self) -> None:
+        if self.confidence.shape != self.heights.shape:
+            raise Bad(
+                "confidence", f"shape {list(self.confidence.shape)} != heights {list(self.heights.shape)}"
+            )
+        h, w = self.heights.shape
+        if self.row0 + h > self.grid_rows:
+            raise Bad("row0", f"tile rows {self.row0}+{h} exceed grid_rows {self.grid_rows}")
+        if self.col0 + w > self.grid_cols:
+            raise Bad("col0", f"tile cols {self.col0}+{w} exceed grid_cols {self.grid_cols}")
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class Goal(Message):
+    """A navigation goal in the world. Key: ``vgf/<drone>/plan/goal``."""
+
+    drone_id: str
+    goal_id: int
+    x: float
+    y: float
+    z: float
+    """Flight height, metres above ground."""
+    stamp: float = field(default_factory=_stamp)
+
+    SCHEMA: ClassVar[dict[str, Spec]] = {
+        "drone_id": _DRONE,
+        "goal_id": _SEQ,
+        "stamp": _STAMP,
+        "x": _XY,
+        "y": _XY,
+        "z": _XY,
+    }
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class Path(Message):
+    """A planned path. Key: ``vgf/<drone>/plan/path``.
+
+    ``status == "ok"``: at least one waypoint, finite cost. ``"no-path"``: cost is +inf, waypoints may be
+    empty. ``"replanning"``: the last known path (may be empty) while a new plan is computed.
+    """
+
+    drone_id: str
+    goal_id: int
+    plan_seq: int
+    """Increases with every published plan of this planner."""
+    status: str
+    waypoints: np.ndarray
+    """float64 (M, 3) world x, y, z, metres, from the drone to the goal."""
+    cost: float
+    """Path length / cost in metres; +inf only when status != "ok"."""
+    replan_ms: float = 0.0
+    """Time the (re)plan took, milliseconds."""
+    map_version: int = 0
+    """Version of the map the plan was computed on."""
+    stamp: float = field(default_factory=_stamp)
+
+    SCHEMA: ClassVar[dict[str, Spec]] = {
+        "drone_id": _DRONE,
+        "goal_id": _SEQ,
+        "plan_seq": _SEQ,
+        "stamp": _STAMP,
+        "status": Enum(*PATH_STATUSES),
+        "waypoints": Arr("float64", (None, 3)),
+        "cost": Float(0.0, allow_inf=True),
+        "replan_ms": Float(0.0),
+        "map_version": _SEQ,
+    }
+
+    def _check(self) -> None:
+        if self.status == "ok":
+            if self.waypoints.shape[0] == 0:
+                raise Bad("waypoints", 'status "ok" needs at least one waypoint')
+            if not np.isfinite(self.cost):
+                raise Bad("cost", 'status "ok" needs a finite cost')
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class Status(Message):
+    """Health and counters of one service instance. Reply of ``vgf/status/<service>/<instance>``."""
+
+    service: str
+    instance: str
+    drone_id: str | None = None
+    """The drone this instance serves, or absent when it serves many."""
+    state: str = "ok"
+    """``"ok"``, ``"degraded"`` or ``"error"``."""
+    uptime_s: float = 0.0
+    counters: dict[str, int] = field(default_factory=dict)
+    """Non-negative counters: ``received``, ``published``, ``dropped``, ``decode_errors``, ..."""
+    latency_p50_ms: float = 0.0
+    """Handler latency median over the recent window, milliseconds (0 with no samples)."""
+    latency_p95_ms: float = 0.0
+    metrics: dict[str, float] = field(default_factory=dict)
+    """Free-form finite gauges of the service (e.g. ``infer_ms``)."""
+    stamp: float = field(default_factory=_stamp)
+
+    SCHEMA: ClassVar[dict[str, Spec]] = {
+        "service": Str(ident=True),
+        "instance": Str(ident=True),
+        "drone_id": Opt(_DRONE),
+        "stamp": _STAMP,
+        "state": Enum(*SERVICE_STATES),
+        "uptime_s": Float(0.0),
+        "counters": Dict(Int(0)),
+        "latency_p50_ms": Float(0.0),
+        "latency_p95_ms": Float(0.0),
+        "metrics": Dict(Float()),
+    }
+
+
+__all__ = [
+    "IMAGE_ENCODINGS",
+    "PATH_STATUSES",
+    "SERVICE_STATES",
+    "Frame",
+    "Goal",
+    "HeightMap",
+    "HeightMapTile",
+    "Image",
+    "Intrinsics",
+    "Keypoints",
+    "Path",
+    "Pose",
+    "Prior",
+    "Status",
+]

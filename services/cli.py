@@ -1,0 +1,138 @@
+"""The ``vgf`` command.
+
+vgf router [--listen tcp/127.0.0.1:7447] [--connect ...] [--zenoh-config FILE]
+vgf status [SERVICE [INSTANCE]] [--connect tcp/127.0.0.1:7447] [--json]
+vgf echo ...                         (services.runtime.echo)
+vgf slam|mapper|planner ...          (services.<name>.__main__:main(argv))
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import logging
+import sys
+
+SERVICE_COMMANDS = {
+    "slam": "services.slam.__main__",
+    "mapper": "services.mapper.__main__",
+    "planner": "services.planner.__main__",
+    "echo": "services.runtime.echo",
+}
+
+
+def _router(argv: list[str]) -> int:
+    from services.runtime.config import DEFAULT_ROUTER
+    from services.runtime.log import setup_logging
+    from services.runtime.router import run_router
+
+    p = argparse.ArgumentParser(
+        prog="vgf router", description="Run a Zenoh router from Python until SIGTERM."
+    )
+    p.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"endpoint to listen on (default {DEFAULT_ROUTER}); repeatable",
+    )
+    p.add_argument(
+        "--connect", action="append", metavar="ENDPOINT", help="another router to connect to; repeatable"
+    )
+    p.add_argument(
+        "--zenoh-config", metavar="FILE", help="zenoh json5 config file (mode is forced to router)"
+    )
+    p.add_argument("--log-level", default="INFO")
+    args = p.parse_args(argv)
+    setup_logging("router", None, args.log_level)
+    run_router(args.listen, args.connect, args.zenoh_config)
+    return 0
+
+
+def _status(argv: list[str]) -> int:
+    from proto import Status
+    from proto.keys import STATUS_ALL
+    from services.runtime.config import RuntimeConfig, open_session
+    from services.runtime.service import get_messages
+
+    p = argparse.ArgumentParser(prog="vgf status", description="Query the status of running services.")
+    p.add_argument("service", nargs="?", default="*", help="service name (default: all)")
+    p.add_argument("instance", nargs="?", default="*", help="instance id (default: all)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="router / peer to connect to")
+    p.add_argument("--zenoh-config", metavar="FILE")
+    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for replies")
+    p.add_argument("--json", action="store_true", help="print one JSON object per reply")
+    args = p.parse_args(argv)
+    selector = (
+        STATUS_ALL
+        if args.service == "*" and args.instance == "*"
+        else f"vgf/status/{args.service}/{args.instance}"
+    )
+    cfg = RuntimeConfig(
+        service="cli",
+        mode="client" if args.connect else None,
+        connect=args.connect or [],
+        zenoh_config=args.zenoh_config,
+    )
+    session = open_session(cfg)
+    try:
+        replies, errors = get_messages(session, selector, Status, args.timeout)
+    finally:
+        session.close()
+    for err in errors:
+        print(f"bad reply: {err}", file=sys.stderr)
+    for st in sorted(replies, key=lambda s: (s.service, s.instance)):
+        if args.json:
+            print(
+                json.dumps(
+                    {
+                        "service": st.service,
+                        "instance": st.instance,
+                        "drone_id": st.drone_id,
+                        "state": st.state,
+                        "uptime_s": st.uptime_s,
+                        "counters": st.counters,
+                        "latency_p50_ms": st.latency_p50_ms,
+                        "latency_p95_ms": st.latency_p95_ms,
+                        "metrics": st.metrics,
+                    }
+                )
+            )
+        else:
+            counters = " ".join(f"{k}={v}" for k, v in sorted(st.counters.items()))
+            print(
+                f"{st.service}/{st.instance} drone={st.drone_id or '-'} {st.state} up={st.uptime_s:.1f}s "
+                f"p50={st.latency_p50_ms:.2f}ms p95={st.latency_p95_ms:.2f}ms {counters}"
+            )
+    if not replies:
+        print(f"no status replies for {selector}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    commands = ["router", "status", *SERVICE_COMMANDS]
+    if not argv or argv[0] in ("-h", "--help"):
+        print(__doc__.strip())
+        print("\ncommands: " + ", ".join(commands))
+        return 0 if argv else 2
+    cmd, rest = argv[0], argv[1:]
+    if cmd == "router":
+        return _router(rest)
+    if cmd == "status":
+        return _status(rest)
+    if cmd in SERVICE_COMMANDS:
+        try:
+            module = importlib.import_module(SERVICE_COMMANDS[cmd])
+        except ModuleNotFoundError as e:
+            print(f"vgf {cmd}: not available yet ({e})", file=sys.stderr)
+            return 2
+        return int(module.main(rest) or 0)
+    logging.getLogger("vgf").error("unknown command %r", cmd)
+    print(f"vgf: unknown command {cmd!r}; commands: {', '.join(commands)}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,492 @@
+"""The mapper's transport-free logic: drones, frame/keypoint pairing, priors, queries, counters.
+
+The node (``services/mapper/node.py``) feeds decoded messages in and publishes what comes out;
+everything here takes and returns plain data, so it is unit-tested without Zenoh.
+
+Pairing: frames and keypoints of one drone arrive on different keys, in either order, and are
+paired by ``seq`` in a bounded cache (:class:`PairCache`). The worker always takes the *newest*
+complete pair; older complete pairs are dropped then and counted (``dropped_superseded``), so a
+mapper slower than the camera keeps up with the present instead of falling behind.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from services.mapper.backends import Backend
+from services.mapper.fusion import Fuser, FusionParams, GridMap, StepResult
+
+COUNTER_NAMES: tuple[str, ...] = (
+    "frames",
+    "keypoints",
+    "pairs",
+    "processed",
+    "dropped_superseded",
+    "dropped_stale",
+    "evicted_unpaired",
+    "unpaired_no_keypoints",
+    "no_map",
+    "step_errors",
+    "priors",
+    "priors_ignored_same",
+    "queries",
+    "bad_queries",
+    "saves",
+    "seq_restarts",
+)
+"""Per-drone counters (the node adds the service-wide ones: rejected drone ids, bad messages)."""
+
+
+class PairCache:
+    """Frames and keypoints of one drone, paired by seq.
+
+    Args:
+        capacity: most frames and most keypoint messages held unpaired (each); the oldest go first.
+        restart_gap: a frame whose seq is this much below the newest processed one means the drone
+            restarted its sequence numbers; the cache then starts over instead of dropping as stale.
+    """
+
+    def __init__(self, capacity: int = 16, restart_gap: int = 64) -> None:
+        if capacity < 1:
+            raise ValueError(f"PairCache capacity must be >= 1, got {capacity}")
+        self.capacity = int(capacity)
+        self.restart_gap = int(restart_gap)
+        self._frames: OrderedDict[int, tuple[float, Any]] = OrderedDict()
+        self._kps: OrderedDict[int, Any] = OrderedDict()
+        self._ready: dict[int, tuple[Any, Any]] = {}
+        self.last_seq: int | None = None
+        """Seq of the newest pair handed out; anything at or below it is stale."""
+
+    def __len__(self) -> int:
+        return len(self._frames) + len(self._kps) + len(self._ready)
+
+    def _stale(self, seq: int, counters: dict[str, int]) -> bool:
+        if self.last_seq is None or seq > self.last_seq:
+            return False
+        if self.last_seq - seq >= self.restart_gap:
+            counters["seq_restarts"] = counters.get("seq_restarts", 0) + 1
+            self.clear()
+            return False
+        counters["dropped_stale"] = counters.get("dropped_stale", 0) + 1
+        return True
+
+    def clear(self) -> None:
+        self._frames.clear()
+        self._kps.clear()
+        self._ready.clear()
+        self.last_seq = None
+
+    def _trim(self, od: OrderedDict, counters: dict[str, int]) -> None:
+        while len(od) > self.capacity:
+            od.popitem(last=False)
+            counters["evicted_unpaired"] = counters.get("evicted_unpaired", 0) + 1
+
+    def add_frame(self, seq: int, frame: Any, now: float, counters: dict[str, int]) -> bool:
+        """Hold a frame; True when it completed a pair."""
+        if self._stale(seq, counters):
+            return False
+        if seq in self._kps:
+            self._ready[seq] = (frame, self._kps.pop(seq))
+            counters["pairs"] = counters.get("pairs", 0) + 1
+            return True
+        self._frames[seq] = (now, frame)
+        self._frames.move_to_end(seq)
+        self._trim(self._frames, counters)
+        return False
+
+    def add_keypoints(self, seq: int, kp: Any, counters: dict[str, int]) -> bool:
+        """Hold keypoints; True when they completed a pair."""
+        if self._stale(seq, counters):
+            return False
+        if seq in self._frames:
+            self._ready[seq] = (self._frames.pop(seq)[1], kp)
+            counters["pairs"] = counters.get("pairs", 0) + 1
+            return True
+        self._kps[seq] = kp
+        self._kps.move_to_end(seq)
+        self._trim(self._kps, counters)
+        return False
+
+    def has_ready(self, now: float | None = None, unpaired_after_s: float | None = None) -> bool:
+        if self._ready:
+            return True
+        if unpaired_after_s is not None and now is not None and self._frames:
+            return any(now - t >= unpaired_after_s for t, _ in self._frames.values())
+        return False
+
+    def pop_newest(
+        self, counters: dict[str, int], now: float | None = None, unpaired_after_s: float | None = None
+    ) -> tuple[int, Any, Any] | None:
+        """The newest complete pair ``(seq, frame, keypoints)``, or None.
+
+        Older complete pairs are dropped (``dropped_superseded``); unpaired frames and keypoints at or
+        below the returned seq can never be used any more and are dropped too. With
+        ``unpaired_after_s``, a frame that waited that long for its keypoints is handed out with
+        ``keypoints = None`` (``unpaired_no_keypoints``).
+        """
+        cand: tuple[int, Any, Any] | None = None
+        if self._ready:
+            seq = max(self._ready)
+            frame, kp = self._ready.pop(seq)
+            cand = (seq, frame, kp)
+        if unpaired_after_s is not None and now is not None:
+            waited = [s for s, (t, _) in self._frames.items() if now - t >= unpaired_after_s]
+            if waited and (cand is None or max(waited) > cand[0]):
+                if cand is not None:
+                    counters["dropped_superseded"] = counters.get("dropped_superseded", 0) + 1
+                seq = max(waited)
+                cand = (seq, self._frames.pop(seq)[1], None)
+                counters["unpaired_no_keypoints"] = counters.get("unpaired_no_keypoints", 0) + 1
+        if cand is None:
+            return None
+        seq = cand[0]
+        # Every other complete pair is older than the one handed out: superseded.
+        counters["dropped_superseded"] = counters.get("dropped_superseded", 0) + len(self._ready)
+        self._ready.clear()
+        for od in (self._frames, self._kps):
+            for s in [s for s in od if s <= seq]:
+                del od[s]
+        self.last_seq = seq
+        return cand
+
+
+@dataclass
+class Moment:
+    """One paired frame + keypoints as plain data (the node decodes the messages into it)."""
+
+    seq: int
+    pose: tuple[float, float, float]
+    """Drone (x, y, yaw) metres, radians."""
+    image: np.ndarray
+    """uint8 (H, W, 3) RGB."""
+    kp_world: np.ndarray | None = None
+    """float (M, 3) SLAM keypoints in the world, metres (None: no keypoints)."""
+    kp_sigma: np.ndarray | None = None
+    """float (M,) their 1-sigma uncertainty, metres."""
+    depth: np.ndarray | None = None
+    """float (H, W) metres, RGB-D models only."""
+    stamp: float = 0.0
+    """Capture time of the frame, seconds."""
+
+
+@dataclass
+class DroneState:
+    """Everything the mapper holds for one drone."""
+
+    drone_id: str
+    fuser: Fuser | None
+    """None until the drone has a map (a prior, a saved map or the configured empty map)."""
+    cache: PairCache
+    counters: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COUNTER_NAMES, 0))
+    lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
+    """Held while the map is read or changed (the node's worker, query and prior threads)."""
+    dirty: bool = False
+    """Changed since it was last saved."""
+
+    @property
+    def map(self) -> GridMap | None:
+        return self.fuser.map if self.fuser is not None else None
+
+
+@dataclass(frozen=True)
+class EmptyMapSpec:
+    """The unknown map a drone starts with when no prior and no saved map exist."""
+
+    shape: tuple[int, int] = (256, 256)
+    """(rows, cols) cells."""
+    res: float = 2.0
+    """Cell size, metres."""
+    origin: tuple[float, float] | None = None
+    """(x0, y0) metres; None centres the map on the drone's first pose."""
+
+    def __post_init__(self) -> None:
+        if len(self.shape) != 2 or min(self.shape) < 1:
+            raise ValueError(f"EmptyMapSpec.shape must be two positive ints, got {self.shape}")
+        if not self.res > 0:
+            raise ValueError(f"EmptyMapSpec.res must be > 0, got {self.res}")
+
+    def build(self, near: tuple[float, float]) -> GridMap:
+        H, W = int(self.shape[0]), int(self.shape[1])
+        if self.origin is not None:
+            origin = self.origin
+        else:
+            origin = (near[0] - W * self.res / 2, near[1] - H * self.res / 2)
+        return GridMap.empty((H, W), origin, self.res)
+
+
+class MapperCore:
+    """All drones of one mapper.
+
+    Args:
+        params: fusion parameters shared by every drone.
+        n_keypoints: the model's N.
+        uses_depth: whether the model takes depth.
+        validate_id: ``drone_id -> None`` raising ``ValueError`` for an id that fails validation
+            (default: ``proto.keys.validate_drone_id``).
+        cache_capacity: :class:`PairCache` capacity per drone.
+        empty_map: the map a drone without prior starts with (None: frames wait for a prior and
+            are counted as ``no_map``).
+        unpaired_after_s: hand out a frame without keypoints after waiting this long (None: never).
+        max_drones: most drones served at once (ids beyond are rejected).
+        map_factory: ``(drone_id, (x, y)) -> map or None``, asked first for a drone that has no map
+            when its first moment comes (e.g. a prior file for every drone); then ``empty_map``.
+    """
+
+    def __init__(
+        self,
+        params: FusionParams,
+        n_keypoints: int,
+        uses_depth: bool = False,
+        validate_id: Callable[[str], None] | None = None,
+        cache_capacity: int = 16,
+        empty_map: EmptyMapSpec | None = None,
+        unpaired_after_s: float | None = None,
+        max_drones: int = 64,
+        map_factory: Callable[[str, tuple[float, float]], GridMap | None] | None = None,
+    ) -> None:
+        self.params = params
+        self.n_keypoints = int(n_keypoints)
+        self.uses_depth = uses_depth
+        self.validate_id = validate_id or default_validate_id
+        self.cache_capacity = cache_capacity
+        self.empty_map = empty_map
+        self.unpaired_after_s = unpaired_after_s
+        self.max_drones = max_drones
+        self.map_factory = map_factory
+        self.drones: dict[str, DroneState] = {}
+        self.service_counters: dict[str, int] = {
+            "rejected_drone_id": 0,
+            "drone_mismatch": 0,
+            "bad_messages": 0,
+        }
+        self._lock = threading.Lock()
+        self._rr = 0
+        self.last_error = ""
+
+    # --- drones ---------------------------------------------------------------------------------
+
+    def drone(self, drone_id: str) -> DroneState | None:
+        """The state of a valid drone id (created on first use), or None (counted) for a bad id."""
+        st = self.drones.get(drone_id)
+        if st is not None:
+            return st
+        try:
+            self.validate_id(drone_id)
+        except ValueError:
+            with self._lock:
+                self.service_counters["rejected_drone_id"] += 1
+            return None
+        with self._lock:
+            st = self.drones.get(drone_id)
+            if st is None:
+                if len(self.drones) >= self.max_drones:
+                    self.service_counters["rejected_drone_id"] += 1
+                    return None
+                st = DroneState(drone_id, None, PairCache(self.cache_capacity))
+                self.drones[drone_id] = st
+        return st
+
+    def _make_fuser(self, gmap: GridMap) -> Fuser:
+        return Fuser(gmap, self.params, self.n_keypoints, self.uses_depth)
+
+    def set_map(self, drone_id: str, gmap: GridMap, is_prior: bool = True) -> bool:
+        """Install a map for a drone (a received prior, a prior file or a saved map).
+
+        A prior identical to the one the current map started from (same digest: a client that sends
+        its prior again after a mapper restart) is ignored, so the fused map survives. Any other
+        prior replaces the map, with a version above the old one, and resets the carried state.
+
+        Returns:
+            True when the map was installed.
+        """
+        st = self.drone(drone_id)
+        if st is None:
+            return False
+        with st.lock:
+            old = st.map
+            if is_prior:
+                st.counters["priors"] += 1
+                if old is not None and gmap.prior_digest and old.prior_digest == gmap.prior_digest:
+                    st.counters["priors_ignored_same"] += 1
+                    return False
+            if old is not None:
+                gmap.version = max(gmap.version, old.version + 1)
+            if st.fuser is None:
+                st.fuser = self._make_fuser(gmap)
+            else:
+                st.fuser.set_map(gmap)
+            st.cache.last_seq = None
+            st.dirty = True
+        return True
+
+    # --- messages -------------------------------------------------------------------------------
+
+    def on_frame(self, drone_id: str, seq: int, frame: Any, now: float) -> bool:
+        """A camera frame arrived; True when it completed a pair."""
+        st = self.drone(drone_id)
+        if st is None:
+            return False
+        with st.lock:
+            st.counters["frames"] += 1
+            return st.cache.add_frame(int(seq), frame, now, st.counters)
+
+    def on_keypoints(self, drone_id: str, seq: int, kp: Any) -> bool:
+        """A keypoints message arrived (``seq`` = its frame's seq); True when it completed a pair."""
+        st = self.drone(drone_id)
+        if st is None:
+            return False
+        with st.lock:
+            st.counters["keypoints"] += 1
+            return st.cache.add_keypoints(int(seq), kp, st.counters)
+
+    def has_work(self, now: float | None = None) -> bool:
+        return any(st.cache.has_ready(now, self.unpaired_after_s) for st in list(self.drones.values()))
+
+    def next_pair(self, now: float | None = None) -> tuple[DroneState, int, Any, Any] | None:
+        """The newest pair of the next drone with work, round robin over drones (fair under load)."""
+        states = list(self.drones.values())
+        if not states:
+            return None
+        n = len(states)
+        for k in range(n):
+            st = states[(self._rr + k) % n]
+            with st.lock:
+                got = st.cache.pop_newest(st.counters, now, self.unpaired_after_s)
+            if got is not None:
+                self._rr = (self._rr + k + 1) % n
+                return st, got[0], got[1], got[2]
+        return None
+
+    def ensure_map(self, st: DroneState, pose: tuple[float, float, float]) -> bool:
+        """Give a drone without map one from ``map_factory`` or ``empty_map``; False (``no_map``) if none."""
+        if st.fuser is not None:
+            return True
+        gmap = self.map_factory(st.drone_id, (pose[0], pose[1])) if self.map_factory is not None else None
+        if gmap is None and self.empty_map is not None:
+            gmap = self.empty_map.build((pose[0], pose[1]))
+        if gmap is None:
+            st.counters["no_map"] += 1
+            return False
+        st.fuser = self._make_fuser(gmap)
+        st.dirty = True
+        return True
+
+    def run(self, st: DroneState, moment: Moment, backend: Backend) -> StepResult | None:
+        """One mapping moment of one drone (:meth:`services.mapper.fusion.Fuser.step`).
+
+        Returns None (counted) when the drone has no map or the step failed; the drone's map is left
+        as it was before a failed step.
+        """
+        with st.lock:
+            if not self.ensure_map(st, moment.pose):
+                return None
+            assert st.fuser is not None
+            try:
+                res = st.fuser.step(
+                    backend, moment.pose, moment.image, moment.kp_world, moment.kp_sigma, moment.depth
+                )
+            except (ValueError, RuntimeError) as e:
+                st.counters["step_errors"] += 1
+                self.last_error = f"{st.drone_id} seq {moment.seq}: {e}"
+                return None
+            st.counters["processed"] += 1
+            st.dirty = True
+            return res
+
+    # --- status ------------------------------------------------------------------------------
+
+    def count_service(self, name: str, n: int = 1) -> None:
+        """Bump a service-wide counter (thread-safe)."""
+        with self._lock:
+            self.service_counters[name] = self.service_counters.get(name, 0) + n
+
+    def counters(self) -> dict[str, int]:
+        """Flat counters for the status message: service-wide ones, per-drone sums, drone count."""
+        out = dict(self.service_counters)
+        out["drones"] = len(self.drones)
+        for name in COUNTER_NAMES:
+            out[name] = sum(st.counters[name] for st in list(self.drones.values()))
+        return out
+
+    def drone_counters(self) -> dict[str, dict[str, int]]:
+        return {d: dict(st.counters) for d, st in list(self.drones.items())}
+
+
+def default_validate_id(drone_id: str) -> None:
+    """The wire contract's drone-id check (``proto.keys.validate_drone_id``); raises ``ValueError``."""
+    try:
+        from proto.keys import validate_drone_id
+    except ImportError:  # pragma: no cover - proto is part of this repository
+        _fallback_validate_id(drone_id)
+    else:
+        validate_drone_id(drone_id)  # ProtoError is a ValueError
+
+
+def _fallback_validate_id(drone_id: str) -> None:
+    """1-64 characters of ``[A-Za-z0-9_-]``."""
+    if not isinstance(drone_id, str) or not 1 <= len(drone_id) <= 64:
+        raise ValueError(f"drone id must be 1-64 characters, got {drone_id!r}")
+    if not all(ch.isascii() and (ch.isalnum() or ch in "_-") for ch in drone_id):
+        raise ValueError(f"drone id may only hold letters, digits, '_' and '-', got {drone_id!r}")
+
+
+def parse_region(params: Mapping[str, str], gmap: GridMap) -> tuple[int, int, int, int] | None:
+    """The cells a ``map/height`` query asks for: ``(r0, r1, c0, c1)``, or None for the whole map.
+
+    Accepted parameters (values are numbers):
+
+    * ``r0, c0, h, w``: a cell region (rows ``r0:r0+h``, cols ``c0:c0+w``), clipped to the map;
+    * ``x0, y0, x1, y1``: a world box in metres; the cells overlapping it, clipped to the map.
+
+    Raises:
+        ValueError: with the reason, for unknown, missing, non-numeric or empty regions.
+    """
+    keys = {k for k in params if params[k] != ""}
+    cell_keys, world_keys = {"r0", "c0", "h", "w"}, {"x0", "y0", "x1", "y1"}
+    unknown = keys - cell_keys - world_keys
+    if unknown:
+        raise ValueError(f"unknown query parameters {sorted(unknown)} (use r0,c0,h,w or x0,y0,x1,y1)")
+    if not keys:
+        return None
+    if keys & cell_keys and keys & world_keys:
+        raise ValueError("give either r0,c0,h,w or x0,y0,x1,y1, not both")
+    H, W = gmap.shape
+    if keys & cell_keys:
+        if keys != cell_keys:
+            raise ValueError(f"cell region needs r0, c0, h and w; missing {sorted(cell_keys - keys)}")
+        try:
+            r0, c0, h, w = (int(params[k]) for k in ("r0", "c0", "h", "w"))
+        except ValueError as e:
+            raise ValueError(f"cell region parameters must be integers: {e}") from e
+        if h < 1 or w < 1:
+            raise ValueError(f"cell region h and w must be >= 1, got h={h}, w={w}")
+        ra, rb = max(r0, 0), min(r0 + h, H)
+        ca, cb = max(c0, 0), min(c0 + w, W)
+        if ra >= rb or ca >= cb:
+            raise ValueError(f"cell region r0={r0} c0={c0} h={h} w={w} lies outside the {H}x{W} map")
+        return ra, rb, ca, cb
+    if keys != world_keys:
+        raise ValueError(f"world box needs x0, y0, x1 and y1; missing {sorted(world_keys - keys)}")
+    try:
+        x0, y0, x1, y1 = (float(params[k]) for k in ("x0", "y0", "x1", "y1"))
+    except ValueError as e:
+        raise ValueError(f"world box parameters must be numbers: {e}") from e
+    return gmap.cells_of_bounds(x0, y0, x1, y1)
+
+
+def parse_query_params(text: str) -> dict[str, str]:
+    """``"r0=1;c0=2"`` or ``"r0=1&c0=2"`` (Zenoh selector parameters) to a dict."""
+    out: dict[str, str] = {}
+    for part in text.replace("&", ";").split(";"):
+        part = part.strip()
+        if not part:
+            continue
+        k, _, v = part.partition("=")
+        out[k.strip()] = v.strip()
+    return out

@@ -1,0 +1,439 @@
+"""``vgf-eval``: the paper's Table 2 (and its sensitivity curve) on a dataset's test split.
+
+Example::
+
+    vgf-eval --data data/ds_v1 --model full=runs/lite_full/final.pt --model fusion=runs/lite_fusion/final.pt \\
+             --onnx shipped=models/vgfnet_lite.onnx --out runs/eval --json runs/eval/table2.json --sensitivity
+
+For every model given (torch checkpoint or ONNX file) and two baselines it reports, per test style and
+over all styles, the average L1 error (m) and the accuracy within 3 / 5 / 10 m of the refined map,
+over *all* ``T`` moments of each sequence with the memory carried and the offsets fed back, like
+inference. Baselines:
+
+* ``prior``: the disturbed prior window as it is (unknown cells read 0 m).
+* ``kp-raster``: non-learned fusion. Every window cell holding at least one valid keypoint gets the
+  median height of those keypoints (clipped at 0 m); the other cells keep the prior.
+
+Writes ``OUT/table2.md``, ``OUT/table2.csv`` and, with ``--json PATH``, ``{"rows": [...],
+"config": {...}}`` (every row: method, style, samples = window cells, sequences, moments).
+With ``--sensitivity`` also ``OUT/sensitivity.csv`` / ``.png``: L1 against the share of disturbed
+cells (0-80 %), the priors being re-disturbed (see :func:`redisturb_sequence`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from services.mapper import data as D
+from services.mapper.model_config import PAPER_ROW, ModelConfig
+from services.mapper.train import carry_memory
+from services.mapper.window import WindowSpec, cut_window, window_cell_centers, window_footprint
+
+THRESHOLDS = (3.0, 5.0, 10.0)
+WRONG_CELL_M = 1.0
+"""A prior cell counts as disturbed when it differs from the truth by more than this (metres)."""
+
+
+# ------------------------------------------------------------------------------------------------
+# step functions: one moment of a model, torch or onnxruntime
+
+
+class TorchStep:
+    def __init__(self, path: str | Path) -> None:
+        from services.mapper.train import load_model
+
+        self.model = load_model(path)
+        self.cfg: ModelConfig = self.model.cfg
+
+    @torch.no_grad()
+    def __call__(self, x: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        ho, _, off = self.model(x["image"], x["height_map"], x["known"], x["keypoints"], x["kp_valid"],
+                                x["offset_in"], depth=x.get("depth"))
+        return ho, off
+
+
+class OnnxStep:
+    def __init__(self, path: str | Path) -> None:
+        import onnx
+
+        from services.mapper.export import onnx_session
+        from services.mapper.model import input_names
+
+        meta = {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
+        self.cfg = ModelConfig.from_dict(json.loads(meta["vgf_config"]))
+        self.sess = onnx_session(path)
+        self.names = input_names(self.cfg)
+
+    def __call__(self, x: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        ho, _, off = self.sess.run(None, {n: x[n].numpy().astype(np.float32) for n in self.names})
+        return torch.from_numpy(ho), torch.from_numpy(off)
+
+
+def rollout(step, batch: dict) -> torch.Tensor:
+    """All ``T`` moments with memory carried (``carry_idx``) and offsets fed back: ``(B, T, 1, W, W)``."""
+    cfg = step.cfg
+    B, T = batch["image"].shape[:2]
+    offset = torch.zeros(B, 3)
+    prev, outs = None, []
+    for t in range(T):
+        hm, kn = batch["prior"][:, t], batch["known"][:, t]
+        if cfg.memory and prev is not None:
+            hm, kn = carry_memory(prev, batch["carry_idx"][:, t], hm, kn)
+        x = {"image": batch["image"][:, t], "height_map": hm, "known": kn, "keypoints": batch["keypoints"][:, t],
+             "kp_valid": batch["kp_valid"][:, t], "offset_in": offset}
+        if cfg.depth:
+            x["depth"] = batch["depth"][:, t]
+        prev, offset = step(x)
+        outs.append(prev)
+    return torch.stack(outs, 1)
+
+
+def keypoint_raster(prior: torch.Tensor, keypoints: torch.Tensor, kp_valid: torch.Tensor) -> torch.Tensor:
+    """Non-learned fusion: cells with keypoints get their median keypoint height (>= 0), others the prior.
+
+    prior ``(..., 1, W, W)``; keypoints ``(..., N, 3)`` window (u, v, h); kp_valid ``(..., N)``.
+    """
+    W = prior.shape[-1]
+    out = prior.clone().reshape(-1, W, W)
+    kp = keypoints.reshape(-1, keypoints.shape[-2], 3).numpy()
+    ok = kp_valid.reshape(-1, kp_valid.shape[-1]).numpy() > 0.5
+    o = out.numpy()
+    for b in range(o.shape[0]):
+        k = kp[b][ok[b]]
+        j, i = np.floor(k[:, 0]).astype(int), np.floor(k[:, 1]).astype(int)
+        inside = (i >= 0) & (i < W) & (j >= 0) & (j < W)
+        cells = defaultdict(list)
+        for ii, jj, hh in zip(i[inside], j[inside], k[inside, 2]):
+            cells[(ii, jj)].append(hh)
+        for (ii, jj), hs in cells.items():
+            o[b, ii, jj] = max(float(np.median(hs)), 0.0)
+    return out.reshape(prior.shape)
+
+
+# ------------------------------------------------------------------------------------------------
+# re-disturbing priors for the sensitivity curve
+
+
+def _local_grid(poses: np.ndarray, windows: np.ndarray, spec: WindowSpec,
+                fine: int = 2) -> tuple[np.ndarray, tuple, float, np.ndarray]:
+    """Paste the true windows of one sequence into a local north-up grid of ``cell / fine`` metres.
+
+    Returns ``(grid, origin, res, covered)``; every grid cell whose centre lies in some window takes
+    that window cell's height (``window_footprint``), the rest is 0 and not ``covered``.
+    """
+    res = spec.cell / fine
+    centres = np.concatenate([window_cell_centers(p[:2], float(p[2]), spec).reshape(-1, 2) for p in poses])
+    lo = centres.min(0) - 2 * spec.cell
+    hi = centres.max(0) + 2 * spec.cell
+    shape = (int(np.ceil((hi[1] - lo[1]) / res)), int(np.ceil((hi[0] - lo[0]) / res)))
+    grid = np.zeros(shape, np.float32)
+    covered = np.zeros(shape, bool)
+    for p, w in zip(poses, windows):
+        r, c, i, j = window_footprint(shape, tuple(lo), res, p[:2], float(p[2]), spec)
+        grid[r, c] = w[i, j]
+        covered[r, c] = True
+    return grid, tuple(lo), res, covered
+
+
+def disturb_grid(h: np.ndarray, share: float, rng: np.random.Generator, mask: np.ndarray | None = None,
+                 step_m: float = 10.0, px: int = 1, max_ops: int = 3000) -> np.ndarray:
+    """The paper's five manipulations until ``share`` of the (masked) cells are wrong by > 1 m.
+
+    Translation (an object moves 1-3 window cells), height increase/decrease by ``step_m``, dilation /
+    contraction by one window cell, creation of a box (2-6 window cells a side), deletion of an object.
+    ``px`` is the number of grid cells per window cell. This is the evaluation's own disturber, used
+    when ``sim.disturb`` is not available.
+    """
+    from scipy import ndimage
+
+    out = h.copy()
+    mask = np.ones(h.shape, bool) if mask is None else mask
+    n_cells = max(int(mask.sum()), 1)
+    H, W = h.shape
+    for _ in range(max_ops):
+        wrong = (np.abs(out - h)[mask] > WRONG_CELL_M).sum() / n_cells
+        if wrong >= share:
+            break
+        lab, n = ndimage.label(out > WRONG_CELL_M)
+        # creation is the only manipulation that can reach a large share on open ground
+        op = 4 if (n == 0 or rng.random() < 0.3 + 0.5 * share) else rng.integers(6)
+        if op == 4:
+            hh, ww = rng.integers(2 * px, 6 * px + 1, 2)
+            r, c = rng.integers(0, max(H - hh, 1)), rng.integers(0, max(W - ww, 1))
+            out[r : r + hh, c : c + ww] = rng.uniform(step_m, 4 * step_m)
+            continue
+        obj = lab == rng.integers(1, n + 1)
+        top = float(out[obj].max())
+        if op == 0:
+            dr, dc = rng.integers(1, 4, 2) * px * rng.choice([-1, 1], 2)
+            out[obj] = 0.0
+            out[np.roll(np.roll(obj, dr, 0), dc, 1)] = top
+        elif op == 1:
+            out[obj] = top + step_m
+        elif op == 2:
+            out[obj] = max(top - step_m, 0.0)
+        elif op == 3:
+            if rng.random() < 0.5:
+                out[ndimage.binary_dilation(obj, iterations=px) & ~obj] = top
+            else:
+                out[obj & ~ndimage.binary_erosion(obj, iterations=px)] = 0.0
+        else:
+            out[obj] = 0.0
+    return out
+
+
+def _sim_disturber():
+    """``sim.disturb``'s entry point if the simulator provides one taking (heights, share, rng)."""
+    try:
+        from sim import disturb as sd  # noqa: F401
+    except Exception:
+        return None
+    for name in ("disturb_map", "disturb", "apply"):
+        fn = getattr(sd, name, None)
+        if callable(fn):
+            return fn
+    return None
+
+
+def redisturb_sequence(shard: dict, s: int, share: float, seed: int, spec: WindowSpec,
+                       use_sim: bool = True) -> tuple[np.ndarray, str]:
+    """New priors ``(T, W, W)`` for sequence ``s`` with ``share`` of its area disturbed.
+
+    The true windows of the sequence are pasted into a local grid, disturbed once (so that moments
+    agree with each other, like a disturbed global map), and cut out again at every pose.
+    Uses ``sim.disturb`` when it exists and accepts ``(heights, share, rng)``, else :func:`disturb_grid`.
+    """
+    poses = shard["drone_pose"][s]
+    grid, origin, res, covered = _local_grid(poses, np.nan_to_num(shard["gt_window"][s]), spec)
+    rng = np.random.default_rng([seed, s, int(share * 1000)])
+    source = "mapper-fallback"
+    fn = _sim_disturber() if use_sim else None
+    out = None
+    if fn is not None and share > 0:
+        try:
+            res = fn(grid, share, rng)
+            out = np.asarray(res[0] if isinstance(res, tuple) else res, np.float32)
+            source = f"sim.disturb.{fn.__name__}"
+        except Exception:
+            out = None
+    if out is None:
+        out = disturb_grid(grid, share, rng, covered, px=int(round(spec.cell / res))) if share > 0 else grid
+    pri = np.stack([cut_window(out, origin, res, p[:2], float(p[2]), spec, fill=0.0) for p in poses])
+    return pri.astype(np.float32), source
+
+
+# ------------------------------------------------------------------------------------------------
+
+
+class Acc:
+    """Accumulates L1 and accuracies per style."""
+
+    def __init__(self) -> None:
+        self.d: dict = defaultdict(lambda: np.zeros(4 + len(THRESHOLDS)))
+
+    def add(self, pred: torch.Tensor, batch: dict) -> None:
+        err = (pred - batch["gt"]).abs()
+        ok = batch["gt_valid"]
+        T = pred.shape[1]
+        for b, style in enumerate(batch["style"]):
+            e, v = err[b].numpy(), ok[b].numpy() > 0.5
+            ev = e[v]
+            row = [ev.sum(), v.sum(), 1, T] + [(ev <= th).sum() for th in THRESHOLDS]
+            for key in (style, "all"):
+                self.d[key] += np.array(row, dtype=np.float64)
+
+    def rows(self, method: str) -> list[dict]:
+        out = []
+        for style in sorted(self.d, key=lambda s: (s == "all", s)):
+            a = self.d[style]
+            n = max(a[1], 1.0)
+            r = {"method": method, "style": style, "samples": int(a[1]), "sequences": int(a[2]),
+                 "moments": int(a[2] * a[3]), "l1_m": a[0] / n}
+            for th, c in zip(THRESHOLDS, a[4:]):
+                r[f"acc_{int(th)}m"] = c / n
+            out.append(r)
+        return out
+
+
+def _parse_models(items: list[str], kind: str) -> list[tuple[str, str, str]]:
+    out = []
+    for it in items or []:
+        name, _, path = it.partition("=")
+        if not path:
+            name, path = Path(it).parent.name or Path(it).stem, it
+        out.append((name, path, kind))
+    return out
+
+
+def evaluate(data: str, models: list[tuple[str, str, str]], keypoints: str = "auto", max_seqs: int = 0,
+             batch_size: int = 4, split: str = "test", baselines: bool = True,
+             prior_override: dict | None = None) -> tuple[list[dict], dict]:
+    """Table 2 rows for every model and the baselines; ``prior_override[(shard, s)] = (T, W, W)``."""
+    paths = D.list_shards(data, split)
+    if not paths:
+        raise FileNotFoundError(f"no shards in {data}/{split}")
+    steps = []
+    for name, path, kind in models:
+        step = OnnxStep(path) if kind == "onnx" else TorchStep(path)
+        steps.append((name, step))
+    n_kp = max([s.cfg.n_keypoints for _, s in steps] + [50])
+    with_depth = any(s.cfg.depth for _, s in steps)
+    accs = {name: Acc() for name, _ in steps}
+    if baselines:
+        accs["prior"], accs["kp-raster"] = Acc(), Acc()
+    kp_sources = set()
+    done = 0
+    for pi, p in enumerate(paths):
+        shard = D.load_shard(p, n_kp, keypoints)
+        kp_sources.add(shard["kp_source"])
+        S = shard["gt_window"].shape[0]
+        for b0 in range(0, S, batch_size):
+            if max_seqs and done >= max_seqs:
+                break
+            idx = list(range(b0, min(b0 + batch_size, S)))
+            if max_seqs:
+                idx = idx[: max_seqs - done]
+            batch = D.sequence_tensors(shard, idx, with_depth)
+            if prior_override is not None:
+                pr = torch.from_numpy(np.stack([prior_override[(pi, s)] for s in idx]))[:, :, None]
+                batch["prior"], batch["known"] = pr, torch.ones_like(pr)
+            done += len(idx)
+            for name, step in steps:
+                accs[name].add(rollout(step, batch), batch)
+            if baselines:
+                accs["prior"].add(batch["prior"], batch)
+                accs["kp-raster"].add(keypoint_raster(batch["prior"], batch["keypoints"], batch["kp_valid"]), batch)
+        if max_seqs and done >= max_seqs:
+            break
+    rows = []
+    labels = {name: PAPER_ROW.get(s.cfg.variant, s.cfg.variant) for name, s in steps}
+    for name, acc in accs.items():
+        for r in acc.rows(name):
+            r["paper_row"] = labels.get(name, "baseline")
+            rows.append(r)
+    info = {"kp_source": sorted(kp_sources), "sequences": done, "shards": len(paths),
+            "models": {name: {"path": path, "kind": kind, "config": s.cfg.to_dict()}
+                       for (name, path, kind), (_, s) in zip(models, steps)}}
+    return rows, info
+
+
+def sensitivity(data: str, models: list[tuple[str, str, str]], shares: list[float], keypoints: str,
+                max_seqs: int, batch_size: int, seed: int, use_sim: bool = True) -> tuple[list[dict], str]:
+    """L1 (all styles) against the share of disturbed cells, for every model and the baselines."""
+    paths = D.list_shards(data, "test")
+    rows, source = [], "mapper-fallback"
+    for share in shares:
+        override, done = {}, 0
+        for pi, p in enumerate(paths):
+            with np.load(p, allow_pickle=False) as z:
+                shard = {k: z[k] for k in ("drone_pose", "gt_window")}
+            spec = D.window_spec_from_manifest(D.read_manifest(data), shard["gt_window"].shape[-1])
+            for s in range(shard["gt_window"].shape[0]):
+                if max_seqs and done >= max_seqs:
+                    break
+                override[(pi, s)], src = redisturb_sequence(shard, s, share, seed, spec, use_sim)
+                source = src if share > 0 else source
+                done += 1
+        res, _ = evaluate(data, models, keypoints, max_seqs, batch_size, "test", True, override)
+        for r in res:
+            if r["style"] == "all":
+                rows.append({"share": share, "method": r["method"], "l1_m": r["l1_m"], "acc_3m": r["acc_3m"],
+                             "samples": r["samples"]})
+    return rows, source
+
+
+def write_table(rows: list[dict], out: Path) -> str:
+    keys = ["method", "paper_row", "style", "sequences", "moments", "samples", "l1_m", "acc_3m", "acc_5m",
+            "acc_10m"]
+    with (out / "table2.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    lines = ["| method | paper row | style | seqs | cells | L1 (m) | <3 m | <5 m | <10 m |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {r['method']} | {r['paper_row']} | {r['style']} | {r['sequences']} | {r['samples']} | "
+                     f"{r['l1_m']:.2f} | {100 * r['acc_3m']:.1f}% | {100 * r['acc_5m']:.1f}% | "
+                     f"{100 * r['acc_10m']:.1f}% |")
+    md = "\n".join(lines) + "\n"
+    (out / "table2.md").write_text(md)
+    return md
+
+
+def plot_sensitivity(rows: list[dict], png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for m in dict.fromkeys(r["method"] for r in rows):
+        rs = [r for r in rows if r["method"] == m]
+        ax.plot([100 * r["share"] for r in rs], [r["l1_m"] for r in rs], "o-", label=m)
+    ax.set_xlabel("disturbed cells (%)")
+    ax.set_ylabel("average L1 error (m)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="vgf-eval", description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--data", required=True, help="dataset folder")
+    p.add_argument("--model", action="append", default=[], help="NAME=checkpoint.pt (repeatable)")
+    p.add_argument("--onnx", action="append", default=[], help="NAME=model.onnx (repeatable)")
+    p.add_argument("--out", required=True, help="folder for table2.md/.csv (and sensitivity.*)")
+    p.add_argument("--json", help="also write {'rows': [...], 'config': {...}} here")
+    p.add_argument("--split", default="test")
+    p.add_argument("--keypoints", choices=D.KP_SOURCES, default="auto")
+    p.add_argument("--max-seqs", type=int, default=0, help="sequences to evaluate (0 = all)")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--sensitivity", action="store_true", help="also the L1-vs-disturbance curve")
+    p.add_argument("--shares", default="0,0.1,0.2,0.3,0.4,0.5,0.6,0.7,0.8")
+    p.add_argument("--sens-seqs", type=int, default=32, help="sequences per point of the curve")
+    p.add_argument("--no-sim-disturb", action="store_true", help="always use the mapper's own disturber")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    models = _parse_models(args.model, "torch") + _parse_models(args.onnx, "onnx")
+    rows, info = evaluate(args.data, models, args.keypoints, args.max_seqs, args.batch_size, args.split)
+    print(write_table(rows, out))
+    config = {"data": args.data, "split": args.split, "keypoints": args.keypoints, "max_seqs": args.max_seqs,
+              "thresholds_m": list(THRESHOLDS), "command": " ".join(["vgf-eval"] + (argv or sys.argv[1:])),
+              **info}
+    if args.sensitivity:
+        shares = [float(s) for s in args.shares.split(",")]
+        srows, source = sensitivity(args.data, models, shares, args.keypoints, args.sens_seqs, args.batch_size,
+                                    args.seed, not args.no_sim_disturb)
+        with (out / "sensitivity.csv").open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=["share", "method", "l1_m", "acc_3m", "samples"])
+            w.writeheader()
+            w.writerows(srows)
+        plot_sensitivity(srows, out / "sensitivity.png")
+        config["sensitivity"] = {"disturber": source, "shares": shares, "sequences": args.sens_seqs,
+                                 "rows": srows}
+        print(f"sensitivity ({source}):")
+        for r in srows:
+            print(f"  {100 * r['share']:4.0f}%  {r['method']:>14s}  L1 {r['l1_m']:.2f} m")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({"rows": rows, "config": config}, indent=2, default=str) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

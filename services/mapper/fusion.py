@@ -1,0 +1,499 @@
+"""Global height-map fusion for one drone: cut the window, build the model inputs, write back.
+
+One mapping moment (:meth:`Fuser.step`):
+
+1. cut the rotated ``W x W`` window ahead of the drone out of the global map
+   (:func:`services.mapper.window.cut_window`); unknown cells become ``height_map = 0, known = 0``;
+2. project the SLAM keypoints (world ``x, y, z``) into the window
+   (:func:`services.mapper.window.world_to_window`), keep those inside it, most precise first,
+   pad / truncate to the model's ``N`` with ``kp_valid``;
+3. resize the camera image to 224 x 224 RGB float in [0, 1];
+4. run the backend with ``offset_in`` = the ``offset_out`` of this drone's previous moment (the
+   state the paper carries; the map memory ``M^r_t`` is the global map itself, read back in 1.);
+5. write ``height_out`` back into every global cell whose centre lies in the window
+   (:func:`services.mapper.window.window_footprint`) with the blending rule below, bump the map
+   version and return the tile (bounding box of the changed cells).
+
+Blending rule (per global cell, documented in docs/CONTRACTS.md's mapper section)::
+
+    w   = weight of the cell      (0 for unknown, prior_weight * prior confidence for a known prior cell)
+    a   = obs_weight              (weight of one model observation)
+    h  <- m                              if the cell is unknown (w == 0 or h is NaN)
+    h  <- h + (m - h) * a / (w + a)      otherwise (running weighted mean)
+    w  <- min(w + a, weight_cap)
+    n  <- n + 1                          (observation count)
+    confidence = w / weight_cap          in [0, 1]
+
+The weight grows with every observation, so a well observed cell moves less at each moment
+(noise averages out), but it is capped, so the newest observation always moves the cell by at least
+``a / (weight_cap + a)`` and the map still follows a changed scene. Cells the drone never saw keep the
+prior (height and confidence) untouched; cells unknown in the prior and never seen stay NaN.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from services.mapper.backends import IMAGE_SIZE, Backend
+from services.mapper.window import WindowSpec, cut_window, window_footprint, world_to_window
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    """How model windows are blended into the global map."""
+
+    window: WindowSpec = field(default_factory=WindowSpec)
+    """The model's window (size W in cells, cell size in metres)."""
+    prior_weight: float = 1.0
+    """Weight of a known prior cell, in observations (times the prior's own confidence when it has one)."""
+    obs_weight: float = 1.0
+    """Weight of one model observation."""
+    weight_cap: float = 8.0
+    """Largest weight a cell reaches; the newest observation always counts at least obs/(cap+obs)."""
+
+    def __post_init__(self) -> None:
+        for name in ("prior_weight", "obs_weight", "weight_cap"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+                raise ValueError(f"FusionParams.{name} must be a finite number >= 0, got {v!r}")
+        if self.obs_weight <= 0:
+            raise ValueError(f"FusionParams.obs_weight must be > 0, got {self.obs_weight}")
+        if self.weight_cap < self.obs_weight:
+            raise ValueError(
+                f"FusionParams.weight_cap ({self.weight_cap}) must be >= obs_weight ({self.obs_weight})"
+            )
+
+
+def heights_digest(heights: np.ndarray, origin: tuple[float, float], res: float) -> str:
+    """Short content hash of a prior (to recognise a prior that is sent again after a restart)."""
+    h = hashlib.blake2b(digest_size=12)
+    h.update(np.ascontiguousarray(heights, dtype=np.float32).tobytes())
+    h.update(np.asarray([origin[0], origin[1], res], dtype=np.float64).tobytes())
+    h.update(str(heights.shape).encode())
+    return h.hexdigest()
+
+
+@dataclass
+class GridMap:
+    """One drone's global height map.
+
+    Attributes:
+        heights: float32 (H, W) metres above ground; NaN where unknown.
+        weight: float32 (H, W) blending weight (see the module docstring); 0 where unknown.
+        count: int32 (H, W) number of model observations written into each cell.
+        origin: (x0, y0) metres, the world position of the grid's corner (cell (0, 0) spans
+            ``[x0, x0 + res) x [y0, y0 + res)``).
+        res: cell size, metres.
+        version: bumped at every change (prior set, write-back).
+        prior_digest: :func:`heights_digest` of the prior this map started from ("" for none).
+    """
+
+    heights: np.ndarray
+    weight: np.ndarray
+    count: np.ndarray
+    origin: tuple[float, float]
+    res: float
+    version: int = 0
+    prior_digest: str = ""
+
+    def __post_init__(self) -> None:
+        self.heights = np.ascontiguousarray(self.heights, dtype=np.float32)
+        if self.heights.ndim != 2 or min(self.heights.shape) < 1:
+            raise ValueError(f"GridMap.heights must be a non-empty 2-D array, got shape {self.heights.shape}")
+        self.weight = np.ascontiguousarray(self.weight, dtype=np.float32)
+        self.count = np.ascontiguousarray(self.count, dtype=np.int32)
+        for name in ("weight", "count"):
+            if getattr(self, name).shape != self.heights.shape:
+                raise ValueError(
+                    f"GridMap.{name} shape {getattr(self, name).shape} != heights {self.heights.shape}"
+                )
+        if not (np.isfinite(self.res) and self.res > 0):
+            raise ValueError(f"GridMap.res must be a positive finite number, got {self.res}")
+        self.origin = (float(self.origin[0]), float(self.origin[1]))
+        if not all(np.isfinite(self.origin)):
+            raise ValueError(f"GridMap.origin must be finite, got {self.origin}")
+        self.res = float(self.res)
+        self.version = int(self.version)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.heights.shape  # type: ignore[return-value]
+
+    @classmethod
+    def empty(cls, shape: tuple[int, int], origin: tuple[float, float], res: float) -> GridMap:
+        """All cells unknown."""
+        shape = (int(shape[0]), int(shape[1]))
+        return cls(
+            heights=np.full(shape, np.nan, np.float32),
+            weight=np.zeros(shape, np.float32),
+            count=np.zeros(shape, np.int32),
+            origin=origin,
+            res=res,
+        )
+
+    @classmethod
+    def from_prior(
+        cls,
+        heights: np.ndarray,
+        origin: tuple[float, float],
+        res: float,
+        prior_weight: float = 1.0,
+        confidence: np.ndarray | None = None,
+        version: int = 0,
+    ) -> GridMap:
+        """A map that starts from a prior.
+
+        Args:
+            heights: float (H, W) metres, NaN where the prior knows nothing.
+            confidence: optional float (H, W) in [0, 1]; a known cell's weight is
+                ``prior_weight * confidence`` (``prior_weight`` where not given).
+        """
+        h = np.array(heights, dtype=np.float32)
+        known = np.isfinite(h)
+        w = np.where(known, np.float32(prior_weight), np.float32(0))
+        if confidence is not None:
+            conf = np.asarray(confidence, dtype=np.float32)
+            if conf.shape != h.shape:
+                raise ValueError(f"prior confidence shape {conf.shape} != heights {h.shape}")
+            w = w * np.clip(np.nan_to_num(conf, nan=0.0), 0.0, 1.0)
+        # A known cell with zero weight is still known: it is replaced by the first observation.
+        return cls(
+            heights=h,
+            weight=w.astype(np.float32),
+            count=np.zeros(h.shape, np.int32),
+            origin=origin,
+            res=res,
+            version=version,
+            prior_digest=heights_digest(h, origin, res),
+        )
+
+    def confidence(self, weight_cap: float) -> np.ndarray:
+        """float32 (H, W) in [0, 1]: ``weight / weight_cap``."""
+        return np.clip(self.weight / np.float32(weight_cap), 0.0, 1.0).astype(np.float32)
+
+    def copy(self) -> GridMap:
+        return GridMap(
+            self.heights.copy(),
+            self.weight.copy(),
+            self.count.copy(),
+            self.origin,
+            self.res,
+            self.version,
+            self.prior_digest,
+        )
+
+    def crop(self, r0: int, r1: int, c0: int, c1: int) -> GridMap:
+        """Rows ``r0:r1``, cols ``c0:c1`` as their own map (copies; origin moved to the crop's corner)."""
+        H, W = self.shape
+        if not (0 <= r0 < r1 <= H and 0 <= c0 < c1 <= W):
+            raise ValueError(f"crop rows {r0}:{r1} cols {c0}:{c1} outside the map {H}x{W}")
+        return GridMap(
+            self.heights[r0:r1, c0:c1].copy(),
+            self.weight[r0:r1, c0:c1].copy(),
+            self.count[r0:r1, c0:c1].copy(),
+            (self.origin[0] + c0 * self.res, self.origin[1] + r0 * self.res),
+            self.res,
+            self.version,
+            self.prior_digest,
+        )
+
+    def cells_of_bounds(self, x0: float, y0: float, x1: float, y1: float) -> tuple[int, int, int, int]:
+        """Rows/cols ``(r0, r1, c0, c1)`` of the cells overlapping the world box, clipped to the map."""
+        if not all(np.isfinite([x0, y0, x1, y1])) or x1 <= x0 or y1 <= y0:
+            raise ValueError(f"bad world bounds x {x0}..{x1}, y {y0}..{y1}")
+        H, W = self.shape
+        c0 = max(int(np.floor((x0 - self.origin[0]) / self.res)), 0)
+        c1 = min(int(np.ceil((x1 - self.origin[0]) / self.res)), W)
+        r0 = max(int(np.floor((y0 - self.origin[1]) / self.res)), 0)
+        r1 = min(int(np.ceil((y1 - self.origin[1]) / self.res)), H)
+        if r0 >= r1 or c0 >= c1:
+            raise ValueError(f"world bounds x {x0}..{x1}, y {y0}..{y1} do not overlap the map")
+        return r0, r1, c0, c1
+
+
+@dataclass
+class Tile:
+    """The changed part of a map after one moment: rows ``r0:r0+h``, cols ``c0:c0+w``.
+
+    Attributes:
+        r0, c0: top-left cell of the tile in the global grid.
+        heights: float32 (h, w) metres (NaN unknown).
+        confidence: float32 (h, w) in [0, 1].
+        version: map version after the change.
+        origin, res, map_shape: the global grid the tile belongs to.
+    """
+
+    r0: int
+    c0: int
+    heights: np.ndarray
+    confidence: np.ndarray
+    version: int
+    origin: tuple[float, float]
+    res: float
+    map_shape: tuple[int, int]
+
+
+@dataclass
+class StepResult:
+    """What one mapping moment produced (timings in milliseconds)."""
+
+    tile: Tile | None
+    window_in: np.ndarray
+    """float32 (W, W) the window cut from the map before the step (NaN unknown)."""
+    window_out: np.ndarray
+    """float32 (W, W) the model's ``height_out``."""
+    offset_out: np.ndarray
+    n_keypoints: int
+    """Keypoints that fell inside the window and were used."""
+    prepare_ms: float
+    model_ms: float
+    write_ms: float
+
+
+def prepare_image(image: np.ndarray) -> np.ndarray:
+    """Camera image to the model's ``image`` input.
+
+    Args:
+        image: uint8 (H, W, 3) RGB, or float (H, W, 3) RGB in [0, 1]; a (H, W) grey image is repeated.
+
+    Returns:
+        float32 (1, 3, 224, 224) RGB in [0, 1].
+    """
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = np.repeat(img[:, :, None], 3, axis=2)
+    if img.ndim != 3 or img.shape[2] not in (3, 4):
+        raise ValueError(f"image must be (H, W, 3) RGB, got shape {img.shape}")
+    img = img[:, :, :3]
+    if img.shape[0] != IMAGE_SIZE or img.shape[1] != IMAGE_SIZE:
+        shrink = img.shape[0] > IMAGE_SIZE or img.shape[1] > IMAGE_SIZE
+        interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+        img = cv2.resize(np.ascontiguousarray(img), (IMAGE_SIZE, IMAGE_SIZE), interpolation=interp)
+    if img.dtype == np.uint8:
+        out = img.astype(np.float32) * np.float32(1.0 / 255.0)
+    else:
+        out = np.clip(img.astype(np.float32), 0.0, 1.0)
+    return np.ascontiguousarray(out.transpose(2, 0, 1)[None])
+
+
+def prepare_depth(depth: np.ndarray) -> np.ndarray:
+    """Depth image float (H, W) metres to the ``depth`` input float32 (1, 1, 224, 224).
+
+    +inf (no return, sky) is kept: the model clips depth to its ``depth_max``; NaN becomes +inf too.
+    """
+    d = np.asarray(depth, dtype=np.float32)
+    if d.ndim == 3 and d.shape[2] == 1:
+        d = d[:, :, 0]
+    if d.ndim != 2:
+        raise ValueError(f"depth must be (H, W), got shape {d.shape}")
+    d = np.where(np.isnan(d), np.float32(np.inf), d)
+    if d.shape != (IMAGE_SIZE, IMAGE_SIZE):
+        d = cv2.resize(d, (IMAGE_SIZE, IMAGE_SIZE), interpolation=cv2.INTER_NEAREST)
+    return np.ascontiguousarray(d[None, None])
+
+
+def select_keypoints(
+    uvh: np.ndarray, n: int, window: int, sigma: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Keypoints in window coordinates to the model's fixed-size ``keypoints`` / ``kp_valid``.
+
+    Keeps the finite points inside the window (``0 <= u, v < W``), the most precise (smallest
+    ``sigma``) first when sigmas are given, else in the given order; truncates to ``n``; pads with zeros.
+
+    Args:
+        uvh: float (M, 3) window coordinates (u, v, h).
+        n: N, the model's keypoint count.
+        window: W.
+        sigma: optional float (M,) position uncertainty, metres.
+
+    Returns:
+        ``keypoints`` float32 (1, n, 3), ``kp_valid`` float32 (1, n), and the number of real keypoints.
+    """
+    p = np.asarray(uvh, dtype=np.float64).reshape(-1, 3)
+    ok = np.isfinite(p).all(axis=1)
+    ok &= (p[:, 0] >= 0) & (p[:, 0] < window) & (p[:, 1] >= 0) & (p[:, 1] < window)
+    idx = np.flatnonzero(ok)
+    if sigma is not None and idx.size > n:
+        s = np.asarray(sigma, dtype=np.float64).reshape(-1)
+        if s.shape[0] == p.shape[0]:
+            s = np.where(np.isfinite(s), s, np.inf)
+            idx = idx[np.argsort(s[idx], kind="stable")]
+    idx = idx[:n]
+    kp = np.zeros((1, n, 3), np.float32)
+    valid = np.zeros((1, n), np.float32)
+    kp[0, : idx.size] = p[idx]
+    valid[0, : idx.size] = 1.0
+    return kp, valid, int(idx.size)
+
+
+def pose_from_camera(world_T_camera: np.ndarray) -> tuple[float, float, float]:
+    """Drone pose ``(x, y, yaw)`` on the map from a camera pose when no body pose is given.
+
+    ``x, y`` is the camera centre; ``yaw`` the heading of the optical axis projected on the ground, or,
+    for a camera looking nearly straight down, of the image's up direction (camera ``-y``).
+    """
+    T = np.asarray(world_T_camera, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise ValueError(f"world_T_camera must be a finite 4x4 matrix, got shape {T.shape}")
+    z = T[:3, 2]
+    if np.hypot(z[0], z[1]) < 0.2:
+        z = -T[:3, 1]
+    return float(T[0, 3]), float(T[1, 3]), float(np.arctan2(z[1], z[0]))
+
+
+class Fuser:
+    """Map fusion for one drone: the global map plus the state carried between moments.
+
+    Args:
+        gmap: the drone's map (the fuser changes it in place).
+        params: blending and window parameters.
+        n_keypoints: the model's N.
+        uses_depth: whether the model takes ``depth``.
+    """
+
+    def __init__(
+        self, gmap: GridMap, params: FusionParams, n_keypoints: int, uses_depth: bool = False
+    ) -> None:
+        if n_keypoints < 1:
+            raise ValueError(f"n_keypoints must be >= 1, got {n_keypoints}")
+        self.map = gmap
+        self.params = params
+        self.n_keypoints = int(n_keypoints)
+        self.uses_depth = bool(uses_depth)
+        self.offset = np.zeros(3, np.float32)
+        """``offset_out`` of the previous moment, fed as the next ``offset_in``."""
+        self.moments = 0
+
+    def reset_state(self) -> None:
+        """Forget the carried keypoint offset (new prior, restarted drone)."""
+        self.offset = np.zeros(3, np.float32)
+
+    def set_map(self, gmap: GridMap) -> None:
+        self.map = gmap
+        self.reset_state()
+
+    def prepare(
+        self,
+        pose: tuple[float, float, float],
+        image: np.ndarray,
+        kp_world: np.ndarray | None,
+        kp_sigma: np.ndarray | None = None,
+        depth: np.ndarray | None = None,
+    ) -> tuple[dict[str, np.ndarray], np.ndarray, int]:
+        """Model inputs for the moment: ``(inputs, window_in, n_used_keypoints)``.
+
+        Args:
+            pose: drone ``(x, y, yaw)`` metres, radians.
+            image: camera image (see :func:`prepare_image`).
+            kp_world: float (M, 3) SLAM keypoints in the world (x, y, z metres), or None.
+            kp_sigma: float (M,) their uncertainty, metres, or None.
+            depth: float (H, W) metres (RGB-D models only).
+        """
+        x, y, yaw = (float(v) for v in pose)
+        if not np.isfinite([x, y, yaw]).all():
+            raise ValueError(f"drone pose must be finite, got {pose}")
+        spec = self.params.window
+        m = self.map
+        win = cut_window(m.heights, m.origin, m.res, (x, y), yaw, spec)
+        known = np.isfinite(win)
+        if kp_world is not None and len(kp_world):
+            uvh = world_to_window(np.asarray(kp_world, dtype=np.float64).reshape(-1, 3), (x, y), yaw, spec)
+        else:
+            uvh = np.zeros((0, 3))
+        kp, kp_valid, n_used = select_keypoints(uvh, self.n_keypoints, spec.size, kp_sigma)
+        inputs = {
+            "image": prepare_image(image),
+            "height_map": np.where(known, win, np.float32(0))[None, None].astype(np.float32),
+            "known": known.astype(np.float32)[None, None],
+            "keypoints": kp,
+            "kp_valid": kp_valid,
+            "offset_in": self.offset[None].copy(),
+        }
+        if self.uses_depth:
+            if depth is None:
+                raise ValueError("this model takes depth, but the frame carries none")
+            inputs["depth"] = prepare_depth(depth)
+        return inputs, win, n_used
+
+    def write_back(
+        self, pose: tuple[float, float, float], height_out: np.ndarray, offset_out: np.ndarray | None = None
+    ) -> Tile | None:
+        """Blend a refined window into the map (module docstring) and carry the offset.
+
+        Args:
+            pose: the drone pose the window was cut at.
+            height_out: float (W, W) (or (1, 1, W, W)) refined heights, metres; non-finite cells are skipped.
+            offset_out: float (3,) the model's offset for the next moment (None keeps the current one).
+
+        Returns:
+            The tile of changed cells, or None when the window missed the map entirely.
+        """
+        spec, p, m = self.params.window, self.params, self.map
+        out = np.asarray(height_out, dtype=np.float32).reshape(spec.size, spec.size)
+        if offset_out is not None:
+            off = np.asarray(offset_out, dtype=np.float32).reshape(-1)[:3]
+            self.offset = off.copy() if np.isfinite(off).all() else np.zeros(3, np.float32)
+        self.moments += 1
+        rows, cols, i, j = window_footprint(m.shape, m.origin, m.res, pose[:2], float(pose[2]), spec)
+        if rows.size == 0:
+            return None
+        obs = out[i, j]
+        good = np.isfinite(obs)
+        if not good.all():
+            rows, cols, obs = rows[good], cols[good], obs[good]
+            if rows.size == 0:
+                return None
+        h = m.heights[rows, cols]
+        w = m.weight[rows, cols]
+        a = np.float32(p.obs_weight)
+        unknown = ~np.isfinite(h) | (w <= 0)
+        blended = h + (obs - h) * (a / (w + a))
+        m.heights[rows, cols] = np.where(unknown, obs, blended)
+        m.weight[rows, cols] = np.minimum(np.where(unknown, 0, w) + a, np.float32(p.weight_cap))
+        m.count[rows, cols] += 1
+        m.version += 1
+        r0, r1 = int(rows.min()), int(rows.max()) + 1
+        c0, c1 = int(cols.min()), int(cols.max()) + 1
+        return Tile(
+            r0=r0,
+            c0=c0,
+            heights=m.heights[r0:r1, c0:c1].copy(),
+            confidence=np.clip(m.weight[r0:r1, c0:c1] / np.float32(p.weight_cap), 0, 1).astype(np.float32),
+            version=m.version,
+            origin=m.origin,
+            res=m.res,
+            map_shape=m.shape,
+        )
+
+    def step(
+        self,
+        backend: Backend,
+        pose: tuple[float, float, float],
+        image: np.ndarray,
+        kp_world: np.ndarray | None,
+        kp_sigma: np.ndarray | None = None,
+        depth: np.ndarray | None = None,
+    ) -> StepResult:
+        """One whole mapping moment: cut, model, write back (see the module docstring)."""
+        t0 = time.perf_counter()
+        inputs, win, n_used = self.prepare(pose, image, kp_world, kp_sigma, depth)
+        t1 = time.perf_counter()
+        out = backend.step(inputs)
+        t2 = time.perf_counter()
+        tile = self.write_back(pose, out["height_out"][0, 0], out["offset_out"][0])
+        t3 = time.perf_counter()
+        return StepResult(
+            tile=tile,
+            window_in=win,
+            window_out=out["height_out"][0, 0],
+            offset_out=self.offset.copy(),
+            n_keypoints=n_used,
+            prepare_ms=(t1 - t0) * 1e3,
+            model_ms=(t2 - t1) * 1e3,
+            write_ms=(t3 - t2) * 1e3,
+        )

@@ -1,0 +1,407 @@
+"""The mapper node: wires :class:`services.mapper.core.MapperCore` to a bus (Zenoh or the FakeBus).
+
+Subscriptions (every drone at once, the drone id taken from the key and validated by ``proto.keys``):
+
+* ``vgf/*/camera/frame`` (Frame) and ``vgf/*/slam/keypoints`` (Keypoints): paired by seq in the core;
+* ``vgf/*/map/prior`` (HeightMap): replaces the drone's map (unless it is the prior the map already
+  started from), then the whole new map is published as one tile.
+
+Outputs:
+
+* ``vgf/<drone>/map/update`` (HeightMapTile): after every mapping moment, the bounding box of the cells
+  it changed, with the map version;
+* ``vgf/<drone>/map/height`` (queryable, HeightMap): the whole map, or a region given by the selector
+  parameters ``r0;c0;h;w`` (cells) or ``x0;y0;x1;y1`` (world metres). A region answer is itself a
+  HeightMap whose ``x0, y0`` is the region's corner. A wildcard query (``vgf/*/map/height``) gets one
+  reply per drone.
+
+One worker thread runs the mapping moments (the model is the slow part), always on the newest pair
+of the next drone with work; the subscription handlers only file messages into the pairing cache.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from proto import Frame, HeightMap, HeightMapTile, Keypoints, ProtoError, decode_image, keys
+from services.mapper.backends import Backend
+from services.mapper.core import DroneState, MapperCore, Moment, parse_region
+from services.mapper.fusion import GridMap, Tile, pose_from_camera
+from services.mapper.persist import MapStore
+from services.runtime.bus import BaseBus, Outputs
+
+log = logging.getLogger("vgf.mapper")
+
+FRAME_QUEUE = 64
+"""Newest frames held by the frame subscription (all drones share it) before the pairing cache."""
+
+
+def tile_message(drone_id: str, tile: Tile) -> HeightMapTile:
+    """A fusion tile as the wire message."""
+    return HeightMapTile(
+        drone_id=drone_id,
+        version=tile.version,
+        x0=tile.origin[0],
+        y0=tile.origin[1],
+        res=tile.res,
+        grid_rows=tile.map_shape[0],
+        grid_cols=tile.map_shape[1],
+        row0=tile.r0,
+        col0=tile.c0,
+        heights=tile.heights,
+        confidence=tile.confidence,
+    )
+
+
+def full_tile(gmap: GridMap, weight_cap: float) -> Tile:
+    """The whole map as one tile (published after a new prior)."""
+    return Tile(
+        r0=0,
+        c0=0,
+        heights=gmap.heights.copy(),
+        confidence=gmap.confidence(weight_cap),
+        version=gmap.version,
+        origin=gmap.origin,
+        res=gmap.res,
+        map_shape=gmap.shape,
+    )
+
+
+def map_message(drone_id: str, gmap: GridMap, weight_cap: float) -> HeightMap:
+    return HeightMap(
+        drone_id=drone_id,
+        version=gmap.version,
+        x0=gmap.origin[0],
+        y0=gmap.origin[1],
+        res=gmap.res,
+        heights=gmap.heights,
+        confidence=gmap.confidence(weight_cap),
+    )
+
+
+def frame_pose(frame: Frame) -> tuple[float, float, float]:
+    """The drone's ``(x, y, yaw)``: the frame's ``drone_pose`` when given, else from the camera pose."""
+    if frame.drone_pose is not None:
+        p = frame.drone_pose
+        return float(p[0]), float(p[1]), float(p[3])
+    return pose_from_camera(frame.world_T_camera)
+
+
+def moment_of(frame: Frame, kp: Keypoints | None) -> Moment:
+    """Decode a pair into plain data (raises ``ProtoError`` for an image that does not decode)."""
+    return Moment(
+        seq=frame.seq,
+        pose=frame_pose(frame),
+        image=decode_image(frame.image),
+        kp_world=kp.points if kp is not None else None,
+        kp_sigma=kp.sigma if kp is not None else None,
+        depth=frame.depth,
+        stamp=frame.stamp,
+    )
+
+
+class MapperNode:
+    """The mapper on a bus.
+
+    Args:
+        bus: a ``services.runtime.Service`` or a ``FakeBus``.
+        core: drones, pairing and fusion.
+        backend: the inference engine.
+        store: where maps are saved (None: no persistence).
+        save_interval_s: seconds between saves of changed maps.
+        allowed: serve only these drone ids (None: every valid id).
+        clock: wall-clock source (``time.time``), for pairing timeouts and latency figures.
+    """
+
+    def __init__(
+        self,
+        bus: BaseBus,
+        core: MapperCore,
+        backend: Backend,
+        store: MapStore | None = None,
+        save_interval_s: float = 5.0,
+        allowed: set[str] | None = None,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.bus = bus
+        self.core = core
+        self.backend = backend
+        self.store = store
+        self.save_interval_s = save_interval_s
+        self.allowed = allowed
+        self.clock = clock
+        self._wake = threading.Condition()
+        self._stop = threading.Event()
+        self._worker: threading.Thread | None = None
+        self._last_save = time.monotonic()
+        self._synced: dict[str, int] = {}
+        self._sync_lock = threading.Lock()
+        self._step_ms: deque[float] = deque(maxlen=256)
+        self._model_ms: deque[float] = deque(maxlen=256)
+        self._f2t_ms: deque[float] = deque(maxlen=256)
+        self._declared = False
+
+    # ------------------------------------------------------------------------------ setup
+    def restore(self) -> int:
+        """Load every saved map from the store (before :meth:`declare`); returns how many."""
+        if self.store is None:
+            return 0
+        maps, problems = self.store.load_all()
+        for p in problems:
+            log.warning("skipped a saved map: %s", p)
+            self.bus.count("bad_saved_maps")
+        n = 0
+        for drone, gmap in maps.items():
+            if self.allowed is not None and drone not in self.allowed:
+                continue
+            if self.core.set_map(drone, gmap, is_prior=False):
+                self.core.drones[drone].dirty = False
+                n += 1
+                log.info("restored map of %s: %dx%d, version %d", drone, *gmap.shape, gmap.version)
+        return n
+
+    def declare(self) -> None:
+        """Subscribe and declare the queryable on the bus."""
+        b = self.bus
+        b.subscribe(
+            keys.any_drone("frame"), Frame, self.on_frame, latest_only=True, queue=FRAME_QUEUE, with_key=True
+        )
+        b.subscribe(keys.any_drone("keypoints"), Keypoints, self.on_keypoints, with_key=True)
+        b.subscribe(keys.any_drone("prior"), HeightMap, self.on_prior, queue=8, with_key=True)
+        b.declare_queryable(keys.any_drone("height"), self.on_height_query)
+        b.set_metric("window", float(self.core.params.window.size))
+        b.set_metric("n_keypoints", float(self.core.n_keypoints))
+        self._declared = True
+
+    def start(self) -> None:
+        """:meth:`restore` (when not done), :meth:`declare` and start the worker thread."""
+        if not self._declared:
+            self.declare()
+        self._worker = threading.Thread(target=self._loop, name="vgf-mapper-worker", daemon=True)
+        self._worker.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop the worker and save every changed map (idempotent)."""
+        self._stop.set()
+        with self._wake:
+            self._wake.notify_all()
+        if self._worker is not None and self._worker is not threading.current_thread():
+            self._worker.join(timeout)
+        self.save_all()
+
+    # ------------------------------------------------------------------------------ handlers
+    def _drone_of(self, key: str) -> str | None:
+        try:
+            drone, _ = keys.parse_drone_key(key)
+        except ProtoError as e:
+            self.core.count_service("rejected_drone_id")
+            self.bus._ratelog.warning("bad-drone", "rejected message on %s: %s", key, e)
+            self._sync_counters()
+            return None
+        if self.allowed is not None and drone not in self.allowed:
+            self.core.count_service("rejected_drone_id")
+            self._sync_counters()
+            return None
+        return drone
+
+    def on_frame(self, msg: Frame, key: str) -> Outputs:
+        drone = self._drone_of(key)
+        if drone is not None and self.core.on_frame(drone, msg.seq, msg, self.clock()):
+            self._notify()
+        elif drone is not None and self.core.unpaired_after_s is not None:
+            self._notify()
+        self._sync_counters()
+        return None
+
+    def on_keypoints(self, msg: Keypoints, key: str) -> Outputs:
+        drone = self._drone_of(key)
+        if drone is not None and self.core.on_keypoints(drone, msg.frame_seq, msg):
+            self._notify()
+        self._sync_counters()
+        return None
+
+    def on_prior(self, msg: HeightMap, key: str) -> Outputs:
+        drone = self._drone_of(key)
+        if drone is None:
+            return None
+        p = self.core.params
+        gmap = GridMap.from_prior(msg.heights, (msg.x0, msg.y0), msg.res, p.prior_weight, msg.confidence)
+        gmap.version = msg.version
+        installed = self.core.set_map(drone, gmap)
+        self._sync_counters()
+        if not installed:
+            log.info("prior for %s ignored (the current map already started from it)", drone)
+            return None
+        st = self.core.drones[drone]
+        with st.lock:
+            tile = full_tile(st.map, p.weight_cap)
+        log.info(
+            "prior for %s installed: %dx%d at res %.2f, version %d",
+            drone,
+            *gmap.shape,
+            gmap.res,
+            tile.version,
+        )
+        return [(keys.update_key(drone), tile_message(drone, tile))]
+
+    def on_height_query(self, key: str, params: dict[str, str]):
+        """``map/height``: the whole map or a region (module docstring)."""
+        if "*" in key:
+            out = []
+            for drone, st in list(self.core.drones.items()):
+                msg = self._answer(st, params)
+                if msg is not None:
+                    out.append((keys.height_key(drone), msg))
+            return out
+        drone = self._drone_of(key)
+        if drone is None:
+            raise ValueError(f"{key!r}: not a valid drone key")
+        st = self.core.drones.get(drone)
+        if st is None or st.map is None:
+            raise LookupError(f"no map for drone {drone!r}")
+        return self._answer(st, params, strict=True)
+
+    def _answer(self, st: DroneState, params: dict[str, str], strict: bool = False) -> HeightMap | None:
+        cap = self.core.params.weight_cap
+        with st.lock:
+            gmap = st.map
+            if gmap is None:
+                return None
+            st.counters["queries"] += 1
+            try:
+                region = parse_region(params, gmap)
+            except ValueError:
+                st.counters["bad_queries"] += 1
+                if strict:
+                    raise
+                return None
+            part = gmap.copy() if region is None else gmap.crop(*region)
+        return map_message(st.drone_id, part, cap)
+
+    # ------------------------------------------------------------------------------ worker
+    def _notify(self) -> None:
+        with self._wake:
+            self._wake.notify()
+
+    def process_pending(self, max_moments: int | None = None) -> int:
+        """Run mapping moments until no pair is ready (the worker's body; tests call it directly)."""
+        n = 0
+        while max_moments is None or n < max_moments:
+            got = self.core.next_pair(self.clock())
+            if got is None:
+                break
+            self._process(*got)
+            n += 1
+        self._sync_counters()
+        return n
+
+    def _process(self, st: DroneState, seq: int, frame: Frame, kp: Keypoints | None) -> None:
+        try:
+            moment = moment_of(frame, kp)
+        except (ProtoError, ValueError) as e:
+            self.core.count_service("bad_messages")
+            self.bus._ratelog.warning("bad-frame", "frame %s/%d dropped: %s", st.drone_id, seq, e)
+            return
+        t0 = time.perf_counter()
+        res = self.core.run(st, moment, self.backend)
+        step_ms = (time.perf_counter() - t0) * 1e3
+        if res is None:
+            if self.core.last_error:
+                self.bus._ratelog.warning("step", "mapping moment failed: %s", self.core.last_error)
+            return
+        self._step_ms.append(step_ms)
+        self._model_ms.append(res.model_ms)
+        if res.tile is not None:
+            try:
+                self.bus.publish(keys.update_key(st.drone_id), tile_message(st.drone_id, res.tile))
+            except Exception as e:  # closed session at shutdown, or an encode limit
+                if not self._stop.is_set():
+                    log.error("publishing the tile of %s failed: %r", st.drone_id, e)
+                return
+            if moment.stamp > 0:
+                self._f2t_ms.append((self.clock() - moment.stamp) * 1e3)
+        self._update_metrics()
+
+    def _update_metrics(self) -> None:
+        b = self.bus
+        for name, values in (
+            ("step_ms", self._step_ms),
+            ("model_ms", self._model_ms),
+            ("frame_to_tile_ms", self._f2t_ms),
+        ):
+            if values:
+                b.set_metric(f"{name}_p50", float(np.median(np.fromiter(values, float))))
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                if self.core.has_work(self.clock()):
+                    self.process_pending(max_moments=1)
+                else:
+                    with self._wake:
+                        self._wake.wait(timeout=0.05)
+                if time.monotonic() - self._last_save >= self.save_interval_s:
+                    self.save_all()
+            except Exception as e:  # the worker must survive anything
+                self.bus.count("handler_errors")
+                log.error("mapper worker: %r", e, exc_info=True)
+                time.sleep(0.05)
+
+    # ------------------------------------------------------------------------------ persistence
+    def save_all(self) -> int:
+        """Save every changed map (atomically); returns how many were written."""
+        self._last_save = time.monotonic()
+        if self.store is None:
+            return 0
+        n = 0
+        for drone, st in list(self.core.drones.items()):
+            with st.lock:
+                if not st.dirty or st.map is None:
+                    continue
+                snapshot = st.map.copy()
+                st.dirty = False
+            try:
+                self.store.save(drone, snapshot)
+            except OSError as e:
+                st.dirty = True
+                log.error("saving the map of %s failed: %r", drone, e)
+                continue
+            st.counters["saves"] += 1
+            n += 1
+        self._sync_counters()
+        return n
+
+    # ------------------------------------------------------------------------------ status
+    def _sync_counters(self) -> None:
+        """Mirror the core's counters into the bus Status (as increments: bus counters only grow)."""
+        with self._sync_lock:
+            now = self.core.counters()
+            for name, value in now.items():
+                delta = value - self._synced.get(name, 0)
+                if delta > 0:
+                    self.bus.count(name, delta)
+            self._synced = now
+
+
+def load_prior_factory(files: dict[str, Path], prior_weight: float):
+    """``map_factory`` for :class:`MapperCore`: a drone's prior file (``"*"`` for every drone), read once."""
+    from services.mapper.persist import load_prior_file
+
+    cache: dict[Path, GridMap] = {}
+
+    def factory(drone_id: str, near: tuple[float, float]) -> GridMap | None:
+        path = files.get(drone_id, files.get("*"))
+        if path is None:
+            return None
+        if path not in cache:
+            cache[path] = load_prior_file(path, prior_weight)
+        return cache[path].copy()
+
+    return factory

@@ -1,0 +1,218 @@
+"""Saving and loading the mapper's maps, and reading prior maps from files.
+
+Saved map format (one ``<drone>.npz`` per drone in the state folder, numpy ``savez``):
+
+=============== ================= ===========================================================
+key             dtype, shape      meaning
+=============== ================= ===========================================================
+``format``      int64 ()          :data:`FORMAT_VERSION`
+``drone_id``    str ()            the drone
+``heights``     float32 (H, W)    metres, NaN unknown
+``weight``      float32 (H, W)    blending weight (``services.mapper.fusion``)
+``confidence``  float32 (H, W)    ``weight / weight_cap`` in [0, 1] (for readers outside the mapper)
+``count``       int32 (H, W)      observations per cell
+``origin``      float64 (2,)      x0, y0 metres
+``res``         float64 ()        cell size, metres
+``version``     int64 ()          map version
+``prior_digest`` str ()           digest of the prior the map started from
+=============== ================= ===========================================================
+
+Writes are atomic: the file is written beside its target under a temporary name, flushed to disk
+(``fsync``) and moved over the target with ``os.replace``, so a crash (even SIGKILL) at any moment
+leaves either the previous save or the new one, never a torn file.
+
+Prior files (:func:`load_prior_file`): an ``.npz`` with ``heights`` (float (H, W), NaN unknown),
+``origin`` (x0, y0) or ``x0``/``y0``, ``res`` and optionally ``confidence``; or a GeoTIFF read
+through ``sim.geotiff`` when that module is importable.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from services.mapper.fusion import GridMap
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+SUFFIX = ".npz"
+
+
+def save_map(path: str | Path, gmap: GridMap, drone_id: str = "", weight_cap: float = 1.0) -> None:
+    """Write a map atomically (temporary file + fsync + ``os.replace``).
+
+    Args:
+        path: target ``.npz`` file; its folder must exist.
+        gmap: the map (read here; take a copy under the drone's lock first when it is live).
+        drone_id: stored beside the map.
+        weight_cap: the fusion cap, to store ``confidence``.
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(
+                fh,
+                format=np.int64(FORMAT_VERSION),
+                drone_id=np.array(drone_id),
+                heights=gmap.heights,
+                weight=gmap.weight,
+                confidence=gmap.confidence(weight_cap),
+                count=gmap.count,
+                origin=np.asarray(gmap.origin, np.float64),
+                res=np.float64(gmap.res),
+                version=np.int64(gmap.version),
+                prior_digest=np.array(gmap.prior_digest),
+            )
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    _fsync_dir(path.parent)
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        dfd = os.open(folder, os.O_RDONLY)
+    except OSError:  # pragma: no cover - e.g. platforms without directory fds
+        return
+    try:
+        os.fsync(dfd)
+    except OSError:  # pragma: no cover
+        pass
+    finally:
+        os.close(dfd)
+
+
+def load_map(path: str | Path) -> tuple[str, GridMap]:
+    """Read a map written by :func:`save_map`: ``(drone_id, map)``.
+
+    Raises:
+        ValueError: the file is not a saved map (wrong format, missing keys, bad shapes).
+    """
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            fmt = int(z["format"])
+            if fmt != FORMAT_VERSION:
+                raise ValueError(f"{path}: unsupported map format {fmt} (supported: {FORMAT_VERSION})")
+            origin = z["origin"].astype(np.float64)
+            gmap = GridMap(
+                heights=z["heights"],
+                weight=z["weight"],
+                count=z["count"],
+                origin=(float(origin[0]), float(origin[1])),
+                res=float(z["res"]),
+                version=int(z["version"]),
+                prior_digest=str(z["prior_digest"]),
+            )
+            return str(z["drone_id"]), gmap
+    except (KeyError, OSError, EOFError) as e:
+        raise ValueError(f"{path}: not a saved map ({type(e).__name__}: {e})") from e
+
+
+class MapStore:
+    """A folder of saved maps, one ``<drone>.npz`` per drone.
+
+    Args:
+        folder: created when missing.
+        weight_cap: the fusion cap (to store ``confidence``).
+    """
+
+    def __init__(self, folder: str | Path, weight_cap: float = 1.0) -> None:
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.weight_cap = weight_cap
+
+    def path_for(self, drone_id: str) -> Path:
+        if "/" in drone_id or drone_id.startswith("."):
+            raise ValueError(f"drone id {drone_id!r} cannot name a file")
+        return self.folder / f"{drone_id}{SUFFIX}"
+
+    def save(self, drone_id: str, gmap: GridMap) -> Path:
+        p = self.path_for(drone_id)
+        save_map(p, gmap, drone_id, self.weight_cap)
+        return p
+
+    def load_all(self) -> tuple[dict[str, GridMap], list[str]]:
+        """Every saved map: ``({drone_id: map}, [problems])``; unreadable files are reported and skipped."""
+        maps: dict[str, GridMap] = {}
+        problems: list[str] = []
+        for p in sorted(self.folder.glob(f"*{SUFFIX}")):
+            if p.name.startswith("."):
+                continue
+            try:
+                drone, gmap = load_map(p)
+            except ValueError as e:
+                problems.append(str(e))
+                continue
+            if drone != p.stem:
+                problems.append(f"{p}: holds drone {drone!r}, expected {p.stem!r}")
+                continue
+            maps[drone] = gmap
+        return maps, problems
+
+
+def load_prior_file(path: str | Path, prior_weight: float = 1.0) -> GridMap:
+    """A prior map from an ``.npz`` (module docstring) or a GeoTIFF (``sim.geotiff``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"prior file not found: {path}")
+    if path.suffix.lower() in (".tif", ".tiff"):
+        return _load_geotiff(path, prior_weight)
+    with np.load(path, allow_pickle=False) as z:
+        if "heights" not in z:
+            raise ValueError(f"{path}: prior npz needs 'heights' (has {sorted(z.files)})")
+        if "origin" in z:
+            o = z["origin"].astype(np.float64).reshape(-1)
+            origin = (float(o[0]), float(o[1]))
+        elif "x0" in z and "y0" in z:
+            origin = (float(z["x0"]), float(z["y0"]))
+        else:
+            raise ValueError(f"{path}: prior npz needs 'origin' or 'x0'/'y0'")
+        if "res" not in z:
+            raise ValueError(f"{path}: prior npz needs 'res'")
+        conf = z["confidence"] if "confidence" in z else None
+        return GridMap.from_prior(z["heights"], origin, float(z["res"]), prior_weight, conf)
+
+
+def _load_geotiff(path: Path, prior_weight: float) -> GridMap:
+    try:
+        from sim import geotiff  # type: ignore[attr-defined]
+    except ImportError as e:
+        raise ValueError(f"{path}: GeoTIFF priors need sim.geotiff, which does not import ({e})") from e
+    for name in ("read_height_map", "load_height_map", "read_geotiff", "load_geotiff", "load"):
+        fn = getattr(geotiff, name, None)
+        if callable(fn):
+            out = fn(path)
+            break
+    else:
+        raise ValueError("sim.geotiff has no reader (read_height_map / load_geotiff / load)")
+    heights, origin, res = _unpack_raster(out)
+    return GridMap.from_prior(heights, origin, res, prior_weight)
+
+
+def _unpack_raster(out: object) -> tuple[np.ndarray, tuple[float, float], float]:
+    """Heights, origin and res from whatever ``sim.geotiff``'s reader returns."""
+    if isinstance(out, tuple) and len(out) == 3:
+        h, o, r = out
+        return np.asarray(h, np.float32), (float(o[0]), float(o[1])), float(r)
+    get = out.get if isinstance(out, dict) else lambda k, d=None: getattr(out, k, d)
+    h = get("heights")
+    res = get("res")
+    origin = get("origin")
+    if origin is None and get("x0") is not None:
+        origin = (get("x0"), get("y0"))
+    if h is None or res is None or origin is None:
+        raise ValueError(f"cannot read heights / origin / res from {type(out).__name__}")
+    return np.asarray(h, np.float32), (float(origin[0]), float(origin[1])), float(res)

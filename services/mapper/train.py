@@ -1,0 +1,491 @@
+"""``vgf-train``: train VGF-Net on dataset shards (L1 over T moments with memory, paper schedule).
+
+Examples::
+
+    vgf-train --data data/ds_v1 --size lite --variant full --out runs/lite_full --optim adam --epochs 6
+    vgf-train --data data/ds_v1 --out runs/lite_full --resume          # continue from runs/lite_full/last.pt
+    torchrun --nproc_per_node 2 -m services.mapper.train --data ... --out ...   # DDP (gloo on CPU, nccl on GPU)
+
+Defaults follow the paper (Sec. "Training Details"): SGD, momentum 0.9, lr 1e-3 for the first half of
+the epochs then 1e-4, 30 epochs, L1 loss summed over the ``T = 8`` moments of a sequence, the refined
+map ``M^r`` of moment ``t`` carried into moment ``t + 1`` through ``carry_idx`` (cells with -1 come
+from ``prior_window``). The output folder gets ``config.json`` (model config), ``args.json``,
+``metrics.jsonl`` (one line per logged step and per epoch), ``loss.png``, ``last.pt`` and ``final.pt``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import random
+import socket
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn as nn
+
+from services.mapper import data as D
+from services.mapper.model import VGFNet, build_model, count_parameters
+from services.mapper.model_config import SIZES, VARIANTS, ModelConfig, make_config
+
+
+def carry_memory(
+    prev: torch.Tensor, carry_idx: torch.Tensor, prior: torch.Tensor, known: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Carry ``M^r`` of the previous window into the current one.
+
+    prev ``(B, 1, W, W)``; carry_idx int64 ``(B, W, W)`` (flat index into the previous window or -1);
+    prior / known ``(B, 1, W, W)``. Returns ``(height_map, known)`` of the current moment.
+    """
+    B = prev.shape[0]
+    idx = carry_idx.reshape(B, -1)
+    carried = torch.gather(prev.reshape(B, -1), 1, idx.clamp(min=0)).reshape(prior.shape)
+    has = (idx >= 0).to(prior.dtype).reshape(prior.shape)
+    return has * carried + (1.0 - has) * prior, torch.maximum(has, known)
+
+
+class Rollout(nn.Module):
+    """The model unrolled over the ``T`` moments of a batch of sequences (one DDP forward)."""
+
+    def __init__(self, model: VGFNet) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Returns ``(height_out, height_coarse, offsets)``: ``(B, T, 1, W, W)`` x 2 and ``(B, T, 3)``."""
+        cfg = self.model.cfg
+        image = batch["image"]
+        B, T = image.shape[:2]
+        offset = torch.zeros(B, 3, dtype=image.dtype, device=image.device)
+        prev = None
+        outs, coarse, offs = [], [], []
+        for t in range(T):
+            prior, known = batch["prior"][:, t], batch["known"][:, t]
+            if cfg.memory and prev is not None:
+                hm, kn = carry_memory(prev, batch["carry_idx"][:, t], prior, known)
+            else:
+                hm, kn = prior, known
+            depth = batch["depth"][:, t] if cfg.depth else None
+            ho, hc, off = self.model(
+                image[:, t], hm, kn, batch["keypoints"][:, t], batch["kp_valid"][:, t], offset, depth=depth
+            )
+            outs.append(ho)
+            coarse.append(hc)
+            offs.append(off)
+            prev = ho
+            offset = off
+        return torch.stack(outs, 1), torch.stack(coarse, 1), torch.stack(offs, 1)
+
+
+def masked_l1(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Mean absolute error over valid cells (metres)."""
+    return ((pred - gt).abs() * valid).sum() / valid.sum().clamp(min=1.0)
+
+
+def sequence_loss(out: torch.Tensor, coarse: torch.Tensor, batch: dict, coarse_weight: float) -> torch.Tensor:
+    """Paper's loss: L1 of ``M^r`` summed over the T moments (mean over cells and sequences)."""
+    T = out.shape[1]
+    loss = out.new_zeros(())
+    for t in range(T):
+        gt, ok = batch["gt"][:, t], batch["gt_valid"][:, t]
+        loss = loss + masked_l1(out[:, t], gt, ok)
+        if coarse_weight > 0:
+            loss = loss + coarse_weight * masked_l1(coarse[:, t], gt, ok)
+    return loss
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    return {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def lr_at(args: argparse.Namespace, epoch: int) -> float:
+    """Step schedule: ``lr`` until ``lr_drop_at * epochs``, then ``lr * lr_drop``."""
+    return args.lr * (args.lr_drop if epoch >= math.ceil(args.lr_drop_at * args.epochs) else 1.0)
+
+
+def count_sequences(paths: list[Path]) -> list[int]:
+    out = []
+    for p in paths:
+        with np.load(p, allow_pickle=False) as z:
+            out.append(int(z["style"].shape[0]))
+    return out
+
+
+def plot_losses(metrics_path: Path, png: Path) -> None:
+    """Loss curve from ``metrics.jsonl``: training loss per logged step, validation L1 per epoch."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps, losses, ep_steps, val = [], [], [], []
+    for line in metrics_path.read_text().splitlines():
+        r = json.loads(line)
+        if r.get("kind") == "step":
+            steps.append(r["step"])
+            losses.append(r["train_l1"])
+        elif r.get("kind") == "epoch" and r.get("val_l1") is not None:
+            ep_steps.append(r["step"])
+            val.append(r["val_l1"])
+    fig, ax = plt.subplots(figsize=(6, 4))
+    if steps:
+        ax.plot(steps, losses, lw=0.8, alpha=0.6, label="train L1 (m, per moment)")
+        if len(losses) >= 10:
+            k = max(len(losses) // 20, 2)
+            sm = np.convolve(losses, np.ones(k) / k, mode="valid")
+            ax.plot(steps[k - 1 :], sm, lw=1.5, label=f"train, moving mean {k}")
+    if val:
+        ax.plot(ep_steps, val, "o-", label="val L1 (m)")
+    ax.set_xlabel("step")
+    ax.set_ylabel("L1 (m)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+@torch.no_grad()
+def validate(
+    model: nn.Module,
+    paths: list[Path],
+    args: argparse.Namespace,
+    cfg: ModelConfig,
+    device: torch.device,
+    cache: dict | None,
+) -> dict:
+    model.eval()
+    it = D.BatchIterConfig(
+        batch_size=args.batch_size, shuffle=False, seed=args.seed, max_sequences=args.max_val_seqs
+    )
+    err = n = acc3 = 0.0
+    for batch in D.iterate_batches(paths, it, 0, cfg.n_keypoints, args.keypoints, cfg.depth, cache):
+        batch = to_device(batch, device)
+        out, _, _ = model(batch)
+        e = (out - batch["gt"]).abs() * batch["gt_valid"]
+        err += float(e.sum())
+        acc3 += float(((e <= 3.0) * batch["gt_valid"]).sum())
+        n += float(batch["gt_valid"].sum())
+    model.train()
+    return {"val_l1": err / max(n, 1.0), "val_acc3": acc3 / max(n, 1.0)}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="vgf-train",
+        description=__doc__.split("\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--data", required=True, help="dataset folder (manifest.json + train/ val/ shards)")
+    p.add_argument("--out", required=True, help="run folder (checkpoints, metrics, loss curve)")
+    p.add_argument("--size", choices=SIZES, default="lite")
+    p.add_argument("--variant", choices=VARIANTS, default="full")
+    p.add_argument("--depth", action="store_true", help="RGB-D model (depth as a 4th image channel)")
+    p.add_argument("--config", help="model config JSON (overrides --size/--variant/--depth)")
+    p.add_argument(
+        "--keypoints",
+        choices=D.KP_SOURCES,
+        default="auto",
+        help="keypoint source: SLAM sidecar, simulated from depth, or sidecar if present",
+    )
+    p.add_argument("--epochs", type=int, default=30)
+    p.add_argument("--batch-size", type=int, default=4, help="sequences per step (x T moments)")
+    p.add_argument("--optim", choices=("sgd", "adam"), default="sgd")
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--lr-drop", type=float, default=0.1, help="lr factor after --lr-drop-at")
+    p.add_argument("--lr-drop-at", type=float, default=0.5, help="share of the epochs before the lr drop")
+    p.add_argument("--momentum", type=float, default=0.9)
+    p.add_argument("--weight-decay", type=float, default=0.0)
+    p.add_argument("--grad-clip", type=float, default=10.0, help="0 = off")
+    p.add_argument("--coarse-weight", type=float, default=0.0, help="extra L1 weight on M^c (paper: 0)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads per process")
+    p.add_argument("--max-train-seqs", type=int, default=0, help="sequences per epoch (0 = all)")
+    p.add_argument("--max-val-seqs", type=int, default=64, help="validation sequences per epoch (0 = all)")
+    p.add_argument("--cache-shards", action="store_true", help="keep loaded shards in memory across epochs")
+    p.add_argument("--log-every", type=int, default=10, help="steps between metrics lines")
+    p.add_argument("--ckpt-every", type=int, default=200, help="steps between mid-epoch checkpoints")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt if it exists")
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda[:i]")
+    p.add_argument(
+        "--spawn",
+        type=int,
+        default=0,
+        help="start this many local DDP processes (gloo on CPU) instead of using torchrun",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bars")
+    return p
+
+
+def _model_config(args: argparse.Namespace) -> ModelConfig:
+    if args.config:
+        return ModelConfig.load(args.config)
+    return make_config(args.size, args.variant, depth=args.depth)
+
+
+def save_checkpoint(
+    path: Path, model: VGFNet, opt, epoch: int, step: int, batch_in_epoch: int, args: argparse.Namespace
+) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(
+        {
+            "model": model.state_dict(),
+            "optim": opt.state_dict(),
+            "epoch": epoch,
+            "step": step,
+            "batch_in_epoch": batch_in_epoch,
+            "config": model.cfg.to_dict(),
+            "args": vars(args),
+            "torch_rng": torch.get_rng_state(),
+        },
+        tmp,
+    )
+    os.replace(tmp, path)
+
+
+def load_model(path: str | Path, map_location: str = "cpu") -> VGFNet:
+    """A trained model (eval mode) from a checkpoint written by ``vgf-train``."""
+    ck = torch.load(path, map_location=map_location, weights_only=False)
+    model = build_model(ModelConfig.from_dict(ck["config"]))
+    model.load_state_dict(ck["model"])
+    return model.eval()
+
+
+def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
+    """Train; returns a summary (final losses). Rank 0 writes the run folder."""
+    torch.set_num_threads(max(args.threads, 1))
+    if args.device == "auto":
+        device = torch.device(
+            f"cuda:{rank % max(torch.cuda.device_count(), 1)}" if torch.cuda.is_available() else "cpu"
+        )
+    else:
+        device = torch.device(args.device)
+    seed_everything(args.seed + rank)
+    cfg = _model_config(args)
+    out = Path(args.out)
+    main_proc = rank == 0
+    if main_proc:
+        out.mkdir(parents=True, exist_ok=True)
+        cfg.save(out / "config.json")
+        (out / "args.json").write_text(json.dumps(vars(args), indent=2) + "\n")
+    torch.manual_seed(args.seed)  # identical initial weights on every rank
+    model = build_model(cfg).to(device)
+    train_paths = D.list_shards(args.data, "train")
+    val_paths = D.list_shards(args.data, "val")
+    if not train_paths:
+        raise FileNotFoundError(f"no training shards in {args.data}/train")
+    if args.optim == "sgd":
+        opt = torch.optim.SGD(
+            model.parameters(), lr=args.lr, momentum=args.momentum, weight_decay=args.weight_decay
+        )
+    else:
+        opt = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    start_epoch, step, skip = 0, 0, 0
+    ck_path = out / "last.pt"
+    if args.resume and ck_path.exists():
+        ck = torch.load(ck_path, map_location=device, weights_only=False)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optim"])
+        start_epoch, step, skip = ck["epoch"], ck["step"], ck["batch_in_epoch"]
+        if main_proc:
+            print(f"resumed from {ck_path}: epoch {start_epoch}, step {step}, batch {skip}", flush=True)
+    runner: nn.Module = Rollout(model)
+    if world > 1:
+        runner = nn.parallel.DistributedDataParallel(
+            runner, device_ids=[device.index] if device.type == "cuda" else None
+        )
+    # Equal number of steps on every rank (DDP needs it): min over ranks of the local batch count.
+    counts = count_sequences(train_paths)
+    cache = {} if args.cache_shards else None
+    metrics = (out / "metrics.jsonl").open("a") if main_proc else None
+    t0 = time.time()
+    summary: dict = {"params": count_parameters(model), "config": cfg.to_dict()}
+    if main_proc:
+        print(
+            f"VGF-Net {cfg.size}/{cfg.variant}: {summary['params']:,} parameters, "
+            f"{len(train_paths)} train shards, world {world}, device {device}",
+            flush=True,
+        )
+    from tqdm import tqdm
+
+    for epoch in range(start_epoch, args.epochs):
+        lr = lr_at(args, epoch)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        it = D.BatchIterConfig(
+            batch_size=args.batch_size,
+            shuffle=True,
+            seed=args.seed,
+            rank=rank,
+            world=world,
+            max_sequences=args.max_train_seqs,
+        )
+        order = list(range(len(train_paths)))
+        np.random.default_rng(args.seed + 1000 * epoch).shuffle(order)
+        mine = order[rank::world] if world > 1 else order
+        n_seq = sum(counts[i] for i in mine) or counts[order[0]]
+        if args.max_train_seqs:
+            n_seq = min(n_seq, args.max_train_seqs)
+        n_batches = (
+            sum(math.ceil(counts[i] / args.batch_size) for i in mine)
+            if not args.max_train_seqs
+            else math.ceil(n_seq / args.batch_size)
+        )
+        if world > 1:
+            t = torch.tensor([n_batches], dtype=torch.int64)
+            dist.all_reduce(t, op=dist.ReduceOp.MIN)
+            n_batches = int(t)
+        bar = tqdm(
+            total=n_batches,
+            desc=f"epoch {epoch + 1}/{args.epochs}",
+            disable=not main_proc or args.no_progress,
+            file=sys.stdout,
+            dynamic_ncols=True,
+        )
+        run_loss, run_n, kp_source = 0.0, 0, None
+        for b, batch in enumerate(
+            D.iterate_batches(train_paths, it, epoch, cfg.n_keypoints, args.keypoints, cfg.depth, cache)
+        ):
+            if b >= n_batches:
+                break
+            if b < skip:
+                bar.update(1)
+                continue
+            kp_source = batch.pop("kp_source")
+            batch = to_device(batch, device)
+            hout, hc, _ = runner(batch)
+            T = hout.shape[1]
+            loss = sequence_loss(hout, hc, batch, args.coarse_weight)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if args.grad_clip > 0:
+                nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
+            opt.step()
+            step += 1
+            per_moment = float(loss.detach()) / T
+            if not math.isfinite(per_moment):
+                raise FloatingPointError(f"non-finite loss at step {step}")
+            run_loss += per_moment
+            run_n += 1
+            bar.update(1)
+            bar.set_postfix(l1=f"{per_moment:.3f}", lr=f"{lr:.0e}")
+            if main_proc and step % args.log_every == 0:
+                metrics.write(
+                    json.dumps(
+                        {
+                            "kind": "step",
+                            "epoch": epoch,
+                            "step": step,
+                            "lr": lr,
+                            "train_l1": run_loss / run_n,
+                            "time_s": time.time() - t0,
+                            "kp_source": kp_source,
+                        }
+                    )
+                    + "\n"
+                )
+                metrics.flush()
+                run_loss, run_n = 0.0, 0
+            if main_proc and args.ckpt_every and step % args.ckpt_every == 0:
+                save_checkpoint(ck_path, model, opt, epoch, step, b + 1, args)
+        bar.close()
+        skip = 0
+        if main_proc:
+            if run_n:
+                metrics.write(
+                    json.dumps(
+                        {
+                            "kind": "step",
+                            "epoch": epoch,
+                            "step": step,
+                            "lr": lr,
+                            "train_l1": run_loss / run_n,
+                            "time_s": time.time() - t0,
+                            "kp_source": kp_source,
+                        }
+                    )
+                    + "\n"
+                )
+            v = validate(Rollout(model), val_paths, args, cfg, device, cache) if val_paths else {}
+            rec = {
+                "kind": "epoch",
+                "epoch": epoch + 1,
+                "step": step,
+                "lr": lr,
+                "time_s": time.time() - t0,
+                "val_l1": v.get("val_l1"),
+                "val_acc3": v.get("val_acc3"),
+                "kp_source": kp_source,
+            }
+            metrics.write(json.dumps(rec) + "\n")
+            metrics.flush()
+            print(
+                f"epoch {epoch + 1}: val L1 {rec['val_l1']} m, acc3 {rec['val_acc3']}, {rec['time_s']:.0f} s",
+                flush=True,
+            )
+            save_checkpoint(ck_path, model, opt, epoch + 1, step, 0, args)
+            summary.update(rec)
+        if world > 1:
+            dist.barrier()
+    if main_proc:
+        torch.save(
+            {"model": model.state_dict(), "config": cfg.to_dict(), "args": vars(args), "step": step},
+            out / "final.pt",
+        )
+        metrics.close()
+        plot_losses(out / "metrics.jsonl", out / "loss.png")
+    return summary
+
+
+def _ddp_worker(rank: int, world: int, port: int, args: argparse.Namespace) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world))
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    try:
+        train(args, rank, world)
+    finally:
+        dist.destroy_process_group()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.spawn and args.spawn > 1:
+        import torch.multiprocessing as mp
+
+        mp.spawn(_ddp_worker, args=(args.spawn, free_port(), args), nprocs=args.spawn, join=True)
+        return 0
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1:  # started by torchrun
+        rank = int(os.environ["RANK"])
+        backend = "nccl" if torch.cuda.is_available() and args.device != "cpu" else "gloo"
+        dist.init_process_group(backend)
+        if backend == "nccl":
+            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+        try:
+            train(args, rank, world)
+        finally:
+            dist.destroy_process_group()
+        return 0
+    train(args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

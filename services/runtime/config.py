@@ -1,0 +1,98 @@
+"""Runtime configuration and Zenoh session opening with a safe default."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+from dataclasses import dataclass, field
+
+import zenoh
+
+from proto.keys import validate_drone_id, validate_name
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+"""Where ``vgf router`` listens by default and where services connect by default."""
+ZENOH_CONFIG_ENV = "ZENOH_CONFIG"
+MODES = ("peer", "client", "router")
+
+
+def default_instance() -> str:
+    """``<host>-<pid>`` reduced to the id alphabet."""
+    host = "".join(
+        ch if ch.isascii() and (ch.isalnum() or ch in "_.-") else "-" for ch in socket.gethostname()
+    )
+    return f"{host.strip('-._')[:40] or 'host'}-{os.getpid()}"
+
+
+@dataclass
+class RuntimeConfig:
+    """How a service joins the Zenoh network and names itself."""
+
+    service: str = "service"
+    """Service name, used in keys (vgf/status/<service>/<instance>) and logs."""
+    instance: str = ""
+    """Instance id; empty = <host>-<pid>."""
+    drone_id: str | None = None
+    """The drone this instance serves; unset for a service that serves many drones."""
+    zenoh_config: str | None = None
+    """Zenoh json5 config file; unset = the ZENOH_CONFIG environment variable, else the safe default."""
+    mode: str | None = None
+    """Zenoh mode: peer, client or router (overrides the file; default peer)."""
+    connect: list[str] = field(default_factory=list)
+    """Endpoints to connect to, e.g. tcp/127.0.0.1:7447 (overrides the file; default the local router)."""
+    listen: list[str] = field(default_factory=list)
+    """Endpoints to listen on (overrides the file; default tcp/127.0.0.1:0, a free loopback port)."""
+    log_level: str = "INFO"
+    """Python logging level."""
+
+    def __post_init__(self) -> None:
+        validate_name(self.service, "service")
+        if not self.instance:
+            self.instance = default_instance()
+        validate_name(self.instance, "instance")
+        if self.drone_id is not None:
+            validate_drone_id(self.drone_id)
+        if self.mode is not None and self.mode not in MODES:
+            raise ValueError(f"RuntimeConfig.mode: {self.mode!r} is not one of {MODES}")
+        for name in ("connect", "listen"):
+            value = getattr(self, name)
+            if isinstance(value, str):
+                value = [v for v in value.split(",") if v]
+                setattr(self, name, value)
+            if not all(isinstance(e, str) and "/" in e for e in value):
+                raise ValueError(f"RuntimeConfig.{name}: endpoints look like tcp/host:port, got {value!r}")
+
+
+def zenoh_config(cfg: RuntimeConfig) -> zenoh.Config:
+    """Build the ``zenoh.Config`` for ``cfg``.
+
+    With a config file (``cfg.zenoh_config`` or ``$ZENOH_CONFIG``) the file is the base and only the fields
+    set in ``cfg`` (mode, connect, listen) override it. Without one the safe default applies: peer mode,
+    multicast scouting off, connect to the local router at ``tcp/127.0.0.1:7447``, listen on a free
+    loopback port. Nothing leaves the machine unless configured to.
+    """
+    path = cfg.zenoh_config or os.environ.get(ZENOH_CONFIG_ENV) or None
+    if path:
+        conf = zenoh.Config.from_file(path)
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("mode", json.dumps(cfg.mode or "peer"))
+        mode = cfg.mode or "peer"
+        if not cfg.connect and mode != "router":
+            conf.insert_json5("connect/endpoints", json.dumps([DEFAULT_ROUTER]))
+        if not cfg.listen and mode == "peer":
+            conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+    if cfg.mode is not None:
+        conf.insert_json5("mode", json.dumps(cfg.mode))
+    if cfg.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    if cfg.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+    return conf
+
+
+def open_session(cfg: RuntimeConfig) -> zenoh.Session:
+    """Open a Zenoh session for ``cfg`` (see :func:`zenoh_config`)."""
+    return zenoh.open(zenoh_config(cfg))

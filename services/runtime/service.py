@@ -1,0 +1,343 @@
+"""The Zenoh service runtime: one ``Service`` per process, shared by SLAM, mapper and planner.
+
+::
+
+    cfg = RuntimeConfig(service="mapper", drone_id="d1")
+    with Service(cfg) as svc:
+        svc.subscribe(keys.frame_key("d1"), Frame, on_frame, latest_only=True)
+        svc.declare_queryable(keys.height_key("d1"), lambda key, params: current_map)
+        svc.run()          # blocks until SIGINT / SIGTERM (or svc.stop()), then closes within 2 s
+
+Handlers run on one worker thread per subscription, never on a Zenoh thread. Every instance declares a
+status queryable ``vgf/status/<service>/<instance>`` (answers a ``Status``) and a liveliness token
+``vgf/alive/<service>/<instance>``.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from types import FrameType
+from typing import Any
+
+import zenoh
+
+from proto import Message, ProtoError, decode
+from proto.keys import alive_key, status_key
+from services.runtime.bus import DEFAULT_FIFO, BaseBus, Handler, QueryHandler, SubSpec, _params
+from services.runtime.config import RuntimeConfig, open_session
+from services.runtime.log import setup_logging
+
+JOIN_BUDGET_S = 1.0
+"""Total time ``close`` waits for worker threads; they are daemons, so a stuck handler cannot block exit."""
+
+
+class Subscription:
+    """A Zenoh subscriber feeding a bounded buffer drained by one worker thread."""
+
+    def __init__(self, bus: Service, spec: SubSpec) -> None:
+        self.spec = spec
+        self._bus = bus
+        self._buf: deque[tuple[str, bytes]] = deque()
+        self._cond = threading.Condition()
+        self._closed = False
+        self.received = 0
+        self.dropped = 0
+        self._thread = threading.Thread(target=self._loop, name=f"vgf-sub:{spec.key}", daemon=True)
+        self._thread.start()
+        self._zsub = bus.session.declare_subscriber(spec.key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh callback thread: keep it short
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        item = (str(sample.key_expr), sample.payload.to_bytes())
+        self._bus.counters.inc("received")
+        with self._cond:
+            if self._closed:
+                return
+            self.received += 1
+            if len(self._buf) >= self.spec.queue:
+                self.dropped += 1
+                self._bus.counters.inc("dropped")
+                if not self.spec.latest_only:
+                    return  # FIFO full: drop the newest, never block Zenoh
+                self._buf.popleft()  # latest-only: drop the oldest
+            self._buf.append(item)
+            self._cond.notify()
+
+    def _loop(self) -> None:
+        while True:
+            with self._cond:
+                while not self._buf and not self._closed:
+                    self._cond.wait()
+                if self._closed:
+                    return
+                key, payload = self._buf.popleft()
+            self._bus._deliver(self.spec, key, payload)
+
+    def pending(self) -> int:
+        with self._cond:
+            return len(self._buf)
+
+    def close(self) -> None:
+        try:
+            self._zsub.undeclare()
+        except Exception:  # session already closed
+            pass
+        with self._cond:
+            self._closed = True
+            self._buf.clear()
+            self._cond.notify_all()
+
+    def join(self, timeout: float) -> None:
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout)
+
+
+class Service(BaseBus):
+    """A service instance on Zenoh. See the module docstring; API documented in docs/CONTRACTS.md."""
+
+    def __init__(
+        self,
+        cfg: RuntimeConfig,
+        session: zenoh.Session | None = None,
+        *,
+        configure_logging: bool = False,
+    ) -> None:
+        super().__init__(cfg.service, cfg.instance, cfg.drone_id)
+        if configure_logging:
+            setup_logging(cfg.service, cfg.drone_id, cfg.log_level)
+        self.cfg = cfg
+        self._own_session = session is None
+        self.session: zenoh.Session = session if session is not None else open_session(cfg)
+        self._lock = threading.Lock()
+        self._closed = False
+        self._stop = threading.Event()
+        self._subs: list[Subscription] = []
+        self._queryables: list[Any] = []
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._threads: list[threading.Thread] = []
+        self.status_key = status_key(cfg.service, cfg.instance)
+        self.alive_key = alive_key(cfg.service, cfg.instance)
+        try:
+            self._queryables.append(
+                self.session.declare_queryable(
+                    self.status_key, self._query_callback(self.status_key, lambda k, p: self.status(), False)
+                )
+            )
+            self._token = self.session.liveliness().declare_token(self.alive_key)
+        except Exception:
+            self.close()
+            raise
+        self.log.info("started %s/%s (zenoh id %s)", cfg.service, cfg.instance, self.session.zid())
+
+    # ------------------------------------------------------------------------------ subscriptions
+    def subscribe(
+        self,
+        key: str,
+        msg_type: type[Message] | None,
+        handler: Handler,
+        *,
+        latest_only: bool = False,
+        queue: int | None = None,
+        with_key: bool = False,
+    ) -> Subscription:
+        depth = queue if queue is not None else (1 if latest_only else DEFAULT_FIFO)
+        if depth < 1:
+            raise ValueError(f"queue must be >= 1, got {depth}")
+        self._ensure_open()
+        sub = Subscription(self, SubSpec(key, msg_type, handler, latest_only, depth, with_key))
+        with self._lock:
+            self._subs.append(sub)
+        return sub
+
+    # ------------------------------------------------------------------------------ publishing
+    def _put(self, key: str, data: bytes) -> None:
+        self._publisher(key).put(data)
+
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        with self._lock:
+            pub = self._publishers.get(key)
+            if pub is None:
+                self._ensure_open()
+                pub = self.session.declare_publisher(key)
+                self._publishers[key] = pub
+            return pub
+
+    def wait_matching(self, key: str, timeout: float = 5.0) -> bool:
+        """Wait until some subscriber matches ``key`` (samples put before that are lost). True if matched."""
+        pub = self._publisher(key)
+        deadline = time.monotonic() + timeout
+        while not pub.matching_status:
+            if time.monotonic() >= deadline or self._stop.is_set():
+                return False
+            time.sleep(0.01)
+        return True
+
+    # ------------------------------------------------------------------------------ queries
+    def declare_queryable(self, key: str, handler: QueryHandler) -> Any:
+        self._ensure_open()
+        q = self.session.declare_queryable(key, self._query_callback(key, handler, True))
+        with self._lock:
+            self._queryables.append(q)
+        return q
+
+    def _query_callback(
+        self, declared: str, handler: QueryHandler, counted: bool
+    ) -> Callable[[zenoh.Query], None]:
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                if counted:
+                    self.counters.inc("queries")
+                key = str(query.key_expr)
+                params = _params(str(query.parameters))
+                t = time.perf_counter()
+                try:
+                    replies = self._answer(declared, handler, key, params)
+                except Exception as e:
+                    self.counters.inc("handler_errors")
+                    self.log.error("queryable %s failed on %s: %r", declared, key, e, exc_info=True)
+                    query.reply_err(f"{type(e).__name__}: {e}".encode())
+                    return
+                finally:
+                    if counted:
+                        self.latency.add(time.perf_counter() - t)
+                for reply_key, data in replies:
+                    query.reply(reply_key, data)
+            except Exception as e:  # never let an exception escape into Zenoh
+                self.log.warning("query on %s could not be answered: %r", declared, e)
+            finally:
+                query.drop()
+
+        return on_query
+
+    def query(self, selector: str, msg_type: type[Message] | None = None, timeout: float = 2.0) -> list[Any]:
+        """``session.get`` and decode the replies (bad replies are counted as decode errors and skipped)."""
+        self._ensure_open()
+        out, errors = get_messages(self.session, selector, msg_type, timeout)
+        if errors:
+            self.counters.inc("decode_errors", len(errors))
+            for err in errors:
+                self._ratelog.warning(f"reply:{selector}", "bad reply to %s: %s", selector, err)
+        return out
+
+    # ------------------------------------------------------------------------------ periodic work
+    def every(self, period_s: float, fn: Callable[[], Any], name: str = "periodic") -> threading.Thread:
+        """Call ``fn()`` every ``period_s`` seconds on its own thread until the service stops."""
+        if period_s <= 0:
+            raise ValueError("period_s must be > 0")
+
+        def loop() -> None:
+            while not self._stop.wait(period_s):
+                t = time.perf_counter()
+                try:
+                    fn()
+                except Exception as e:
+                    self.counters.inc("handler_errors")
+                    self.log.error("%s failed: %r", name, e, exc_info=True)
+                finally:
+                    self.latency.add(time.perf_counter() - t)
+
+        th = threading.Thread(target=loop, name=f"vgf-every:{name}", daemon=True)
+        with self._lock:
+            self._threads.append(th)
+        th.start()
+        return th
+
+    # ------------------------------------------------------------------------------ lifecycle
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def stop(self) -> None:
+        """Ask :meth:`run` to return (safe from any thread or a signal handler)."""
+        self._stop.set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until :meth:`stop` (True) or ``timeout`` (False)."""
+        return self._stop.wait(timeout)
+
+    def run(self, install_signals: bool = True) -> None:
+        """Block until SIGINT / SIGTERM or :meth:`stop`, then :meth:`close`."""
+        previous: dict[signal.Signals, Any] = {}
+
+        def on_signal(signum: int, frame: FrameType | None) -> None:
+            self.log.info("signal %d: shutting down", signum)
+            self._stop.set()
+
+        if install_signals and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                previous[sig] = signal.signal(sig, on_signal)
+        try:
+            while not self._stop.wait(0.2):
+                pass
+        finally:
+            self.close()
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
+    def close(self) -> None:
+        """Undeclare everything and close the session (idempotent). Returns within about 1 s."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            subs, queryables = list(self._subs), list(self._queryables)
+            pubs, threads = list(self._publishers.values()), list(self._threads)
+        self._stop.set()
+        for sub in subs:
+            sub.close()
+        for entity in [*queryables, *pubs, getattr(self, "_token", None)]:
+            if entity is None:
+                continue
+            try:
+                entity.undeclare()
+            except Exception:
+                pass
+        if self._own_session:
+            try:
+                self.session.close()
+            except Exception as e:
+                self.log.warning("closing the zenoh session failed: %r", e)
+        deadline = time.monotonic() + JOIN_BUDGET_S
+        for sub in subs:
+            sub.join(max(0.0, deadline - time.monotonic()))
+        for th in threads:
+            if th is not threading.current_thread():
+                th.join(max(0.0, deadline - time.monotonic()))
+        self.log.info("closed")
+
+    def _ensure_open(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"service {self.service}/{self.instance} is closed")
+
+    def __enter__(self) -> Service:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def get_messages(
+    session: zenoh.Session, selector: str, msg_type: type[Message] | None = None, timeout: float = 2.0
+) -> tuple[list[Any], list[str]]:
+    """``session.get(selector)``: decoded replies and the reasons of bad or error replies."""
+    out: list[Any] = []
+    errors: list[str] = []
+    for reply in session.get(selector, timeout=timeout):
+        if reply.ok is None:
+            err = reply.err
+            errors.append(f"error reply: {err.payload.to_bytes().decode(errors='replace') if err else '?'}")
+            continue
+        data = reply.ok.payload.to_bytes()
+        if msg_type is None:
+            out.append(data)
+            continue
+        try:
+            out.append(decode(data, msg_type))
+        except ProtoError as e:
+            errors.append(str(e))
+    return out, errors

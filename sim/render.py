@@ -1,0 +1,583 @@
+"""A pinhole camera that ray-casts a :class:`~sim.city.City` height field: RGB (uint8) + metric depth.
+
+Camera model (docs/CONTRACTS.md): OpenCV pinhole, x right, y down, z forward; intrinsics
+``(fx, fy, cx, cy)``; pixel ``(u, v)`` (integer column, row) looks along
+``R @ [(u - cx) / fx, (v - cy) / fy, 1]`` where ``world_T_camera = [[R, t], [0, 1]]`` maps camera to
+world. :func:`camera_intrinsics` puts the principal point at the image centre, ``((W - 1) / 2, (H - 1) / 2)``.
+
+Depth is the z-depth along the optical axis (metres, float32), ``inf`` for sky. Casting walks the
+grid in two levels: a per-block max-height map (``BLOCK x BLOCK`` fine cells) lets a ray skip every
+block it passes above, and inside a block the ray visits each fine cell it crosses; a cell is a
+vertical column of its height, so a hit is either its side (the ray enters the column below its top)
+or its top. The depth is therefore exact against the grid (up to float64 rounding).
+
+Two casting backends give the same result: ``"numpy"`` (vectorised over rays, pure NumPy) and
+``"numba"`` (the same per-ray walk compiled with numba). ``"auto"`` picks numba when it imports.
+Shading (shared by both) is NumPy: facade colours with window grids, road markings, vegetation, sky
+gradient, Lambert sun shading, cast shadows from :attr:`City.shadow_height`, and distance fog.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sim import city as C
+
+try:  # numba is a dependency, but the NumPy path must work without it
+    import numba
+
+    HAVE_NUMBA = True
+except Exception:  # pragma: no cover - exercised only where numba is missing
+    numba = None
+    HAVE_NUMBA = False
+
+FACE_TOP, FACE_XWALL, FACE_YWALL, FACE_OUTSIDE, FACE_SKY, FACE_CEILING = 0, 1, 2, 3, 4, 5
+"""Hit kinds: a cell top, a column side crossed along x / y, flat ground outside the map, sky, ceiling."""
+
+DEFAULT_HFOV_DEG = 90.0
+OUTDOOR_FOG_M = 900.0
+"""Distance (metres) over which fog takes 63% of a colour."""
+INDOOR_FOG_M = 200.0
+
+
+def camera_intrinsics(width: int = 224, height: int = 224, hfov_deg: float = DEFAULT_HFOV_DEG) -> np.ndarray:
+    """float32 ``(4,)`` ``fx, fy, cx, cy`` with square pixels and the principal point at the centre."""
+    fx = (width / 2.0) / np.tan(np.deg2rad(hfov_deg) / 2.0)
+    return np.array([fx, fx, (width - 1) / 2.0, (height - 1) / 2.0], dtype=np.float32)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """``world_T_camera`` (float64 4x4) of a camera at ``eye`` looking at ``target`` (OpenCV axes)."""
+    eye = np.asarray(eye, dtype=np.float64)
+    z = np.asarray(target, dtype=np.float64) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up, dtype=np.float64))
+    if np.linalg.norm(x) < 1e-9:
+        x = np.cross(z, np.array([0.0, 1.0, 0.0]))
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
+    return T
+
+
+def camera_pose(x: float, y: float, z: float, yaw: float, pitch: float) -> np.ndarray:
+    """``world_T_camera`` of a camera at ``(x, y, z)`` heading ``yaw`` (CCW from east), tilted ``pitch`` down."""
+    cp, sp, cy, sy = np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    zc = np.array([cp * cy, cp * sy, -sp])
+    xc = np.array([sy, -cy, 0.0])
+    yc = np.cross(zc, xc)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = xc, yc, zc, (x, y, z)
+    return T
+
+
+def ray_directions(world_T_camera: np.ndarray, intrinsics, width: int, height: int) -> np.ndarray:
+    """float64 ``(H*W, 3)`` world directions scaled so that the camera-z component is 1 (t = z-depth)."""
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    R = np.asarray(world_T_camera, dtype=np.float64)[:3, :3]
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    k = np.stack([(u.ravel() - cx) / fx, (v.ravel() - cy) / fy, np.ones(u.size)], axis=1)
+    return k[:, 0:1] * R[:, 0] + k[:, 1:2] * R[:, 1] + k[:, 2:3] * R[:, 2]
+
+
+# =====================================================================================================
+# Casting: the per-ray walk (shared formulas in both backends)
+# =====================================================================================================
+
+def _scene_args(city: C.City) -> tuple:
+    zmax = float(city.block_max.max()) + 1.0
+    ceil = -1.0
+    if city.ceiling is not None:
+        ceil = float(city.ceiling)
+        zmax = max(ceil, float(city.block_max.max()))
+    return (city.heights, city.block_max, float(city.origin[0]), float(city.origin[1]), float(city.res), zmax,
+            ceil, C.BLOCK)
+
+
+def _setup(o, d, H, W, x0, y0, res, zmax):
+    """Vectorised entry into the map box: (t_enter, t_exit, entry_axis, invdx, invdy)."""
+    dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
+    ox, oy, oz = o
+    with np.errstate(divide="ignore", invalid="ignore"):
+        invdx = np.where(dx != 0, 1.0 / np.where(dx != 0, dx, 1.0), np.inf)
+        invdy = np.where(dy != 0, 1.0 / np.where(dy != 0, dy, 1.0), np.inf)
+    X1, Y1 = x0 + W * res, y0 + H * res
+    n = d.shape[0]
+    inf = np.full(n, np.inf)
+    tx0 = np.where(dx != 0, (x0 - ox) * invdx, np.where((ox >= x0) & (ox < X1), -np.inf, np.inf))
+    tx1 = np.where(dx != 0, (X1 - ox) * invdx, np.where((ox >= x0) & (ox < X1), np.inf, -np.inf))
+    ty0 = np.where(dy != 0, (y0 - oy) * invdy, np.where((oy >= y0) & (oy < Y1), -np.inf, np.inf))
+    ty1 = np.where(dy != 0, (Y1 - oy) * invdy, np.where((oy >= y0) & (oy < Y1), np.inf, -np.inf))
+    txa, txb = np.minimum(tx0, tx1), np.maximum(tx0, tx1)
+    tya, tyb = np.minimum(ty0, ty1), np.maximum(ty0, ty1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tz = np.where(dz != 0, (zmax - oz) / np.where(dz != 0, dz, 1.0), inf)
+    tza = np.where(dz < 0, tz, np.where(oz <= zmax, -np.inf, np.inf))
+    tzb = np.where(dz > 0, tz, np.where((dz < 0) | (oz <= zmax), np.inf, -np.inf))
+    t_enter = np.maximum(np.maximum(np.maximum(txa, tya), tza), 0.0)
+    t_exit = np.minimum(np.minimum(txb, tyb), tzb)
+    axis = np.where((txa >= tya) & (txa >= tza) & (txa > 0), 0, np.where((tya >= tza) & (tya > 0), 1, -1))
+    return t_enter, t_exit, axis.astype(np.int64), invdx, invdy
+
+
+def _finish_miss(o, d, t, face, miss, ceil):
+    """Rays that left the map: the ceiling (indoors), the ground plane outside the map, or the sky."""
+    dz = d[:, 2]
+    up = miss & (dz > 0)
+    down = miss & (dz < 0)
+    flat = miss & (dz == 0)
+    if ceil > 0:
+        t[up] = (ceil - o[2]) / dz[up]
+        face[up] = FACE_CEILING
+    else:
+        t[up] = np.inf
+        face[up] = FACE_SKY
+    t[down] = -o[2] / dz[down]
+    face[down] = FACE_OUTSIDE
+    t[flat] = np.inf
+    face[flat] = FACE_SKY
+
+
+def _cast_numpy(o: np.ndarray, d: np.ndarray, scene: tuple):
+    """Vectorised walk: every active ray advances one step (a block skip or a cell test) per iteration."""
+    heights, bmax, x0, y0, res, zmax, ceil, B = scene
+    H, W = heights.shape
+    n = d.shape[0]
+    ox, oy, oz = (float(v) for v in o)
+    t_enter, t_exit, axis0, invdx, invdy = _setup(o, d, H, W, x0, y0, res, zmax)
+    t_out_all = np.full(n, np.inf)
+    face_all = np.full(n, FACE_SKY, dtype=np.int8)
+    r_all = np.zeros(n, dtype=np.int32)
+    c_all = np.zeros(n, dtype=np.int32)
+    miss = np.zeros(n, dtype=bool)
+    live = t_enter < t_exit
+    miss[~live] = True
+    idx = np.nonzero(live)[0]
+    dx, dy, dz = d[idx, 0], d[idx, 1], d[idx, 2]
+    ivx, ivy = invdx[idx], invdy[idx]
+    te = t_exit[idx]
+    t_in = t_enter[idx]
+    c = np.clip(np.floor((ox + dx * t_in - x0) / res), 0, W - 1).astype(np.int64)
+    r = np.clip(np.floor((oy + dy * t_in - y0) / res), 0, H - 1).astype(np.int64)
+    ax = axis0[idx]
+    sx = np.where(dx > 0, 1, -1)
+    sy = np.where(dy > 0, 1, -1)
+    px = (dx > 0).astype(np.int64)
+    py = (dy > 0).astype(np.int64)
+    while idx.size:
+        inside = (r >= 0) & (r < H) & (c >= 0) & (c < W) & (t_in < te)
+        if not inside.all():
+            miss[idx[~inside]] = True
+            keep = inside
+            idx, dx, dy, dz, ivx, ivy, te, t_in, c, r, ax, sx, sy, px, py = (
+                a[keep] for a in (idx, dx, dy, dz, ivx, ivy, te, t_in, c, r, ax, sx, sy, px, py))
+            if not idx.size:
+                break
+        br, bc = r // B, c // B
+        tbx = np.where(dx != 0, (x0 + ((bc + px) * B) * res - ox) * ivx, np.inf)
+        tby = np.where(dy != 0, (y0 + ((br + py) * B) * res - oy) * ivy, np.inf)
+        tb = np.minimum(np.minimum(tbx, tby), te)
+        zlow = oz + dz * np.where(dz < 0, tb, t_in)
+        skip = zlow > bmax[br, bc]
+        done = np.zeros(idx.size, dtype=bool)
+        # --- block skips
+        if skip.any():
+            s = skip
+            leave = s & (tb >= te)
+            miss[idx[leave]] = True
+            done |= leave
+            s = s & ~leave
+            alongx = s & (tbx <= tby)
+            alongy = s & ~(tbx <= tby)
+            if alongx.any():
+                yv = oy + dy[alongx] * tbx[alongx]
+                brx = br[alongx]
+                c[alongx] = np.where(sx[alongx] > 0, (bc[alongx] + 1) * B, bc[alongx] * B - 1)
+                r[alongx] = np.clip(np.floor((yv - y0) / res).astype(np.int64), brx * B,
+                                    np.minimum(brx * B + B, H) - 1)
+                ax[alongx] = 0
+                t_in[alongx] = tbx[alongx]
+            if alongy.any():
+                xv = ox + dx[alongy] * tby[alongy]
+                bcy = bc[alongy]
+                r[alongy] = np.where(sy[alongy] > 0, (br[alongy] + 1) * B, br[alongy] * B - 1)
+                c[alongy] = np.clip(np.floor((xv - x0) / res).astype(np.int64), bcy * B,
+                                    np.minimum(bcy * B + B, W) - 1)
+                ax[alongy] = 1
+                t_in[alongy] = tby[alongy]
+        # --- cell tests
+        f = ~skip
+        if f.any():
+            fi = np.nonzero(f)[0]
+            rf, cf = r[fi], c[fi]
+            h = heights[rf, cf].astype(np.float64)
+            z_in = oz + dz[fi] * t_in[fi]
+            wall = z_in <= h
+            tnx = np.where(dx[fi] != 0, (x0 + (cf + px[fi]) * res - ox) * ivx[fi], np.inf)
+            tny = np.where(dy[fi] != 0, (y0 + (rf + py[fi]) * res - oy) * ivy[fi], np.inf)
+            t_o = np.minimum(np.minimum(tnx, tny), te[fi])
+            z_out = oz + dz[fi] * t_o
+            top = ~wall & (z_out <= h)
+            hit = wall | top
+            g = idx[fi]
+            gw = g[wall]
+            t_out_all[gw] = t_in[fi][wall]
+            a = ax[fi][wall]
+            face_all[gw] = np.where(a == 0, FACE_XWALL, np.where(a == 1, FACE_YWALL, FACE_TOP))
+            gt = g[top]
+            t_out_all[gt] = (h[top] - oz) / dz[fi][top]
+            face_all[gt] = FACE_TOP
+            r_all[g[hit]] = rf[hit]
+            c_all[g[hit]] = cf[hit]
+            leave = ~hit & (t_o >= te[fi])
+            miss[g[leave]] = True
+            nd = np.zeros(fi.size, dtype=bool)
+            nd[hit | leave] = True
+            done[fi[nd]] = True
+            adv = ~nd
+            xi = fi[adv & (tnx <= tny)]
+            yi = fi[adv & ~(tnx <= tny)]
+            c[xi] += sx[xi]
+            ax[xi] = 0
+            t_in[xi] = tnx[adv & (tnx <= tny)]
+            r[yi] += sy[yi]
+            ax[yi] = 1
+            t_in[yi] = tny[adv & ~(tnx <= tny)]
+        if done.any():
+            keep = ~done
+            idx, dx, dy, dz, ivx, ivy, te, t_in, c, r, ax, sx, sy, px, py = (
+                a[keep] for a in (idx, dx, dy, dz, ivx, ivy, te, t_in, c, r, ax, sx, sy, px, py))
+    _finish_miss(o, d, t_out_all, face_all, miss, ceil)
+    return t_out_all, r_all, c_all, face_all
+
+
+if HAVE_NUMBA:
+    import math
+
+    @numba.njit(parallel=False, cache=True)
+    def _cast_numba_kernel(ox, oy, oz, d, t_enter, t_exit, axis0, invdx, invdy, heights, bmax, x0, y0, res, B):
+        H, W = heights.shape
+        n = d.shape[0]
+        t_all = np.full(n, np.inf)
+        face = np.full(n, -1, dtype=np.int8)  # -1: missed the map (finished in NumPy)
+        r_all = np.zeros(n, dtype=np.int32)
+        c_all = np.zeros(n, dtype=np.int32)
+        for k in range(n):
+            te = t_exit[k]
+            t_in = t_enter[k]
+            if not (t_in < te):
+                continue
+            dx, dy, dz = d[k, 0], d[k, 1], d[k, 2]
+            ivx, ivy = invdx[k], invdy[k]
+            c = int(min(max(math.floor((ox + dx * t_in - x0) / res), 0), W - 1))
+            r = int(min(max(math.floor((oy + dy * t_in - y0) / res), 0), H - 1))
+            ax = axis0[k]
+            sx = 1 if dx > 0 else -1
+            sy = 1 if dy > 0 else -1
+            px = 1 if dx > 0 else 0
+            py = 1 if dy > 0 else 0
+            while True:
+                if r < 0 or r >= H or c < 0 or c >= W or not (t_in < te):
+                    break
+                br = r // B
+                bc = c // B
+                tbx = (x0 + ((bc + px) * B) * res - ox) * ivx if dx != 0 else np.inf
+                tby = (y0 + ((br + py) * B) * res - oy) * ivy if dy != 0 else np.inf
+                tb = min(min(tbx, tby), te)
+                zlow = oz + dz * (tb if dz < 0 else t_in)
+                if zlow > bmax[br, bc]:
+                    if tb >= te:
+                        break
+                    if tbx <= tby:
+                        yv = oy + dy * tbx
+                        c = (bc + 1) * B if sx > 0 else bc * B - 1
+                        r = int(min(max(math.floor((yv - y0) / res), br * B), min(br * B + B, H) - 1))
+                        ax = 0
+                        t_in = tbx
+                    else:
+                        xv = ox + dx * tby
+                        r = (br + 1) * B if sy > 0 else br * B - 1
+                        c = int(min(max(math.floor((xv - x0) / res), bc * B), min(bc * B + B, W) - 1))
+                        ax = 1
+                        t_in = tby
+                    continue
+                h = np.float64(heights[r, c])
+                z_in = oz + dz * t_in
+                if z_in <= h:
+                    t_all[k] = t_in
+                    face[k] = FACE_XWALL if ax == 0 else (FACE_YWALL if ax == 1 else FACE_TOP)
+                    r_all[k] = r
+                    c_all[k] = c
+                    break
+                tnx = (x0 + (c + px) * res - ox) * ivx if dx != 0 else np.inf
+                tny = (y0 + (r + py) * res - oy) * ivy if dy != 0 else np.inf
+                t_o = min(min(tnx, tny), te)
+                z_out = oz + dz * t_o
+                if z_out <= h:
+                    t_all[k] = (h - oz) / dz
+                    face[k] = FACE_TOP
+                    r_all[k] = r
+                    c_all[k] = c
+                    break
+                if t_o >= te:
+                    break
+                if tnx <= tny:
+                    c += sx
+                    ax = 0
+                    t_in = tnx
+                else:
+                    r += sy
+                    ax = 1
+                    t_in = tny
+        return t_all, r_all, c_all, face
+
+
+def _cast_numba(o: np.ndarray, d: np.ndarray, scene: tuple):
+    heights, bmax, x0, y0, res, zmax, ceil, B = scene
+    H, W = heights.shape
+    t_enter, t_exit, axis0, invdx, invdy = _setup(o, d, H, W, x0, y0, res, zmax)
+    t, r, c, face = _cast_numba_kernel(float(o[0]), float(o[1]), float(o[2]), np.ascontiguousarray(d), t_enter,
+                                       t_exit, axis0, invdx, invdy, heights, bmax, x0, y0, res, B)
+    miss = face < 0
+    _finish_miss(o, d, t, face, miss, ceil)
+    return t, r, c, face
+
+
+def cast(city: C.City, world_T_camera: np.ndarray, intrinsics=None, width: int = 224, height: int = 224,
+         backend: str = "auto"):
+    """Cast one ray per pixel. Returns ``(t, r, c, face, d)``: z-depth (float64, inf = sky), hit cell,
+    hit kind (``FACE_*``) as flat ``(H*W,)`` arrays, and the ray directions ``(H*W, 3)``."""
+    intrinsics = camera_intrinsics(width, height) if intrinsics is None else intrinsics
+    T = np.asarray(world_T_camera, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"world_T_camera must be a finite 4x4 matrix, got shape {T.shape}")
+    d = ray_directions(T, intrinsics, width, height)
+    o = T[:3, 3].copy()
+    scene = _scene_args(city)
+    backend = resolve_backend(backend)
+    fn = _cast_numba if backend == "numba" else _cast_numpy
+    t, r, c, face = fn(o, d, scene)
+    return t, r, c, face, d
+
+
+def resolve_backend(backend: str) -> str:
+    if backend == "auto":
+        return "numba" if HAVE_NUMBA else "numpy"
+    if backend not in ("numpy", "numba"):
+        raise ValueError(f"backend must be 'auto', 'numpy' or 'numba', got {backend!r}")
+    if backend == "numba" and not HAVE_NUMBA:
+        raise RuntimeError("backend 'numba' asked for but numba does not import")
+    return backend
+
+
+def render(city: C.City, world_T_camera: np.ndarray, intrinsics=None, width: int = 224, height: int = 224,
+           backend: str = "auto", fog_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Render a view of ``city``.
+
+    Args:
+        world_T_camera: float (4, 4) camera-to-world pose (OpenCV axes).
+        intrinsics: ``(fx, fy, cx, cy)`` in pixels; default :func:`camera_intrinsics` (90 deg horizontal FOV).
+        width, height: image size in pixels.
+        backend: ``"auto"``, ``"numpy"`` or ``"numba"``.
+        fog_m: fog distance (metres); default 900 m outdoors, 200 m indoors.
+
+    Returns:
+        ``(rgb, depth)``: uint8 ``(height, width, 3)`` and float32 ``(height, width)`` z-depth in metres
+        (``inf`` for sky).
+    """
+    intrinsics = camera_intrinsics(width, height) if intrinsics is None else np.asarray(intrinsics, np.float64)
+    t, r, c, face, d = cast(city, world_T_camera, intrinsics, width, height, backend)
+    o = np.asarray(world_T_camera, dtype=np.float64)[:3, 3]
+    rgb = shade(city, o, d, t, r, c, face, fog_m)
+    return rgb.reshape(height, width, 3), t.astype(np.float32).reshape(height, width)
+
+
+# =====================================================================================================
+# Shading
+# =====================================================================================================
+
+def _hash(ix: np.ndarray, iy: np.ndarray, salt: int = 0) -> np.ndarray:
+    """Deterministic per-integer-cell noise in [0, 1)."""
+    h = (ix.astype(np.int64) * 73856093) ^ (iy.astype(np.int64) * 19349663) ^ (salt * 83492791)
+    h = (h & 0xFFFFFFFF).astype(np.uint64)
+    h ^= h >> np.uint64(13)
+    h = (h * np.uint64(0x5BD1E995)) & np.uint64(0xFFFFFFFF)
+    h ^= h >> np.uint64(15)
+    return (h & np.uint64(0xFFFFFF)).astype(np.float64) / float(1 << 24)
+
+
+_SEM_RGB = np.zeros((16, 3))
+_SEM_RGB[C.GROUND] = (128, 120, 95)
+_SEM_RGB[C.ROAD] = (72, 72, 76)
+_SEM_RGB[C.MARKING] = (225, 225, 215)
+_SEM_RGB[C.SIDEWALK] = (168, 163, 152)
+_SEM_RGB[C.BUILDING] = (150, 150, 150)
+_SEM_RGB[C.TREE] = (52, 96, 40)
+_SEM_RGB[C.LIGHT] = (70, 70, 75)
+_SEM_RGB[C.WATER] = (48, 86, 118)
+_SEM_RGB[C.PARK] = (86, 132, 62)
+_SEM_RGB[C.PLAZA] = (150, 146, 140)
+_SEM_RGB[C.HILL] = (98, 138, 66)
+_SEM_RGB[C.WALL] = (220, 218, 210)
+_SEM_RGB[C.FURNITURE] = (140, 110, 80)
+_SEM_RGB[C.FLOOR] = (172, 134, 94)
+_SEM_NOISE = np.full(16, 0.12)
+_SEM_NOISE[[C.TREE, C.PARK, C.HILL]] = 0.45
+_SEM_NOISE[[C.ROAD, C.GROUND]] = 0.22
+_SEM_NOISE[[C.MARKING, C.WATER, C.WALL]] = 0.06
+
+# window grid per material: floor height, column spacing, window share across, window share up
+_WIN = np.array([[3.5, 3.0, 0.55, 0.5], [3.8, 1.6, 0.88, 0.78], [3.2, 2.6, 0.42, 0.5], [3.0, 3.2, 0.45, 0.45]])
+_SKY_ZENITH = np.array([105.0, 148.0, 210.0])
+_SKY_HORIZON = np.array([200.0, 214.0, 228.0])
+
+
+def shade(city: C.City, o, d, t, r, c, face, fog_m: float | None = None) -> np.ndarray:
+    """Colour every ray from its hit: uint8 ``(N, 3)``."""
+    n = d.shape[0]
+    dn = d / np.linalg.norm(d, axis=1, keepdims=True)
+    out = np.zeros((n, 3))
+    # sky
+    el = np.clip(dn[:, 2], 0.0, 1.0)[:, None]
+    sky = _SKY_HORIZON * (1 - el) ** 2 + _SKY_ZENITH * (1 - (1 - el) ** 2)
+    is_sky = face == FACE_SKY
+    out[is_sky] = sky[is_sky]
+    hit = ~is_sky
+    if not hit.any():
+        return np.clip(out, 0, 255).astype(np.uint8)
+    hi = np.nonzero(hit)[0]
+    th = t[hi]
+    P = o[None, :] + d[hi] * th[:, None]
+    fh = face[hi]
+    rr, cc = r[hi].astype(np.int64), c[hi].astype(np.int64)
+    in_grid = (fh == FACE_TOP) | (fh == FACE_XWALL) | (fh == FACE_YWALL)
+    sem = np.where(in_grid, city.semantic[rr, cc], C.GROUND).astype(np.int64)
+    inst = np.where(in_grid, city.instance[rr, cc], 0).astype(np.int64)
+    wall = (fh == FACE_XWALL) | (fh == FACE_YWALL)
+    # normals
+    nrm = np.zeros((hi.size, 3))
+    nrm[:, 2] = 1.0
+    xw, yw = fh == FACE_XWALL, fh == FACE_YWALL
+    nrm[xw] = np.stack([-np.sign(d[hi][xw, 0]), np.zeros(xw.sum()), np.zeros(xw.sum())], axis=1)
+    nrm[yw] = np.stack([np.zeros(yw.sum()), -np.sign(d[hi][yw, 1]), np.zeros(yw.sum())], axis=1)
+    nrm[fh == FACE_CEILING] = (0.0, 0.0, -1.0)
+    # base colours
+    base = _SEM_RGB[sem].copy()
+    is_bld = (inst > 0) & ((sem == C.BUILDING) | (sem == C.FURNITURE) | (sem == C.WALL))
+    base[is_bld] = city.colors[inst[is_bld]].astype(np.float64)
+    res = city.res
+    gx, gy = np.floor(P[:, 0] / res), np.floor(P[:, 1] / res)
+    gz = np.floor(P[:, 2] / res)
+    # along-face coordinate for walls
+    s_face = np.where(xw, P[:, 1], P[:, 0])
+    noise_cell = np.where(wall, _hash(np.floor(s_face / res), gz, 7), _hash(gx, gy, 1))
+    amp = _SEM_NOISE[sem]
+    base *= (1.0 - amp / 2 + amp * noise_cell)[:, None]
+    # large-scale ground variation (patches of 4 m) to give the ground trackable texture
+    top = fh == FACE_TOP
+    patch = _hash(np.floor(P[:, 0] / 4.0), np.floor(P[:, 1] / 4.0), 3)
+    g_like = top & np.isin(sem, (C.GROUND, C.PARK, C.HILL, C.ROAD, C.PLAZA))
+    base[g_like] *= (0.88 + 0.24 * patch[g_like])[:, None]
+    # sidewalk tiles
+    sw = top & (sem == C.SIDEWALK)
+    joint = (np.mod(P[:, 0], 1.5) < 0.12) | (np.mod(P[:, 1], 1.5) < 0.12)
+    base[sw & joint] *= 0.78
+    # roofs: darker, greyer than the facade
+    roof = top & is_bld & (sem == C.BUILDING)
+    base[roof] = 0.55 * base[roof] + 0.45 * np.array([120.0, 118.0, 112.0]) * (0.8 + 0.4 * noise_cell[roof, None])
+    # facades with windows
+    fac = wall & (sem == C.BUILDING) & (inst > 0)
+    if fac.any():
+        mat = city.material[inst[fac]].astype(np.int64)
+        fl, sp, wx, wz = _WIN[mat].T
+        z = P[fac, 2]
+        s = s_face[fac]
+        iz, ixw = np.floor(z / fl), np.floor(s / sp)
+        u, v = s / sp - ixw, z / fl - iz
+        win = (np.abs(u - 0.5) < wx / 2) & (np.abs(v - 0.55) < wz / 2) & (iz >= 1)
+        wn = _hash(ixw + 31 * inst[fac], iz, 11)
+        glass = np.array([38.0, 52.0, 68.0])[None, :] * (0.7 + 0.9 * wn[:, None])
+        lit = wn > 0.93
+        glass[lit] = np.array([235.0, 220.0, 160.0])
+        b = base[fac]
+        b[win] = glass[win]
+        band = (np.abs(v - 0.02) < 0.04) & ~win  # floor slab lines
+        b[band] *= 0.82
+        shop = (iz == 0) & (np.abs(u - 0.5) < 0.42) & (v > 0.1) & (v < 0.8)
+        b[shop] = np.array([60.0, 62.0, 66.0]) * (0.8 + 0.4 * wn[shop, None])
+        base[fac] = b
+    # indoor walls: skirting, a dado stripe and framed pictures
+    iw = wall & (sem == C.WALL)
+    if iw.any():
+        z = P[iw, 2]
+        s = s_face[iw]
+        b = base[iw]
+        b[z < 0.12] *= 0.45
+        b[np.abs(z - 0.95) < 0.04] *= 0.7
+        k = np.floor(s / 1.7)
+        pic = (_hash(k, np.zeros_like(k), 5) < 0.45) & (np.mod(s, 1.7) > 0.35) & (np.mod(s, 1.7) < 1.35)
+        pic &= (z > 1.25) & (z < 1.95)
+        col = np.stack([_hash(k, k, 21), _hash(k, k, 22), _hash(k, k, 23)], axis=1) * 200 + 30
+        stripes = (np.floor(np.mod(s, 1.7) * 6 + z * 4) % 2) == 0
+        b[pic] = col[pic] * np.where(stripes[pic], 1.0, 0.6)[:, None]
+        base[iw] = b
+    fw = sem == C.FURNITURE
+    if fw.any():
+        edge = (np.mod(P[:, 0], 0.5) < 0.03) | (np.mod(P[:, 1], 0.5) < 0.03) | (np.mod(P[:, 2], 0.3) < 0.03)
+        base[fw & edge] *= 0.6
+    fl_ = top & (sem == C.FLOOR)
+    if fl_.any():
+        plank = np.floor(P[:, 0] / 0.2)
+        base[fl_] *= (0.85 + 0.3 * _hash(plank, np.floor(P[:, 1] / 1.2 + 0.5 * plank), 9))[fl_, None]
+        tiles = (np.mod(P[:, 0], 0.2) < 0.015)
+        base[fl_ & tiles] *= 0.7
+    # outside the map: fields
+    outs = fh == FACE_OUTSIDE
+    base[outs] = np.array([110.0, 125.0, 80.0]) * (0.8 + 0.4 * _hash(np.floor(P[outs, 0] / 6),
+                                                                      np.floor(P[outs, 1] / 6), 4))[:, None]
+    ceil = fh == FACE_CEILING
+    if ceil.any():
+        panel = (np.mod(P[:, 0], 1.2) < 0.05) | (np.mod(P[:, 1], 1.2) < 0.05)
+        lamp = (np.abs(np.mod(P[:, 0], 2.4) - 1.2) < 0.3) & (np.abs(np.mod(P[:, 1], 2.4) - 1.2) < 0.3)
+        base[ceil] = 232.0
+        base[ceil & panel] = 190.0
+        base[ceil & lamp] = 255.0
+    # water: mix in sky by view angle
+    wt = top & (sem == C.WATER)
+    if wt.any():
+        fres = (1.0 - np.abs(dn[hi][wt, 2])) ** 3
+        base[wt] = base[wt] * (1 - fres[:, None]) + _SKY_HORIZON * fres[:, None]
+    # lighting
+    if city.indoor:
+        L = np.array([0.3, 0.5, 0.81])
+        L /= np.linalg.norm(L)
+        lam = np.abs(nrm @ L)
+        light = 0.62 + 0.38 * lam
+        light = light * np.where(wall, 0.75 + 0.25 * np.clip(P[:, 2] / 1.0, 0, 1), 1.0)
+    else:
+        dc, dr, elev = city.sun
+        L = np.array([dc * np.cos(elev), dr * np.cos(elev), np.hypot(dc, dr) * np.sin(elev)])
+        L /= np.linalg.norm(L)
+        lam = np.clip(nrm @ L, 0.0, 1.0)
+        # cast shadows: the lit test uses the cell in front of a wall (the one the ray came from)
+        sh = city.shadow_height
+        Hh, Ww = sh.shape
+        sxv = np.where(d[hi, 0] > 0, 1, -1)
+        syv = np.where(d[hi, 1] > 0, 1, -1)
+        rq = np.where(yw, rr - syv, rr)
+        cq = np.where(xw, cc - sxv, cc)
+        okq = in_grid & (rq >= 0) & (rq < Hh) & (cq >= 0) & (cq < Ww)
+        shadow = np.zeros(hi.size, dtype=bool)
+        shadow[okq] = P[okq, 2] < sh[rq[okq], cq[okq]] - 0.05
+        light = 0.42 + 0.7 * lam * ~shadow
+        light = light * np.where(wall, 0.78 + 0.22 * np.clip(P[:, 2] / 4.0, 0, 1), 1.0)  # ground occlusion
+    col = base * light[:, None]
+    # fog
+    if fog_m is None:
+        fog_m = INDOOR_FOG_M if city.indoor else OUTDOOR_FOG_M
+    dist = th * np.linalg.norm(d[hi], axis=1)
+    f = 1.0 - np.exp(-dist / fog_m)
+    col = col * (1 - f[:, None]) + _SKY_HORIZON * f[:, None]
+    out[hi] = col
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)

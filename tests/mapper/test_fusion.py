@@ -1,0 +1,287 @@
+"""Map fusion: window cut, model inputs, the blending rule, write-back, tiles, carried state."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.mapper.backends import Backend
+from services.mapper.fusion import (
+    Fuser,
+    FusionParams,
+    GridMap,
+    heights_digest,
+    pose_from_camera,
+    prepare_depth,
+    prepare_image,
+    select_keypoints,
+)
+from services.mapper.window import WindowSpec, cut_window, window_footprint, world_to_window
+
+SPEC = WindowSpec(size=8, cell=2.0)
+N = 6
+
+
+class ConstBackend(Backend):
+    """height_out = a constant; offset_out = offset_in + 1; records the inputs it was given."""
+
+    kind = "fake"
+
+    def __init__(self, value: float = 10.0, n: int = N, w: int = SPEC.size) -> None:
+        self.value, self.n_keypoints, self.window = value, n, w
+        self.seen: list[dict[str, np.ndarray]] = []
+
+    def _run(self, inputs):
+        self.seen.append({k: v.copy() for k, v in inputs.items()})
+        hm = inputs["height_map"]
+        return {
+            "height_out": np.full_like(hm, self.value),
+            "height_coarse": hm,
+            "offset_out": inputs["offset_in"] + 1.0,
+        }
+
+
+class PatternBackend(ConstBackend):
+    """height_out[i, j] = 100 * i + j (to check where window cells land)."""
+
+    def _run(self, inputs):
+        out = super()._run(inputs)
+        W = inputs["height_map"].shape[-1]
+        out["height_out"] = (100.0 * np.arange(W)[:, None] + np.arange(W)[None, :])[None, None].astype(
+            np.float32
+        )
+        return out
+
+
+IMG = np.zeros((224, 224, 3), np.uint8)
+
+
+def _prior(shape=(40, 40), value=5.0, res=2.0) -> GridMap:
+    h = np.full(shape, value, np.float32)
+    h[:, :5] = np.nan  # an unknown strip
+    return GridMap.from_prior(h, (0.0, 0.0), res)
+
+
+def test_gridmap_from_prior_sets_weights_and_digest():
+    m = _prior()
+    assert m.weight[0, 0] == 0 and m.weight[0, 10] == 1.0
+    assert m.count.sum() == 0 and m.version == 0
+    assert m.prior_digest == heights_digest(m.heights, m.origin, m.res)
+    conf = np.full(m.shape, 0.5, np.float32)
+    m2 = GridMap.from_prior(m.heights, m.origin, m.res, prior_weight=2.0, confidence=conf)
+    assert m2.weight[0, 10] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [({"res": 0.0}, "res"), ({"origin": (np.nan, 0.0)}, "origin"), ({"shape": (0, 3)}, "non-empty")],
+)
+def test_gridmap_rejects_bad_geometry(kwargs, match):
+    args = {"shape": (4, 4), "origin": (0.0, 0.0), "res": 1.0, **kwargs}
+    with pytest.raises(ValueError, match=match):
+        GridMap.empty(**args)
+
+
+def test_fusion_params_validate():
+    with pytest.raises(ValueError, match="weight_cap"):
+        FusionParams(obs_weight=2.0, weight_cap=1.0)
+    with pytest.raises(ValueError, match="obs_weight"):
+        FusionParams(obs_weight=0.0)
+
+
+def test_inputs_follow_the_contract():
+    m = _prior()
+    f = Fuser(m, FusionParams(window=SPEC), n_keypoints=N)
+    pose = (20.0, 20.0, 0.4)
+    inputs, win, _ = f.prepare(pose, IMG, None)
+    assert inputs["image"].shape == (1, 3, 224, 224) and inputs["image"].dtype == np.float32
+    assert inputs["height_map"].shape == (1, 1, SPEC.size, SPEC.size)
+    assert inputs["known"].shape == (1, 1, SPEC.size, SPEC.size)
+    assert inputs["keypoints"].shape == (1, N, 3) and inputs["kp_valid"].shape == (1, N)
+    assert inputs["offset_in"].shape == (1, 3)
+    np.testing.assert_array_equal(win, cut_window(m.heights, m.origin, m.res, pose[:2], pose[2], SPEC))
+    # unknown -> 0 with known = 0 (no NaN reaches the model)
+    known = inputs["known"][0, 0]
+    assert np.isfinite(inputs["height_map"]).all()
+    np.testing.assert_array_equal(known, np.isfinite(win))
+    assert np.all(inputs["height_map"][0, 0][known == 0] == 0)
+
+
+def test_keypoints_projected_into_the_window_and_padded():
+    pose = (10.0, 10.0, np.pi / 2)  # heading north
+    # ahead of the drone: inside; behind it: outside
+    world = np.array([[10.0, 14.0, 7.0], [12.0, 12.0, 3.0], [10.0, 2.0, 1.0], [np.nan, 1.0, 1.0]])
+    f = Fuser(_prior(), FusionParams(window=SPEC), n_keypoints=N)
+    inputs, _, n_used = f.prepare(pose, IMG, world)
+    assert n_used == 2
+    want = world_to_window(world[:2], pose[:2], pose[2], SPEC)
+    np.testing.assert_allclose(inputs["keypoints"][0, :2], want, atol=1e-5)
+    np.testing.assert_array_equal(inputs["kp_valid"][0], [1, 1, 0, 0, 0, 0])
+    assert np.all(inputs["keypoints"][0, 2:] == 0)
+    # straight ahead, 4 m: v = 2 cells, u = W/2
+    np.testing.assert_allclose(inputs["keypoints"][0, 0], [SPEC.size / 2, 2.0, 7.0], atol=1e-5)
+
+
+def test_select_keypoints_keeps_the_most_precise_when_truncating():
+    uvh = np.array([[1, 1, 1], [2, 2, 2], [3, 3, 3], [4, 4, 4]], float)
+    sigma = np.array([0.9, 0.1, 0.5, 0.2])
+    kp, valid, n = select_keypoints(uvh, 2, 8, sigma)
+    assert n == 2
+    np.testing.assert_array_equal(kp[0, :, 2], [2, 4])
+    kp, valid, n = select_keypoints(uvh, 10, 8)
+    assert n == 4 and valid.sum() == 4 and kp.shape == (1, 10, 3)
+    kp, valid, n = select_keypoints(np.zeros((0, 3)), 3, 8)
+    assert n == 0 and valid.sum() == 0
+
+
+def test_blending_rule_unknown_takes_observation_known_averages():
+    m = _prior(value=4.0)
+    p = FusionParams(window=SPEC, prior_weight=1.0, obs_weight=1.0, weight_cap=3.0)
+    f = Fuser(m, p, n_keypoints=N)
+    b = ConstBackend(10.0)
+    pose = (20.0, 20.0, 0.0)
+    rows, cols, _, _ = window_footprint(m.shape, m.origin, m.res, pose[:2], pose[2], SPEC)
+    f.step(b, pose, IMG, None)
+    # weighted mean of prior (w=1, 4 m) and observation (a=1, 10 m): 7 m, weight 2
+    np.testing.assert_allclose(m.heights[rows, cols], 7.0)
+    np.testing.assert_allclose(m.weight[rows, cols], 2.0)
+    assert np.all(m.count[rows, cols] == 1)
+    f.step(b, pose, IMG, None)  # 7 + (10 - 7) / 3 = 8, weight 3 (= cap)
+    np.testing.assert_allclose(m.heights[rows, cols], 8.0, atol=1e-5)
+    f.step(b, pose, IMG, None)  # capped weight 3: 8 + 2 / 4 = 8.5
+    np.testing.assert_allclose(m.heights[rows, cols], 8.5, atol=1e-5)
+    np.testing.assert_allclose(m.weight[rows, cols], 3.0)
+    assert m.version == 3
+    # cells never observed keep the prior exactly, unknown ones stay NaN
+    untouched = np.ones(m.shape, bool)
+    untouched[rows, cols] = False
+    assert np.all(m.heights[untouched & (m.weight > 0)] == 4.0)
+    assert np.isnan(m.heights[:, :5][untouched[:, :5]]).all()
+    assert np.all(m.count[untouched] == 0)
+
+
+def test_unknown_prior_cell_takes_the_first_observation():
+    m = GridMap.empty((30, 30), (0.0, 0.0), 2.0)
+    f = Fuser(m, FusionParams(window=SPEC), n_keypoints=N)
+    tile = f.step(ConstBackend(12.5), (30.0, 30.0, 1.0), IMG, None).tile
+    rows, cols, _, _ = window_footprint(m.shape, m.origin, m.res, (30.0, 30.0), 1.0, SPEC)
+    np.testing.assert_allclose(m.heights[rows, cols], 12.5)
+    assert tile is not None and tile.version == 1
+
+
+def test_write_back_puts_window_cells_where_they_were_cut():
+    # axis-aligned headings: the window cells coincide with global cells, so cut(write(x)) == x
+    for yaw in (0.0, np.pi / 2, np.pi, -np.pi / 2):
+        m = GridMap.empty((40, 40), (0.0, 0.0), 2.0)
+        f = Fuser(m, FusionParams(window=SPEC), n_keypoints=N)
+        pose = (40.0, 40.0, yaw)
+        res = f.step(PatternBackend(), pose, IMG, None)
+        back = cut_window(m.heights, m.origin, m.res, pose[:2], yaw, SPEC)
+        np.testing.assert_allclose(back, res.window_out, atol=1e-4, err_msg=f"yaw {yaw}")
+
+
+def test_tile_is_the_bounding_box_of_changed_cells():
+    m = _prior()
+    before = m.copy()
+    f = Fuser(m, FusionParams(window=SPEC), n_keypoints=N)
+    tile = f.step(ConstBackend(9.0), (30.0, 24.0, 0.7), IMG, None).tile
+    assert tile is not None
+    changed = (m.count != before.count).nonzero()
+    assert tile.r0 == changed[0].min() and tile.c0 == changed[1].min()
+    h, w = tile.heights.shape
+    assert tile.r0 + h == changed[0].max() + 1 and tile.c0 + w == changed[1].max() + 1
+    np.testing.assert_array_equal(tile.heights, m.heights[tile.r0 : tile.r0 + h, tile.c0 : tile.c0 + w])
+    assert tile.confidence.min() >= 0 and tile.confidence.max() <= 1
+    assert tile.map_shape == m.shape and tile.origin == m.origin
+
+
+def test_window_outside_the_map_changes_nothing():
+    m = _prior()
+    before = m.copy()
+    f = Fuser(m, FusionParams(window=SPEC), n_keypoints=N)
+    res = f.step(ConstBackend(), (-500.0, -500.0, 0.0), IMG, None)
+    assert res.tile is None
+    np.testing.assert_array_equal(m.heights, before.heights)
+
+
+def test_offset_out_is_carried_to_the_next_offset_in():
+    f = Fuser(_prior(), FusionParams(window=SPEC), n_keypoints=N)
+    b = ConstBackend()
+    for _ in range(3):
+        f.step(b, (20.0, 20.0, 0.0), IMG, None)
+    np.testing.assert_array_equal([s["offset_in"][0, 0] for s in b.seen], [0.0, 1.0, 2.0])
+    f.reset_state()
+    f.step(b, (20.0, 20.0, 0.0), IMG, None)
+    assert b.seen[-1]["offset_in"][0, 0] == 0.0
+
+
+def test_the_global_map_is_the_map_memory():
+    # what one moment writes is what the next moment reads
+    m = GridMap.empty((40, 40), (0.0, 0.0), 2.0)
+    f = Fuser(m, FusionParams(window=SPEC), n_keypoints=N)
+    b = ConstBackend(6.0)
+    f.step(b, (40.0, 40.0, 0.0), IMG, None)
+    f.step(b, (42.0, 40.0, 0.0), IMG, None)  # 1 cell forward (east)
+    second = b.seen[1]
+    assert second["known"][0, 0, :-1].all()  # the window moved 1 cell: all but its far row was written
+    np.testing.assert_allclose(second["height_map"][0, 0, :-1], 6.0)
+
+
+def test_non_finite_model_output_is_not_written():
+    class NanBackend(ConstBackend):
+        def _run(self, inputs):
+            out = super()._run(inputs)
+            out["height_out"][0, 0, 0, :] = np.nan
+            out["offset_out"][:] = np.inf
+            return out
+
+    m = _prior()
+    f = Fuser(m, FusionParams(window=SPEC), n_keypoints=N)
+    f.step(NanBackend(), (20.0, 20.0, 0.0), IMG, None)
+    assert np.isfinite(m.heights[:, 5:]).all()
+    np.testing.assert_array_equal(f.offset, 0.0)
+
+
+def test_depth_model_needs_depth():
+    f = Fuser(_prior(), FusionParams(window=SPEC), n_keypoints=N, uses_depth=True)
+    with pytest.raises(ValueError, match="depth"):
+        f.prepare((20.0, 20.0, 0.0), IMG, None)
+    d = np.full((120, 160), 30.0, np.float32)
+    d[0, 0] = np.inf
+    inputs, _, _ = f.prepare((20.0, 20.0, 0.0), IMG, None, depth=d)
+    assert inputs["depth"].shape == (1, 1, 224, 224)
+    assert prepare_depth(np.array([[np.nan]], np.float32))[0, 0, 0, 0] == np.inf
+
+
+def test_prepare_image_resizes_and_scales():
+    img = np.full((480, 640, 3), 255, np.uint8)
+    img[..., 1] = 0
+    x = prepare_image(img)
+    assert x.shape == (1, 3, 224, 224) and x.dtype == np.float32
+    np.testing.assert_allclose(x[0, 0], 1.0)
+    np.testing.assert_allclose(x[0, 1], 0.0)
+    with pytest.raises(ValueError, match="RGB"):
+        prepare_image(np.zeros((4, 4, 2), np.uint8))
+
+
+def test_pose_from_camera_heading():
+    # camera looking east and 30 degrees down: yaw 0
+    pitch = np.deg2rad(30)
+    z = np.array([np.cos(pitch), 0, -np.sin(pitch)])  # optical axis
+    x = np.array([0, -1.0, 0])  # image right = south
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], axis=1)
+    T[:3, 3] = [5, 6, 30]
+    px, py, yaw = pose_from_camera(T)
+    assert (px, py) == (5, 6) and yaw == pytest.approx(0.0, abs=1e-9)
+    # straight down, image top towards north: yaw = pi / 2
+    T2 = np.eye(4)
+    T2[:3, :3] = np.stack([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]], axis=1)
+    assert pose_from_camera(T2)[2] == pytest.approx(np.pi / 2)
+
+
+def test_bad_pose_is_rejected():
+    f = Fuser(_prior(), FusionParams(window=SPEC), n_keypoints=N)
+    with pytest.raises(ValueError, match="pose"):
+        f.prepare((np.nan, 0.0, 0.0), IMG, None)

@@ -1,0 +1,255 @@
+"""Mapper node on the in-memory FakeBus: keys, tiles, drones kept apart, priors, queries, status, saving."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from proto import Frame, HeightMap, HeightMapTile, Intrinsics, Keypoints, encode, encode_image, keys
+from services.mapper.core import MapperCore
+from services.mapper.fusion import FusionParams
+from services.mapper.node import MapperNode, frame_pose
+from services.mapper.persist import MapStore
+from services.mapper.window import WindowSpec, window_footprint
+from services.runtime.testing import FakeBus
+from tests.mapper.test_fusion import ConstBackend
+
+SPEC = WindowSpec(size=8, cell=2.0)
+PARAMS = FusionParams(window=SPEC, weight_cap=4.0)
+INTR = Intrinsics(fx=100.0, fy=100.0, cx=32.0, cy=32.0)
+
+
+def camera_pose(x: float, y: float, yaw: float, z: float = 30.0) -> np.ndarray:
+    """Camera looking along ``yaw``, 30 degrees down."""
+    pitch = np.deg2rad(30)
+    fwd = np.array([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), -np.sin(pitch)])
+    right = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
+    down = np.cross(fwd, right)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([right, down, fwd], axis=1)
+    T[:3, 3] = [x, y, z]
+    return T
+
+
+def frame(
+    drone: str, seq: int, x: float = 40.0, y: float = 40.0, yaw: float = 0.0, stamp: float = 0.0
+) -> Frame:
+    img = np.full((64, 64, 3), seq % 255, np.uint8)
+    return Frame(
+        drone_id=drone,
+        seq=seq,
+        image=encode_image(img),
+        intrinsics=INTR,
+        world_T_camera=camera_pose(x, y, yaw),
+        drone_pose=np.array([x, y, 30.0, yaw]),
+        stamp=stamp,
+    )
+
+
+def kps(drone: str, seq: int, pts=None) -> Keypoints:
+    pts = np.array([[44.0, 40.0, 6.0], [46.0, 38.0, 3.0]], np.float32) if pts is None else pts
+    n = len(pts)
+    return Keypoints(
+        drone_id=drone,
+        frame_seq=seq,
+        points=pts,
+        track_ids=np.arange(n),
+        obs_counts=np.ones(n, np.int32),
+        sigma=np.full(n, 0.1, np.float32),
+    )
+
+
+def prior_msg(drone: str, value: float = 5.0, shape=(40, 40)) -> HeightMap:
+    h = np.full(shape, value, np.float32)
+    h[:2] = np.nan
+    return HeightMap(
+        drone_id=drone,
+        version=0,
+        x0=0.0,
+        y0=0.0,
+        res=2.0,
+        heights=h,
+        confidence=np.where(np.isfinite(h), 1.0, 0.0).astype(np.float32),
+    )
+
+
+def make(value: float = 10.0, store=None, allowed=None):
+    bus = FakeBus("mapper", "t")
+    core = MapperCore(PARAMS, n_keypoints=6)
+    backend = ConstBackend(value, n=6, w=SPEC.size)
+    node = MapperNode(bus, core, backend, store=store, allowed=allowed, clock=lambda: 100.0)
+    node.declare()
+    return bus, core, node, backend
+
+
+def test_frame_pose_prefers_the_drone_pose():
+    f = frame("d1", 1, x=3.0, y=4.0, yaw=0.5)
+    assert frame_pose(f) == pytest.approx((3.0, 4.0, 0.5))
+    g = Frame(drone_id="d1", seq=1, image=f.image, intrinsics=INTR, world_T_camera=camera_pose(3.0, 4.0, 0.5))
+    assert frame_pose(g) == pytest.approx((3.0, 4.0, 0.5))
+
+
+def test_two_drones_get_their_own_tiles_and_maps():
+    bus, core, node, backend = make()
+    for d, v in (("d1", 5.0), ("d2", 7.0)):
+        bus.inject(keys.prior_key(d), prior_msg(d, v))
+    first = bus.messages(keys.update_key("d1"), HeightMapTile)
+    assert len(first) == 1 and first[0].heights.shape == (40, 40)  # the whole new map
+    d2_before = core.drones["d2"].map.copy()
+    bus.clear()
+
+    bus.inject(keys.frame_key("d1"), frame("d1", 1, stamp=99.99))
+    bus.inject(keys.keypoints_key("d1"), kps("d1", 1))
+    assert node.process_pending() == 1
+
+    tiles = bus.messages(keys.update_key("d1"), HeightMapTile)
+    assert len(tiles) == 1 and not bus.messages(keys.update_key("d2"))
+    t = tiles[0]
+    m = core.drones["d1"].map
+    assert t.drone_id == "d1" and t.version == m.version == 1
+    h, w = t.heights.shape
+    np.testing.assert_array_equal(t.heights, m.heights[t.row0 : t.row0 + h, t.col0 : t.col0 + w])
+    assert (t.grid_rows, t.grid_cols, t.res) == (40, 40, 2.0)
+    rows, cols, _, _ = window_footprint(m.shape, m.origin, m.res, (40.0, 40.0), 0.0, SPEC)
+    np.testing.assert_allclose(m.heights[rows, cols], (5.0 + 10.0) / 2)  # prior weight 1, obs weight 1
+    # the keypoints reached the model in window coordinates
+    kp_in = backend.seen[-1]["keypoints"][0]
+    np.testing.assert_allclose(kp_in[0], [SPEC.size / 2, 2.0, 6.0], atol=1e-5)
+    assert backend.seen[-1]["kp_valid"][0].sum() == 2
+    # d2 untouched
+    d2 = core.drones["d2"].map
+    np.testing.assert_array_equal(d2.heights, d2_before.heights)
+    assert d2.version == d2_before.version
+    # frame-to-tile latency is a status metric
+    assert bus.status().metrics["frame_to_tile_ms_p50"] == pytest.approx(10.0, abs=1e-3)
+
+
+def test_invalid_drone_ids_are_rejected_and_counted():
+    bus, core, node, _ = make()
+    bus.inject("vgf/status/camera/frame", frame("d1", 1))  # reserved id in the key
+    bus.inject("vgf/bad!id/slam/keypoints", kps("d1", 1))
+    assert core.drones == {}
+    assert bus.status().counters["rejected_drone_id"] == 2
+    # a message whose drone id differs from its key is dropped by the runtime before the core
+    bus.inject(keys.frame_key("d2"), frame("d1", 1))
+    assert "d2" not in core.drones and "d1" not in core.drones
+    assert bus.status().counters["decode_errors"] == 1
+
+
+def test_allowed_drones_only():
+    bus, core, node, _ = make(allowed={"d1"})
+    bus.inject(keys.frame_key("d9"), frame("d9", 1))
+    assert "d9" not in core.drones
+    assert bus.status().counters["rejected_drone_id"] == 1
+
+
+def test_frames_faster_than_inference_process_the_newest():
+    bus, core, node, backend = make()
+    bus.inject(keys.prior_key("d1"), prior_msg("d1"))
+    for s in range(1, 6):
+        bus.inject(keys.keypoints_key("d1"), kps("d1", s))  # keypoints first this time
+        bus.inject(keys.frame_key("d1"), frame("d1", s))
+    assert node.process_pending() == 1
+    assert backend.seen[-1]["image"][0, 0, 0, 0] == pytest.approx(5 / 255)  # frame 5
+    c = bus.status().counters
+    assert c["processed"] == 1 and c["dropped_superseded"] == 4 and c["pairs"] == 5
+    bus.inject(keys.frame_key("d1"), frame("d1", 3))  # late: older than the processed one
+    assert bus.status().counters["dropped_stale"] == 1
+
+
+def test_same_prior_again_keeps_the_fused_map():
+    bus, core, node, _ = make()
+    bus.inject(keys.prior_key("d1"), prior_msg("d1"))
+    bus.inject(keys.frame_key("d1"), frame("d1", 1))
+    bus.inject(keys.keypoints_key("d1"), kps("d1", 1))
+    node.process_pending()
+    v = core.drones["d1"].map.version
+    bus.clear()
+    bus.inject(keys.prior_key("d1"), prior_msg("d1"))
+    assert core.drones["d1"].map.version == v and not bus.messages(keys.update_key("d1"))
+    bus.inject(keys.prior_key("d1"), prior_msg("d1", 9.0))
+    tiles = bus.messages(keys.update_key("d1"), HeightMapTile)
+    assert len(tiles) == 1 and tiles[0].version > v and np.nanmax(tiles[0].heights) == 9.0
+
+
+def test_height_queries_whole_region_world_and_wildcard():
+    bus, core, node, _ = make()
+    bus.inject(keys.prior_key("d1"), prior_msg("d1", 5.0))
+    bus.inject(keys.prior_key("d2"), prior_msg("d2", 7.0, shape=(20, 30)))
+    whole = bus.query(keys.height_key("d1"), HeightMap)
+    assert len(whole) == 1
+    m = core.drones["d1"].map
+    np.testing.assert_array_equal(whole[0].heights, m.heights)
+    assert whole[0].version == m.version and whole[0].drone_id == "d1"
+    part = bus.query(keys.height_key("d1") + "?r0=4;c0=6;h=3;w=5", HeightMap)[0]
+    assert part.heights.shape == (3, 5) and (part.x0, part.y0) == (12.0, 8.0)
+    np.testing.assert_array_equal(part.heights, m.heights[4:7, 6:11])
+    box = bus.query(keys.height_key("d1") + "?x0=10;y0=10;x1=20;y1=14", HeightMap)[0]
+    assert box.heights.shape == (2, 5) and (box.x0, box.y0) == (10.0, 10.0)
+    every = bus.query("vgf/*/map/height", HeightMap)
+    assert sorted(h.drone_id for h in every) == ["d1", "d2"]
+    with pytest.raises(ValueError, match="unknown query"):
+        bus.query(keys.height_key("d1") + "?zoom=3", HeightMap)
+    with pytest.raises(LookupError, match="no map"):
+        bus.query(keys.height_key("d7"), HeightMap)
+
+
+def test_bad_messages_do_not_stop_the_node():
+    bus, core, node, _ = make()
+    bus.inject(keys.frame_key("d1"), b"\x00garbage")
+    bus.inject(keys.prior_key("d1"), encode(kps("d1", 1)))  # wrong type on the key
+    assert bus.status().counters["decode_errors"] == 2
+    bus.inject(keys.prior_key("d1"), prior_msg("d1"))
+    bus.inject(keys.frame_key("d1"), frame("d1", 1))
+    bus.inject(keys.keypoints_key("d1"), kps("d1", 1))
+    assert node.process_pending() == 1
+
+
+def test_save_and_restore(tmp_path):
+    store = MapStore(tmp_path, PARAMS.weight_cap)
+    bus, core, node, _ = make(store=store)
+    for d in ("d1", "d2"):
+        bus.inject(keys.prior_key(d), prior_msg(d))
+        bus.inject(keys.frame_key(d), frame(d, 1, yaw=0.3))
+        bus.inject(keys.keypoints_key(d), kps(d, 1))
+    node.process_pending()
+    assert node.save_all() == 2
+    assert node.save_all() == 0  # nothing changed since
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d1.npz", "d2.npz"]
+
+    bus2, core2, node2, _ = make(store=store)
+    assert node2.restore() == 2
+    for d in ("d1", "d2"):
+        a, b = core.drones[d].map, core2.drones[d].map
+        np.testing.assert_array_equal(a.heights, b.heights)
+        np.testing.assert_array_equal(a.weight, b.weight)
+        np.testing.assert_array_equal(a.count, b.count)
+        assert a.version == b.version and a.prior_digest == b.prior_digest
+    # the client sends the same prior after the restart: the restored map is kept
+    bus2.inject(keys.prior_key("d1"), prior_msg("d1"))
+    assert core2.drones["d1"].map.version == core.drones["d1"].map.version
+
+
+def test_worker_thread_processes_and_stop_saves(tmp_path):
+    import threading
+
+    store = MapStore(tmp_path, PARAMS.weight_cap)
+    bus, core, node, _ = make(store=store)
+    done = threading.Event()
+    orig = node._process
+
+    def spy(*a):
+        orig(*a)
+        done.set()
+
+    node._process = spy
+    node.start()
+    try:
+        bus.inject(keys.prior_key("d1"), prior_msg("d1"))
+        bus.inject(keys.frame_key("d1"), frame("d1", 1))
+        bus.inject(keys.keypoints_key("d1"), kps("d1", 1))
+        assert done.wait(10.0)
+    finally:
+        node.stop()
+    assert (tmp_path / "d1.npz").is_file()
+    assert bus.status().counters["processed"] == 1

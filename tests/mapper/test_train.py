@@ -1,0 +1,114 @@
+"""Training: memory carry, a tiny run lowers the loss, resume, DDP with two gloo processes."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from services.mapper import data as D
+from services.mapper.model import build_model
+from services.mapper.model_config import make_config
+from services.mapper.train import Rollout, carry_memory, load_model, main, sequence_loss
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    return D.write_synthetic_dataset(tmp_path_factory.mktemp("ds"), {"train": 2, "val": 1}, n_seq=4, T=4)
+
+
+def test_carry_memory_uses_index_and_prior() -> None:
+    prev = torch.arange(16, dtype=torch.float32).reshape(1, 1, 4, 4)
+    prior = torch.full((1, 1, 4, 4), -1.0)
+    known = torch.zeros(1, 1, 4, 4)
+    idx = torch.full((1, 4, 4), -1, dtype=torch.int64)
+    idx[0, 0, 0], idx[0, 2, 3] = 5, 15
+    hm, kn = carry_memory(prev, idx, prior, known)
+    assert float(hm[0, 0, 0, 0]) == 5.0 and float(hm[0, 0, 2, 3]) == 15.0
+    assert float(hm[0, 0, 1, 1]) == -1.0  # -1: from the prior
+    assert float(kn.sum()) == 2.0
+
+
+def test_rollout_carries_memory_only_for_memory_variants(synth) -> None:
+    shard = D.load_shard(D.list_shards(synth, "train")[0])
+    batch = D.sequence_tensors(shard, [0, 1])
+    for variant, memory in (("fusion", False), ("full", True)):
+        model = build_model(make_config("lite", variant)).eval()
+        with torch.no_grad():
+            out, _, off = Rollout(model)(batch)
+        assert out.shape == (2, 4, 1, 20, 20) and off.shape == (2, 4, 3)
+        if memory:  # untrained residual model = identity: carried cells equal the previous output
+            idx = batch["carry_idx"][:, 1].reshape(2, -1)
+            prev = out[:, 0].reshape(2, -1)
+            ok = idx >= 0
+            got = out[:, 1].reshape(2, -1)[ok]
+            assert torch.allclose(got, torch.gather(prev, 1, idx.clamp(min=0))[ok], atol=1e-4)
+
+
+def test_tiny_training_lowers_loss(synth, tmp_path) -> None:
+    torch.manual_seed(0)
+    shard = D.load_shard(D.list_shards(synth, "train")[0])
+    batch = D.sequence_tensors(shard, [0, 1, 2, 3])
+    model = build_model(make_config("lite", "full"))
+    runner = Rollout(model)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+
+    def loss_now() -> float:
+        model.eval()
+        with torch.no_grad():
+            o, c, _ = runner(batch)
+        model.train()
+        return float(sequence_loss(o, c, batch, 0.0))
+
+    before = loss_now()
+    for _ in range(12):
+        o, c, _ = runner(batch)
+        loss = sequence_loss(o, c, batch, 0.0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = loss_now()
+    assert after < 0.8 * before, (before, after)
+
+
+def test_cli_run_resume_and_outputs(synth, tmp_path) -> None:
+    out = tmp_path / "run"
+    common = ["--data", str(synth), "--out", str(out), "--optim", "adam", "--batch-size", "2", "--no-progress",
+              "--log-every", "1", "--max-val-seqs", "2", "--variant", "fusion_memory_exchange"]
+    assert main(common + ["--epochs", "1"]) == 0
+    ck = torch.load(out / "last.pt", weights_only=False)
+    assert ck["epoch"] == 1
+    assert main(common + ["--epochs", "2", "--resume"]) == 0
+    recs = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    epochs = [r for r in recs if r["kind"] == "epoch"]
+    assert [r["epoch"] for r in epochs] == [1, 2]
+    assert all(r["kp_source"] == "slam" for r in epochs)
+    steps = [r["step"] for r in recs if r["kind"] == "step"]
+    assert steps == sorted(steps) and steps[-1] == 8  # 2 epochs x (8 sequences / batch 2), resumed at 4
+    assert (out / "loss.png").stat().st_size > 1000
+    assert load_model(out / "final.pt").cfg.variant == "fusion_memory_exchange"
+
+
+def test_lr_schedule_paper_default() -> None:
+    from services.mapper.train import build_parser, lr_at
+
+    a = build_parser().parse_args(["--data", "x", "--out", "y"])
+    assert a.optim == "sgd" and a.epochs == 30 and a.momentum == 0.9
+    assert lr_at(a, 0) == pytest.approx(1e-3) and lr_at(a, 14) == pytest.approx(1e-3)
+    assert lr_at(a, 15) == pytest.approx(1e-4) and lr_at(a, 29) == pytest.approx(1e-4)
+
+
+@pytest.mark.slow
+def test_ddp_two_gloo_processes(synth, tmp_path) -> None:
+    out = tmp_path / "ddp"
+    rc = main(["--data", str(synth), "--out", str(out), "--optim", "adam", "--batch-size", "2", "--epochs", "1",
+               "--no-progress", "--log-every", "1", "--max-val-seqs", "2", "--spawn", "2", "--variant",
+               "fusion_memory"])
+    assert rc == 0
+    recs = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    # 2 train shards dealt one per rank: 4 sequences / batch 2 = 2 synchronised steps
+    assert [r["step"] for r in recs if r["kind"] == "step"] == [1, 2]
+    assert (out / "final.pt").exists()
