@@ -26,13 +26,14 @@ from pathlib import Path
 import numpy as np
 
 from services.planner.costmap import CostmapConfig, build_weights
-from services.planner.dstar import AStar, DStarLite
+from services.planner.dstar import AStar, DStarLite, warm_up
 from services.planner.grid import BLOCKED, UNIT_WEIGHT
 
 RES = 2.0
 CFG = CostmapConfig(mode="outdoor", flight_altitude=20.0, safety_clearance=2.0, drone_radius=1.0)
-AHEAD = 25
-"""How many path cells ahead of the drone the new obstacles appear (50 m at 2 m cells)."""
+AHEAD = 10
+"""Path cells from the drone to the near edge of the new obstacles: 20 m at 2 m cells, the middle of the
+40 m x 40 m VGF-Net window ahead of the drone where the mapper's corrections land (``--ahead``)."""
 
 
 def city_heights(n: int, seed: int) -> tuple[np.ndarray, str]:
@@ -65,7 +66,7 @@ def ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1e3
 
 
-def bench_size(n: int, reps: int, seed: int, pyastar) -> dict[str, float]:  # type: ignore[no-untyped-def]
+def bench_size(n: int, reps: int, seed: int, pyastar, ahead: int = AHEAD) -> dict[str, float]:  # type: ignore[no-untyped-def]
     heights, source = city_heights(n, seed)
     weights = build_weights(heights, RES, CFG)
     start = nearest_free(weights, int(0.04 * n), int(0.04 * n))
@@ -80,7 +81,7 @@ def bench_size(n: int, reps: int, seed: int, pyastar) -> dict[str, float]:  # ty
         base_path = d.path()
         initial.append(ms(t0))
         expansions = d.last_expansions
-    if len(base_path) < 3 * AHEAD:
+    if len(base_path) < 3 * ahead + 31:
         raise SystemExit(f"the path ({len(base_path)} cells) is too short for the benchmark")
     print(f"  initial plan: cost {d.cost_cells:.1f} cells, {len(base_path)} cells, {expansions} expansions")
 
@@ -92,9 +93,9 @@ def bench_size(n: int, reps: int, seed: int, pyastar) -> dict[str, float]:  # ty
             d = DStarLite(weights, start, goal)  # fresh search per repetition (not timed)
             d.plan()
             path = d.path()
-            k = int((0.1 + 0.6 * rep / max(1, reps - 1)) * (len(path) - 2 * AHEAD - size))
+            k = int((0.1 + 0.6 * rep / max(1, reps - 1)) * (len(path) - 2 * ahead - size))
             drone = (int(path[k, 0]), int(path[k, 1]))
-            cr, cc = (int(x) for x in path[k + AHEAD + size // 2])
+            cr, cc = (int(x) for x in path[k + ahead + size // 2])
             r0 = min(max(0, cr - size // 2), n - size)
             c0 = min(max(0, cc - size // 2), n - size)
             block = np.full((size, size), BLOCKED, dtype=np.int32)
@@ -129,11 +130,12 @@ def bench_size(n: int, reps: int, seed: int, pyastar) -> dict[str, float]:  # ty
                 py_times.append(ms(t0))
         out[f"replan_{size}x{size}_ms_{n}"] = statistics.median(replans)
         print(
-            f"  {size}x{size} change {AHEAD} cells ahead: replan {statistics.median(replans):.2f} ms "
+            f"  {size}x{size} change {ahead} cells ahead: replan {statistics.median(replans):.2f} ms "
             f"({int(statistics.median(exp_r))} expansions), A* scratch {statistics.median(scratch):.2f} ms "
             f"({int(statistics.median(exp_a))} expansions)"
         )
         print(f"    replan per repetition (ms): {' '.join(f'{t:.2f}' for t in replans)}")
+        print(f"    expansions per repetition: {' '.join(str(e) for e in exp_r)}")
         if size == 7:
             out[f"astar_scratch_ms_{n}"] = statistics.median(scratch)
             if py_times:
@@ -145,30 +147,23 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer repetitions (under a minute)")
     parser.add_argument("--json", type=Path, default=None, help="write the figures to this JSON file")
-    parser.add_argument("--reps", type=int, default=None, help="repetitions per figure (default 7, quick 3)")
+    parser.add_argument("--reps", type=int, default=None, help="repetitions per figure (default 11, quick 5)")
     parser.add_argument("--sizes", type=int, nargs="+", default=[512, 1024])
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--ahead", type=int, default=AHEAD, help="path cells from the drone to the change")
     args = parser.parse_args(argv)
-    reps = args.reps or (3 if args.quick else 7)
+    reps = args.reps or (5 if args.quick else 11)
     try:
         import pyastar2d  # type: ignore[import-not-found]
     except ImportError:
         pyastar2d = None
         print("pyastar2d not installed: pyastar2d_ms_512 is left out", file=sys.stderr)
 
-    # Warm the numba caches so compile time is not timed.
-    warm = np.full((16, 16), UNIT_WEIGHT, dtype=np.int32)
-    d = DStarLite(warm, (0, 0), (15, 15))
-    d.plan()
-    d.update_cells(np.array([5]), np.array([5]), np.array([BLOCKED]))
-    d.move_start((1, 1))
-    d.plan()
-    d.path()
-    AStar(warm).search((0, 0), (15, 15))
+    warm_up()  # numba compile / cache load is not timed
 
     results: dict[str, float] = {}
     for n in args.sizes:
-        results.update(bench_size(n, reps, args.seed, pyastar2d))
+        results.update(bench_size(n, reps, args.seed, pyastar2d, args.ahead))
         if f"replan_7x7_ms_{n}" in results:
             suffix = "" if n == 512 else f"_{n}"
             results[f"replan_speedup_vs_astar{suffix}"] = (
@@ -185,7 +180,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"targets: speedup >= 10: {'yes' if ok_speed else 'NO'}; replan_7x7_ms_512 < 5: {'yes' if ok_time else 'NO'}")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({**results, "reps": reps}, indent=2) + "\n")
+        config = {"reps": reps, "ahead_cells": args.ahead, "seed": args.seed}
+        args.json.write_text(json.dumps({**results, "config": config}, indent=2) + "\n")
     return 0
 
 

@@ -100,9 +100,13 @@ class Intrinsics(Struct):
     """Pinhole intrinsics of the image they travel with, pixels."""
 
     fx: float
+    """Focal length along x, pixels, > 0."""
     fy: float
+    """Focal length along y, pixels, > 0."""
     cx: float
+    """Principal point x, pixels from the left edge."""
     cy: float
+    """Principal point y, pixels from the top edge."""
 
     SCHEMA: ClassVar[dict[str, Spec]] = {
         "fx": Float(0.0, lo_open=True),
@@ -117,10 +121,23 @@ class Intrinsics(Struct):
 
 
 def _check_rigid(T: np.ndarray, field_name: str) -> None:
-    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
+    """4 x 4 rigid transform: last row [0, 0, 0, 1] (1e-6), rotation orthonormal (1e-4) with det +1."""
+    m = T.tolist()  # 16 floats: plain Python is faster than numpy on arrays this small
+    if max(abs(a - b) for a, b in zip(m[3], (0.0, 0.0, 0.0, 1.0))) > 1e-6:
         raise Bad(field_name, "last row must be [0, 0, 0, 1]")
-    R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+    r = [row[:3] for row in m[:3]]
+    cols = list(zip(*r))
+    for i in range(3):
+        for j in range(3):
+            dot = cols[i][0] * cols[j][0] + cols[i][1] * cols[j][1] + cols[i][2] * cols[j][2]
+            if abs(dot - (1.0 if i == j else 0.0)) > 1e-4:
+                raise Bad(field_name, "rotation part is not orthonormal with det +1 (tolerance 1e-4)")
+    det = (
+        r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1])
+        - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+        + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0])
+    )
+    if det < 0:
         raise Bad(field_name, "rotation part is not orthonormal with det +1 (tolerance 1e-4)")
 
 
@@ -129,6 +146,7 @@ class Frame(Message):
     """One camera frame with its pose. Key: ``vgf/<drone>/camera/frame``."""
 
     drone_id: str
+    """Drone id; equals the ``<drone>`` of the key."""
     seq: int
     """Frame counter of this drone, increasing."""
     image: Image
@@ -178,7 +196,9 @@ class Pose(Message):
     """Drone body pose in the world. Key: ``vgf/<drone>/pose``."""
 
     drone_id: str
+    """Drone id; equals the ``<drone>`` of the key."""
     seq: int
+    """Pose counter of this drone, increasing."""
     x: float
     """Metres east."""
     y: float
@@ -188,6 +208,7 @@ class Pose(Message):
     yaw: float
     """Radians, counter-clockwise from east."""
     stamp: float = field(default_factory=_stamp)
+    """Time, seconds since the Unix epoch."""
 
     SCHEMA: ClassVar[dict[str, Spec]] = {
         "drone_id": _DRONE,
@@ -205,6 +226,7 @@ class Keypoints(Message):
     """Sparse SLAM keypoints of one frame, world frame. Key: ``vgf/<drone>/slam/keypoints``."""
 
     drone_id: str
+    """Drone id; equals the ``<drone>`` of the key."""
     frame_seq: int
     """``seq`` of the Frame they were computed from."""
     points: np.ndarray
@@ -216,6 +238,7 @@ class Keypoints(Message):
     sigma: np.ndarray
     """float32 (N,) >= 0: position uncertainty (1 sigma), metres."""
     stamp: float = field(default_factory=_stamp)
+    """Time, seconds since the Unix epoch."""
 
     SCHEMA: ClassVar[dict[str, Spec]] = {
         "drone_id": _DRONE,
@@ -249,6 +272,7 @@ class HeightMap(Message):
     """
 
     drone_id: str
+    """Drone id; equals the ``<drone>`` of the key."""
     version: int
     """Map version, increases with every change."""
     x0: float
@@ -262,6 +286,7 @@ class HeightMap(Message):
     confidence: np.ndarray
     """float32 (H, W) in [0, 1]; 0 where unknown."""
     stamp: float = field(default_factory=_stamp)
+    """Time, seconds since the Unix epoch."""
 
     SCHEMA: ClassVar[dict[str, Spec]] = {
         "drone_id": _DRONE,
@@ -298,22 +323,29 @@ class HeightMapTile(Message):
     """
 
     drone_id: str
+    """Drone id; equals the ``<drone>`` of the key."""
     version: int
     """Global map version after this change; all tiles of one update share it."""
     x0: float
+    """World x of the global grid's corner, metres."""
     y0: float
+    """World y of the global grid's corner, metres."""
     res: float
+    """Global grid cell size, metres, > 0."""
     grid_rows: int
     """Global grid height H, cells."""
     grid_cols: int
     """Global grid width W, cells."""
     row0: int
+    """Global row of the tile's first row."""
     col0: int
+    """Global column of the tile's first column."""
     heights: np.ndarray
     """float32 (h, w) metres; NaN = unknown."""
     confidence: np.ndarray
     """float32 (h, w) in [0, 1]."""
     stamp: float = field(default_factory=_stamp)
+    """Time, seconds since the Unix epoch."""
 
     SCHEMA: ClassVar[dict[str, Spec]] = {
         "drone_id": _DRONE,
@@ -347,12 +379,17 @@ class Goal(Message):
     """A navigation goal in the world. Key: ``vgf/<drone>/plan/goal``."""
 
     drone_id: str
+    """Drone id; equals the ``<drone>`` of the key."""
     goal_id: int
+    """Id of this goal, chosen by the client; the planner echoes it in Path."""
     x: float
+    """Metres east."""
     y: float
+    """Metres north."""
     z: float
     """Flight height, metres above ground."""
     stamp: float = field(default_factory=_stamp)
+    """Time, seconds since the Unix epoch."""
 
     SCHEMA: ClassVar[dict[str, Spec]] = {
         "drone_id": _DRONE,
@@ -373,10 +410,13 @@ class Path(Message):
     """
 
     drone_id: str
+    """Drone id; equals the ``<drone>`` of the key."""
     goal_id: int
+    """``goal_id`` of the Goal this plan leads to."""
     plan_seq: int
     """Increases with every published plan of this planner."""
     status: str
+    """``"ok"``, ``"no-path"`` or ``"replanning"``."""
     waypoints: np.ndarray
     """float64 (M, 3) world x, y, z, metres, from the drone to the goal."""
     cost: float
@@ -386,6 +426,7 @@ class Path(Message):
     map_version: int = 0
     """Version of the map the plan was computed on."""
     stamp: float = field(default_factory=_stamp)
+    """Time, seconds since the Unix epoch."""
 
     SCHEMA: ClassVar[dict[str, Spec]] = {
         "drone_id": _DRONE,
@@ -412,20 +453,25 @@ class Status(Message):
     """Health and counters of one service instance. Reply of ``vgf/status/<service>/<instance>``."""
 
     service: str
+    """Service name (``slam``, ``mapper``, ``planner``, ...)."""
     instance: str
+    """Instance id of the service."""
     drone_id: str | None = None
     """The drone this instance serves, or absent when it serves many."""
     state: str = "ok"
     """``"ok"``, ``"degraded"`` or ``"error"``."""
     uptime_s: float = 0.0
+    """Seconds since the instance started."""
     counters: dict[str, int] = field(default_factory=dict)
     """Non-negative counters: ``received``, ``published``, ``dropped``, ``decode_errors``, ..."""
     latency_p50_ms: float = 0.0
     """Handler latency median over the recent window, milliseconds (0 with no samples)."""
     latency_p95_ms: float = 0.0
+    """Handler latency 95th percentile, milliseconds."""
     metrics: dict[str, float] = field(default_factory=dict)
     """Free-form finite gauges of the service (e.g. ``infer_ms``)."""
     stamp: float = field(default_factory=_stamp)
+    """Time, seconds since the Unix epoch."""
 
     SCHEMA: ClassVar[dict[str, Spec]] = {
         "service": Str(ident=True),

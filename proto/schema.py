@@ -172,7 +172,14 @@ class Float(Spec):
         return float(v)
 
     def wire_doc(self) -> str:
-        return "float64"
+        parts = []
+        if self.lo is not None:
+            parts.append(f"{'>' if self.lo_open else '>='} {self.lo:g}")
+        if self.hi is not None:
+            parts.append(f"<= {self.hi:g}")
+        if self.allow_inf:
+            parts.append("+inf allowed")
+        return "float64" + (f" ({', '.join(parts)})" if parts else "")
 
 
 class Enum(Spec):

@@ -67,7 +67,11 @@ class _Dump:
             self.emit(start, self.pos, depth, f"{lab}positive fixint {b}")
             return b
         if 0x80 <= b <= 0x8F or b in (0xDE, 0xDF):
-            n = b & 0x0F if b <= 0x8F else struct.unpack(">H" if b == 0xDE else ">I", self.take(2 if b == 0xDE else 4))[0]
+            n = (
+                b & 0x0F
+                if b <= 0x8F
+                else struct.unpack(">H" if b == 0xDE else ">I", self.take(2 if b == 0xDE else 4))[0]
+            )
             self.emit(start, self.pos, depth, f"{lab}map, {n} entries")
             for _ in range(n):
                 kstart = self.pos

@@ -137,21 +137,27 @@ class City:
         ``res`` defaults to :attr:`nav_res`; it must be an integer multiple of :attr:`res`.
         """
         res = self.nav_res if res is None else float(res)
-        k = self._factor(res)
-        H, W = self.heights.shape
-        return self.heights.reshape(H // k, k, W // k, k).max(axis=(1, 3)).astype(np.float32)
+        key = ("height", res)
+        if key not in self._maps:
+            k = self._factor(res)
+            H, W = self.heights.shape
+            self._maps[key] = self.heights.reshape(H // k, k, W // k, k).max(axis=(1, 3)).astype(np.float32)
+        return self._maps[key].copy()
 
     def instance_map(self, res: float | None = None) -> np.ndarray:
         """Building ids at a coarser resolution: int32, the id of the highest fine cell of each block."""
         res = self.nav_res if res is None else float(res)
-        k = self._factor(res)
-        H, W = self.heights.shape
-        h = self.heights.reshape(H // k, k, W // k, k).transpose(0, 2, 1, 3).reshape(H // k, W // k, k * k)
-        ins = self.instance.reshape(H // k, k, W // k, k).transpose(0, 2, 1, 3).reshape(H // k, W // k, k * k)
-        # Prefer building cells: lift them above any non-building cell of the block.
-        key = h + np.where(ins > 0, 1e4, 0.0).astype(np.float32)
-        a = np.argmax(key, axis=2)
-        return np.take_along_axis(ins, a[..., None], axis=2)[..., 0].astype(np.int32)
+        mkey = ("instance", res)
+        if mkey not in self._maps:
+            k = self._factor(res)
+            H, W = self.heights.shape
+            h = self.heights.reshape(H // k, k, W // k, k).transpose(0, 2, 1, 3).reshape(H // k, W // k, k * k)
+            ins = self.instance.reshape(H // k, k, W // k, k).transpose(0, 2, 1, 3).reshape(H // k, W // k, k * k)
+            # Prefer building cells: lift them above any non-building cell of the block.
+            key = h + np.where(ins > 0, 1e4, 0.0).astype(np.float32)
+            a = np.argmax(key, axis=2)
+            self._maps[mkey] = np.take_along_axis(ins, a[..., None], axis=2)[..., 0].astype(np.int32)
+        return self._maps[mkey].copy()
 
     def ground_map(self, res: float | None = None) -> np.ndarray:
         """Heights with buildings removed (trees, hills, lights kept): float32 at ``res``.
@@ -159,15 +165,18 @@ class City:
         The disturbances put this under a deleted or moved building.
         """
         res = self.nav_res if res is None else float(res)
-        k = self._factor(res)
-        H, W = self.heights.shape
-        h = np.where(self.instance > 0, self._under_buildings, self.heights)
-        return h.reshape(H // k, k, W // k, k).max(axis=(1, 3)).astype(np.float32)
+        key = ("ground", res)
+        if key not in self._maps:
+            k = self._factor(res)
+            H, W = self.heights.shape
+            # Buildings stand on flat ground (hills are not built on), so the ground under them is 0.
+            h = np.where(self.instance > 0, np.float32(0.0), self.heights)
+            self._maps[key] = h.reshape(H // k, k, W // k, k).max(axis=(1, 3)).astype(np.float32)
+        return self._maps[key].copy()
 
     @cached_property
-    def _under_buildings(self) -> np.ndarray:
-        # Buildings stand on flat ground (hills are not built on), so the ground under them is 0.
-        return np.zeros_like(self.heights)
+    def _maps(self) -> dict:
+        return {}
 
     # --- renderer helpers (cached) ------------------------------------------------------------------
     @cached_property
@@ -756,13 +765,17 @@ def _generate_indoor(style: str, seed: int, size_m: float, res: float) -> City:
     cv.sem[:] = FLOOR
     wall_t = 0.2
     H = INDOOR_CEILING_M
-    wall_id = cv.new_building(rng, (1, 0, 0, 1))
-    cv.colors[wall_id] = np.array([225, 222, 212], dtype=np.uint8)
+    wall_rgb = np.clip(np.array([225, 222, 212]) + rng.integers(-20, 10, size=3), 0, 255).astype(np.uint8)
+
+    def wall_id() -> int:  # one instance per wall segment, all in the same paint
+        i = cv.new_building(rng, (1, 0, 0, 1))
+        cv.colors[i] = wall_rgb
+        return i
     # outer walls
     m = 0.4
     for sl in (cv.rect(0, size, 0, m), cv.rect(0, size, size - m, size), cv.rect(0, m, 0, size),
                cv.rect(size - m, size, 0, size)):
-        cv.put(sl, H, WALL, wall_id)
+        cv.put(sl, H, WALL, wall_id())
     rooms = []
 
     def split(xa, xb, ya, yb, depth):
@@ -788,7 +801,7 @@ def _generate_indoor(style: str, seed: int, size_m: float, res: float) -> City:
                    cv.rect(xa - wall_t / 2, xb + wall_t / 2, yb - wall_t / 2, yb + wall_t / 2),
                    cv.rect(xa - wall_t / 2, xa + wall_t / 2, ya - wall_t / 2, yb + wall_t / 2),
                    cv.rect(xb - wall_t / 2, xb + wall_t / 2, ya - wall_t / 2, yb + wall_t / 2)):
-            cv.put(sl, H, WALL, wall_id)
+            cv.put(sl, H, WALL, wall_id())
     # doors between adjacent rooms; graph: room centres and door points
     nodes = [(0.5 * (r[0] + r[1]), 0.5 * (r[2] + r[3])) for r in rooms]
     edges = []

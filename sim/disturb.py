@@ -7,7 +7,7 @@ Five manipulations act on building instances (VGF-Net, Results, "Description of 
   ground is gone);
 * size dilation / contraction: its footprint grows or shrinks by ``step_m / 2`` on each side
   (``step_m`` in total across the building, at least one cell);
-* creation: a new box building (10-40 m sides, 10-60 m tall, in steps of 10 m) appears anywhere;
+* creation: a new box building (1-4 steps a side, 1-6 steps tall: 10-40 m, 10-60 m) appears anywhere;
 * deletion: the building disappears (the ground map shows through).
 
 Manipulations are drawn at random (each kind equally likely) and applied one after another, an
@@ -98,8 +98,8 @@ def disturb(true: np.ndarray, instances: np.ndarray, target: float, seed: int, r
         if kind != "create" and not ids:
             kind = "create"
         if kind == "create":
-            w = int(rng.integers(max(int(10 / res), 1), max(int(40 / res), 2) + 1))
-            d = int(rng.integers(max(int(10 / res), 1), max(int(40 / res), 2) + 1))
+            w = int(rng.integers(max(int(step_m / res), 1), max(int(4 * step_m / res), 2) + 1))
+            d = int(rng.integers(max(int(step_m / res), 1), max(int(4 * step_m / res), 2) + 1))
             r0 = int(rng.integers(0, max(H - d, 1)))
             c0 = int(rng.integers(0, max(W - w, 1)))
             sl = (slice(r0, min(r0 + d, H)), slice(c0, min(c0 + w, W)))
@@ -182,8 +182,18 @@ def disturb(true: np.ndarray, instances: np.ndarray, target: float, seed: int, r
     return Disturbance(prior=prior, share=n_wrong / n_total, target=float(target), n_ops=n_ops, counts=counts)
 
 
+INDOOR_STEP_M = 0.5
+INDOOR_TOL_M = 0.2
+
+
 def disturb_city(city, target: float, seed: int, res: float | None = None, **kwargs) -> Disturbance:
-    """:func:`disturb` on a :class:`~sim.city.City`'s navigation map (default resolution)."""
+    """:func:`disturb` on a :class:`~sim.city.City`'s navigation map (default resolution).
+
+    Indoors the step is 0.5 m and the wrong-cell tolerance 0.2 m unless given.
+    """
     res = city.nav_res if res is None else res
+    if city.indoor:
+        kwargs.setdefault("step_m", INDOOR_STEP_M)
+        kwargs.setdefault("tol", INDOOR_TOL_M)
     return disturb(city.height_map(res), city.instance_map(res), target, seed, res=res,
                    ground=city.ground_map(res), **kwargs)

@@ -100,7 +100,8 @@ class Proc:
 
     def fail(self, why: str) -> None:
         rc = self.popen.poll()
-        pytest.fail(f"{' '.join(self.args)}: {why} (rc={rc})\nstdout: {self.lines}\nstderr:\n{self.log_text()[-4000:]}")
+        tail = self.log_text()[-4000:]
+        pytest.fail(f"{' '.join(self.args)}: {why} (rc={rc})\nstdout: {self.lines}\nstderr:\n{tail}")
 
     def terminate(self, timeout: float = 5.0) -> int:
         """SIGTERM and wait; SIGKILL after ``timeout``. Returns the exit code."""
@@ -134,7 +135,9 @@ def spawn(tmp_path: Path) -> Iterator[Callable[..., Proc]]:
     """
     procs: list[Proc] = []
 
-    def _spawn(args: list[str], ready: str | None = None, timeout: float = 20.0, env: dict | None = None) -> Proc:
+    def _spawn(
+        args: list[str], ready: str | None = None, timeout: float = 20.0, env: dict | None = None
+    ) -> Proc:
         proc = Proc(list(args), tmp_path / f"proc{len(procs)}.log", env)
         procs.append(proc)
         if ready is not None:
@@ -149,7 +152,9 @@ def spawn(tmp_path: Path) -> Iterator[Callable[..., Proc]]:
 def start_router(spawn: Callable[..., Proc], port: int | None = None) -> str:
     """Start ``vgf router`` on a free 127.0.0.1 port; returns its endpoint ``tcp/127.0.0.1:<port>``."""
     endpoint = f"tcp/127.0.0.1:{port or get_free_port()}"
-    spawn(["-m", "services.cli", "router", "--listen", endpoint, "--log-level", "WARNING"], ready="router ready")
+    spawn(
+        ["-m", "services.cli", "router", "--listen", endpoint, "--log-level", "WARNING"], ready="router ready"
+    )
     return endpoint
 
 
@@ -163,4 +168,6 @@ def client_config(endpoint: str, service: str = "test", instance: str = "t0", dr
     """A ``RuntimeConfig`` that joins ``endpoint`` in client mode (nothing else is contacted)."""
     from services.runtime.config import RuntimeConfig
 
-    return RuntimeConfig(service=service, instance=instance, drone_id=drone_id, mode="client", connect=[endpoint])
+    return RuntimeConfig(
+        service=service, instance=instance, drone_id=drone_id, mode="client", connect=[endpoint]
+    )

@@ -373,21 +373,23 @@ class VGFNet(nn.Module):
         D = cfg.vg_dim
         u_feat, logit = u[..., :D], u[..., D]
         # Spread each U_{i,k} over the window along direction k, up to the hit distance.
-        a = vg.propagation_maps(
-            uv, dist, W, W, cfg.cone_kappa, cfg.cone_margin, cfg.cone_sharpness, cfg.cone_core
-        )
-        a = a * (wk * valid[..., None])[..., None, None]  # (B, N, K, W, W)
-        num = torch.einsum("bnkhw,bnkd->bkdhw", a, u_feat)
-        den = a.sum(1)  # (B, K, W, W)
-        S = torch.cat([num / (1.0 + den)[:, :, None], torch.log1p(den)[:, :, None]], dim=2)  # (B,K,D+1,W,W)
-        gq = self.gq(Gc)  # (B, Cq, W, W)
+        a = vg.propagation_maps_knp(uv, dist, W, W, cfg.cone_kappa, cfg.cone_margin, cfg.cone_sharpness,
+                                    cfg.cone_core)  # (B, K, N, P)
+        a = a * (wk * valid[..., None]).transpose(1, 2)[..., None]
+        num = torch.matmul(u_feat.permute(0, 2, 3, 1), a)  # (B, K, D, P)
+        den = a.sum(2)  # (B, K, P)
+        S = torch.cat([num / (1.0 + den)[:, :, None], torch.log1p(den)[:, :, None]], dim=2)  # (B, K, D+1, P)
+        gq = self.gq(Gc).reshape(B, cfg.dam_channels, 1, W * W)  # (B, Cq, 1, P)
         if cfg.uses_dam:
-            ones = torch.ones_like(S[:, :, :1])
-            S1 = torch.cat([S, ones], dim=2)  # (B, K, D+2, W, W); the ones pass G^c itself through
-            Q = gq[:, None, :, None] * S1[:, :, None]  # (B, K, Cq, D+2, W, W) = G^c_j U^T per direction
-            q = torch.amax(Q, dim=1).reshape(B, -1, W, W)
+            # Q_{j,c,h,k} = G^c_{j,c} S_{k,h}(j), max over k. A product with a fixed G^c_{j,c} is largest
+            # at the largest or the smallest S over k, so max_k Q = max(G^c max_k S, G^c min_k S):
+            # exactly the paper's max over directions, without building the K-fold tensor.
+            ones = torch.ones_like(S[:, 0, :1])  # (B, 1, P): passes G^c itself through
+            smax = torch.cat([torch.amax(S, dim=1), ones], dim=1)[:, None]  # (B, 1, D+2, P)
+            smin = torch.cat([torch.amin(S, dim=1), ones], dim=1)[:, None]
+            q = torch.maximum(gq * smax, gq * smin).reshape(B, -1, W, W)  # (B, Cq*(D+2), W, W)
         else:
-            q = torch.cat([gq, S.mean(1)], dim=1)
+            q = torch.cat([gq.reshape(B, -1, W, W), S.mean(1).reshape(B, -1, W, W)], dim=1)
         # Keypoint offsets: DAM over the keypoints' (centred) positions.
         vsum = valid.sum(1, keepdim=True).clamp(min=1.0)
         pbar = (p * valid[..., None]).sum(1, keepdim=True) / vsum[..., None]

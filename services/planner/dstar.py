@@ -59,10 +59,11 @@ def _octile(r0: int, c0: int, r1: int, c1: int) -> int:
 
 
 @njit(cache=True)
-def _edge(w, h, wd, s, k):  # type: ignore[no-untyped-def]
-    """(neighbour k of cell s or -1 outside the grid, cost of the edge or INF)."""
-    r = s // wd
-    c = s - r * wd
+def _edge(w, h, wd, s, r, c, k):  # type: ignore[no-untyped-def]
+    """(neighbour k of cell s = r * wd + c, or -1 outside the grid; cost of the edge or INF).
+
+    The caller passes ``r, c`` with ``s`` so the hot loops divide once per vertex, not once per edge.
+    """
     dr = _DR[k]
     dc = _DC[k]
     r1 = r + dr
@@ -199,8 +200,10 @@ def _update_vertex(g, rhs, hn, hk1, hk2, hpos, meta, s, wd, sr, sc, km):  # type
 @njit(cache=True)
 def _best_succ(w, g, h, wd, s):  # type: ignore[no-untyped-def]
     best = INF
+    r = s // wd
+    c = s - r * wd
     for k in range(8):
-        v, cost = _edge(w, h, wd, s, k)
+        v, cost = _edge(w, h, wd, s, r, c, k)
         if cost < INF:
             gv = g[v]
             if gv < INF and cost + gv < best:
@@ -237,6 +240,8 @@ def _compute_shortest_path(w, g, rhs, hn, hk1, hk2, hpos, meta):  # type: ignore
             meta[M_EXP] += n_exp
             return -1
         u = hn[0]
+        ur = u // wd
+        uc = u - ur * wd
         n1, n2 = _key(g, rhs, u, wd, sr, sc, km)
         if _less(t1, t2, n1, n2):
             _heap_set(hn, hk1, hk2, hpos, meta, u, n1, n2)
@@ -245,7 +250,7 @@ def _compute_shortest_path(w, g, rhs, hn, hk1, hk2, hpos, meta):  # type: ignore
             _heap_remove(hn, hk1, hk2, hpos, meta, u)
             gu = g[u]
             for k in range(8):
-                v, cost = _edge(w, h, wd, u, k)
+                v, cost = _edge(w, h, wd, u, ur, uc, k)
                 if cost >= INF:
                     continue
                 # Fig. 4 calls UpdateVertex on every predecessor; one whose rhs did not change keeps
@@ -258,7 +263,7 @@ def _compute_shortest_path(w, g, rhs, hn, hk1, hk2, hpos, meta):  # type: ignore
             g[u] = INF
             for k in range(9):
                 if k < 8:
-                    v, cost = _edge(w, h, wd, u, k)
+                    v, cost = _edge(w, h, wd, u, ur, uc, k)
                     if cost >= INF:
                         continue
                 else:
@@ -303,14 +308,17 @@ def _update_cells(w, g, rhs, hn, hk1, hk2, hpos, meta, mark, rows, cols, new_w):
                         na += 1
     old = np.empty((na, 8), dtype=np.int64)
     for i in range(na):
+        ar = aff[i] // wd
         for k in range(8):
-            old[i, k] = _edge(w, h, wd, aff[i], k)[1]
+            old[i, k] = _edge(w, h, wd, aff[i], ar, aff[i] - ar * wd, k)[1]
     for i in range(rows.shape[0]):
         w[rows[i] * wd + cols[i]] = new_w[i]
     for i in range(na):
         u = aff[i]
+        ur = u // wd
+        uc = u - ur * wd
         for k in range(8):
-            v, c_new = _edge(w, h, wd, u, k)
+            v, c_new = _edge(w, h, wd, u, ur, uc, k)
             c_old = old[i, k]
             if c_old == c_new:
                 continue
@@ -357,8 +365,10 @@ def _extract_path(w, g, meta, out):  # type: ignore[no-untyped-def]
     while s != goal:
         best = INF
         nxt = -1
+        r = s // wd
+        c = s - r * wd
         for k in range(8):
-            v, cost = _edge(w, h, wd, s, k)
+            v, cost = _edge(w, h, wd, s, r, c, k)
             if cost < INF:
                 gv = g[v]
                 if gv < INF and cost + gv < best:
@@ -410,8 +420,10 @@ def _astar(w, h, wd, start, goal, g, parent, seen, closed, gen, hn, hk1, hk2, hp
             cost = g[u]
             break
         gu = g[u]
+        ur = u // wd
+        uc = u - ur * wd
         for k in range(8):
-            v, c = _edge(w, h, wd, u, k)
+            v, c = _edge(w, h, wd, u, ur, uc, k)
             if c >= INF or closed[v] == gen:
                 continue
             ng = gu + c
@@ -680,3 +692,18 @@ class AStar:
             cells.append(int(self._parent[cells[-1]]))
         flat = np.array(cells[::-1], dtype=np.int64)
         return np.stack(np.divmod(flat, self.shape[1]), axis=1)
+
+
+def warm_up() -> None:
+    """Run every compiled function once on a tiny grid, so numba's compile (or cache load) happens now."""
+    grid = np.full((8, 8), UNIT_WEIGHT, dtype=np.int32)
+    d = DStarLite(grid, (0, 0), (7, 7))
+    d.plan()
+    d.update_cells(np.array([3]), np.array([3]), np.array([BLOCKED]))
+    d.update_region(4, 4, np.zeros((2, 2), dtype=np.int32))
+    d.move_start((1, 1))
+    d.plan()
+    d.path()
+    a = AStar(grid)
+    a.search((0, 0), (7, 7))
+    a.path()

@@ -69,8 +69,8 @@ def zenoh_config(cfg: RuntimeConfig) -> zenoh.Config:
 
     With a config file (``cfg.zenoh_config`` or ``$ZENOH_CONFIG``) the file is the base and only the fields
     set in ``cfg`` (mode, connect, listen) override it. Without one the safe default applies: peer mode,
-    multicast scouting off, connect to the local router at ``tcp/127.0.0.1:7447``, listen on a free
-    loopback port. Nothing leaves the machine unless configured to.
+    multicast scouting off, listen on a free loopback port and, unless ``connect`` or ``listen`` is given,
+    connect to the local router at ``tcp/127.0.0.1:7447``. Nothing leaves the machine unless configured to.
     """
     path = cfg.zenoh_config or os.environ.get(ZENOH_CONFIG_ENV) or None
     if path:
@@ -80,7 +80,7 @@ def zenoh_config(cfg: RuntimeConfig) -> zenoh.Config:
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("mode", json.dumps(cfg.mode or "peer"))
         mode = cfg.mode or "peer"
-        if not cfg.connect and mode != "router":
+        if not cfg.connect and not cfg.listen and mode != "router":
             conf.insert_json5("connect/endpoints", json.dumps([DEFAULT_ROUTER]))
         if not cfg.listen and mode == "peer":
             conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))

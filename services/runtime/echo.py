@@ -27,6 +27,8 @@ class EchoConfig:
     """Key to republish on."""
     latest_only: bool = False
     """Keep only the newest message instead of a FIFO."""
+    raw: bool = False
+    """Forward the payload bytes without decoding (transport benchmarks)."""
 
 
 def echo_handler(out_key: str):
@@ -41,7 +43,10 @@ def echo_handler(out_key: str):
 def main(argv: list[str] | None = None) -> int:
     cfg = parse_config(EchoConfig, argv, prog="vgf echo")
     with Service(cfg.runtime, configure_logging=True) as svc:
-        svc.subscribe(cfg.in_key, Message, echo_handler(cfg.out_key), latest_only=cfg.latest_only)
+        if cfg.raw:
+            svc.subscribe(cfg.in_key, None, lambda data: svc.publish_raw(cfg.out_key, data))
+        else:
+            svc.subscribe(cfg.in_key, Message, echo_handler(cfg.out_key), latest_only=cfg.latest_only)
         print(f"ready {svc.status_key}", flush=True)
         svc.run()
     return 0

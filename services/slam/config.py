@@ -6,12 +6,11 @@ config works for the 224x224 mapper image and a larger SLAM image.
 
 from __future__ import annotations
 
-import json
-from dataclasses import asdict, dataclass, field, fields
-from pathlib import Path
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from services.mapper.window import WindowSpec
+from services.runtime.config import RuntimeConfig
 
 MODES = ("mapping", "vo")
 REFERENCE_WIDTH = 640.0
@@ -122,33 +121,23 @@ class TrackerConfig:
 
 @dataclass
 class SlamNodeConfig:
-    """Configuration of the SLAM node (``vgf-slam``)."""
+    """Configuration of the SLAM node (``vgf-slam run``)."""
 
-    drone: str = "drone1"
-    """Drone id: the node subscribes ``vgf/<drone>/camera/frame``, publishes ``vgf/<drone>/slam/keypoints``."""
-    zenoh: str | None = None
-    """Path to a Zenoh json5 config; None uses the runtime's default (embedded peer)."""
-    connect: list[str] = field(default_factory=list)
-    """Zenoh endpoints to connect to (e.g. ``tcp/ground:7447``)."""
+    runtime: RuntimeConfig = field(default_factory=lambda: RuntimeConfig(service="slam", drone_id="drone1"))
+    """How to join Zenoh; ``runtime.drone_id`` picks ``vgf/<drone>/camera/frame`` -> ``vgf/<drone>/slam/keypoints``."""
     max_seq_gap_reset: int = 50
-    """A jump of more than this many frames (or a seq going back) restarts tracking."""
+    """A jump of more than this many frames in ``seq`` restarts tracking (the local map is stale)."""
+    use_slam_image: bool = True
+    """Track on the frame's ``slam_image`` when it carries one (else on the mapper image)."""
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     """The core's parameters."""
 
     def __post_init__(self) -> None:
-        if not self.drone or "/" in self.drone or "*" in self.drone:
-            raise ValueError(f"SlamNodeConfig.drone must be a plain key segment, got {self.drone!r}")
+        if isinstance(self.runtime, dict):
+            self.runtime = RuntimeConfig(**self.runtime)
+        if not self.runtime.drone_id:
+            raise ValueError("SlamNodeConfig.runtime.drone_id must be set: the node serves one drone")
         if isinstance(self.tracker, dict):
             self.tracker = TrackerConfig(**self.tracker)
         if self.max_seq_gap_reset < 1:
             raise ValueError(f"SlamNodeConfig.max_seq_gap_reset must be >= 1, got {self.max_seq_gap_reset}")
-
-    @classmethod
-    def from_file(cls, path: str | Path) -> SlamNodeConfig:
-        """Load from a JSON file whose keys are the field names (``tracker`` a nested object)."""
-        data = json.loads(Path(path).read_text())
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown SlamNodeConfig keys in {path}: {sorted(unknown)}")
-        return cls(**data)

@@ -33,15 +33,22 @@ def synth(tmp_path_factory):
     return D.write_synthetic_dataset(tmp_path_factory.mktemp("ds"), {"train": 1, "test": 1}, n_seq=2, T=4)
 
 
-@pytest.mark.parametrize("variant,depth", [("full", False), ("fusion_memory_exchange", False),
-                                           ("fusion_memory", False), ("full", True)])
+@pytest.mark.parametrize(
+    "variant,depth",
+    [("full", False), ("fusion_memory_exchange", False), ("fusion_memory", False), ("full", True)],
+)
 def test_onnx_parity(tmp_path, synth, variant: str, depth: bool) -> None:
     model = _randomised(make_config("lite", variant, depth=depth))
     path = export_onnx(model, tmp_path / "m.onnx")
     g = onnx.load(str(path))
     names = [i.name for i in g.graph.input]
-    assert names == (["image", "depth"] if depth else ["image"]) + ["height_map", "known", "keypoints",
-                                                                     "kp_valid", "offset_in"]
+    assert names == (["image", "depth"] if depth else ["image"]) + [
+        "height_map",
+        "known",
+        "keypoints",
+        "kp_valid",
+        "offset_in",
+    ]
     assert [o.name for o in g.graph.output] == ["height_out", "height_coarse", "offset_out"]
     assert g.opset_import[0].version == 17
     worst = check_export(model, path, None if depth else synth)

@@ -98,8 +98,9 @@ def test_ray_distances_match_bruteforce_at_low_temperature() -> None:
         h = _box_map(rng)
         uv = rng.uniform(0.0, 20.0, (12, 2))
         ref = vg.ray_distances_bruteforce(h, uv, K, tau, step, dmax)
-        soft = vg.ray_distances(torch.from_numpy(h)[None, None], torch.from_numpy(uv).float()[None], K, tau,
-                                1e-3, step, dmax)[0].numpy()
+        soft = vg.ray_distances(
+            torch.from_numpy(h)[None, None], torch.from_numpy(uv).float()[None], K, tau, 1e-3, step, dmax
+        )[0].numpy()
         agree += int((np.abs(soft - ref) < 1e-2).sum())
         total += ref.size
         # against a 10x finer march: off by at most one coarse step

@@ -214,7 +214,9 @@ def test_mapper_survives_sigkill_with_its_maps(lite_onnx, tmp_path):
         # wait until the interval save has the last version on disk, then kill without warning
         deadline = time.monotonic() + WAIT_S
         while True:
-            saved = {d: load_map(state / f"{d}.npz")[1] for d in ("d1", "d2") if (state / f"{d}.npz").exists()}
+            saved = {
+                d: load_map(state / f"{d}.npz")[1] for d in ("d1", "d2") if (state / f"{d}.npz").exists()
+            }
             if len(saved) == 2 and all(saved[d].version == before[d].version for d in saved):
                 break
             assert time.monotonic() < deadline, "maps were not saved on the interval"

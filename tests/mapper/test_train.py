@@ -48,36 +48,51 @@ def test_rollout_carries_memory_only_for_memory_variants(synth) -> None:
             assert torch.allclose(got, torch.gather(prev, 1, idx.clamp(min=0))[ok], atol=1e-4)
 
 
-def test_tiny_training_lowers_loss(synth, tmp_path) -> None:
+@pytest.mark.parametrize("variant,lr", [("full", 1e-3), ("fusion", 3e-3)])
+def test_tiny_training_lowers_loss(synth, variant: str, lr: float) -> None:
+    """A few Adam steps on one batch lower its L1. The prior is the truth + 4 m, an error the
+    residual model (which starts as the identity) can only remove by learning."""
     torch.manual_seed(0)
     shard = D.load_shard(D.list_shards(synth, "train")[0])
-    batch = D.sequence_tensors(shard, [0, 1, 2, 3])
-    model = build_model(make_config("lite", "full"))
+    batch = D.sequence_tensors(shard, [0, 1])
+    batch["prior"] = batch["gt"] + 4.0
+    batch["known"] = torch.ones_like(batch["known"])
+    model = build_model(make_config("lite", variant)).train()
     runner = Rollout(model)
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-
-    def loss_now() -> float:
-        model.eval()
-        with torch.no_grad():
-            o, c, _ = runner(batch)
-        model.train()
-        return float(sequence_loss(o, c, batch, 0.0))
-
-    before = loss_now()
-    for _ in range(12):
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    losses = []
+    for _ in range(7):
         o, c, _ = runner(batch)
         loss = sequence_loss(o, c, batch, 0.0)
         opt.zero_grad()
         loss.backward()
         opt.step()
-    after = loss_now()
-    assert after < 0.8 * before, (before, after)
+        losses.append(float(loss.detach()))
+    with torch.no_grad():
+        o, c, _ = runner(batch)
+    after = float(sequence_loss(o, c, batch, 0.0))
+    assert after < 0.7 * losses[0], losses + [after]
 
 
 def test_cli_run_resume_and_outputs(synth, tmp_path) -> None:
     out = tmp_path / "run"
-    common = ["--data", str(synth), "--out", str(out), "--optim", "adam", "--batch-size", "2", "--no-progress",
-              "--log-every", "1", "--max-val-seqs", "2", "--variant", "fusion_memory_exchange"]
+    common = [
+        "--data",
+        str(synth),
+        "--out",
+        str(out),
+        "--optim",
+        "adam",
+        "--batch-size",
+        "2",
+        "--no-progress",
+        "--log-every",
+        "1",
+        "--max-val-seqs",
+        "2",
+        "--variant",
+        "fusion_memory_exchange",
+    ]
     assert main(common + ["--epochs", "1"]) == 0
     ck = torch.load(out / "last.pt", weights_only=False)
     assert ck["epoch"] == 1
@@ -104,9 +119,29 @@ def test_lr_schedule_paper_default() -> None:
 @pytest.mark.slow
 def test_ddp_two_gloo_processes(synth, tmp_path) -> None:
     out = tmp_path / "ddp"
-    rc = main(["--data", str(synth), "--out", str(out), "--optim", "adam", "--batch-size", "2", "--epochs", "1",
-               "--no-progress", "--log-every", "1", "--max-val-seqs", "2", "--spawn", "2", "--variant",
-               "fusion_memory"])
+    rc = main(
+        [
+            "--data",
+            str(synth),
+            "--out",
+            str(out),
+            "--optim",
+            "adam",
+            "--batch-size",
+            "2",
+            "--epochs",
+            "1",
+            "--no-progress",
+            "--log-every",
+            "1",
+            "--max-val-seqs",
+            "2",
+            "--spawn",
+            "2",
+            "--variant",
+            "fusion_memory",
+        ]
+    )
     assert rc == 0
     recs = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     # 2 train shards dealt one per rank: 4 sequences / batch 2 = 2 synchronised steps

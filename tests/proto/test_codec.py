@@ -68,7 +68,14 @@ def make_map(h: int = 3, w: int = 4) -> HeightMap:
     heights = np.zeros((h, w), np.float32)
     heights[0, 0] = np.nan
     return HeightMap(
-        drone_id="d1", version=1, stamp=1.0, x0=0.0, y0=0.0, res=2.0, heights=heights, confidence=np.ones((h, w))
+        drone_id="d1",
+        version=1,
+        stamp=1.0,
+        x0=0.0,
+        y0=0.0,
+        res=2.0,
+        heights=heights,
+        confidence=np.ones((h, w)),
     )
 
 
@@ -411,7 +418,9 @@ def test_oversized_payload_is_rejected():
     reject(pack({**w, "drone_id": "d" * 300}), Pose, field="drone_id")
 
 
-@pytest.mark.parametrize("drone", ["", "a/b", "d*", "d$1", "d?", "d#", "status", "alive", "-lead", "x" * 65, "dé"])
+@pytest.mark.parametrize(
+    "drone", ["", "a/b", "d*", "d$1", "d?", "d#", "status", "alive", "-lead", "x" * 65, "dé"]
+)
 def test_bad_drone_id_is_rejected(drone):
     w = examples()["Pose"].to_wire()
     reject(pack({**w, "drone_id": drone}), Pose, field="drone_id")

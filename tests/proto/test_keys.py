@@ -26,7 +26,9 @@ def test_parse_inverts_the_builder(stream):
     assert keys.parse_drone_key(keys.drone_key("drone_7.a", stream)) == ("drone_7.a", stream)
 
 
-@pytest.mark.parametrize("key", ["vgf/d1", "other/d1/pose", "vgf/d1/pose/extra", "vgf/a*b/pose", "vgf/d1/map/x"])
+@pytest.mark.parametrize(
+    "key", ["vgf/d1", "other/d1/pose", "vgf/d1/pose/extra", "vgf/a*b/pose", "vgf/d1/map/x"]
+)
 def test_parse_rejects_other_keys(key):
     with pytest.raises(ProtoError):
         keys.parse_drone_key(key)
@@ -38,7 +40,25 @@ def test_valid_drone_ids(good):
 
 
 @pytest.mark.parametrize(
-    "bad", ["", "a/b", "*", "**", "a*", "$d", "d?x", "d#1", "status", "alive", ".hidden", "x" * 65, " d", "d\n", 5, None]
+    "bad",
+    [
+        "",
+        "a/b",
+        "*",
+        "**",
+        "a*",
+        "$d",
+        "d?x",
+        "d#1",
+        "status",
+        "alive",
+        ".hidden",
+        "x" * 65,
+        " d",
+        "d\n",
+        5,
+        None,
+    ],
 )
 def test_invalid_drone_ids(bad):
     with pytest.raises(ProtoError) as info:

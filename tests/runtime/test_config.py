@@ -34,8 +34,10 @@ def test_explicit_endpoints_and_mode_override(monkeypatch):
 
 def test_config_file_from_env_is_the_base(tmp_path, monkeypatch):
     path = tmp_path / "z.json5"
-    path.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:9100"] }, '
-                    "scouting: { multicast: { enabled: false } } }")
+    path.write_text(
+        '{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:9100"] }, '
+        "scouting: { multicast: { enabled: false } } }"
+    )
     monkeypatch.setenv("ZENOH_CONFIG", str(path))
     cfg = RuntimeConfig(service="s", instance="i")
     assert conf_json(cfg, "mode") == "client"
@@ -79,7 +81,14 @@ def test_field_docstrings_become_help():
     docs = field_docs(DemoConfig)
     assert docs["window"] == "Window size, cells."
     text = build_parser(DemoConfig, prog="demo").format_help()
-    for needle in ("--window", "Window size, cells.", "--runtime.drone-id", "--config", "--no-fast", "default: 20"):
+    for needle in (
+        "--window",
+        "Window size, cells.",
+        "--runtime.drone-id",
+        "--config",
+        "--no-fast",
+        "default: 20",
+    ):
         assert needle in text
 
 
@@ -121,3 +130,15 @@ def test_print_config(capsys):
         parse_config(DemoConfig, ["--window", "7", "--print-config"])
     assert info.value.code == 0
     assert json.loads(capsys.readouterr().out)["window"] == 7
+
+
+def test_deploy_configs_load_with_multicast_off():
+    import glob
+
+    import zenoh
+
+    files = sorted(glob.glob(str(__import__("pathlib").Path(__file__).parents[2] / "deploy/zenoh/*.json5")))
+    assert len(files) >= 3
+    for f in files:
+        conf = zenoh.Config.from_file(f)
+        assert json.loads(conf.get_json("scouting/multicast/enabled")) is False, f

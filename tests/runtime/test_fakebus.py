@@ -85,6 +85,7 @@ def test_status_query_answers_counters_and_metrics():
 
 def test_queryable_reply_keys():
     bus = FakeBus()
+
     def answer(key: str, params: dict[str, str]) -> Goal:
         return Goal(drone_id="d3", goal_id=1, x=0.0, y=0.0, z=float(params.get("z", 0)))
 

@@ -129,7 +129,9 @@ def test_status_query_and_liveliness_of_an_in_process_service(router):
         for i in range(1, 4):  # arrive while the handler is busy: only the newest is kept
             peer.publish("vgf/d1/pose", pose(i))
         peer.publish_raw("vgf/d1/plan/goal", b"\x01junk")
-        assert wait_until(lambda: svc.counters.get("received") == 5 and svc.counters.get("decode_errors") == 1)
+        assert wait_until(
+            lambda: svc.counters.get("received") == 5 and svc.counters.get("decode_errors") == 1
+        )
         release.set()
         assert wait_until(lambda: svc.counters.get("handler_errors") == 1)
         assert handled == [0, 3]

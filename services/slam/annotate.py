@@ -1,0 +1,261 @@
+"""Offline annotator: add SLAM keypoints to the simulator's dataset shards, through the live code path.
+
+For each shard ``<split>/shard_XXXXX.npz`` it regenerates every sequence's city
+(``sim.city.generate(style, city_seed)``), re-renders all ``F`` frames of ``frame_poses`` at the SLAM
+resolution, runs :class:`services.slam.core.SlamCore` over them exactly as the node does (one core per
+sequence, frames in order), and writes the keypoints of each moment ``t`` (frame ``t*sub + sub - 1``)
+to the sidecar ``shard_XXXXX.kp.npz`` (docs/CONTRACTS.md):
+
+``kp_world`` float32 (S, T, N, 3), ``kp_window`` float32 (S, T, N, 3), ``kp_valid`` bool (S, T, N),
+``kp_sigma`` float32 (S, T, N), ``kp_track`` int64 (S, T, N); plus ``kp_meta`` (a JSON string: SLAM
+image size, tracker config, render check).
+
+The first moment of each sequence is checked against the shard: the regenerated 224x224 render must
+match the stored image (mean absolute difference below :data:`RENDER_CHECK_MAX`), otherwise the
+shard is skipped with an error (the city or the renderer changed since the dataset was written).
+
+Resumable: existing sidecars are skipped. Run as ``python -m services.slam.annotate DATASET_DIR`` or
+``vgf-slam annotate DATASET_DIR``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+
+from services.slam.config import TrackerConfig
+from services.slam.core import SlamCore
+
+log = logging.getLogger("vgf.slam.annotate")
+
+DEFAULT_SLAM_SIZE = (640, 480)
+"""SLAM image size used for the annotation (and the live node's recommended camera frame)."""
+RENDER_CHECK_MAX = 3.0
+"""Largest mean absolute RGB difference (0-255) between the stored and the regenerated image."""
+SPLITS = ("val", "test", "train")
+
+
+def sidecar_path(shard: Path) -> Path:
+    return shard.with_name(shard.name.replace(".npz", ".kp.npz"))
+
+
+def hfov_from_intrinsics(intrinsics: np.ndarray, width: int) -> float:
+    """Horizontal field of view (degrees) of ``(fx, fy, cx, cy)`` on an image ``width`` pixels wide."""
+    return float(np.degrees(2.0 * np.arctan((width / 2.0) / float(intrinsics[0]))))
+
+
+class _CityCache:
+    def __init__(self, city_kwargs: dict) -> None:
+        self.kwargs = city_kwargs
+        self.key = None
+        self.city = None
+
+    def get(self, style: str, seed: int):
+        from sim import city as simcity
+
+        if self.key != (style, seed):
+            self.city = simcity.generate(style, int(seed), **self.kwargs)
+            self.key = (style, seed)
+        return self.city
+
+
+def annotate_sequence(city, frame_poses: np.ndarray, drone_pose: np.ndarray, hfov_deg: float, T: int,
+                      config: TrackerConfig, size=DEFAULT_SLAM_SIZE) -> dict[str, np.ndarray]:
+    """Keypoints at the ``T`` moments of one sequence.
+
+    Args:
+        city: the sequence's :class:`sim.city.City`.
+        frame_poses: float ``(F, 4, 4)`` camera poses of the flight at the SLAM rate.
+        drone_pose: float ``(T, 3)`` drone ``(x, y, yaw)`` at each moment (places the window).
+        hfov_deg: horizontal field of view of the camera.
+        T: moments; ``sub = F // T`` and moment ``t`` is frame ``t*sub + sub - 1``.
+        size: SLAM image ``(width, height)``.
+
+    Returns:
+        dict of ``kp_*`` arrays with a leading ``T`` axis.
+    """
+    from sim import render
+
+    F = frame_poses.shape[0]
+    sub = F // T
+    if sub < 1 or sub * T != F:
+        raise ValueError(f"frame_poses has {F} frames, not a multiple of T={T}")
+    w, h = size
+    intr = render.camera_intrinsics(w, h, hfov_deg)
+    core = SlamCore(config)
+    N = config.n_keypoints
+    out = {
+        "kp_world": np.zeros((T, N, 3), np.float32),
+        "kp_window": np.zeros((T, N, 3), np.float32),
+        "kp_valid": np.zeros((T, N), bool),
+        "kp_sigma": np.full((T, N), np.inf, np.float32),
+        "kp_track": np.full((T, N), -1, np.int64),
+    }
+    moments = {t * sub + sub - 1: t for t in range(T)}
+    for f in range(F):
+        rgb, _ = render.render(city, frame_poses[f], intr, w, h)
+        t = moments.get(f)
+        dp = tuple(float(v) for v in drone_pose[t]) if t is not None else None
+        kps = core.process(rgb, intr, frame_poses[f].astype(np.float64), dp)
+        if t is not None:
+            out["kp_world"][t] = kps.world
+            out["kp_window"][t] = kps.window
+            out["kp_valid"][t] = kps.valid
+            out["kp_sigma"][t] = kps.sigma
+            out["kp_track"][t] = kps.track
+    return out
+
+
+def annotate_shard(shard: Path, config: TrackerConfig, size=DEFAULT_SLAM_SIZE, city_kwargs: dict | None = None,
+                   progress=None) -> dict:
+    """Write the sidecar of one shard (atomically). Returns a summary dict."""
+    from sim import render
+
+    t0 = time.perf_counter()
+    data = np.load(shard, allow_pickle=False)
+    S, T = data["images"].shape[:2]
+    intr224 = data["intrinsics"]
+    cache = _CityCache(city_kwargs or {})
+    N = config.n_keypoints
+    res = {
+        "kp_world": np.zeros((S, T, N, 3), np.float32),
+        "kp_window": np.zeros((S, T, N, 3), np.float32),
+        "kp_valid": np.zeros((S, T, N), bool),
+        "kp_sigma": np.full((S, T, N), np.inf, np.float32),
+        "kp_track": np.full((S, T, N), -1, np.int64),
+    }
+    checks = []
+    frame_poses = data["frame_poses"]
+    F = frame_poses.shape[1]
+    sub = F // T
+    for s in range(S):
+        city = cache.get(str(data["style"][s]), int(data["city_seed"][s]))
+        # Render check: the regenerated city must give the stored image at moment 0.
+        img_h, img_w = data["images"].shape[2:4]
+        rgb, _ = render.render(city, frame_poses[s, sub - 1].astype(np.float64), intr224[s, 0], img_w, img_h)
+        diff = float(np.abs(rgb.astype(np.float32) - data["images"][s, 0].astype(np.float32)).mean())
+        checks.append(diff)
+        if diff > RENDER_CHECK_MAX:
+            raise RuntimeError(
+                f"{shard.name} sequence {s}: regenerated render differs from the stored image "
+                f"(mean |diff| {diff:.1f} > {RENDER_CHECK_MAX}); city parameters or renderer changed"
+            )
+        hfov = hfov_from_intrinsics(intr224[s, 0], img_w)
+        seq = annotate_sequence(city, frame_poses[s].astype(np.float64), data["drone_pose"][s], hfov, T, config,
+                                size)
+        for k, v in seq.items():
+            res[k][s] = v
+        if progress is not None:
+            progress(1)
+    meta = {"slam_size": list(size), "tracker": config.to_dict(), "render_check_max_diff": max(checks),
+            "seconds": time.perf_counter() - t0}
+    res["kp_meta"] = np.array(json.dumps(meta, default=str))
+    out = sidecar_path(shard)
+    tmp = out.with_name(out.name + ".tmp.npz")
+    np.savez_compressed(tmp, **res)
+    os.replace(tmp, out)
+    valid = res["kp_valid"]
+    return {"shard": str(shard), "sequences": S, "seconds": meta["seconds"],
+            "mean_valid": float(valid.sum(axis=-1).mean()), "render_diff": max(checks)}
+
+
+def _worker(args):
+    shard, cfg_dict, size, city_kwargs = args
+    import cv2
+
+    cv2.setNumThreads(1)
+    return annotate_shard(Path(shard), TrackerConfig(**cfg_dict), tuple(size), city_kwargs)
+
+
+def find_shards(dataset: Path, splits=SPLITS, max_shards: dict[str, int] | None = None) -> list[Path]:
+    shards = []
+    for split in splits:
+        files = sorted(p for p in (dataset / split).glob("shard_*.npz") if not p.name.endswith(".kp.npz")
+                       and ".tmp" not in p.name)
+        if max_shards and split in max_shards:
+            files = files[: max_shards[split]]
+        shards += files
+    return shards
+
+
+def _city_kwargs(dataset: Path) -> dict:
+    """City generation parameters recorded in the manifest (size, render resolution), if any."""
+    man = dataset / "manifest.json"
+    if not man.exists():
+        return {}
+    m = json.loads(man.read_text())
+    src = m.get("city", m)
+    kw = {}
+    for key in ("size_m", "render_res"):
+        for cand in (key, f"city_{key}"):
+            if isinstance(src, dict) and src.get(cand) is not None:
+                kw[key] = float(src[cand])
+                break
+    return kw
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="vgf-slam annotate", description=__doc__.split("\n\n")[0])
+    ap.add_argument("dataset", type=Path, help="dataset folder with manifest.json and train/ val/ test/")
+    ap.add_argument("--splits", default=",".join(SPLITS), help="comma-separated splits, in order (default %(default)s)")
+    ap.add_argument("--size", default="x".join(map(str, DEFAULT_SLAM_SIZE)), help="SLAM image WxH (default %(default)s)")
+    ap.add_argument("--max-shards", default="", help="cap per split, e.g. train=4 (default: all)")
+    ap.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    ap.add_argument("--overwrite", action="store_true", help="redo shards that already have a sidecar")
+    ap.add_argument("--config", type=Path, help="JSON file of TrackerConfig fields")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    from tqdm import tqdm
+
+    w, h = (int(v) for v in args.size.lower().split("x"))
+    cfg = TrackerConfig(**json.loads(args.config.read_text())) if args.config else TrackerConfig()
+    caps = {k: int(v) for k, v in (kv.split("=") for kv in args.max_shards.split(",") if kv)}
+    shards = find_shards(args.dataset, tuple(s for s in args.splits.split(",") if s), caps)
+    todo = [s for s in shards if args.overwrite or not sidecar_path(s).exists()]
+    log.info("%d shards, %d to annotate at %dx%d (%d skipped: sidecar exists)", len(shards), len(todo), w, h,
+             len(shards) - len(todo))
+    city_kwargs = _city_kwargs(args.dataset)
+    t0 = time.perf_counter()
+    failed = 0
+    if args.workers <= 1:
+        import cv2
+
+        cv2.setNumThreads(1)
+        n_seq = 0
+        for s in todo:
+            with np.load(s) as d:
+                n_seq += d["style"].shape[0]
+        with tqdm(total=n_seq, unit="seq", desc="annotate") as bar:
+            for s in todo:
+                try:
+                    r = annotate_shard(s, cfg, (w, h), city_kwargs, progress=bar.update)
+                    log.info("%s: %d sequences in %.1f s, %.1f keypoints per moment", s.name, r["sequences"],
+                             r["seconds"], r["mean_valid"])
+                except Exception as e:  # one bad shard must not stop the run
+                    failed += 1
+                    log.error("%s: %s", s, e)
+    else:
+        with ProcessPoolExecutor(args.workers) as ex, tqdm(total=len(todo), unit="shard", desc="annotate") as bar:
+            futs = {ex.submit(_worker, (str(s), cfg.to_dict(), (w, h), city_kwargs)): s for s in todo}
+            for fut in as_completed(futs):
+                try:
+                    r = fut.result()
+                    log.info("%s: %d sequences in %.1f s", Path(r["shard"]).name, r["sequences"], r["seconds"])
+                except Exception as e:
+                    failed += 1
+                    log.error("%s: %s", futs[fut], e)
+                bar.update(1)
+    log.info("done: %d shards in %.1f s, %d failed", len(todo) - failed, time.perf_counter() - t0, failed)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,314 @@
+"""Training / validation / test shards of simulated flights (format: docs/CONTRACTS.md, "Dataset shards").
+
+A dataset folder holds ``manifest.json`` and ``train/``, ``val/``, ``test/`` with ``shard_00000.npz``, ...
+Each shard is one procedural city (its style cycles through the split's styles, its seed is derived
+from the dataset seed, the split and the shard index) and ``S`` sequences flown in it. A sequence is
+a flight of ``T * sub`` frames; at each of its ``T`` moments (frame ``t * sub + sub - 1``) the shard
+stores the rendered image and depth, the poses, and the true and prior windows ahead of the drone.
+The prior is the city's true navigation map after :func:`sim.disturb.disturb` with the sequence's
+target share (fixed, or drawn uniformly from a range).
+
+Writing is resumable: a shard is written to a temporary file and renamed, and shards already present
+are skipped. Everything needed to regenerate a sequence is stored: ``style``, ``city_seed``,
+``flight_seed``, ``disturb_seed`` and ``disturb_target``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zlib
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from services.mapper.window import WindowSpec, carry_index, cut_window
+from sim import city as C
+from sim.disturb import WRONG_TOL_M, disturb_city
+from sim.flight import SUB, sequence
+from sim.render import camera_intrinsics, render
+
+SPLITS = ("train", "val", "test")
+FORMAT_VERSION = 1
+
+
+@dataclass
+class DatasetConfig:
+    """What ``vgf-sim dataset`` writes."""
+
+    out: str
+    """Output folder."""
+    train_seqs: int = 300
+    val_seqs: int = 60
+    test_seqs: int = 90
+    T: int = 8
+    """Moments per sequence."""
+    sub: int = SUB
+    """Frames per moment (the SLAM rate is ``fps``; a moment is every ``sub`` frames)."""
+    seqs_per_shard: int = 10
+    train_disturb: tuple[float, float] = (0.1, 0.6)
+    """Target share of wrong prior cells for training: ``(lo, hi)`` drawn uniformly (lo == hi: fixed)."""
+    val_disturb: tuple[float, float] = (0.3, 0.3)
+    test_disturb: tuple[float, float] = (0.3, 0.3)
+    width: int = 224
+    height: int = 224
+    hfov_deg: float = 90.0
+    window_size: int = 20
+    window_cell: float = 2.0
+    seed: int = 0
+    size_m: float | None = None
+    """City side in metres (default: the style's default, 1024 m outdoors)."""
+    train_styles: tuple[str, ...] = C.TRAIN_STYLES
+    val_styles: tuple[str, ...] = C.VAL_STYLES
+    test_styles: tuple[str, ...] = C.TEST_STYLES
+    workers: int = 2
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in ("train_seqs", "val_seqs", "test_seqs"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"DatasetConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.T < 1 or self.sub < 1 or self.seqs_per_shard < 1:
+            raise ValueError("DatasetConfig.T, sub and seqs_per_shard must be >= 1")
+        for name in ("train_disturb", "val_disturb", "test_disturb"):
+            lo, hi = getattr(self, name)
+            if not 0.0 <= lo <= hi <= 0.8:
+                raise ValueError(f"DatasetConfig.{name} must satisfy 0 <= lo <= hi <= 0.8, got {(lo, hi)}")
+            setattr(self, name, (float(lo), float(hi)))
+        for name in ("train_styles", "val_styles", "test_styles"):
+            styles = tuple(getattr(self, name))
+            bad = [s for s in styles if s not in C.STYLES]
+            if bad or not styles:
+                raise ValueError(f"DatasetConfig.{name} has unknown or no styles: {styles}")
+            setattr(self, name, styles)
+
+    @property
+    def window(self) -> WindowSpec:
+        return WindowSpec(size=self.window_size, cell=self.window_cell)
+
+    def n_seqs(self, split: str) -> int:
+        return getattr(self, f"{split}_seqs")
+
+    def styles(self, split: str) -> tuple[str, ...]:
+        return getattr(self, f"{split}_styles")
+
+    def disturb_range(self, split: str) -> tuple[float, float]:
+        return getattr(self, f"{split}_disturb")
+
+
+def _derive(*parts) -> int:
+    """A stable 63-bit seed from ints and strings."""
+    h = 0
+    for p in parts:
+        h = zlib.crc32(str(p).encode(), h)
+        h = (h * 0x9E3779B1 + 0x7F4A7C15) & 0xFFFFFFFF
+    return int(h) | (int(zlib.crc32(repr(parts).encode())) << 31)
+
+
+@dataclass
+class ShardJob:
+    split: str
+    index: int
+    path: str
+    style: str
+    city_seed: int
+    flight_seeds: list
+    disturb_seeds: list
+    targets: list
+
+
+def plan(cfg: DatasetConfig) -> list[ShardJob]:
+    """Every shard of the dataset with its city and per-sequence seeds (deterministic in ``cfg``)."""
+    jobs = []
+    for split in SPLITS:
+        n = cfg.n_seqs(split)
+        styles = cfg.styles(split)
+        lo, hi = cfg.disturb_range(split)
+        n_shards = -(-n // cfg.seqs_per_shard)
+        for j in range(n_shards):
+            s = min(cfg.seqs_per_shard, n - j * cfg.seqs_per_shard)
+            style = styles[j % len(styles)]
+            city_seed = _derive(cfg.seed, split, j, "city") % (1 << 31)
+            rng = np.random.default_rng(_derive(cfg.seed, split, j, "seqs"))
+            targets = [float(rng.uniform(lo, hi)) if hi > lo else lo for _ in range(s)]
+            fseeds = [_derive(cfg.seed, split, j, k, "flight") % (1 << 31) for k in range(s)]
+            dseeds = [_derive(cfg.seed, split, j, k, "disturb") % (1 << 31) for k in range(s)]
+            path = os.path.join(cfg.out, split, f"shard_{j:05d}.npz")
+            jobs.append(ShardJob(split, j, path, style, city_seed, fseeds, dseeds, targets))
+    return jobs
+
+
+_CITY_CACHE: dict = {}
+
+
+def _city(style: str, seed: int, size_m: float | None) -> C.City:
+    key = (style, seed, size_m)
+    if key not in _CITY_CACHE:
+        _CITY_CACHE.clear()
+        _CITY_CACHE[key] = C.generate(style, seed, size_m=size_m)
+    return _CITY_CACHE[key]
+
+
+def make_sequence(city: C.City, flight_seed: int, disturb_seed: int, target: float, cfg: DatasetConfig) -> dict:
+    """One sequence's arrays (no leading S axis), see docs/CONTRACTS.md."""
+    spec = cfg.window
+    fl = sequence(city, flight_seed, T=cfg.T, sub=cfg.sub)
+    true = city.height_map()
+    dist = disturb_city(city, target, disturb_seed)
+    K = camera_intrinsics(cfg.width, cfg.height, cfg.hfov_deg)
+    res = city.nav_res
+    T = cfg.T
+    W = spec.size
+    out = {
+        "images": np.zeros((T, cfg.height, cfg.width, 3), np.uint8),
+        "depths": np.zeros((T, cfg.height, cfg.width), np.float16),
+        "world_T_camera": np.zeros((T, 4, 4), np.float32),
+        "intrinsics": np.tile(K, (T, 1)).astype(np.float32),
+        "drone_pose": np.zeros((T, 3), np.float32),
+        "gt_window": np.zeros((T, W, W), np.float32),
+        "prior_window": np.zeros((T, W, W), np.float32),
+        "carry_idx": np.full((T, W, W), -1, np.int32),
+        "frame_poses": fl.frame_poses.astype(np.float32),
+        "disturb_share": np.float32(dist.share),
+        "altitude": np.float32(fl.altitude),
+        "pitch": np.float32(fl.pitch),
+    }
+    prev = None
+    for t, f in enumerate(fl.moment_frames):
+        pose = fl.frame_poses[f]
+        x, y, yaw = fl.drone_poses[f]
+        rgb, depth = render(city, pose, K, cfg.width, cfg.height)
+        out["images"][t] = rgb
+        out["depths"][t] = depth.astype(np.float16)
+        out["world_T_camera"][t] = pose
+        out["drone_pose"][t] = (x, y, yaw)
+        out["gt_window"][t] = cut_window(true, city.origin, res, (x, y), yaw, spec)
+        out["prior_window"][t] = cut_window(dist.prior, city.origin, res, (x, y), yaw, spec)
+        if prev is not None:
+            out["carry_idx"][t] = carry_index(prev[:2], prev[2], (x, y), yaw, spec)
+        prev = (x, y, yaw)
+    return out
+
+
+def write_shard(job: ShardJob, cfg: DatasetConfig) -> dict:
+    """Write one shard (temp file + rename). Returns a small summary."""
+    city = _city(job.style, job.city_seed, cfg.size_m)
+    seqs = [make_sequence(city, fs, ds, tg, cfg) for fs, ds, tg in
+            zip(job.flight_seeds, job.disturb_seeds, job.targets)]
+    arrays = {k: np.stack([s[k] for s in seqs]) for k in seqs[0]}
+    S = len(seqs)
+    arrays["style"] = np.array([job.style] * S)
+    arrays["city_seed"] = np.full(S, job.city_seed, np.int64)
+    arrays["flight_seed"] = np.array(job.flight_seeds, np.int64)
+    arrays["disturb_seed"] = np.array(job.disturb_seeds, np.int64)
+    arrays["disturb_target"] = np.array(job.targets, np.float32)
+    os.makedirs(os.path.dirname(job.path), exist_ok=True)
+    tmp = job.path + f".tmp{os.getpid()}"
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
+    os.replace(tmp, job.path)
+    return {"split": job.split, "index": job.index, "n": S, "share": arrays["disturb_share"].tolist()}
+
+
+def _run_job(args) -> dict:
+    job, cfg = args
+    return write_shard(job, cfg)
+
+
+def _config_json(cfg: DatasetConfig) -> dict:
+    d = asdict(cfg)
+    d.pop("workers")
+    d.pop("out")
+    return json.loads(json.dumps(d))
+
+
+def build(cfg: DatasetConfig, progress: bool = True) -> dict:
+    """Write the whole dataset (skipping complete shards) and its manifest. Returns the manifest."""
+    os.makedirs(cfg.out, exist_ok=True)
+    mpath = os.path.join(cfg.out, "manifest.json")
+    conf = _config_json(cfg)
+    if os.path.exists(mpath):
+        with open(mpath) as f:
+            old = json.load(f)
+        if old.get("config") != conf:
+            raise ValueError(f"{mpath} was written with another configuration; use another --out or remove it")
+    jobs = plan(cfg)
+    todo = [j for j in jobs if not os.path.exists(j.path)]
+    _write_manifest(cfg, jobs, mpath, complete=False)
+    total = sum(len(j.targets) for j in todo)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, unit="seq", desc=f"vgf-sim dataset -> {cfg.out}", smoothing=0.05)
+    try:
+        if cfg.workers <= 1 or len(todo) <= 1:
+            for j in todo:
+                s = write_shard(j, cfg)
+                if bar:
+                    bar.update(s["n"])
+        else:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("fork" if hasattr(os, "fork") else "spawn")
+            with ctx.Pool(cfg.workers, maxtasksperchild=8) as pool:
+                for s in pool.imap_unordered(_run_job, [(j, cfg) for j in todo]):
+                    if bar:
+                        bar.update(s["n"])
+    finally:
+        if bar:
+            bar.close()
+    return _write_manifest(cfg, jobs, mpath, complete=True)
+
+
+def _write_manifest(cfg: DatasetConfig, jobs: list[ShardJob], path: str, complete: bool) -> dict:
+    splits = {}
+    for split in SPLITS:
+        sj = [j for j in jobs if j.split == split]
+        shares = []
+        if complete:
+            for j in sj:
+                with np.load(j.path) as z:
+                    shares.extend(z["disturb_share"].tolist())
+        lo, hi = cfg.disturb_range(split)
+        splits[split] = {
+            "n_sequences": sum(len(j.targets) for j in sj),
+            "n_shards": len(sj),
+            "n_moments": sum(len(j.targets) for j in sj) * cfg.T,
+            "n_frames": sum(len(j.targets) for j in sj) * cfg.T * cfg.sub,
+            "styles": list(cfg.styles(split)),
+            "disturb_target": {"low": lo, "high": hi, "distribution": "uniform" if hi > lo else "fixed"},
+            "disturb_share_achieved": ({"mean": float(np.mean(shares)), "min": float(np.min(shares)),
+                                        "max": float(np.max(shares))} if shares else None),
+            "shards": [{"file": os.path.relpath(j.path, cfg.out), "style": j.style, "city_seed": j.city_seed,
+                        "n": len(j.targets)} for j in sj],
+        }
+    man = {
+        "format": "vgfnav-sim-dataset", "version": FORMAT_VERSION, "complete": complete,
+        "T": cfg.T, "sub": cfg.sub, "moment_frame": "t * sub + sub - 1",
+        "image": {"width": cfg.width, "height": cfg.height, "hfov_deg": cfg.hfov_deg,
+                  "intrinsics": camera_intrinsics(cfg.width, cfg.height, cfg.hfov_deg).tolist()},
+        "window": {"size": cfg.window_size, "cell": cfg.window_cell},
+        "map_res": C.OUTDOOR_NAV_RES, "wrong_tol_m": WRONG_TOL_M,
+        "styles": {"train": list(C.TRAIN_STYLES), "val": list(C.VAL_STYLES), "test": list(C.TEST_STYLES)},
+        "splits": splits, "config": _config_json(cfg),
+    }
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(man, f, indent=1)
+    os.replace(tmp, path)
+    return man
+
+
+def load_shard(path: str) -> dict:
+    """All arrays of a shard as a dict (loaded into memory)."""
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def shard_paths(root: str, split: str) -> list[str]:
+    d = os.path.join(root, split)
+    if not os.path.isdir(d):
+        return []
+    return sorted(os.path.join(d, f) for f in os.listdir(d) if f.startswith("shard_") and f.endswith(".npz")
+                  and not f.endswith(".kp.npz"))

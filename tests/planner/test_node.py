@@ -1,0 +1,113 @@
+"""The planner node on the FakeBus: real codec, no Zenoh."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from proto import Goal, HeightMap, HeightMapTile, Path, Pose, Status, keys
+from services.planner.config import PlannerConfig
+from services.planner.node import PlannerNode
+from services.runtime.config import RuntimeConfig
+from services.runtime.testing import FakeBus
+
+D = "d1"
+RES = 2.0
+
+
+def make(drone_id: str | None = D) -> tuple[FakeBus, PlannerNode]:
+    bus = FakeBus("planner", "t0", drone_id)
+    cfg = PlannerConfig(runtime=RuntimeConfig(service="planner", instance="t0", drone_id=drone_id))
+    return bus, PlannerNode(bus, cfg)
+
+
+def prior(h: int = 30, w: int = 40, drone: str = D) -> HeightMap:
+    heights = np.zeros((h, w), dtype=np.float32)
+    return HeightMap(
+        drone_id=drone, version=1, x0=0.0, y0=0.0, res=RES, heights=heights,
+        confidence=np.ones((h, w), dtype=np.float32),
+    )  # fmt: skip
+
+
+def tile(heights: np.ndarray, row0: int, col0: int, **over) -> HeightMapTile:  # type: ignore[no-untyped-def]
+    fields = dict(
+        drone_id=D, version=2, x0=0.0, y0=0.0, res=RES, grid_rows=30, grid_cols=40, row0=row0, col0=col0,
+        heights=heights.astype(np.float32), confidence=np.ones(heights.shape, dtype=np.float32),
+    )  # fmt: skip
+    fields.update(over)
+    return HeightMapTile(**fields)
+
+
+def paths(bus: FakeBus) -> list[Path]:
+    return bus.messages(keys.path_key(D), Path)
+
+
+def start_planning(bus: FakeBus) -> None:
+    bus.inject(keys.prior_key(D), prior())
+    bus.inject(keys.pose_key(D), Pose(drone_id=D, seq=1, x=1.0, y=1.0, z=20.0, yaw=0.0))
+    bus.inject(keys.goal_key(D), Goal(drone_id=D, goal_id=7, x=79.0, y=1.0, z=20.0))
+
+
+def test_goal_pose_and_map_give_a_path() -> None:
+    bus, _node = make()
+    start_planning(bus)
+    [path] = paths(bus)
+    assert path.status == "ok" and path.goal_id == 7
+    assert path.cost == 39 * RES
+    assert path.waypoints[0].tolist() == [1.0, 1.0, 20.0] and path.waypoints[-1].tolist() == [79.0, 1.0, 20.0]
+
+
+def test_tile_on_the_path_replans_and_publishes() -> None:
+    bus, _node = make()
+    start_planning(bus)
+    wall = np.full((5, 3), 50.0)
+    bus.inject(keys.update_key(D), tile(wall, 0, 20))
+    first, second = paths(bus)
+    assert second.plan_seq > first.plan_seq and second.map_version == 2
+    assert second.status == "ok" and second.cost > first.cost
+    cols = np.floor(second.waypoints[:, 0] / RES).astype(int)
+    rows = np.floor(second.waypoints[:, 1] / RES).astype(int)
+    assert not np.any((rows < 6) & (cols >= 19) & (cols <= 23))  # around the wall and its inflation
+
+
+def test_unchanged_plan_is_not_republished() -> None:
+    bus, _node = make()
+    start_planning(bus)
+    bus.inject(keys.update_key(D), tile(np.zeros((3, 3)), 20, 5))  # far away, nothing changes
+    bus.inject(keys.pose_key(D), Pose(drone_id=D, seq=2, x=1.2, y=1.3, z=20.0, yaw=0.0))  # same cell
+    assert len(paths(bus)) == 1
+
+
+def test_bad_tile_is_rejected_and_the_map_kept() -> None:
+    bus, node = make()
+    start_planning(bus)
+    bus.inject(keys.update_key(D), tile(np.full((5, 3), 50.0), 0, 20, res=1.0))
+    bus.inject(keys.update_key(D), tile(np.full((5, 3), 50.0), 0, 20, x0=10.0))
+    bus.inject(keys.update_key(D), tile(np.full((5, 3), 50.0), 0, 20, grid_rows=31))
+    assert len(paths(bus)) == 1
+    [status] = bus.query(bus.status_key, Status)
+    assert status.counters["tiles_rejected"] == 3
+    assert node.cores[D].counters.tiles == 0
+
+
+def test_no_path_is_published_with_infinite_cost() -> None:
+    bus, _node = make()
+    start_planning(bus)
+    bus.inject(keys.update_key(D), tile(np.full((30, 2), 50.0), 0, 20))
+    last = paths(bus)[-1]
+    assert last.status == "no-path" and math.isinf(last.cost) and last.waypoints.shape == (0, 3)
+    [status] = bus.query(bus.status_key, Status)
+    assert status.counters["no_path"] == 1 and status.counters["plans_published"] == 2
+    assert f"{D}.replan_ms" in status.metrics
+
+
+def test_serves_every_drone_without_a_drone_id() -> None:
+    bus, node = make(None)
+    for drone in ("a1", "b2"):
+        bus.inject(keys.prior_key(drone), prior(drone=drone))
+        bus.inject(keys.pose_key(drone), Pose(drone_id=drone, seq=1, x=1.0, y=1.0, z=20.0, yaw=0.0))
+    bus.inject(keys.goal_key("b2"), Goal(drone_id="b2", goal_id=1, x=41.0, y=41.0, z=20.0))
+    assert len(bus.messages(keys.path_key("b2"), Path)) == 1
+    assert bus.messages(keys.path_key("a1"), Path) == []
+    assert set(node.cores) == {"a1", "b2"}
