@@ -177,7 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     if "replan_speedup_vs_astar" in results:
         ok_speed = results["replan_speedup_vs_astar"] >= 10
         ok_time = results["replan_7x7_ms_512"] < 5
-        print(f"targets: speedup >= 10: {'yes' if ok_speed else 'NO'}; replan_7x7_ms_512 < 5: {'yes' if ok_time else 'NO'}")
+        yes = {True: "yes", False: "NO"}
+        print(f"targets: speedup >= 10: {yes[ok_speed]}; replan_7x7_ms_512 < 5: {yes[ok_time]}")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         config = {"reps": reps, "ahead_cells": args.ahead, "seed": args.seed}

@@ -93,7 +93,12 @@ def bench_vo_sim(n_frames: int, size=DEFAULT_SLAM_SIZE):
     intr = render.camera_intrinsics(w, h)
     images = [render.render(city, p, intr, w, h)[0] for p in fl.frame_poses]
     est, gt, ids = run_vo(images, intr, fl.frame_poses, TrackerConfig(mode="vo", n_features=1500))
-    return geo.ate_rmse(est, gt), len(ids), n_frames, float(np.linalg.norm(gt[-1] - gt[0])) if len(gt) else 0.0
+    return (
+        geo.ate_rmse(est, gt),
+        len(ids),
+        n_frames,
+        float(np.linalg.norm(gt[-1] - gt[0])) if len(gt) else 0.0,
+    )
 
 
 def bench_vo_kitti(max_frames: int | None):
@@ -132,21 +137,37 @@ def main(argv=None) -> int:
     res["vo_ate_rmse_m_sim"] = ate_sim
     ate_k, nk_ok, nk_all, fps_k = bench_vo_kitti(25 if args.quick else None)
     res["vo_ate_rmse_m_kitti"] = ate_k
-    res["config"] = {"quick": bool(args.quick), "frames_per_flight": n_frames, "altitudes_m": list(ALTITUDES),
-                     "default_slam_size": list(DEFAULT_SLAM_SIZE), "vo_sim_frames": n_all,
-                     "vo_sim_tracked": n_ok, "vo_sim_path_m": path_len, "kitti_frames": nk_all,
-                     "kitti_tracked": nk_ok, "kitti_vo_fps": fps_k}
+    res["config"] = {
+        "quick": bool(args.quick),
+        "frames_per_flight": n_frames,
+        "altitudes_m": list(ALTITUDES),
+        "default_slam_size": list(DEFAULT_SLAM_SIZE),
+        "vo_sim_frames": n_all,
+        "vo_sim_tracked": n_ok,
+        "vo_sim_path_m": path_len,
+        "kitti_frames": nk_all,
+        "kitti_tracked": nk_ok,
+        "kitti_vo_fps": fps_k,
+    }
 
     print("SLAM keypoint error vs exact depth (metres)")
     print(f"{'size':>9} {'altitude':>8} {'median':>8} {'p90':>8} {'n':>6}")
     for r in rows:
         print(f"{r[0]:>9} {r[1]:>8} {r[2]:8.3f} {r[3]:8.3f} {r[4]:6d}")
     print()
-    for k in ("fps_224", "fps_640x480", "kp_err_median_m", "kp_err_p90_m", "vo_ate_rmse_m_sim",
-              "vo_ate_rmse_m_kitti"):
+    for k in (
+        "fps_224",
+        "fps_640x480",
+        "kp_err_median_m",
+        "kp_err_p90_m",
+        "vo_ate_rmse_m_sim",
+        "vo_ate_rmse_m_kitti",
+    ):
         print(f"{k:>22}: {res[k]:.3f}")
-    print(f"{'':>22}  (VO sim: {n_ok}/{n_all} frames tracked over {path_len:.0f} m; "
-          f"KITTI: {nk_ok}/{nk_all} frames at {fps_k:.1f} fps)")
+    print(
+        f"{'':>22}  (VO sim: {n_ok}/{n_all} frames tracked over {path_len:.0f} m; "
+        f"KITTI: {nk_ok}/{nk_all} frames at {fps_k:.1f} fps)"
+    )
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(res, indent=2))

@@ -39,9 +39,20 @@ FURNITURE = 12
 FLOOR = 13  # indoor floor
 
 SEMANTIC_NAMES = {
-    GROUND: "ground", ROAD: "road", MARKING: "marking", SIDEWALK: "sidewalk", BUILDING: "building",
-    TREE: "tree", LIGHT: "light", WATER: "water", PARK: "park", PLAZA: "plaza", HILL: "hill",
-    WALL: "wall", FURNITURE: "furniture", FLOOR: "floor",
+    GROUND: "ground",
+    ROAD: "road",
+    MARKING: "marking",
+    SIDEWALK: "sidewalk",
+    BUILDING: "building",
+    TREE: "tree",
+    LIGHT: "light",
+    WATER: "water",
+    PARK: "park",
+    PLAZA: "plaza",
+    HILL: "hill",
+    WALL: "wall",
+    FURNITURE: "furniture",
+    FLOOR: "floor",
 }
 
 # --- building materials (facade look in the renderer) ------------------------------------------------
@@ -75,6 +86,8 @@ INDOOR_CEILING_M = 2.8
 
 BLOCK = 8
 """Fine cells per side of a block of the renderer's per-block max-height map."""
+SUPER_BLOCK = 64
+"""Fine cells per side of a super block (the numba renderer's coarser skip level); a multiple of BLOCK."""
 
 
 @dataclass
@@ -125,7 +138,9 @@ class City:
     def _factor(self, res: float) -> int:
         k = int(round(res / self.res))
         if k < 1 or abs(k * self.res - res) > 1e-6 * res:
-            raise ValueError(f"res must be an integer multiple of the render resolution {self.res}, got {res}")
+            raise ValueError(
+                f"res must be an integer multiple of the render resolution {self.res}, got {res}"
+            )
         H, W = self.heights.shape
         if H % k or W % k:
             raise ValueError(f"map of {H}x{W} cells does not divide into {k}x{k} blocks")
@@ -151,8 +166,16 @@ class City:
         if mkey not in self._maps:
             k = self._factor(res)
             H, W = self.heights.shape
-            h = self.heights.reshape(H // k, k, W // k, k).transpose(0, 2, 1, 3).reshape(H // k, W // k, k * k)
-            ins = self.instance.reshape(H // k, k, W // k, k).transpose(0, 2, 1, 3).reshape(H // k, W // k, k * k)
+            h = (
+                self.heights.reshape(H // k, k, W // k, k)
+                .transpose(0, 2, 1, 3)
+                .reshape(H // k, W // k, k * k)
+            )
+            ins = (
+                self.instance.reshape(H // k, k, W // k, k)
+                .transpose(0, 2, 1, 3)
+                .reshape(H // k, W // k, k * k)
+            )
             # Prefer building cells: lift them above any non-building cell of the block.
             key = h + np.where(ins > 0, 1e4, 0.0).astype(np.float32)
             a = np.argmax(key, axis=2)
@@ -189,6 +212,17 @@ class City:
         return np.ascontiguousarray(pad.reshape(hb, BLOCK, wb, BLOCK).max(axis=(1, 3)))
 
     @cached_property
+    def super_max(self) -> np.ndarray:
+        """float32: max height of each ``SUPER_BLOCK x SUPER_BLOCK`` block of fine cells."""
+        H, W = self.heights.shape
+        k = SUPER_BLOCK // BLOCK
+        bm = self.block_max
+        hb, wb = -(-bm.shape[0] // k), -(-bm.shape[1] // k)
+        pad = np.zeros((hb * k, wb * k), dtype=np.float32)
+        pad[: bm.shape[0], : bm.shape[1]] = bm
+        return np.ascontiguousarray(pad.reshape(hb, k, wb, k).max(axis=(1, 3)))
+
+    @cached_property
     def shadow_height(self) -> np.ndarray:
         """float32 (H, W): a point above cell (r, c) at height z is in the sun iff ``z >= shadow_height``.
 
@@ -210,10 +244,18 @@ class City:
     def to_npz(self, path: str) -> None:
         """Save the true navigation map and the city's layers (``vgf-sim city``)."""
         np.savez_compressed(
-            path, heights=self.height_map(), origin=np.array(self.origin, dtype=np.float64),
-            res=np.float64(self.nav_res), fine_heights=self.heights, fine_res=np.float64(self.res),
-            semantic=self.semantic, instance=self.instance, style=np.array(self.style), seed=np.int64(self.seed),
-            graph_nodes=self.graph_nodes, graph_edges=self.graph_edges,
+            path,
+            heights=self.height_map(),
+            origin=np.array(self.origin, dtype=np.float64),
+            res=np.float64(self.nav_res),
+            fine_heights=self.heights,
+            fine_res=np.float64(self.res),
+            semantic=self.semantic,
+            instance=self.instance,
+            style=np.array(self.style),
+            seed=np.int64(self.seed),
+            graph_nodes=self.graph_nodes,
+            graph_edges=self.graph_edges,
         )
 
 
@@ -260,22 +302,110 @@ class _StyleParams:
 
 
 _PARAMS = {
-    "highrise_grid": _StyleParams((60, 90), (45, 70), (14, 20), (18, 32), (0, 1.5), (0.14, 0.32, 0.54), 170,
-                                  (0.35, 0.2, 0.1, 0.35), 0.04, 0.25, 0.3, materials=(0.35, 0.3, 0.25, 0.1)),
-    "downtown_mixed": _StyleParams((80, 120), (80, 120), (16, 24), (20, 40), (0, 3), (0.3, 0.36, 0.34), 200,
-                                   (0.35, 0.2, 0.2, 0.25), 0.1, 0.4, 0.6, centre=1.5, materials=(0.35, 0.35, 0.15, 0.15)),
-    "sprawl_blocks": _StyleParams((130, 210), (120, 200), (18, 26), (35, 65), (4, 10), (0.5, 0.38, 0.12), 60,
-                                  (0.5, 0.3, 0.15, 0.05), 0.12, 0.35, 0.5, parking_p=0.2,
-                                  materials=(0.45, 0.1, 0.15, 0.3)),
-    "midrise_trees": _StyleParams((60, 100), (60, 100), (12, 18), (18, 30), (2, 5), (0.22, 0.52, 0.26), 80,
-                                  (0.4, 0.25, 0.25, 0.1), 0.12, 0.85, 2.5, materials=(0.4, 0.2, 0.1, 0.3)),
-    "lowrise_water": _StyleParams((45, 80), (45, 80), (8, 14), (14, 26), (0, 2), (0.6, 0.32, 0.08), 45,
-                                  (0.3, 0.25, 0.45, 0.0), 0.1, 0.4, 1.2, water=True, materials=(0.15, 0.05, 0.4, 0.4)),
-    "skyscraper_cluster": _StyleParams((90, 140), (90, 140), (20, 34), (30, 60), (3, 8), (0.45, 0.17, 0.38), 280,
-                                       (0.4, 0.1, 0.0, 0.5), 0.08, 0.5, 0.5, centre=2.5, parking_p=0.15,
-                                       materials=(0.3, 0.5, 0.05, 0.15)),
-    "irregular_hills": _StyleParams((0, 0), (0, 0), (10, 16), (16, 30), (1, 3), (0.35, 0.42, 0.23), 90,
-                                    (0.4, 0.25, 0.15, 0.2), 0.1, 0.5, 1.0, irregular=True, hills=True),
+    "highrise_grid": _StyleParams(
+        (60, 90),
+        (45, 70),
+        (14, 20),
+        (18, 32),
+        (0, 1.5),
+        (0.14, 0.32, 0.54),
+        170,
+        (0.35, 0.2, 0.1, 0.35),
+        0.04,
+        0.25,
+        0.3,
+        materials=(0.35, 0.3, 0.25, 0.1),
+    ),
+    "downtown_mixed": _StyleParams(
+        (80, 120),
+        (80, 120),
+        (16, 24),
+        (20, 40),
+        (0, 3),
+        (0.3, 0.36, 0.34),
+        200,
+        (0.35, 0.2, 0.2, 0.25),
+        0.1,
+        0.4,
+        0.6,
+        centre=1.5,
+        materials=(0.35, 0.35, 0.15, 0.15),
+    ),
+    "sprawl_blocks": _StyleParams(
+        (130, 210),
+        (120, 200),
+        (18, 26),
+        (35, 65),
+        (4, 10),
+        (0.5, 0.38, 0.12),
+        60,
+        (0.5, 0.3, 0.15, 0.05),
+        0.12,
+        0.35,
+        0.5,
+        parking_p=0.2,
+        materials=(0.45, 0.1, 0.15, 0.3),
+    ),
+    "midrise_trees": _StyleParams(
+        (60, 100),
+        (60, 100),
+        (12, 18),
+        (18, 30),
+        (2, 5),
+        (0.22, 0.52, 0.26),
+        80,
+        (0.4, 0.25, 0.25, 0.1),
+        0.12,
+        0.85,
+        2.5,
+        materials=(0.4, 0.2, 0.1, 0.3),
+    ),
+    "lowrise_water": _StyleParams(
+        (45, 80),
+        (45, 80),
+        (8, 14),
+        (14, 26),
+        (0, 2),
+        (0.6, 0.32, 0.08),
+        45,
+        (0.3, 0.25, 0.45, 0.0),
+        0.1,
+        0.4,
+        1.2,
+        water=True,
+        materials=(0.15, 0.05, 0.4, 0.4),
+    ),
+    "skyscraper_cluster": _StyleParams(
+        (90, 140),
+        (90, 140),
+        (20, 34),
+        (30, 60),
+        (3, 8),
+        (0.45, 0.17, 0.38),
+        280,
+        (0.4, 0.1, 0.0, 0.5),
+        0.08,
+        0.5,
+        0.5,
+        centre=2.5,
+        parking_p=0.15,
+        materials=(0.3, 0.5, 0.05, 0.15),
+    ),
+    "irregular_hills": _StyleParams(
+        (0, 0),
+        (0, 0),
+        (10, 16),
+        (16, 30),
+        (1, 3),
+        (0.35, 0.42, 0.23),
+        90,
+        (0.4, 0.25, 0.15, 0.2),
+        0.1,
+        0.5,
+        1.0,
+        irregular=True,
+        hills=True,
+    ),
 }
 
 _PALETTES = {
@@ -320,8 +450,15 @@ class _Canvas:
         self.materials.append(mat)
         return len(self.colors) - 1
 
-    def put(self, sl: tuple[slice, slice], height: float, sem: int, inst: int = 0,
-            mask: np.ndarray | None = None, occupy: bool = True) -> None:
+    def put(
+        self,
+        sl: tuple[slice, slice],
+        height: float,
+        sem: int,
+        inst: int = 0,
+        mask: np.ndarray | None = None,
+        occupy: bool = True,
+    ) -> None:
         h = self.h[sl]
         if mask is None:
             mask = np.ones(h.shape, dtype=bool)
@@ -348,12 +485,23 @@ class _Canvas:
         self.h[sl] = np.where(m, crown, cur).astype(np.float32)
         self.sem[sl] = np.where(m, TREE, self.sem[sl])
 
-    def finish(self, style: str, seed: int, nav_res: float, sun, nodes, edges, indoor=False, ceiling=None) -> City:
+    def finish(
+        self, style: str, seed: int, nav_res: float, sun, nodes, edges, indoor=False, ceiling=None
+    ) -> City:
         return City(
-            style=style, seed=int(seed), res=self.res, origin=(float(self.origin[0]), float(self.origin[1])),
-            heights=np.ascontiguousarray(self.h, dtype=np.float32), semantic=self.sem, instance=self.inst,
-            colors=np.stack(self.colors).astype(np.uint8), material=np.array(self.materials, dtype=np.uint8),
-            nav_res=nav_res, indoor=indoor, ceiling=ceiling, sun=sun,
+            style=style,
+            seed=int(seed),
+            res=self.res,
+            origin=(float(self.origin[0]), float(self.origin[1])),
+            heights=np.ascontiguousarray(self.h, dtype=np.float32),
+            semantic=self.sem,
+            instance=self.inst,
+            colors=np.stack(self.colors).astype(np.uint8),
+            material=np.array(self.materials, dtype=np.uint8),
+            nav_res=nav_res,
+            indoor=indoor,
+            ceiling=ceiling,
+            sun=sun,
             graph_nodes=np.asarray(nodes, dtype=np.float64).reshape(-1, 2),
             graph_edges=np.asarray(edges, dtype=np.int64).reshape(-1, 2),
         )
@@ -404,7 +552,10 @@ def generate(style: str, seed: int, size_m: float | None = None, render_res: flo
 
 # --- street layouts -------------------------------------------------------------------------------------
 
-def _intervals(size: float, block: tuple[float, float], street: tuple[float, float], rng) -> tuple[list, list]:
+
+def _intervals(
+    size: float, block: tuple[float, float], street: tuple[float, float], rng
+) -> tuple[list, list]:
     """Alternate streets and blocks along one axis: (streets [(a, b)], blocks [(a, b)])."""
     streets, blocks = [], []
     x = -rng.uniform(0.2, 0.8) * block[1]
@@ -538,7 +689,9 @@ def _split_lots(xa, xb, ya, yb, lot, rng, depth=0) -> list:
     f = rng.uniform(0.35, 0.65)
     if w >= h:
         xm = xa + f * w
-        return _split_lots(xa, xm, ya, yb, lot, rng, depth + 1) + _split_lots(xm, xb, ya, yb, lot, rng, depth + 1)
+        return _split_lots(xa, xm, ya, yb, lot, rng, depth + 1) + _split_lots(
+            xm, xb, ya, yb, lot, rng, depth + 1
+        )
     ym = ya + f * h
     return _split_lots(xa, xb, ya, ym, lot, rng, depth + 1) + _split_lots(xa, xb, ym, yb, lot, rng, depth + 1)
 
@@ -579,7 +732,9 @@ def _irregular_layout(cv: _Canvas, p: _StyleParams, size: float, rng):
     for i in np.nonzero(inside)[0]:
         remap[i] = len(nodes)
         nodes.append(tuple(verts[i]))
-    edges = [(remap[a], remap[b]) for a, b in vor.ridge_vertices if a >= 0 and b >= 0 and inside[a] and inside[b]]
+    edges = [
+        (remap[a], remap[b]) for a, b in vor.ridge_vertices if a >= 0 and b >= 0 and inside[a] and inside[b]
+    ]
     # sidewalk trees: sample points in the sidewalk band
     cand = np.argwhere(side)
     n_trees = int(len(cand) * (cv.res**2) / 60.0 * p.street_trees)
@@ -610,6 +765,7 @@ def _hills(cv: _Canvas, size: float, rng) -> None:
 
 # --- buildings ------------------------------------------------------------------------------------------
 
+
 def _sample_height(p: _StyleParams, rng, centre_w: float) -> float:
     lo, mid, hi = p.height_p
     if p.centre > 0:
@@ -637,7 +793,9 @@ def _fill_lot(cv: _Canvas, p: _StyleParams, lot, size: float, rng) -> None:
         cv.sem[sl] = PARK
         n_t = int((xb - xa) * (yb - ya) / 100.0 * max(p.lot_trees, 0.4))
         for _ in range(n_t):
-            cv.tree(rng.uniform(xa, xb), rng.uniform(ya, yb), rng.uniform(2.0, 4.5), rng.uniform(6.0, 16.0), rng)
+            cv.tree(
+                rng.uniform(xa, xb), rng.uniform(ya, yb), rng.uniform(2.0, 4.5), rng.uniform(6.0, 16.0), rng
+            )
         return
     if u < p.park_p + p.parking_p:
         sl = cv.rect(xa, xb, ya, yb)
@@ -672,8 +830,11 @@ def _fill_lot(cv: _Canvas, p: _StyleParams, lot, size: float, rng) -> None:
         cv.occupied[cut] = False
         # the other wing at a different height
         if rng.random() < 0.5:
-            wing = cv.rect(xa2, xb2, y_cut[0], y_cut[1]) if rng.random() < 0.5 else cv.rect(
-                x_cut[0], x_cut[1], ya2, yb2)
+            wing = (
+                cv.rect(xa2, xb2, y_cut[0], y_cut[1])
+                if rng.random() < 0.5
+                else cv.rect(x_cut[0], x_cut[1], ya2, yb2)
+            )
             m = cv.inst[wing] == bid
             cv.put(wing, max(3.5, h * rng.uniform(0.5, 0.9)), BUILDING, bid, mask=m)
     elif t == 3 and min(w, d) >= 14:  # tower on podium
@@ -753,6 +914,7 @@ def _fill_region(cv: _Canvas, p: _StyleParams, lot, size: float, rng) -> None:
 
 # --- indoor ---------------------------------------------------------------------------------------------
 
+
 def _generate_indoor(style: str, seed: int, size_m: float, res: float) -> City:
     """A floor plan: rooms from a binary space partition, doors, furniture along the walls."""
     k = int(round(INDOOR_NAV_RES / res))
@@ -771,10 +933,15 @@ def _generate_indoor(style: str, seed: int, size_m: float, res: float) -> City:
         i = cv.new_building(rng, (1, 0, 0, 1))
         cv.colors[i] = wall_rgb
         return i
+
     # outer walls
     m = 0.4
-    for sl in (cv.rect(0, size, 0, m), cv.rect(0, size, size - m, size), cv.rect(0, m, 0, size),
-               cv.rect(size - m, size, 0, size)):
+    for sl in (
+        cv.rect(0, size, 0, m),
+        cv.rect(0, size, size - m, size),
+        cv.rect(0, m, 0, size),
+        cv.rect(size - m, size, 0, size),
+    ):
         cv.put(sl, H, WALL, wall_id())
     rooms = []
 
@@ -797,10 +964,12 @@ def _generate_indoor(style: str, seed: int, size_m: float, res: float) -> City:
     split(m, size - m, m, size - m, 0)
     # interior walls along every room edge that is not the outer wall
     for xa, xb, ya, yb in rooms:
-        for sl in (cv.rect(xa - wall_t / 2, xb + wall_t / 2, ya - wall_t / 2, ya + wall_t / 2),
-                   cv.rect(xa - wall_t / 2, xb + wall_t / 2, yb - wall_t / 2, yb + wall_t / 2),
-                   cv.rect(xa - wall_t / 2, xa + wall_t / 2, ya - wall_t / 2, yb + wall_t / 2),
-                   cv.rect(xb - wall_t / 2, xb + wall_t / 2, ya - wall_t / 2, yb + wall_t / 2)):
+        for sl in (
+            cv.rect(xa - wall_t / 2, xb + wall_t / 2, ya - wall_t / 2, ya + wall_t / 2),
+            cv.rect(xa - wall_t / 2, xb + wall_t / 2, yb - wall_t / 2, yb + wall_t / 2),
+            cv.rect(xa - wall_t / 2, xa + wall_t / 2, ya - wall_t / 2, yb + wall_t / 2),
+            cv.rect(xb - wall_t / 2, xb + wall_t / 2, ya - wall_t / 2, yb + wall_t / 2),
+        ):
             cv.put(sl, H, WALL, wall_id())
     # doors between adjacent rooms; graph: room centres and door points
     nodes = [(0.5 * (r[0] + r[1]), 0.5 * (r[2] + r[3])) for r in rooms]
@@ -837,8 +1006,16 @@ def _generate_indoor(style: str, seed: int, size_m: float, res: float) -> City:
         sl = cv.rect(nodes[i][0] - 0.8, nodes[i][0] + 0.8, nodes[i][1] - 0.8, nodes[i][1] + 0.8)
         reserved[sl] = True
     # furniture: boxes along walls and a few free-standing pieces, never on reserved aisles
-    kinds = ((0.75, 1.2, 0.8), (0.45, 0.5, 0.5), (0.9, 0.5, 0.5), (2.0, 1.6, 0.4), (0.85, 2.0, 0.9),
-             (0.55, 2.0, 1.5), (0.4, 1.0, 0.6), (1.1, 1.2, 0.6))
+    kinds = (
+        (0.75, 1.2, 0.8),
+        (0.45, 0.5, 0.5),
+        (0.9, 0.5, 0.5),
+        (2.0, 1.6, 0.4),
+        (0.85, 2.0, 0.9),
+        (0.55, 2.0, 1.5),
+        (0.4, 1.0, 0.6),
+        (1.1, 1.2, 0.6),
+    )
     for xa, xb, ya, yb in rooms:
         for _ in range(int(rng.integers(4, 10))):
             hgt, fw, fd = kinds[int(rng.integers(len(kinds)))]
@@ -890,7 +1067,9 @@ def height_stats(city: City, band: tuple[float, float] = (10.0, 30.0)) -> dict:
     if b.size == 0:
         return {"below": 0.0, "inside": 0.0, "above": 0.0, "building_share": 0.0}
     return {
-        "below": float(np.mean(b < band[0])), "inside": float(np.mean((b >= band[0]) & (b <= band[1]))),
-        "above": float(np.mean(b > band[1])), "building_share": float(b.size / hm.size),
+        "below": float(np.mean(b < band[0])),
+        "inside": float(np.mean((b >= band[0]) & (b <= band[1]))),
+        "above": float(np.mean(b > band[1])),
+        "building_share": float(b.size / hm.size),
         "n_buildings": int(len(np.unique(ins[ins > 0]))),
     }

@@ -48,35 +48,58 @@ def _cmd_dataset(a) -> int:
 
     kw = {}
     if a.disturb is not None:
-        kw = {"train_disturb": _share(a.disturb), "val_disturb": _share(a.disturb), "test_disturb": _share(a.disturb)}
+        kw = {
+            "train_disturb": _share(a.disturb),
+            "val_disturb": _share(a.disturb),
+            "test_disturb": _share(a.disturb),
+        }
     for split in ("train", "val", "test"):
         v = getattr(a, f"{split}_disturb")
         if v is not None:
             kw[f"{split}_disturb"] = _share(v)
-    cfg = DatasetConfig(out=a.out, train_seqs=a.train_seqs, val_seqs=a.val_seqs, test_seqs=a.test_seqs, T=a.T,
-                        sub=a.sub, seqs_per_shard=a.seqs_per_shard, width=a.width, height=a.height,
-                        window_size=a.window_size, window_cell=a.window_cell, seed=a.seed, size_m=a.size_m,
-                        workers=a.workers, **kw)
+    cfg = DatasetConfig(
+        out=a.out,
+        train_seqs=a.train_seqs,
+        val_seqs=a.val_seqs,
+        test_seqs=a.test_seqs,
+        T=a.T,
+        sub=a.sub,
+        seqs_per_shard=a.seqs_per_shard,
+        width=a.width,
+        height=a.height,
+        window_size=a.window_size,
+        window_cell=a.window_cell,
+        seed=a.seed,
+        size_m=a.size_m,
+        workers=a.workers,
+        **kw,
+    )
     t0 = time.time()
     man = build(cfg, progress=not a.no_progress)
     n = sum(s["n_sequences"] for s in man["splits"].values())
     print(f"wrote {n} sequences to {a.out} in {time.time() - t0:.1f} s")
     for split, s in man["splits"].items():
-        print(f"  {split}: {s['n_sequences']} sequences, {s['n_shards']} shards, styles {s['styles']}, "
-              f"achieved share {s['disturb_share_achieved']}")
+        print(
+            f"  {split}: {s['n_sequences']} sequences, {s['n_shards']} shards, styles {s['styles']}, "
+            f"achieved share {s['disturb_share_achieved']}"
+        )
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
     from sim.city import STYLES
 
-    p = argparse.ArgumentParser(prog="vgf-sim", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="vgf-sim", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+    )
     sub = p.add_subparsers(dest="cmd", required=True)
 
     c = sub.add_parser("city", help="generate a city and save its true map (npz)")
     c.add_argument("--style", choices=STYLES, required=True)
     c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--size-m", type=float, default=None, help="side of the scene (default 1024 m, indoor 32 m)")
+    c.add_argument(
+        "--size-m", type=float, default=None, help="side of the scene (default 1024 m, indoor 32 m)"
+    )
     c.add_argument("--out", required=True, help="output .npz (heights, origin, res, fine layers)")
     c.set_defaults(fn=_cmd_city)
 
@@ -96,7 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--T", type=int, default=8, help="moments per sequence")
     d.add_argument("--sub", type=int, default=8, help="frames per moment")
     d.add_argument("--seqs-per-shard", type=int, default=10)
-    d.add_argument("--disturb", default=None, help="share of wrong prior cells for every split: 0.3 or 0.1-0.6")
+    d.add_argument(
+        "--disturb", default=None, help="share of wrong prior cells for every split: 0.3 or 0.1-0.6"
+    )
     d.add_argument("--train-disturb", default="0.1-0.6", help="training share (default uniform 0.1-0.6)")
     d.add_argument("--val-disturb", default=None, help="validation share (default 0.3)")
     d.add_argument("--test-disturb", default=None, help="test share (default 0.3)")

@@ -149,7 +149,9 @@ def _city(style: str, seed: int, size_m: float | None) -> C.City:
     return _CITY_CACHE[key]
 
 
-def make_sequence(city: C.City, flight_seed: int, disturb_seed: int, target: float, cfg: DatasetConfig) -> dict:
+def make_sequence(
+    city: C.City, flight_seed: int, disturb_seed: int, target: float, cfg: DatasetConfig
+) -> dict:
     """One sequence's arrays (no leading S axis), see docs/CONTRACTS.md."""
     spec = cfg.window
     fl = sequence(city, flight_seed, T=cfg.T, sub=cfg.sub)
@@ -179,7 +181,8 @@ def make_sequence(city: C.City, flight_seed: int, disturb_seed: int, target: flo
         x, y, yaw = fl.drone_poses[f]
         rgb, depth = render(city, pose, K, cfg.width, cfg.height)
         out["images"][t] = rgb
-        out["depths"][t] = depth.astype(np.float16)
+        with np.errstate(over="ignore"):  # ground beyond 65504 m (near-horizontal rays) becomes inf
+            out["depths"][t] = depth.astype(np.float16)
         out["world_T_camera"][t] = pose
         out["drone_pose"][t] = (x, y, yaw)
         out["gt_window"][t] = cut_window(true, city.origin, res, (x, y), yaw, spec)
@@ -193,8 +196,10 @@ def make_sequence(city: C.City, flight_seed: int, disturb_seed: int, target: flo
 def write_shard(job: ShardJob, cfg: DatasetConfig) -> dict:
     """Write one shard (temp file + rename). Returns a small summary."""
     city = _city(job.style, job.city_seed, cfg.size_m)
-    seqs = [make_sequence(city, fs, ds, tg, cfg) for fs, ds, tg in
-            zip(job.flight_seeds, job.disturb_seeds, job.targets)]
+    seqs = [
+        make_sequence(city, fs, ds, tg, cfg)
+        for fs, ds, tg in zip(job.flight_seeds, job.disturb_seeds, job.targets)
+    ]
     arrays = {k: np.stack([s[k] for s in seqs]) for k in seqs[0]}
     S = len(seqs)
     arrays["style"] = np.array([job.style] * S)
@@ -231,7 +236,9 @@ def build(cfg: DatasetConfig, progress: bool = True) -> dict:
         with open(mpath) as f:
             old = json.load(f)
         if old.get("config") != conf:
-            raise ValueError(f"{mpath} was written with another configuration; use another --out or remove it")
+            raise ValueError(
+                f"{mpath} was written with another configuration; use another --out or remove it"
+            )
     jobs = plan(cfg)
     todo = [j for j in jobs if not os.path.exists(j.path)]
     _write_manifest(cfg, jobs, mpath, complete=False)
@@ -278,20 +285,40 @@ def _write_manifest(cfg: DatasetConfig, jobs: list[ShardJob], path: str, complet
             "n_frames": sum(len(j.targets) for j in sj) * cfg.T * cfg.sub,
             "styles": list(cfg.styles(split)),
             "disturb_target": {"low": lo, "high": hi, "distribution": "uniform" if hi > lo else "fixed"},
-            "disturb_share_achieved": ({"mean": float(np.mean(shares)), "min": float(np.min(shares)),
-                                        "max": float(np.max(shares))} if shares else None),
-            "shards": [{"file": os.path.relpath(j.path, cfg.out), "style": j.style, "city_seed": j.city_seed,
-                        "n": len(j.targets)} for j in sj],
+            "disturb_share_achieved": (
+                {"mean": float(np.mean(shares)), "min": float(np.min(shares)), "max": float(np.max(shares))}
+                if shares
+                else None
+            ),
+            "shards": [
+                {
+                    "file": os.path.relpath(j.path, cfg.out),
+                    "style": j.style,
+                    "city_seed": j.city_seed,
+                    "n": len(j.targets),
+                }
+                for j in sj
+            ],
         }
     man = {
-        "format": "vgfnav-sim-dataset", "version": FORMAT_VERSION, "complete": complete,
-        "T": cfg.T, "sub": cfg.sub, "moment_frame": "t * sub + sub - 1",
-        "image": {"width": cfg.width, "height": cfg.height, "hfov_deg": cfg.hfov_deg,
-                  "intrinsics": camera_intrinsics(cfg.width, cfg.height, cfg.hfov_deg).tolist()},
+        "format": "vgfnav-sim-dataset",
+        "version": FORMAT_VERSION,
+        "complete": complete,
+        "T": cfg.T,
+        "sub": cfg.sub,
+        "moment_frame": "t * sub + sub - 1",
+        "image": {
+            "width": cfg.width,
+            "height": cfg.height,
+            "hfov_deg": cfg.hfov_deg,
+            "intrinsics": camera_intrinsics(cfg.width, cfg.height, cfg.hfov_deg).tolist(),
+        },
         "window": {"size": cfg.window_size, "cell": cfg.window_cell},
-        "map_res": C.OUTDOOR_NAV_RES, "wrong_tol_m": WRONG_TOL_M,
+        "map_res": C.OUTDOOR_NAV_RES,
+        "wrong_tol_m": WRONG_TOL_M,
         "styles": {"train": list(C.TRAIN_STYLES), "val": list(C.VAL_STYLES), "test": list(C.TEST_STYLES)},
-        "splits": splits, "config": _config_json(cfg),
+        "splits": splits,
+        "config": _config_json(cfg),
     }
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
@@ -310,5 +337,8 @@ def shard_paths(root: str, split: str) -> list[str]:
     d = os.path.join(root, split)
     if not os.path.isdir(d):
         return []
-    return sorted(os.path.join(d, f) for f in os.listdir(d) if f.startswith("shard_") and f.endswith(".npz")
-                  and not f.endswith(".kp.npz"))
+    return sorted(
+        os.path.join(d, f)
+        for f in os.listdir(d)
+        if f.startswith("shard_") and f.endswith(".npz") and not f.endswith(".kp.npz")
+    )

@@ -51,9 +51,17 @@ def wrong_share(prior: np.ndarray, true: np.ndarray, tol: float = WRONG_TOL_M) -
     return float(np.mean(~(d <= tol)))
 
 
-def disturb(true: np.ndarray, instances: np.ndarray, target: float, seed: int, res: float = 2.0,
-            ground: np.ndarray | None = None, step_m: float = STEP_M, tol: float = WRONG_TOL_M,
-            max_ops: int = 100000) -> Disturbance:
+def disturb(
+    true: np.ndarray,
+    instances: np.ndarray,
+    target: float,
+    seed: int,
+    res: float = 2.0,
+    ground: np.ndarray | None = None,
+    step_m: float = STEP_M,
+    tol: float = WRONG_TOL_M,
+    max_ops: int = 100000,
+) -> Disturbance:
     """Disturb ``true`` (float32 (H, W) metres) until ``target`` (0..0.8) of its cells are wrong.
 
     Args:
@@ -161,8 +169,10 @@ def disturb(true: np.ndarray, instances: np.ndarray, target: float, seed: int, r
                 del boxes[k]
             else:
                 (a0, b0), (a1, b1) = nz.min(0), nz.max(0)
-                boxes[k] = (slice(reg[0].start + a0, reg[0].start + a1 + 1),
-                            slice(reg[1].start + b0, reg[1].start + b1 + 1))
+                boxes[k] = (
+                    slice(reg[0].start + a0, reg[0].start + a1 + 1),
+                    slice(reg[1].start + b0, reg[1].start + b1 + 1),
+                )
         n_ops += 1
         after_mask = np.abs(prior[reg] - true[reg]) > tol
         after = int(after_mask.sum())
@@ -195,5 +205,12 @@ def disturb_city(city, target: float, seed: int, res: float | None = None, **kwa
     if city.indoor:
         kwargs.setdefault("step_m", INDOOR_STEP_M)
         kwargs.setdefault("tol", INDOOR_TOL_M)
-    return disturb(city.height_map(res), city.instance_map(res), target, seed, res=res,
-                   ground=city.ground_map(res), **kwargs)
+    return disturb(
+        city.height_map(res),
+        city.instance_map(res),
+        target,
+        seed,
+        res=res,
+        ground=city.ground_map(res),
+        **kwargs,
+    )

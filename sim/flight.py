@@ -102,8 +102,9 @@ def _lattice_graph(city: City, altitude: float, step: float, clearance: float, m
     return np.array(nodes, dtype=np.float64).reshape(-1, 2), np.array(edges, dtype=np.int64).reshape(-1, 2)
 
 
-def _random_route(nodes: np.ndarray, edges: np.ndarray, length: float, rng: np.random.Generator,
-                  allowed: np.ndarray) -> np.ndarray | None:
+def _random_route(
+    nodes: np.ndarray, edges: np.ndarray, length: float, rng: np.random.Generator, allowed: np.ndarray
+) -> np.ndarray | None:
     """Polyline (K, 2) of a random walk on the graph, starting part-way along a random edge."""
     ok = allowed[edges[:, 0]] & allowed[edges[:, 1]]
     E = edges[ok]
@@ -129,8 +130,11 @@ def _random_route(nodes: np.ndarray, edges: np.ndarray, length: float, rng: np.r
             break
         heading = nodes[cur] - nodes[prev]
         heading = heading / (np.linalg.norm(heading) + 1e-9)
-        straight = [n for n in nbr if np.dot((nodes[n] - nodes[cur]) / (np.linalg.norm(nodes[n] - nodes[cur]) + 1e-9),
-                                              heading) > 0.9]
+        straight = [
+            n
+            for n in nbr
+            if np.dot((nodes[n] - nodes[cur]) / (np.linalg.norm(nodes[n] - nodes[cur]) + 1e-9), heading) > 0.9
+        ]
         nxt = straight[0] if straight and rng.random() < 0.6 else nbr[int(rng.integers(len(nbr)))]
         pts.append(nodes[nxt])
         total += float(np.linalg.norm(nodes[nxt] - nodes[cur]))
@@ -149,9 +153,19 @@ def _resample(poly: np.ndarray, ds: float) -> np.ndarray:
     return np.stack([np.interp(q, s, poly[:, 0]), np.interp(q, s, poly[:, 1])], axis=1)
 
 
-def fly(city: City, seed: int, n_frames: int, sub: int = SUB, fps: float = FPS, altitude: float | None = None,
-        pitch_deg: float | None = None, speed: float | None = None, margin_m: float | None = None,
-        clearance: float | None = None, max_tries: int = 60) -> Flight:
+def fly(
+    city: City,
+    seed: int,
+    n_frames: int,
+    sub: int = SUB,
+    fps: float = FPS,
+    altitude: float | None = None,
+    pitch_deg: float | None = None,
+    speed: float | None = None,
+    margin_m: float | None = None,
+    clearance: float | None = None,
+    max_tries: int = 60,
+) -> Flight:
     """A random free flight of ``n_frames`` frames, deterministic in ``(city, seed)``.
 
     Args:
@@ -162,8 +176,9 @@ def fly(city: City, seed: int, n_frames: int, sub: int = SUB, fps: float = FPS, 
             indoors), so that the window ahead of the drone stays on the map.
         clearance: horizontal safety radius around the drone in metres (default 2 m / 0.25 m).
     """
-    rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, zlib.crc32(city.style.encode()),
-                                 int(city.seed) & 0xFFFFFFFF, 0xF11647])
+    rng = np.random.default_rng(
+        [int(seed) & 0xFFFFFFFF, zlib.crc32(city.style.encode()), int(city.seed) & 0xFFFFFFFF, 0xF11647]
+    )
     indoor = city.indoor
     alt_rng = INDOOR_ALTITUDE if indoor else OUTDOOR_ALTITUDE
     pitch_rng = INDOOR_PITCH_DEG if indoor else OUTDOOR_PITCH_DEG
@@ -187,8 +202,12 @@ def fly(city: City, seed: int, n_frames: int, sub: int = SUB, fps: float = FPS, 
             if lattice_alt is None or abs(lattice_alt - alt) > 5.0:
                 nodes, edges = _lattice_graph(city, alt, 40.0 if not indoor else 1.0, clearance, v_margin)
                 lattice_alt = alt
-        allowed = ((nodes[:, 0] > x0 + margin_m) & (nodes[:, 0] < x0 + W - margin_m)
-                   & (nodes[:, 1] > y0 + margin_m) & (nodes[:, 1] < y0 + H - margin_m))
+        allowed = (
+            (nodes[:, 0] > x0 + margin_m)
+            & (nodes[:, 0] < x0 + W - margin_m)
+            & (nodes[:, 1] > y0 + margin_m)
+            & (nodes[:, 1] < y0 + H - margin_m)
+        )
         route = _random_route(nodes, edges, length, rng, allowed)
         if route is None:
             if attempt > 5 and len(city.graph_edges) and lattice_alt is None:
@@ -203,8 +222,13 @@ def fly(city: City, seed: int, n_frames: int, sub: int = SUB, fps: float = FPS, 
         normal = np.stack([tang[:, 1], -tang[:, 0]], axis=1)
         dense = dense + off * normal
         sig = smooth_m / min(0.25, ds / 2)
-        dense = np.stack([gaussian_filter1d(dense[:, 0], sig, mode="nearest"),
-                          gaussian_filter1d(dense[:, 1], sig, mode="nearest")], axis=1)
+        dense = np.stack(
+            [
+                gaussian_filter1d(dense[:, 0], sig, mode="nearest"),
+                gaussian_filter1d(dense[:, 1], sig, mode="nearest"),
+            ],
+            axis=1,
+        )
         path = _resample(dense, ds)
         if len(path) < n_frames + 1:
             continue
@@ -229,9 +253,12 @@ def fly(city: City, seed: int, n_frames: int, sub: int = SUB, fps: float = FPS, 
         yaw = np.mod(yaw + np.pi, 2 * np.pi) - np.pi
         drone = np.stack([xy[:, 0], xy[:, 1], yaw], axis=1)
         poses = np.stack([camera_pose(x, y, alt, a, pitch) for x, y, a in drone])
-        return Flight(drone_poses=drone, frame_poses=poses, altitude=alt, pitch=float(pitch), fps=fps, sub=sub)
-    raise FlightError(f"no free flight of {n_frames} frames found in {city.style} seed {city.seed} "
-                      f"after {max_tries} tries")
+        return Flight(
+            drone_poses=drone, frame_poses=poses, altitude=alt, pitch=float(pitch), fps=fps, sub=sub
+        )
+    raise FlightError(
+        f"no free flight of {n_frames} frames found in {city.style} seed {city.seed} after {max_tries} tries"
+    )
 
 
 def sequence(city: City, seed: int, T: int = 8, sub: int = SUB, **kwargs) -> Flight:

@@ -33,16 +33,30 @@ def preview(style: str, seed: int, out: str, n_frames: int = 4, size_m: float | 
     bgr = np.ascontiguousarray(hm_img[..., ::-1])
     cv2.polylines(bgr, [np.stack([px, py], 1).reshape(-1, 1, 2)], False, (255, 255, 255), 2)
     cv2.circle(bgr, (int(px[0]), int(py[0])), 5, (0, 0, 255), -1)
-    cv2.putText(bgr, f"{style} seed {seed}  max {city.heights.max():.0f} m", (8, 20), cv2.FONT_HERSHEY_SIMPLEX,
-                0.55, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(
+        bgr,
+        f"{style} seed {seed}  max {city.heights.max():.0f} m",
+        (8, 20),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.55,
+        (255, 255, 255),
+        1,
+        cv2.LINE_AA,
+    )
     idx = np.linspace(0, fl.n_frames - 1, max(n_frames, 1)).astype(int)
     tiles = [render(city, fl.frame_poses[i], width=256, height=256)[0][..., ::-1] for i in idx]
     n_cols = 2
-    rows = [np.concatenate(tiles[i:i + n_cols] + [np.zeros_like(tiles[0])] * (n_cols - len(tiles[i:i + n_cols])),
-                           axis=1) for i in range(0, len(tiles), n_cols)]
+    rows = [
+        np.concatenate(
+            tiles[i : i + n_cols] + [np.zeros_like(tiles[0])] * (n_cols - len(tiles[i : i + n_cols])), axis=1
+        )
+        for i in range(0, len(tiles), n_cols)
+    ]
     right = np.concatenate(rows, axis=0)
     if right.shape[0] < size:
-        right = np.concatenate([right, np.zeros((size - right.shape[0], right.shape[1], 3), np.uint8)], axis=0)
+        right = np.concatenate(
+            [right, np.zeros((size - right.shape[0], right.shape[1], 3), np.uint8)], axis=0
+        )
     left = bgr
     if left.shape[0] < right.shape[0]:
         left = np.concatenate([left, np.zeros((right.shape[0] - size, size, 3), np.uint8)], axis=0)

@@ -12,7 +12,10 @@ vertical column of its height, so a hit is either its side (the ray enters the c
 or its top. The depth is therefore exact against the grid (up to float64 rounding).
 
 Two casting backends give the same result: ``"numpy"`` (vectorised over rays, pure NumPy) and
-``"numba"`` (the same per-ray walk compiled with numba). ``"auto"`` picks numba when it imports.
+``"numba"`` (the same per-ray walk compiled with numba, with one more level of skipping: super blocks
+of ``SUPER_BLOCK x SUPER_BLOCK`` cells, which only changes where a ray resumes, never what it hits:
+every hit is decided by the same fine-cell test and boundary formulas). ``"auto"`` picks numba when
+it imports.
 Shading (shared by both) is NumPy: facade colours with window grids, road markings, vegetation, sky
 gradient, Lambert sun shading, cast shadows from :attr:`City.shadow_height`, and distance fog.
 """
@@ -62,7 +65,7 @@ def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarr
 
 
 def camera_pose(x: float, y: float, z: float, yaw: float, pitch: float) -> np.ndarray:
-    """``world_T_camera`` of a camera at ``(x, y, z)`` heading ``yaw`` (CCW from east), tilted ``pitch`` down."""
+    """``world_T_camera`` of a camera at ``(x, y, z)``, heading ``yaw`` (CCW from east), pitched down."""
     cp, sp, cy, sy = np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
     zc = np.array([cp * cy, cp * sy, -sp])
     xc = np.array([sy, -cy, 0.0])
@@ -85,14 +88,23 @@ def ray_directions(world_T_camera: np.ndarray, intrinsics, width: int, height: i
 # Casting: the per-ray walk (shared formulas in both backends)
 # =====================================================================================================
 
+
 def _scene_args(city: C.City) -> tuple:
     zmax = float(city.block_max.max()) + 1.0
     ceil = -1.0
     if city.ceiling is not None:
         ceil = float(city.ceiling)
         zmax = max(ceil, float(city.block_max.max()))
-    return (city.heights, city.block_max, float(city.origin[0]), float(city.origin[1]), float(city.res), zmax,
-            ceil, C.BLOCK)
+    return (
+        city.heights,
+        city.block_max,
+        float(city.origin[0]),
+        float(city.origin[1]),
+        float(city.res),
+        zmax,
+        ceil,
+        C.BLOCK,
+    )
 
 
 def _setup(o, d, H, W, x0, y0, res, zmax):
@@ -171,7 +183,8 @@ def _cast_numpy(o: np.ndarray, d: np.ndarray, scene: tuple):
             miss[idx[~inside]] = True
             keep = inside
             idx, dx, dy, dz, ivx, ivy, te, t_in, c, r, ax, sx, sy, px, py = (
-                a[keep] for a in (idx, dx, dy, dz, ivx, ivy, te, t_in, c, r, ax, sx, sy, px, py))
+                a[keep] for a in (idx, dx, dy, dz, ivx, ivy, te, t_in, c, r, ax, sx, sy, px, py)
+            )
             if not idx.size:
                 break
         br, bc = r // B, c // B
@@ -194,16 +207,18 @@ def _cast_numpy(o: np.ndarray, d: np.ndarray, scene: tuple):
                 yv = oy + dy[alongx] * tbx[alongx]
                 brx = br[alongx]
                 c[alongx] = np.where(sx[alongx] > 0, (bc[alongx] + 1) * B, bc[alongx] * B - 1)
-                r[alongx] = np.clip(np.floor((yv - y0) / res).astype(np.int64), brx * B,
-                                    np.minimum(brx * B + B, H) - 1)
+                r[alongx] = np.clip(
+                    np.floor((yv - y0) / res).astype(np.int64), brx * B, np.minimum(brx * B + B, H) - 1
+                )
                 ax[alongx] = 0
                 t_in[alongx] = tbx[alongx]
             if alongy.any():
                 xv = ox + dx[alongy] * tby[alongy]
                 bcy = bc[alongy]
                 r[alongy] = np.where(sy[alongy] > 0, (br[alongy] + 1) * B, br[alongy] * B - 1)
-                c[alongy] = np.clip(np.floor((xv - x0) / res).astype(np.int64), bcy * B,
-                                    np.minimum(bcy * B + B, W) - 1)
+                c[alongy] = np.clip(
+                    np.floor((xv - x0) / res).astype(np.int64), bcy * B, np.minimum(bcy * B + B, W) - 1
+                )
                 ax[alongy] = 1
                 t_in[alongy] = tby[alongy]
         # --- cell tests
@@ -247,7 +262,8 @@ def _cast_numpy(o: np.ndarray, d: np.ndarray, scene: tuple):
         if done.any():
             keep = ~done
             idx, dx, dy, dz, ivx, ivy, te, t_in, c, r, ax, sx, sy, px, py = (
-                a[keep] for a in (idx, dx, dy, dz, ivx, ivy, te, t_in, c, r, ax, sx, sy, px, py))
+                a[keep] for a in (idx, dx, dy, dz, ivx, ivy, te, t_in, c, r, ax, sx, sy, px, py)
+            )
     _finish_miss(o, d, t_out_all, face_all, miss, ceil)
     return t_out_all, r_all, c_all, face_all
 
@@ -256,7 +272,9 @@ if HAVE_NUMBA:
     import math
 
     @numba.njit(parallel=False, cache=True)
-    def _cast_numba_kernel(ox, oy, oz, d, t_enter, t_exit, axis0, invdx, invdy, heights, bmax, x0, y0, res, B):
+    def _cast_numba_kernel(
+        ox, oy, oz, d, t_enter, t_exit, axis0, invdx, invdy, heights, bmax, smax, x0, y0, res, B, SB
+    ):
         H, W = heights.shape
         n = d.shape[0]
         t_all = np.full(n, np.inf)
@@ -280,6 +298,29 @@ if HAVE_NUMBA:
             while True:
                 if r < 0 or r >= H or c < 0 or c >= W or not (t_in < te):
                     break
+                # level 1: super blocks of SUPER x SUPER cells
+                sbr = r // SB
+                sbc = c // SB
+                tsx = (x0 + ((sbc + px) * SB) * res - ox) * ivx if dx != 0 else np.inf
+                tsy = (y0 + ((sbr + py) * SB) * res - oy) * ivy if dy != 0 else np.inf
+                tsb = min(min(tsx, tsy), te)
+                if oz + dz * (tsb if dz < 0 else t_in) > smax[sbr, sbc]:
+                    if tsb >= te:
+                        break
+                    if tsx <= tsy:
+                        yv = oy + dy * tsx
+                        c = (sbc + 1) * SB if sx > 0 else sbc * SB - 1
+                        r = int(min(max(math.floor((yv - y0) / res), sbr * SB), min(sbr * SB + SB, H) - 1))
+                        ax = 0
+                        t_in = tsx
+                    else:
+                        xv = ox + dx * tsy
+                        r = (sbr + 1) * SB if sy > 0 else sbr * SB - 1
+                        c = int(min(max(math.floor((xv - x0) / res), sbc * SB), min(sbc * SB + SB, W) - 1))
+                        ax = 1
+                        t_in = tsy
+                    continue
+                # level 2: blocks of B x B cells
                 br = r // B
                 bc = c // B
                 tbx = (x0 + ((bc + px) * B) * res - ox) * ivx if dx != 0 else np.inf
@@ -333,19 +374,42 @@ if HAVE_NUMBA:
         return t_all, r_all, c_all, face
 
 
-def _cast_numba(o: np.ndarray, d: np.ndarray, scene: tuple):
+def _cast_numba(o: np.ndarray, d: np.ndarray, scene: tuple, smax: np.ndarray):
     heights, bmax, x0, y0, res, zmax, ceil, B = scene
     H, W = heights.shape
     t_enter, t_exit, axis0, invdx, invdy = _setup(o, d, H, W, x0, y0, res, zmax)
-    t, r, c, face = _cast_numba_kernel(float(o[0]), float(o[1]), float(o[2]), np.ascontiguousarray(d), t_enter,
-                                       t_exit, axis0, invdx, invdy, heights, bmax, x0, y0, res, B)
+    t, r, c, face = _cast_numba_kernel(
+        float(o[0]),
+        float(o[1]),
+        float(o[2]),
+        np.ascontiguousarray(d),
+        t_enter,
+        t_exit,
+        axis0,
+        invdx,
+        invdy,
+        heights,
+        bmax,
+        smax,
+        x0,
+        y0,
+        res,
+        B,
+        C.SUPER_BLOCK,
+    )
     miss = face < 0
     _finish_miss(o, d, t, face, miss, ceil)
     return t, r, c, face
 
 
-def cast(city: C.City, world_T_camera: np.ndarray, intrinsics=None, width: int = 224, height: int = 224,
-         backend: str = "auto"):
+def cast(
+    city: C.City,
+    world_T_camera: np.ndarray,
+    intrinsics=None,
+    width: int = 224,
+    height: int = 224,
+    backend: str = "auto",
+):
     """Cast one ray per pixel. Returns ``(t, r, c, face, d)``: z-depth (float64, inf = sky), hit cell,
     hit kind (``FACE_*``) as flat ``(H*W,)`` arrays, and the ray directions ``(H*W, 3)``."""
     intrinsics = camera_intrinsics(width, height) if intrinsics is None else intrinsics
@@ -356,8 +420,10 @@ def cast(city: C.City, world_T_camera: np.ndarray, intrinsics=None, width: int =
     o = T[:3, 3].copy()
     scene = _scene_args(city)
     backend = resolve_backend(backend)
-    fn = _cast_numba if backend == "numba" else _cast_numpy
-    t, r, c, face = fn(o, d, scene)
+    if backend == "numba":
+        t, r, c, face = _cast_numba(o, d, scene, city.super_max)
+    else:
+        t, r, c, face = _cast_numpy(o, d, scene)
     return t, r, c, face, d
 
 
@@ -371,8 +437,15 @@ def resolve_backend(backend: str) -> str:
     return backend
 
 
-def render(city: C.City, world_T_camera: np.ndarray, intrinsics=None, width: int = 224, height: int = 224,
-           backend: str = "auto", fog_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def render(
+    city: C.City,
+    world_T_camera: np.ndarray,
+    intrinsics=None,
+    width: int = 224,
+    height: int = 224,
+    backend: str = "auto",
+    fog_m: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Render a view of ``city``.
 
     Args:
@@ -386,16 +459,22 @@ def render(city: C.City, world_T_camera: np.ndarray, intrinsics=None, width: int
         ``(rgb, depth)``: uint8 ``(height, width, 3)`` and float32 ``(height, width)`` z-depth in metres
         (``inf`` for sky).
     """
-    intrinsics = camera_intrinsics(width, height) if intrinsics is None else np.asarray(intrinsics, np.float64)
+    intrinsics = (
+        camera_intrinsics(width, height) if intrinsics is None else np.asarray(intrinsics, np.float64)
+    )
     t, r, c, face, d = cast(city, world_T_camera, intrinsics, width, height, backend)
     o = np.asarray(world_T_camera, dtype=np.float64)[:3, 3]
-    rgb = shade(city, o, d, t, r, c, face, fog_m)
+    if resolve_backend(backend) == "numba":
+        rgb = shade_numba(city, o, d, t, r, c, face, fog_m)
+    else:
+        rgb = shade(city, o, d, t, r, c, face, fog_m)
     return rgb.reshape(height, width, 3), t.astype(np.float32).reshape(height, width)
 
 
 # =====================================================================================================
 # Shading
 # =====================================================================================================
+
 
 def _hash(ix: np.ndarray, iy: np.ndarray, salt: int = 0) -> np.ndarray:
     """Deterministic per-integer-cell noise in [0, 1)."""
@@ -428,7 +507,9 @@ _SEM_NOISE[[C.ROAD, C.GROUND]] = 0.22
 _SEM_NOISE[[C.MARKING, C.WATER, C.WALL]] = 0.06
 
 # window grid per material: floor height, column spacing, window share across, window share up
-_WIN = np.array([[3.5, 3.0, 0.55, 0.5], [3.8, 1.6, 0.88, 0.78], [3.2, 2.6, 0.42, 0.5], [3.0, 3.2, 0.45, 0.45]])
+_WIN = np.array(
+    [[3.5, 3.0, 0.55, 0.5], [3.8, 1.6, 0.88, 0.78], [3.2, 2.6, 0.42, 0.5], [3.0, 3.2, 0.45, 0.45]]
+)
 _SKY_ZENITH = np.array([105.0, 148.0, 210.0])
 _SKY_HORIZON = np.array([200.0, 214.0, 228.0])
 
@@ -485,7 +566,9 @@ def shade(city: C.City, o, d, t, r, c, face, fog_m: float | None = None) -> np.n
     base[sw & joint] *= 0.78
     # roofs: darker, greyer than the facade
     roof = top & is_bld & (sem == C.BUILDING)
-    base[roof] = 0.55 * base[roof] + 0.45 * np.array([120.0, 118.0, 112.0]) * (0.8 + 0.4 * noise_cell[roof, None])
+    base[roof] = 0.55 * base[roof] + 0.45 * np.array([120.0, 118.0, 112.0]) * (
+        0.8 + 0.4 * noise_cell[roof, None]
+    )
     # facades with windows
     fac = wall & (sem == C.BUILDING) & (inst > 0)
     if fac.any():
@@ -530,12 +613,14 @@ def shade(city: C.City, o, d, t, r, c, face, fog_m: float | None = None) -> np.n
     if fl_.any():
         plank = np.floor(P[:, 0] / 0.2)
         base[fl_] *= (0.85 + 0.3 * _hash(plank, np.floor(P[:, 1] / 1.2 + 0.5 * plank), 9))[fl_, None]
-        tiles = (np.mod(P[:, 0], 0.2) < 0.015)
+        tiles = np.mod(P[:, 0], 0.2) < 0.015
         base[fl_ & tiles] *= 0.7
     # outside the map: fields
     outs = fh == FACE_OUTSIDE
-    base[outs] = np.array([110.0, 125.0, 80.0]) * (0.8 + 0.4 * _hash(np.floor(P[outs, 0] / 6),
-                                                                      np.floor(P[outs, 1] / 6), 4))[:, None]
+    base[outs] = (
+        np.array([110.0, 125.0, 80.0])
+        * (0.8 + 0.4 * _hash(np.floor(P[outs, 0] / 6), np.floor(P[outs, 1] / 6), 4))[:, None]
+    )
     ceil = fh == FACE_CEILING
     if ceil.any():
         panel = (np.mod(P[:, 0], 1.2) < 0.05) | (np.mod(P[:, 1], 1.2) < 0.05)
@@ -581,3 +666,179 @@ def shade(city: C.City, o, d, t, r, c, face, fog_m: float | None = None) -> np.n
     col = col * (1 - f[:, None]) + _SKY_HORIZON * f[:, None]
     out[hi] = col
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+# --- the same shading, per pixel, compiled (used by the numba backend) --------------------------------
+
+_GLASS_RGB = np.array([38.0, 52.0, 68.0])
+_LIT_RGB = np.array([235.0, 220.0, 160.0])
+_SHOP_RGB = np.array([60.0, 62.0, 66.0])
+_ROOF_RGB = np.array([120.0, 118.0, 112.0])
+_FIELD_RGB = np.array([110.0, 125.0, 80.0])
+
+
+def _light_dir(city: C.City) -> np.ndarray:
+    if city.indoor:
+        L = np.array([0.3, 0.5, 0.81])
+    else:
+        dc, dr, elev = city.sun
+        L = np.array([dc * np.cos(elev), dr * np.cos(elev), np.hypot(dc, dr) * np.sin(elev)])
+    return L / np.linalg.norm(L)
+
+
+if HAVE_NUMBA:
+
+    @numba.njit(cache=True, inline="always")
+    def _hash1(ix, iy, salt):
+        h = (np.int64(ix) * 73856093) ^ (np.int64(iy) * 19349663) ^ (salt * 83492791)
+        h = h & 0xFFFFFFFF
+        h ^= h >> 13
+        h = (h * 0x5BD1E995) & 0xFFFFFFFF
+        h ^= h >> 15
+        return np.float64(h & 0xFFFFFF) / 16777216.0
+
+    @numba.njit(parallel=False, cache=True)
+    def _shade_numba_kernel(o, d, t, r, c, face, semantic, instance, colors, material, sh, sem_rgb, sem_noise,
+                            win_tab, L, indoor, fog_m, res, sky_h, sky_z, glass_rgb, lit_rgb, shop_rgb, roof_rgb,
+                            field_rgb):
+        n = d.shape[0]
+        out = np.zeros((n, 3), dtype=np.uint8)
+        Hh, Ww = sh.shape
+        base = np.zeros(3)
+        for k in range(n):
+            dx, dy, dz = d[k, 0], d[k, 1], d[k, 2]
+            dnorm = math.sqrt(dx * dx + dy * dy + dz * dz)
+            fk = face[k]
+            if fk == FACE_SKY:
+                el = min(max(dz / dnorm, 0.0), 1.0)
+                a = (1 - el) ** 2
+                for j in range(3):
+                    v = sky_h[j] * a + sky_z[j] * (1 - a)
+                    out[k, j] = np.uint8(min(max(np.rint(v), 0.0), 255.0))
+                continue
+            tk = t[k]
+            px, py, pz = o[0] + dx * tk, o[1] + dy * tk, o[2] + dz * tk
+            rr, cc = np.int64(r[k]), np.int64(c[k])
+            in_grid = fk == FACE_TOP or fk == FACE_XWALL or fk == FACE_YWALL
+            sem = np.int64(semantic[rr, cc]) if in_grid else np.int64(C.GROUND)
+            inst = np.int64(instance[rr, cc]) if in_grid else np.int64(0)
+            wall = fk == FACE_XWALL or fk == FACE_YWALL
+            top = fk == FACE_TOP
+            nx, ny, nz = 0.0, 0.0, 1.0
+            if fk == FACE_XWALL:
+                nx, nz = (-1.0 if dx > 0 else (1.0 if dx < 0 else 0.0)), 0.0
+            elif fk == FACE_YWALL:
+                ny, nz = (-1.0 if dy > 0 else (1.0 if dy < 0 else 0.0)), 0.0
+            elif fk == FACE_CEILING:
+                nz = -1.0
+            is_bld = inst > 0 and (sem == C.BUILDING or sem == C.FURNITURE or sem == C.WALL)
+            for j in range(3):
+                base[j] = colors[inst, j] if is_bld else sem_rgb[sem, j]
+            s_face = py if fk == FACE_XWALL else px
+            if wall:
+                noise_cell = _hash1(math.floor(s_face / res), math.floor(pz / res), 7)
+            else:
+                noise_cell = _hash1(math.floor(px / res), math.floor(py / res), 1)
+            amp = sem_noise[sem]
+            f = 1.0 - amp / 2 + amp * noise_cell
+            for j in range(3):
+                base[j] *= f
+            if top and (sem == C.GROUND or sem == C.PARK or sem == C.HILL or sem == C.ROAD or sem == C.PLAZA):
+                f = 0.88 + 0.24 * _hash1(math.floor(px / 4.0), math.floor(py / 4.0), 3)
+                for j in range(3):
+                    base[j] *= f
+            if top and sem == C.SIDEWALK and (np.mod(px, 1.5) < 0.12 or np.mod(py, 1.5) < 0.12):
+                for j in range(3):
+                    base[j] *= 0.78
+            if top and is_bld and sem == C.BUILDING:
+                for j in range(3):
+                    base[j] = 0.55 * base[j] + 0.45 * roof_rgb[j] * (0.8 + 0.4 * noise_cell)
+            if wall and sem == C.BUILDING and inst > 0:
+                m = np.int64(material[inst])
+                fl, sp, wx, wz = win_tab[m, 0], win_tab[m, 1], win_tab[m, 2], win_tab[m, 3]
+                iz, ixw = math.floor(pz / fl), math.floor(s_face / sp)
+                u, v = s_face / sp - ixw, pz / fl - iz
+                win = abs(u - 0.5) < wx / 2 and abs(v - 0.55) < wz / 2 and iz >= 1
+                wn = _hash1(ixw + 31 * inst, iz, 11)
+                if win:
+                    for j in range(3):
+                        base[j] = lit_rgb[j] if wn > 0.93 else glass_rgb[j] * (0.7 + 0.9 * wn)
+                if abs(v - 0.02) < 0.04 and not win:
+                    for j in range(3):
+                        base[j] *= 0.82
+                if iz == 0 and abs(u - 0.5) < 0.42 and v > 0.1 and v < 0.8:
+                    for j in range(3):
+                        base[j] = shop_rgb[j] * (0.8 + 0.4 * wn)
+            if wall and sem == C.WALL:
+                if pz < 0.12:
+                    for j in range(3):
+                        base[j] *= 0.45
+                if abs(pz - 0.95) < 0.04:
+                    for j in range(3):
+                        base[j] *= 0.7
+                kk = math.floor(s_face / 1.7)
+                ms = np.mod(s_face, 1.7)
+                if _hash1(kk, 0.0, 5) < 0.45 and ms > 0.35 and ms < 1.35 and pz > 1.25 and pz < 1.95:
+                    stripe = 1.0 if (math.floor(ms * 6 + pz * 4) % 2) == 0 else 0.6
+                    for j in range(3):
+                        base[j] = (_hash1(kk, kk, 21 + j) * 200 + 30) * stripe
+            if sem == C.FURNITURE and (np.mod(px, 0.5) < 0.03 or np.mod(py, 0.5) < 0.03 or np.mod(pz, 0.3) < 0.03):
+                for j in range(3):
+                    base[j] *= 0.6
+            if top and sem == C.FLOOR:
+                plank = math.floor(px / 0.2)
+                f = 0.85 + 0.3 * _hash1(plank, math.floor(py / 1.2 + 0.5 * plank), 9)
+                if np.mod(px, 0.2) < 0.015:
+                    f2 = 0.7
+                else:
+                    f2 = 1.0
+                for j in range(3):
+                    base[j] = base[j] * f * f2
+            if fk == FACE_OUTSIDE:
+                f = 0.8 + 0.4 * _hash1(math.floor(px / 6), math.floor(py / 6), 4)
+                for j in range(3):
+                    base[j] = field_rgb[j] * f
+            if fk == FACE_CEILING:
+                v = 232.0
+                if np.mod(px, 1.2) < 0.05 or np.mod(py, 1.2) < 0.05:
+                    v = 190.0
+                if abs(np.mod(px, 2.4) - 1.2) < 0.3 and abs(np.mod(py, 2.4) - 1.2) < 0.3:
+                    v = 255.0
+                for j in range(3):
+                    base[j] = v
+            if top and sem == C.WATER:
+                fres = (1.0 - abs(dz / dnorm)) ** 3
+                for j in range(3):
+                    base[j] = base[j] * (1 - fres) + sky_h[j] * fres
+            nl = nx * L[0] + ny * L[1] + nz * L[2]
+            if indoor:
+                light = 0.62 + 0.38 * abs(nl)
+                if wall:
+                    light = light * (0.75 + 0.25 * min(max(pz / 1.0, 0.0), 1.0))
+            else:
+                lam = min(max(nl, 0.0), 1.0)
+                rq = rr - (1 if dy > 0 else -1) if fk == FACE_YWALL else rr
+                cq = cc - (1 if dx > 0 else -1) if fk == FACE_XWALL else cc
+                shadow = False
+                if in_grid and rq >= 0 and rq < Hh and cq >= 0 and cq < Ww:
+                    shadow = pz < sh[rq, cq] - 0.05
+                light = 0.42 + 0.7 * lam * (0.0 if shadow else 1.0)
+                if wall:
+                    light = light * (0.78 + 0.22 * min(max(pz / 4.0, 0.0), 1.0))
+            dist = tk * dnorm
+            fg = 1.0 - math.exp(-dist / fog_m)
+            for j in range(3):
+                v = base[j] * light * (1 - fg) + sky_h[j] * fg
+                out[k, j] = np.uint8(min(max(np.rint(v), 0.0), 255.0))
+        return out
+
+
+def shade_numba(city: C.City, o, d, t, r, c, face, fog_m: float | None = None) -> np.ndarray:
+    """:func:`shade` compiled per pixel with numba (same formulas): uint8 ``(N, 3)``."""
+    if fog_m is None:
+        fog_m = INDOOR_FOG_M if city.indoor else OUTDOOR_FOG_M
+    return _shade_numba_kernel(
+        np.asarray(o, np.float64), np.ascontiguousarray(d), t, r, c, face, city.semantic, city.instance,
+        city.colors.astype(np.float64), city.material.astype(np.int64), city.shadow_height, _SEM_RGB, _SEM_NOISE,
+        _WIN, _light_dir(city), bool(city.indoor), float(fog_m), float(city.res), _SKY_HORIZON, _SKY_ZENITH,
+        _GLASS_RGB, _LIT_RGB, _SHOP_RGB, _ROOF_RGB, _FIELD_RGB)

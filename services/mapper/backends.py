@@ -117,11 +117,20 @@ class OrtBackend(Backend):
         onnx_path: the exported model (``services.mapper.export``): fixed N and K, dynamic batch.
         threads: intra-op threads (1 keeps one mapper from starving the other services on 2 cores).
         providers: onnxruntime execution providers; default ``["CPUExecutionProvider"]``.
+        spin: let idle pool threads spin-wait for work (onnxruntime's default). Off here: on a machine
+            shared with other services the spinning threads steal the CPU the model needs (measured
+            on 2 cores: lite model 2 threads, p50 79 ms spinning, 51 ms not, under load).
     """
 
     kind = "ort"
 
-    def __init__(self, onnx_path: str | Path, threads: int = 1, providers: list[str] | None = None) -> None:
+    def __init__(
+        self,
+        onnx_path: str | Path,
+        threads: int = 1,
+        providers: list[str] | None = None,
+        spin: bool = False,
+    ) -> None:
         try:
             import onnxruntime as ort
         except ImportError as e:  # pragma: no cover - exercised only where onnxruntime is missing
@@ -137,6 +146,7 @@ class OrtBackend(Backend):
         so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.log_severity_level = 3
+        so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
         self.path = path
         self.threads = threads
         self._sess = ort.InferenceSession(

@@ -186,6 +186,8 @@ class DroneState:
     counters: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COUNTER_NAMES, 0))
     lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
     """Held while the map is read or changed (the node's worker, query and prior threads)."""
+    cache_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    """Held while the pairing cache is used, so filing frames never waits for a running model."""
     dirty: bool = False
     """Changed since it was last saved."""
 
@@ -321,7 +323,6 @@ class MapperCore:
                 st.fuser = self._make_fuser(gmap)
             else:
                 st.fuser.set_map(gmap)
-            st.cache.last_seq = None
             st.dirty = True
         return True
 
@@ -332,7 +333,7 @@ class MapperCore:
         st = self.drone(drone_id)
         if st is None:
             return False
-        with st.lock:
+        with st.cache_lock:
             st.counters["frames"] += 1
             return st.cache.add_frame(int(seq), frame, now, st.counters)
 
@@ -341,12 +342,16 @@ class MapperCore:
         st = self.drone(drone_id)
         if st is None:
             return False
-        with st.lock:
+        with st.cache_lock:
             st.counters["keypoints"] += 1
             return st.cache.add_keypoints(int(seq), kp, st.counters)
 
     def has_work(self, now: float | None = None) -> bool:
-        return any(st.cache.has_ready(now, self.unpaired_after_s) for st in list(self.drones.values()))
+        for st in list(self.drones.values()):
+            with st.cache_lock:
+                if st.cache.has_ready(now, self.unpaired_after_s):
+                    return True
+        return False
 
     def next_pair(self, now: float | None = None) -> tuple[DroneState, int, Any, Any] | None:
         """The newest pair of the next drone with work, round robin over drones (fair under load)."""
@@ -356,7 +361,7 @@ class MapperCore:
         n = len(states)
         for k in range(n):
             st = states[(self._rr + k) % n]
-            with st.lock:
+            with st.cache_lock:
                 got = st.cache.pop_newest(st.counters, now, self.unpaired_after_s)
             if got is not None:
                 self._rr = (self._rr + k + 1) % n

@@ -289,6 +289,9 @@ def iterate_batches(
         else:
             shard = load_shard(p, n_keypoints, keypoints, seed=cfg.seed)
             if cache is not None:
+                # keep only what batches need (depth images are large)
+                drop = {"frame_poses", "world_T_camera", "intrinsics"} | (set() if with_depth else {"depths"})
+                shard = {k: v for k, v in shard.items() if k not in drop}
                 cache[str(p)] = shard
         n = shard["gt_window"].shape[0]
         seq = rng.permutation(n) if cfg.shuffle else np.arange(n)

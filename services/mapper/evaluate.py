@@ -2,7 +2,8 @@
 
 Example::
 
-    vgf-eval --data data/ds_v1 --model full=runs/lite_full/final.pt --model fusion=runs/lite_fusion/final.pt \\
+    vgf-eval --data data/ds_v1 --model full=runs/lite_full/final.pt \\
+             --model fusion=runs/lite_fusion/final.pt \\
              --onnx shipped=models/vgfnet_lite.onnx --out runs/eval --json runs/eval/table2.json --sensitivity
 
 For every model given (torch checkpoint or ONNX file) and two baselines it reports, per test style and
@@ -55,8 +56,15 @@ class TorchStep:
 
     @torch.no_grad()
     def __call__(self, x: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        ho, _, off = self.model(x["image"], x["height_map"], x["known"], x["keypoints"], x["kp_valid"],
-                                x["offset_in"], depth=x.get("depth"))
+        ho, _, off = self.model(
+            x["image"],
+            x["height_map"],
+            x["known"],
+            x["keypoints"],
+            x["kp_valid"],
+            x["offset_in"],
+            depth=x.get("depth"),
+        )
         return ho, off
 
 
@@ -87,8 +95,14 @@ def rollout(step, batch: dict) -> torch.Tensor:
         hm, kn = batch["prior"][:, t], batch["known"][:, t]
         if cfg.memory and prev is not None:
             hm, kn = carry_memory(prev, batch["carry_idx"][:, t], hm, kn)
-        x = {"image": batch["image"][:, t], "height_map": hm, "known": kn, "keypoints": batch["keypoints"][:, t],
-             "kp_valid": batch["kp_valid"][:, t], "offset_in": offset}
+        x = {
+            "image": batch["image"][:, t],
+            "height_map": hm,
+            "known": kn,
+            "keypoints": batch["keypoints"][:, t],
+            "kp_valid": batch["kp_valid"][:, t],
+            "offset_in": offset,
+        }
         if cfg.depth:
             x["depth"] = batch["depth"][:, t]
         prev, offset = step(x)
@@ -122,8 +136,9 @@ def keypoint_raster(prior: torch.Tensor, keypoints: torch.Tensor, kp_valid: torc
 # re-disturbing priors for the sensitivity curve
 
 
-def _local_grid(poses: np.ndarray, windows: np.ndarray, spec: WindowSpec,
-                fine: int = 2) -> tuple[np.ndarray, tuple, float, np.ndarray]:
+def _local_grid(
+    poses: np.ndarray, windows: np.ndarray, spec: WindowSpec, fine: int = 2
+) -> tuple[np.ndarray, tuple, float, np.ndarray]:
     """Paste the true windows of one sequence into a local north-up grid of ``cell / fine`` metres.
 
     Returns ``(grid, origin, res, covered)``; every grid cell whose centre lies in some window takes
@@ -143,8 +158,15 @@ def _local_grid(poses: np.ndarray, windows: np.ndarray, spec: WindowSpec,
     return grid, tuple(lo), res, covered
 
 
-def disturb_grid(h: np.ndarray, share: float, rng: np.random.Generator, mask: np.ndarray | None = None,
-                 step_m: float = 10.0, px: int = 1, max_ops: int = 3000) -> np.ndarray:
+def disturb_grid(
+    h: np.ndarray,
+    share: float,
+    rng: np.random.Generator,
+    mask: np.ndarray | None = None,
+    step_m: float = 10.0,
+    px: int = 1,
+    max_ops: int = 3000,
+) -> np.ndarray:
     """The paper's five manipulations until ``share`` of the (masked) cells are wrong by > 1 m.
 
     Translation (an object moves 1-3 window cells), height increase/decrease by ``step_m``, dilation /
@@ -190,44 +212,61 @@ def disturb_grid(h: np.ndarray, share: float, rng: np.random.Generator, mask: np
     return out
 
 
-def _sim_disturber():
-    """``sim.disturb``'s entry point if the simulator provides one taking (heights, share, rng)."""
+_CITY: dict = {}
+
+
+def sim_priors(
+    shard: dict,
+    share: float,
+    seed: int,
+    spec: WindowSpec,
+    size_m: float | None = None,
+    seqs: list[int] | None = None,
+) -> np.ndarray | None:
+    """Priors ``(S, T, W, W)`` re-disturbed by the simulator, or None when ``sim`` is not importable.
+
+    Each sequence's city is regenerated (``sim.city.generate(style, city_seed)``), disturbed once per
+    city with ``sim.disturb.disturb_city(city, share, seed)`` (the dataset's own disturber) and cut at
+    every drone pose, exactly like ``vgf-sim dataset`` cuts ``prior_window``.
+    """
     try:
-        from sim import disturb as sd  # noqa: F401
+        from sim import city as C
+        from sim.disturb import disturb_city
     except Exception:
         return None
-    for name in ("disturb_map", "disturb", "apply"):
-        fn = getattr(sd, name, None)
-        if callable(fn):
-            return fn
-    return None
+    S, T, W = shard["gt_window"].shape[:3]
+    out = np.zeros((S, T, W, W), np.float32)
+    for si in seqs if seqs is not None else range(S):
+        key = (str(shard["style"][si]), int(shard["city_seed"][si]), size_m)
+        if key not in _CITY:
+            _CITY.clear()
+            try:
+                _CITY[key] = {"city": C.generate(key[0], key[1], size_m=size_m)}
+            except (KeyError, ValueError):  # not a simulator style (e.g. synthetic test shards)
+                return None
+        ent = _CITY[key]
+        city = ent["city"]
+        if share not in ent:
+            ent[share] = disturb_city(city, share, seed).prior if share > 0 else city.height_map()
+        for t in range(T):
+            x, y, yaw = (float(v) for v in shard["drone_pose"][si, t])
+            out[si, t] = cut_window(ent[share], city.origin, city.nav_res, (x, y), yaw, spec)
+    return out
 
 
-def redisturb_sequence(shard: dict, s: int, share: float, seed: int, spec: WindowSpec,
-                       use_sim: bool = True) -> tuple[np.ndarray, str]:
-    """New priors ``(T, W, W)`` for sequence ``s`` with ``share`` of its area disturbed.
+def redisturb_sequence(shard: dict, s: int, share: float, seed: int, spec: WindowSpec) -> np.ndarray:
+    """Fallback without the simulator: new priors ``(T, W, W)`` for sequence ``s``.
 
-    The true windows of the sequence are pasted into a local grid, disturbed once (so that moments
-    agree with each other, like a disturbed global map), and cut out again at every pose.
-    Uses ``sim.disturb`` when it exists and accepts ``(heights, share, rng)``, else :func:`disturb_grid`.
+    The true windows of the sequence are pasted into a local grid, disturbed once with
+    :func:`disturb_grid` (so that moments agree with each other, like a disturbed global map), and
+    cut out again at every pose.
     """
     poses = shard["drone_pose"][s]
     grid, origin, res, covered = _local_grid(poses, np.nan_to_num(shard["gt_window"][s]), spec)
     rng = np.random.default_rng([seed, s, int(share * 1000)])
-    source = "mapper-fallback"
-    fn = _sim_disturber() if use_sim else None
-    out = None
-    if fn is not None and share > 0:
-        try:
-            res = fn(grid, share, rng)
-            out = np.asarray(res[0] if isinstance(res, tuple) else res, np.float32)
-            source = f"sim.disturb.{fn.__name__}"
-        except Exception:
-            out = None
-    if out is None:
-        out = disturb_grid(grid, share, rng, covered, px=int(round(spec.cell / res))) if share > 0 else grid
+    out = disturb_grid(grid, share, rng, covered, px=int(round(spec.cell / res))) if share > 0 else grid
     pri = np.stack([cut_window(out, origin, res, p[:2], float(p[2]), spec, fill=0.0) for p in poses])
-    return pri.astype(np.float32), source
+    return pri.astype(np.float32)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -255,8 +294,14 @@ class Acc:
         for style in sorted(self.d, key=lambda s: (s == "all", s)):
             a = self.d[style]
             n = max(a[1], 1.0)
-            r = {"method": method, "style": style, "samples": int(a[1]), "sequences": int(a[2]),
-                 "moments": int(a[2] * a[3]), "l1_m": a[0] / n}
+            r = {
+                "method": method,
+                "style": style,
+                "samples": int(a[1]),
+                "sequences": int(a[2]),
+                "moments": int(a[3]),
+                "l1_m": a[0] / n,
+            }
             for th, c in zip(THRESHOLDS, a[4:]):
                 r[f"acc_{int(th)}m"] = c / n
             out.append(r)
@@ -273,9 +318,16 @@ def _parse_models(items: list[str], kind: str) -> list[tuple[str, str, str]]:
     return out
 
 
-def evaluate(data: str, models: list[tuple[str, str, str]], keypoints: str = "auto", max_seqs: int = 0,
-             batch_size: int = 4, split: str = "test", baselines: bool = True,
-             prior_override: dict | None = None) -> tuple[list[dict], dict]:
+def evaluate(
+    data: str,
+    models: list[tuple[str, str, str]],
+    keypoints: str = "auto",
+    max_seqs: int = 0,
+    batch_size: int = 4,
+    split: str = "test",
+    baselines: bool = True,
+    prior_override: dict | None = None,
+) -> tuple[list[dict], dict]:
     """Table 2 rows for every model and the baselines; ``prior_override[(shard, s)] = (T, W, W)``."""
     paths = D.list_shards(data, split)
     if not paths:
@@ -310,7 +362,9 @@ def evaluate(data: str, models: list[tuple[str, str, str]], keypoints: str = "au
                 accs[name].add(rollout(step, batch), batch)
             if baselines:
                 accs["prior"].add(batch["prior"], batch)
-                accs["kp-raster"].add(keypoint_raster(batch["prior"], batch["keypoints"], batch["kp_valid"]), batch)
+                accs["kp-raster"].add(
+                    keypoint_raster(batch["prior"], batch["keypoints"], batch["kp_valid"]), batch
+                )
         if max_seqs and done >= max_seqs:
             break
     rows = []
@@ -319,50 +373,100 @@ def evaluate(data: str, models: list[tuple[str, str, str]], keypoints: str = "au
         for r in acc.rows(name):
             r["paper_row"] = labels.get(name, "baseline")
             rows.append(r)
-    info = {"kp_source": sorted(kp_sources), "sequences": done, "shards": len(paths),
-            "models": {name: {"path": path, "kind": kind, "config": s.cfg.to_dict()}
-                       for (name, path, kind), (_, s) in zip(models, steps)}}
+    info = {
+        "kp_source": sorted(kp_sources),
+        "sequences": done,
+        "shards": len(paths),
+        "models": {
+            name: {"path": path, "kind": kind, "config": s.cfg.to_dict()}
+            for (name, path, kind), (_, s) in zip(models, steps)
+        },
+    }
     return rows, info
 
 
-def sensitivity(data: str, models: list[tuple[str, str, str]], shares: list[float], keypoints: str,
-                max_seqs: int, batch_size: int, seed: int, use_sim: bool = True) -> tuple[list[dict], str]:
-    """L1 (all styles) against the share of disturbed cells, for every model and the baselines."""
+def sensitivity(
+    data: str,
+    models: list[tuple[str, str, str]],
+    shares: list[float],
+    keypoints: str,
+    max_seqs: int,
+    batch_size: int,
+    seed: int,
+    use_sim: bool = True,
+) -> tuple[list[dict], str]:
+    """L1 (all styles) against the share of disturbed cells, for every model and the baselines.
+
+    Returns the rows and the disturber used (``sim.disturb`` or ``mapper-fallback``).
+    """
     paths = D.list_shards(data, "test")
-    rows, source = [], "mapper-fallback"
+    manifest = D.read_manifest(data)
+    size_m = manifest.get("config", {}).get("size_m")
+    rows, source = [], "sim.disturb.disturb_city" if use_sim else "mapper-fallback"
     for share in shares:
         override, done = {}, 0
         for pi, p in enumerate(paths):
+            if max_seqs and done >= max_seqs:
+                break
             with np.load(p, allow_pickle=False) as z:
-                shard = {k: z[k] for k in ("drone_pose", "gt_window")}
-            spec = D.window_spec_from_manifest(D.read_manifest(data), shard["gt_window"].shape[-1])
-            for s in range(shard["gt_window"].shape[0]):
-                if max_seqs and done >= max_seqs:
-                    break
-                override[(pi, s)], src = redisturb_sequence(shard, s, share, seed, spec, use_sim)
-                source = src if share > 0 else source
-                done += 1
+                shard = {k: z[k] for k in ("drone_pose", "gt_window", "style", "city_seed") if k in z.files}
+            S = shard["gt_window"].shape[0]
+            seqs = list(range(S if not max_seqs else min(S, max_seqs - done)))
+            spec = D.window_spec_from_manifest(manifest, shard["gt_window"].shape[-1])
+            pri = (
+                sim_priors(shard, share, seed, spec, size_m, seqs)
+                if use_sim and "city_seed" in shard
+                else None
+            )
+            if pri is None:
+                source = "mapper-fallback"
+            for s in seqs:
+                override[(pi, s)] = (
+                    pri[s] if pri is not None else redisturb_sequence(shard, s, share, seed, spec)
+                )
+            done += len(seqs)
         res, _ = evaluate(data, models, keypoints, max_seqs, batch_size, "test", True, override)
         for r in res:
             if r["style"] == "all":
-                rows.append({"share": share, "method": r["method"], "l1_m": r["l1_m"], "acc_3m": r["acc_3m"],
-                             "samples": r["samples"]})
+                rows.append(
+                    {
+                        "share": share,
+                        "method": r["method"],
+                        "l1_m": r["l1_m"],
+                        "acc_3m": r["acc_3m"],
+                        "samples": r["samples"],
+                    }
+                )
     return rows, source
 
 
 def write_table(rows: list[dict], out: Path) -> str:
-    keys = ["method", "paper_row", "style", "sequences", "moments", "samples", "l1_m", "acc_3m", "acc_5m",
-            "acc_10m"]
+    keys = [
+        "method",
+        "paper_row",
+        "style",
+        "sequences",
+        "moments",
+        "samples",
+        "l1_m",
+        "acc_3m",
+        "acc_5m",
+        "acc_10m",
+    ]
     with (out / "table2.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
-    lines = ["| method | paper row | style | seqs | cells | L1 (m) | <3 m | <5 m | <10 m |",
-             "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        "| method | paper row | style | seqs | cells | L1 (m) | <3 m | <5 m | <10 m |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
     for r in rows:
-        lines.append(f"| {r['method']} | {r['paper_row']} | {r['style']} | {r['sequences']} | {r['samples']} | "
-                     f"{r['l1_m']:.2f} | {100 * r['acc_3m']:.1f}% | {100 * r['acc_5m']:.1f}% | "
-                     f"{100 * r['acc_10m']:.1f}% |")
+        lines.append(
+            f"| {r['method']} | {r['paper_row']} | {r['style']} | {r['sequences']} | {r['samples']} | "
+            f"{r['l1_m']:.2f} | {100 * r['acc_3m']:.1f}% | {100 * r['acc_5m']:.1f}% | "
+            f"{100 * r['acc_10m']:.1f}% |"
+        )
     md = "\n".join(lines) + "\n"
     (out / "table2.md").write_text(md)
     return md
@@ -388,8 +492,11 @@ def plot_sensitivity(rows: list[dict], png: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="vgf-eval", description=__doc__.split("\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="vgf-eval",
+        description=__doc__.split("\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     p.add_argument("--data", required=True, help="dataset folder")
     p.add_argument("--model", action="append", default=[], help="NAME=checkpoint.pt (repeatable)")
     p.add_argument("--onnx", action="append", default=[], help="NAME=model.onnx (repeatable)")
@@ -412,20 +519,38 @@ def main(argv: list[str] | None = None) -> int:
     models = _parse_models(args.model, "torch") + _parse_models(args.onnx, "onnx")
     rows, info = evaluate(args.data, models, args.keypoints, args.max_seqs, args.batch_size, args.split)
     print(write_table(rows, out))
-    config = {"data": args.data, "split": args.split, "keypoints": args.keypoints, "max_seqs": args.max_seqs,
-              "thresholds_m": list(THRESHOLDS), "command": " ".join(["vgf-eval"] + (argv or sys.argv[1:])),
-              **info}
+    config = {
+        "data": args.data,
+        "split": args.split,
+        "keypoints": args.keypoints,
+        "max_seqs": args.max_seqs,
+        "thresholds_m": list(THRESHOLDS),
+        "command": " ".join(["vgf-eval"] + (argv or sys.argv[1:])),
+        **info,
+    }
     if args.sensitivity:
         shares = [float(s) for s in args.shares.split(",")]
-        srows, source = sensitivity(args.data, models, shares, args.keypoints, args.sens_seqs, args.batch_size,
-                                    args.seed, not args.no_sim_disturb)
+        srows, source = sensitivity(
+            args.data,
+            models,
+            shares,
+            args.keypoints,
+            args.sens_seqs,
+            args.batch_size,
+            args.seed,
+            not args.no_sim_disturb,
+        )
         with (out / "sensitivity.csv").open("w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=["share", "method", "l1_m", "acc_3m", "samples"])
             w.writeheader()
             w.writerows(srows)
         plot_sensitivity(srows, out / "sensitivity.png")
-        config["sensitivity"] = {"disturber": source, "shares": shares, "sequences": args.sens_seqs,
-                                 "rows": srows}
+        config["sensitivity"] = {
+            "disturber": source,
+            "shares": shares,
+            "sequences": args.sens_seqs,
+            "rows": srows,
+        }
         print(f"sensitivity ({source}):")
         for r in srows:
             print(f"  {100 * r['share']:4.0f}%  {r['method']:>14s}  L1 {r['l1_m']:.2f} m")

@@ -38,8 +38,15 @@ class OnnxWrapper(nn.Module):
     def forward(self, *xs: torch.Tensor):
         names = input_names(self.model.cfg)
         d = dict(zip(names, xs))
-        return self.model(d["image"], d["height_map"], d["known"], d["keypoints"], d["kp_valid"],
-                          d["offset_in"], depth=d.get("depth"))
+        return self.model(
+            d["image"],
+            d["height_map"],
+            d["known"],
+            d["keypoints"],
+            d["kp_valid"],
+            d["offset_in"],
+            depth=d.get("depth"),
+        )
 
 
 def export_onnx(model: VGFNet, path: str | Path, batch: int = 2) -> Path:
@@ -53,8 +60,17 @@ def export_onnx(model: VGFNet, path: str | Path, batch: int = 2) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with torch.no_grad():
-        torch.onnx.export(OnnxWrapper(model), args, str(path), input_names=names, output_names=list(OUTPUT_NAMES),
-                          dynamic_axes=dyn, opset_version=OPSET, dynamo=False, do_constant_folding=True)
+        torch.onnx.export(
+            OnnxWrapper(model),
+            args,
+            str(path),
+            input_names=names,
+            output_names=list(OUTPUT_NAMES),
+            dynamic_axes=dyn,
+            opset_version=OPSET,
+            dynamo=False,
+            do_constant_folding=True,
+        )
     import onnx
 
     m = onnx.load(str(path))
@@ -77,8 +93,15 @@ def compare(model: VGFNet, sess, inputs: dict) -> dict:
     """Max abs difference torch vs onnxruntime per output, for one batch of contract inputs."""
     names = input_names(model.cfg)
     with torch.no_grad():
-        ref = model.eval()(inputs["image"], inputs["height_map"], inputs["known"], inputs["keypoints"],
-                           inputs["kp_valid"], inputs["offset_in"], depth=inputs.get("depth"))
+        ref = model.eval()(
+            inputs["image"],
+            inputs["height_map"],
+            inputs["known"],
+            inputs["keypoints"],
+            inputs["kp_valid"],
+            inputs["offset_in"],
+            depth=inputs.get("depth"),
+        )
     got = sess.run(list(OUTPUT_NAMES), {n: inputs[n].numpy().astype(np.float32) for n in names})
     return {n: float(np.abs(r.numpy() - g).max()) for n, r, g in zip(OUTPUT_NAMES, ref, got)}
 
@@ -100,8 +123,14 @@ def real_inputs(model: VGFNet, data_root: str | Path, n_seq: int = 2, keypoints:
             hm, kn = b["prior"][:, t], b["known"][:, t]
             if cfg.memory and prev is not None:
                 hm, kn = carry_memory(prev, b["carry_idx"][:, t], hm, kn)
-            x = {"image": b["image"][:, t], "height_map": hm, "known": kn, "keypoints": b["keypoints"][:, t],
-                 "kp_valid": b["kp_valid"][:, t], "offset_in": offset}
+            x = {
+                "image": b["image"][:, t],
+                "height_map": hm,
+                "known": kn,
+                "keypoints": b["keypoints"][:, t],
+                "kp_valid": b["kp_valid"][:, t],
+                "offset_in": offset,
+            }
             if cfg.depth:
                 x["depth"] = b["depth"][:, t]
             out.append(x)
@@ -109,8 +138,13 @@ def real_inputs(model: VGFNet, data_root: str | Path, n_seq: int = 2, keypoints:
     return out
 
 
-def check_export(model: VGFNet, path: str | Path, data_root: str | Path | None = None, n_random: int = 3,
-                 keypoints: str = "auto") -> dict:
+def check_export(
+    model: VGFNet,
+    path: str | Path,
+    data_root: str | Path | None = None,
+    n_random: int = 3,
+    keypoints: str = "auto",
+) -> dict:
     """Largest differences (per output) on random and, if given, real inputs."""
     sess = onnx_session(path)
     worst = {"random": dict.fromkeys(OUTPUT_NAMES, 0.0)}
@@ -141,9 +175,17 @@ def main(argv: list[str] | None = None) -> int:
     path = export_onnx(model, args.out)
     worst = check_export(model, path, args.data, keypoints=args.keypoints)
     ok = all(v <= args.tol for part in worst.values() for v in part.values())
-    meta = {"config": model.cfg.to_dict(), "inputs": input_names(model.cfg), "outputs": list(OUTPUT_NAMES),
-            "opset": OPSET, "checkpoint": str(args.checkpoint), "max_abs_diff": worst, "tol": args.tol,
-            "parity_ok": ok, "size_bytes": Path(path).stat().st_size}
+    meta = {
+        "config": model.cfg.to_dict(),
+        "inputs": input_names(model.cfg),
+        "outputs": list(OUTPUT_NAMES),
+        "opset": OPSET,
+        "checkpoint": str(args.checkpoint),
+        "max_abs_diff": worst,
+        "tol": args.tol,
+        "parity_ok": ok,
+        "size_bytes": Path(path).stat().st_size,
+    }
     Path(str(path) + ".json").write_text(json.dumps(meta, indent=2) + "\n")
     for part, d in worst.items():
         print(f"{part:6s} max |torch - onnxruntime|: " + ", ".join(f"{k} {v:.2e}" for k, v in d.items()))

@@ -373,8 +373,9 @@ class VGFNet(nn.Module):
         D = cfg.vg_dim
         u_feat, logit = u[..., :D], u[..., D]
         # Spread each U_{i,k} over the window along direction k, up to the hit distance.
-        a = vg.propagation_maps_knp(uv, dist, W, W, cfg.cone_kappa, cfg.cone_margin, cfg.cone_sharpness,
-                                    cfg.cone_core)  # (B, K, N, P)
+        a = vg.propagation_maps_knp(
+            uv, dist, W, W, cfg.cone_kappa, cfg.cone_margin, cfg.cone_sharpness, cfg.cone_core
+        )  # (B, K, N, P)
         a = a * (wk * valid[..., None]).transpose(1, 2)[..., None]
         num = torch.matmul(u_feat.permute(0, 2, 3, 1), a)  # (B, K, D, P)
         den = a.sum(2)  # (B, K, P)

@@ -11,9 +11,9 @@ Outputs:
 * ``vgf/<drone>/map/update`` (HeightMapTile): after every mapping moment, the bounding box of the cells
   it changed, with the map version;
 * ``vgf/<drone>/map/height`` (queryable, HeightMap): the whole map, or a region given by the selector
-  parameters ``r0;c0;h;w`` (cells) or ``x0;y0;x1;y1`` (world metres). A region answer is itself a
-  HeightMap whose ``x0, y0`` is the region's corner. A wildcard query (``vgf/*/map/height``) gets one
-  reply per drone.
+  parameters ``r0;c0;h;w`` (cells) or ``x0;y0;x1;y1`` (world metres), separated by ``;`` or ``&``.
+  A region answer is itself a HeightMap whose ``x0, y0`` is the region's corner. A wildcard query
+  (``vgf/*/map/height``) gets one reply per drone.
 
 One worker thread runs the mapping moments (the model is the slow part), always on the newest pair
 of the next drone with work; the subscription handlers only file messages into the pairing cache.
@@ -32,10 +32,11 @@ import numpy as np
 
 from proto import Frame, HeightMap, HeightMapTile, Keypoints, ProtoError, decode_image, keys
 from services.mapper.backends import Backend
-from services.mapper.core import DroneState, MapperCore, Moment, parse_region
+from services.mapper.core import DroneState, MapperCore, Moment, parse_query_params, parse_region
 from services.mapper.fusion import GridMap, Tile, pose_from_camera
 from services.mapper.persist import MapStore
 from services.runtime.bus import BaseBus, Outputs
+from services.runtime.log import RateLimitedLog
 
 log = logging.getLogger("vgf.mapper")
 
@@ -147,6 +148,7 @@ class MapperNode:
         self._model_ms: deque[float] = deque(maxlen=256)
         self._f2t_ms: deque[float] = deque(maxlen=256)
         self._declared = False
+        self._ratelog = RateLimitedLog(log)
 
     # ------------------------------------------------------------------------------ setup
     def restore(self) -> int:
@@ -202,7 +204,7 @@ class MapperNode:
             drone, _ = keys.parse_drone_key(key)
         except ProtoError as e:
             self.core.count_service("rejected_drone_id")
-            self.bus._ratelog.warning("bad-drone", "rejected message on %s: %s", key, e)
+            self._ratelog.warning("bad-drone", "rejected message on %s: %s", key, e)
             self._sync_counters()
             return None
         if self.allowed is not None and drone not in self.allowed:
@@ -253,6 +255,8 @@ class MapperNode:
 
     def on_height_query(self, key: str, params: dict[str, str]):
         """``map/height``: the whole map or a region (module docstring)."""
+        if any("&" in v for v in params.values()):  # "r0=1&c0=2" as well as Zenoh's "r0=1;c0=2"
+            params = parse_query_params(";".join(f"{k}={v}" for k, v in params.items()))
         if "*" in key:
             out = []
             for drone, st in list(self.core.drones.items()):
@@ -307,14 +311,14 @@ class MapperNode:
             moment = moment_of(frame, kp)
         except (ProtoError, ValueError) as e:
             self.core.count_service("bad_messages")
-            self.bus._ratelog.warning("bad-frame", "frame %s/%d dropped: %s", st.drone_id, seq, e)
+            self._ratelog.warning("bad-frame", "frame %s/%d dropped: %s", st.drone_id, seq, e)
             return
         t0 = time.perf_counter()
         res = self.core.run(st, moment, self.backend)
         step_ms = (time.perf_counter() - t0) * 1e3
         if res is None:
             if self.core.last_error:
-                self.bus._ratelog.warning("step", "mapping moment failed: %s", self.core.last_error)
+                self._ratelog.warning("step", "mapping moment failed: %s", self.core.last_error)
             return
         self._step_ms.append(step_ms)
         self._model_ms.append(res.model_ms)

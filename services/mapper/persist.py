@@ -117,7 +117,9 @@ def load_map(path: str | Path) -> tuple[str, GridMap]:
                 prior_digest=str(z["prior_digest"]),
             )
             return str(z["drone_id"]), gmap
-    except (KeyError, OSError, EOFError) as e:
+    except (KeyError, OSError, EOFError, ValueError) as e:
+        if str(e).startswith(str(path)):
+            raise
         raise ValueError(f"{path}: not a saved map ({type(e).__name__}: {e})") from e
 
 

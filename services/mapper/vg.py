@@ -156,34 +156,48 @@ def cell_centers(height: int, width: int, device=None, dtype=torch.float32) -> t
     return torch.stack([uu, vv], dim=-1)
 
 
-def propagation_maps(uv: torch.Tensor, dist: torch.Tensor, height: int, width: int, kappa: float,
-                     margin: float, sharpness: float, core: float) -> torch.Tensor:
+def propagation_maps(
+    uv: torch.Tensor,
+    dist: torch.Tensor,
+    height: int,
+    width: int,
+    kappa: float,
+    margin: float,
+    sharpness: float,
+    core: float,
+) -> torch.Tensor:
     """Where each keypoint's direction-``k`` information goes: ``(B, N, K, H, W)`` in [0, 1].
 
-    A cone around direction ``k`` from the keypoint (von Mises profile ``exp(kappa (cos - 1))``),
-    reaching up to the hit distance plus ``margin`` cells (soft edge ``sigmoid((d + margin - r) /
-    sharpness)``), blended with an isotropic gaussian of radius ``core`` cells at the keypoint itself
-    (where the direction is undefined). Differentiable in ``uv`` and ``dist``.
-    See :func:`propagation_maps_knp` for the layout the model uses.
+    ``a = exp(kappa (cos_k - 1)) * sigmoid((d_k + margin - r) / sharpness)``: a cone around direction
+    ``k`` (von Mises profile) reaching up to the hit distance ``d_k`` plus ``margin`` cells. ``cos_k =
+    (delta . e_k + core) / sqrt(r^2 + core^2)`` is the cosine to the direction, made isotropic within
+    about ``core`` cells of the keypoint (where the direction is undefined; ``cos_k = 1`` at ``r = 0``).
+    Differentiable in ``uv`` and ``dist``. See :func:`propagation_maps_knp` for the model's layout.
     """
     B, N, K = dist.shape
     a = propagation_maps_knp(uv, dist, height, width, kappa, margin, sharpness, core)
     return a.reshape(B, K, N, height, width).transpose(1, 2)
 
 
-def propagation_maps_knp(uv: torch.Tensor, dist: torch.Tensor, height: int, width: int, kappa: float,
-                         margin: float, sharpness: float, core: float) -> torch.Tensor:
+def propagation_maps_knp(
+    uv: torch.Tensor,
+    dist: torch.Tensor,
+    height: int,
+    width: int,
+    kappa: float,
+    margin: float,
+    sharpness: float,
+    core: float,
+) -> torch.Tensor:
     """:func:`propagation_maps` in the layout ``(B, K, N, H * W)`` (no transposes in the model)."""
     B, N, K = dist.shape
     c = cell_centers(height, width, uv.device, uv.dtype).reshape(1, 1, -1, 2)  # (1, 1, P, 2)
     delta = c - uv[:, :, None, :]  # (B, N, P, 2)
     r2 = (delta * delta).sum(-1)  # (B, N, P)
     r = torch.sqrt(r2 + 1e-6)
-    dirs = direction_vectors(K, uv.dtype).to(uv.device)  # (K, 2)
-    unit = delta / r[..., None]
-    cos = torch.einsum("kc,bnpc->bknp", dirs, unit)  # (B, K, N, P)
-    iso = torch.exp(r2 * (-0.5 / (core * core)))[:, None]  # (B, 1, N, P)
-    ang = iso + (1.0 - iso) * torch.exp(kappa * (cos - 1.0))
-    d = dist.transpose(1, 2)[..., None]  # (B, K, N, 1)
-    rad = torch.sigmoid((d + margin - r[:, None]) * (1.0 / sharpness))
-    return ang * rad
+    inv = torch.rsqrt(r2 + core * core)
+    dirs = direction_vectors(K, uv.dtype).to(uv.device) * kappa  # (K, 2)
+    dot = torch.einsum("kc,bnpc->bknp", dirs, delta * inv[..., None])  # kappa * delta.e_k / norm
+    bias = (kappa * (core * inv - 1.0))[:, None]  # (B, 1, N, P)
+    reach = ((dist.transpose(1, 2) + margin) * (1.0 / sharpness))[..., None]  # (B, K, N, 1)
+    return torch.exp(dot + bias) * torch.sigmoid(reach - (r * (1.0 / sharpness))[:, None])

@@ -10,7 +10,7 @@ from services.runtime.config import RuntimeConfig
 
 @dataclass
 class PlannerConfig:
-    """D* Lite planner: plans from each drone's pose to its goal on its height map, replanning on map tiles."""
+    """D* Lite planner: from each drone's pose to its goal on its height map, replanning on map tiles."""
 
     runtime: RuntimeConfig = field(default_factory=lambda: RuntimeConfig(service="planner"))
     """How to join Zenoh; with --runtime.drone-id the planner serves that drone only, else every drone."""

@@ -29,23 +29,38 @@ RES_RTOL = 1e-9
 
 
 class MapLike(Protocol):
-    x0: float
-    y0: float
-    res: float
-    heights: np.ndarray
-    version: int
+    """What ``set_map`` reads (``proto.HeightMap`` has it)."""
+
+    @property
+    def x0(self) -> float: ...
+
+    @property
+    def y0(self) -> float: ...
+
+    @property
+    def res(self) -> float: ...
+
+    @property
+    def heights(self) -> np.ndarray: ...
+
+    @property
+    def version(self) -> int: ...
 
 
-class TileLike(Protocol):
-    x0: float
-    y0: float
-    res: float
-    grid_rows: int
-    grid_cols: int
-    row0: int
-    col0: int
-    heights: np.ndarray
-    version: int
+class TileLike(MapLike, Protocol):
+    """What ``apply_tile`` reads (``proto.HeightMapTile`` has it)."""
+
+    @property
+    def grid_rows(self) -> int: ...
+
+    @property
+    def grid_cols(self) -> int: ...
+
+    @property
+    def row0(self) -> int: ...
+
+    @property
+    def col0(self) -> int: ...
 
 
 class TileRejected(ValueError):
@@ -142,10 +157,10 @@ class PlannerCore:
 
     def cells_to_world(self, cells: NDArray[np.integer]) -> NDArray[np.float64]:
         """Cell centres float64 (K, 3): x, y and the flight altitude z, metres."""
-        cells = np.asarray(cells, dtype=np.float64).reshape(-1, 2)
-        out = np.empty((cells.shape[0], 3), dtype=np.float64)
-        out[:, 0] = self._x0 + (cells[:, 1] + 0.5) * self._res
-        out[:, 1] = self._y0 + (cells[:, 0] + 0.5) * self._res
+        rc = np.asarray(cells, dtype=np.float64).reshape(-1, 2)
+        out = np.empty((rc.shape[0], 3), dtype=np.float64)
+        out[:, 0] = self._x0 + (rc[:, 1] + 0.5) * self._res
+        out[:, 1] = self._y0 + (rc[:, 0] + 0.5) * self._res
         out[:, 2] = self.cfg.altitude
         return out
 

@@ -51,14 +51,6 @@ class CostmapConfig:
         if self.mode not in ("outdoor", "indoor"):
             raise ValueError(f"mode: expected 'outdoor' or 'indoor', got {self.mode!r}")
         outdoor = self.mode == "outdoor"
-        defaults = {
-            "flight_altitude": 20.0 if outdoor else INDOOR_ALTITUDE,
-            "safety_clearance": 2.0 if outdoor else 0.1,
-            "drone_radius": 1.0 if outdoor else 0.3,
-        }
-        for name, value in defaults.items():
-            if getattr(self, name) is None:
-                object.__setattr__(self, name, value)
         alt = float(self.altitude)
         lo, hi = OUTDOOR_ALTITUDE_RANGE
         if outdoor and not lo <= alt <= hi:
@@ -72,20 +64,25 @@ class CostmapConfig:
         if not (math.isfinite(self.unknown_cost) and 1.0 <= self.unknown_cost <= MAX_UNKNOWN_COST):
             raise ValueError(f"unknown_cost: must be in [1, {MAX_UNKNOWN_COST}], got {self.unknown_cost}")
 
+    def _pick(self, value: float | None, outdoor: float, indoor: float) -> float:
+        if value is not None:
+            return float(value)
+        return outdoor if self.mode == "outdoor" else indoor
+
     @property
     def altitude(self) -> float:
-        assert self.flight_altitude is not None
-        return float(self.flight_altitude)
+        """Flight altitude in use, metres (20 outdoor, 0.5 indoor unless set)."""
+        return self._pick(self.flight_altitude, 20.0, INDOOR_ALTITUDE)
 
     @property
     def clearance(self) -> float:
-        assert self.safety_clearance is not None
-        return float(self.safety_clearance)
+        """Safety clearance in use, metres (2.0 outdoor, 0.1 indoor unless set)."""
+        return self._pick(self.safety_clearance, 2.0, 0.1)
 
     @property
     def radius(self) -> float:
-        assert self.drone_radius is not None
-        return float(self.drone_radius)
+        """Drone radius in use, metres (1.0 outdoor, 0.3 indoor unless set)."""
+        return self._pick(self.drone_radius, 1.0, 0.3)
 
     @property
     def unknown_weight(self) -> int:

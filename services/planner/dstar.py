@@ -563,7 +563,7 @@ class DStarLite:
         return float("inf") if c >= INF else c / STRAIGHT
 
     def move_start(self, new_start: tuple[int, int]) -> None:
-        """The drone is now at ``new_start``: ``km += h(s_last, s_start)``, so stored keys stay lower bounds."""
+        """The drone is now at ``new_start``: ``km += h(s_last, s_start)`` keeps stored keys lower bounds."""
         r, c = _as_cell(new_start, self.shape, "start")
         wd = self.shape[1]
         lr, lc = self._cell(self._meta[M_LAST])

@@ -44,7 +44,7 @@ BASE_COSTS = np.array([DIAGONAL if dr != 0 and dc != 0 else STRAIGHT for dr, dc 
 
 
 def octile(r0: int, c0: int, r1: int, c1: int) -> int:
-    """Octile distance between two cells in integer cost units (a consistent heuristic for weights >= 1000)."""
+    """Octile distance between two cells in integer cost units (consistent for weights >= 1000)."""
     dr = abs(r0 - r1)
     dc = abs(c0 - c1)
     lo, hi = (dr, dc) if dr < dc else (dc, dr)
@@ -69,7 +69,7 @@ def edge_cost(weights: NDArray[np.integer], r: int, c: int, dr: int, dc: int) ->
 
 
 def validate_weights(weights: NDArray[np.integer]) -> NDArray[np.int32]:
-    """Check a weight grid (``int (H, W)``, each 0 or >= ``UNIT_WEIGHT``) and return it as C-contiguous int32."""
+    """Check a weight grid (``int (H, W)``, each 0 or >= ``UNIT_WEIGHT``); return it as contiguous int32."""
     arr = np.asarray(weights)
     if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1:
         raise ValueError(f"weights must be a non-empty 2D grid, got shape {arr.shape}")

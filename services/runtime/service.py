@@ -171,7 +171,7 @@ class Service(BaseBus):
         """Wait until some subscriber matches ``key`` (samples put before that are lost). True if matched."""
         pub = self._publisher(key)
         deadline = time.monotonic() + timeout
-        while not pub.matching_status:
+        while not pub.matching_status.matching:
             if time.monotonic() >= deadline or self._stop.is_set():
                 return False
             time.sleep(0.01)

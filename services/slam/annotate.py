@@ -36,11 +36,16 @@ from services.slam.core import SlamCore
 
 log = logging.getLogger("vgf.slam.annotate")
 
-DEFAULT_SLAM_SIZE = (640, 480)
-"""SLAM image size used for the annotation (and the live node's recommended camera frame)."""
+DEFAULT_SLAM_SIZE = (224, 224)
+"""SLAM image size of the annotation: the mapper's own image, which every live frame carries (the node's
+default ``use_slam_image=False`` matches). 640x480 gives about 2.5x smaller keypoint errors
+(``bench/slam.py``) but costs 5x the rendering here; pass ``--size 640x480`` together with a node run
+with ``--use-slam-image`` and frames that carry a 640x480 ``slam_image``."""
 RENDER_CHECK_MAX = 3.0
 """Largest mean absolute RGB difference (0-255) between the stored and the regenerated image."""
 SPLITS = ("val", "test", "train")
+DEFAULT_PREROLL = 16
+"""Frames flown before each sequence starts (8 m at 5 m/s and 10 Hz)."""
 
 
 def sidecar_path(shard: Path) -> Path:
@@ -67,8 +72,25 @@ class _CityCache:
         return self.city
 
 
-def annotate_sequence(city, frame_poses: np.ndarray, drone_pose: np.ndarray, hfov_deg: float, T: int,
-                      config: TrackerConfig, size=DEFAULT_SLAM_SIZE) -> dict[str, np.ndarray]:
+def preroll_poses(frame_poses: np.ndarray, n: int) -> np.ndarray:
+    """``n`` poses before the first frame: the first frame's orientation, positions stepped back by the
+    first frame-to-frame displacement. float64 ``(n, 4, 4)``, oldest first."""
+    step = frame_poses[1, :3, 3] - frame_poses[0, :3, 3] if len(frame_poses) > 1 else np.zeros(3)
+    out = np.repeat(frame_poses[:1].astype(np.float64), n, axis=0)
+    out[:, :3, 3] -= np.arange(n, 0, -1)[:, None] * step[None, :]
+    return out
+
+
+def annotate_sequence(
+    city,
+    frame_poses: np.ndarray,
+    drone_pose: np.ndarray,
+    hfov_deg: float,
+    T: int,
+    config: TrackerConfig,
+    size=DEFAULT_SLAM_SIZE,
+    preroll: int = DEFAULT_PREROLL,
+) -> dict[str, np.ndarray]:
     """Keypoints at the ``T`` moments of one sequence.
 
     Args:
@@ -78,6 +100,8 @@ def annotate_sequence(city, frame_poses: np.ndarray, drone_pose: np.ndarray, hfo
         hfov_deg: horizontal field of view of the camera.
         T: moments; ``sub = F // T`` and moment ``t`` is frame ``t*sub + sub - 1``.
         size: SLAM image ``(width, height)``.
+        preroll: frames flown before the sequence (extrapolated backwards, :func:`preroll_poses`), so
+            that moment 0 sees a map built over a few seconds, like a node that has been running.
 
     Returns:
         dict of ``kp_*`` arrays with a leading ``T`` axis.
@@ -100,6 +124,8 @@ def annotate_sequence(city, frame_poses: np.ndarray, drone_pose: np.ndarray, hfo
         "kp_track": np.full((T, N), -1, np.int64),
     }
     moments = {t * sub + sub - 1: t for t in range(T)}
+    for pose in preroll_poses(frame_poses, preroll) if preroll > 0 else ():
+        core.process(render.render(city, pose, intr, w, h)[0], intr, pose)
     for f in range(F):
         rgb, _ = render.render(city, frame_poses[f], intr, w, h)
         t = moments.get(f)
@@ -114,8 +140,14 @@ def annotate_sequence(city, frame_poses: np.ndarray, drone_pose: np.ndarray, hfo
     return out
 
 
-def annotate_shard(shard: Path, config: TrackerConfig, size=DEFAULT_SLAM_SIZE, city_kwargs: dict | None = None,
-                   progress=None) -> dict:
+def annotate_shard(
+    shard: Path,
+    config: TrackerConfig,
+    size=DEFAULT_SLAM_SIZE,
+    city_kwargs: dict | None = None,
+    progress=None,
+    preroll: int = DEFAULT_PREROLL,
+) -> dict:
     """Write the sidecar of one shard (atomically). Returns a summary dict."""
     from sim import render
 
@@ -149,37 +181,51 @@ def annotate_shard(shard: Path, config: TrackerConfig, size=DEFAULT_SLAM_SIZE, c
                 f"(mean |diff| {diff:.1f} > {RENDER_CHECK_MAX}); city parameters or renderer changed"
             )
         hfov = hfov_from_intrinsics(intr224[s, 0], img_w)
-        seq = annotate_sequence(city, frame_poses[s].astype(np.float64), data["drone_pose"][s], hfov, T, config,
-                                size)
+        seq = annotate_sequence(
+            city, frame_poses[s].astype(np.float64), data["drone_pose"][s], hfov, T, config, size, preroll
+        )
         for k, v in seq.items():
             res[k][s] = v
         if progress is not None:
             progress(1)
-    meta = {"slam_size": list(size), "tracker": config.to_dict(), "render_check_max_diff": max(checks),
-            "seconds": time.perf_counter() - t0}
+    meta = {
+        "slam_size": list(size),
+        "preroll": preroll,
+        "tracker": config.to_dict(),
+        "render_check_max_diff": max(checks),
+        "seconds": time.perf_counter() - t0,
+    }
     res["kp_meta"] = np.array(json.dumps(meta, default=str))
     out = sidecar_path(shard)
     tmp = out.with_name(out.name + ".tmp.npz")
     np.savez_compressed(tmp, **res)
     os.replace(tmp, out)
     valid = res["kp_valid"]
-    return {"shard": str(shard), "sequences": S, "seconds": meta["seconds"],
-            "mean_valid": float(valid.sum(axis=-1).mean()), "render_diff": max(checks)}
+    return {
+        "shard": str(shard),
+        "sequences": S,
+        "seconds": meta["seconds"],
+        "mean_valid": float(valid.sum(axis=-1).mean()),
+        "render_diff": max(checks),
+    }
 
 
 def _worker(args):
-    shard, cfg_dict, size, city_kwargs = args
+    shard, cfg_dict, size, city_kwargs, preroll = args
     import cv2
 
     cv2.setNumThreads(1)
-    return annotate_shard(Path(shard), TrackerConfig(**cfg_dict), tuple(size), city_kwargs)
+    return annotate_shard(Path(shard), TrackerConfig(**cfg_dict), tuple(size), city_kwargs, preroll=preroll)
 
 
 def find_shards(dataset: Path, splits=SPLITS, max_shards: dict[str, int] | None = None) -> list[Path]:
     shards = []
     for split in splits:
-        files = sorted(p for p in (dataset / split).glob("shard_*.npz") if not p.name.endswith(".kp.npz")
-                       and ".tmp" not in p.name)
+        files = sorted(
+            p
+            for p in (dataset / split).glob("shard_*.npz")
+            if not p.name.endswith(".kp.npz") and ".tmp" not in p.name
+        )
         if max_shards and split in max_shards:
             files = files[: max_shards[split]]
         shards += files
@@ -192,23 +238,31 @@ def _city_kwargs(dataset: Path) -> dict:
     if not man.exists():
         return {}
     m = json.loads(man.read_text())
-    src = m.get("city", m)
     kw = {}
-    for key in ("size_m", "render_res"):
-        for cand in (key, f"city_{key}"):
-            if isinstance(src, dict) and src.get(cand) is not None:
-                kw[key] = float(src[cand])
-                break
+    for src in (m, m.get("config") or {}, m.get("city") or {}):
+        for key in ("size_m", "render_res"):
+            if isinstance(src, dict) and src.get(key) is not None:
+                kw[key] = float(src[key])
     return kw
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="vgf-slam annotate", description=__doc__.split("\n\n")[0])
     ap.add_argument("dataset", type=Path, help="dataset folder with manifest.json and train/ val/ test/")
-    ap.add_argument("--splits", default=",".join(SPLITS), help="comma-separated splits, in order (default %(default)s)")
-    ap.add_argument("--size", default="x".join(map(str, DEFAULT_SLAM_SIZE)), help="SLAM image WxH (default %(default)s)")
+    ap.add_argument(
+        "--splits", default=",".join(SPLITS), help="comma-separated splits, in order (default %(default)s)"
+    )
+    ap.add_argument(
+        "--size", default="x".join(map(str, DEFAULT_SLAM_SIZE)), help="SLAM image WxH (default %(default)s)"
+    )
     ap.add_argument("--max-shards", default="", help="cap per split, e.g. train=4 (default: all)")
     ap.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    ap.add_argument(
+        "--preroll",
+        type=int,
+        default=DEFAULT_PREROLL,
+        help="frames flown before each sequence (default %(default)s)",
+    )
     ap.add_argument("--overwrite", action="store_true", help="redo shards that already have a sidecar")
     ap.add_argument("--config", type=Path, help="JSON file of TrackerConfig fields")
     args = ap.parse_args(argv)
@@ -220,8 +274,14 @@ def main(argv: list[str] | None = None) -> int:
     caps = {k: int(v) for k, v in (kv.split("=") for kv in args.max_shards.split(",") if kv)}
     shards = find_shards(args.dataset, tuple(s for s in args.splits.split(",") if s), caps)
     todo = [s for s in shards if args.overwrite or not sidecar_path(s).exists()]
-    log.info("%d shards, %d to annotate at %dx%d (%d skipped: sidecar exists)", len(shards), len(todo), w, h,
-             len(shards) - len(todo))
+    log.info(
+        "%d shards, %d to annotate at %dx%d (%d skipped: sidecar exists)",
+        len(shards),
+        len(todo),
+        w,
+        h,
+        len(shards) - len(todo),
+    )
     city_kwargs = _city_kwargs(args.dataset)
     t0 = time.perf_counter()
     failed = 0
@@ -236,19 +296,32 @@ def main(argv: list[str] | None = None) -> int:
         with tqdm(total=n_seq, unit="seq", desc="annotate") as bar:
             for s in todo:
                 try:
-                    r = annotate_shard(s, cfg, (w, h), city_kwargs, progress=bar.update)
-                    log.info("%s: %d sequences in %.1f s, %.1f keypoints per moment", s.name, r["sequences"],
-                             r["seconds"], r["mean_valid"])
+                    r = annotate_shard(s, cfg, (w, h), city_kwargs, progress=bar.update, preroll=args.preroll)
+                    log.info(
+                        "%s: %d sequences in %.1f s, %.1f keypoints per moment",
+                        s.name,
+                        r["sequences"],
+                        r["seconds"],
+                        r["mean_valid"],
+                    )
                 except Exception as e:  # one bad shard must not stop the run
                     failed += 1
                     log.error("%s: %s", s, e)
     else:
-        with ProcessPoolExecutor(args.workers) as ex, tqdm(total=len(todo), unit="shard", desc="annotate") as bar:
-            futs = {ex.submit(_worker, (str(s), cfg.to_dict(), (w, h), city_kwargs)): s for s in todo}
+        with (
+            ProcessPoolExecutor(args.workers) as ex,
+            tqdm(total=len(todo), unit="shard", desc="annotate") as bar,
+        ):
+            futs = {
+                ex.submit(_worker, (str(s), cfg.to_dict(), (w, h), city_kwargs, args.preroll)): s
+                for s in todo
+            }
             for fut in as_completed(futs):
                 try:
                     r = fut.result()
-                    log.info("%s: %d sequences in %.1f s", Path(r["shard"]).name, r["sequences"], r["seconds"])
+                    log.info(
+                        "%s: %d sequences in %.1f s", Path(r["shard"]).name, r["sequences"], r["seconds"]
+                    )
                 except Exception as e:
                     failed += 1
                     log.error("%s: %s", futs[fut], e)

@@ -24,8 +24,8 @@ class TrackerConfig:
     mode: str = "mapping"
     """``mapping``: triangulate with the poses that come with the frames (GPS/IMU, the default).
     ``vo``: estimate the poses (essential-matrix initialisation, PnP tracking)."""
-    n_features: int = 1500
-    """ORB features per frame (ORB-SLAM practice: 1000-2000)."""
+    n_features: int = 1000
+    """ORB features per frame (ORB-SLAM practice: 1000-2000; a 224x224 image rarely gives more than 1000)."""
     scale_factor: float = 1.2
     """ORB pyramid scale factor."""
     n_levels: int = 8
@@ -43,7 +43,8 @@ class TrackerConfig:
     guided_radius_px: float = 12.0
     """Search radius of guided matching (at 640 px width, times the octave scale)."""
     guided_max_proj_px: float = 3.0
-    """Guided matching only for points whose projected uncertainty ``f sigma / z`` is below this (at 640 px)."""
+    """Guided matching only for points whose projected uncertainty ``f sigma / z`` is below this
+    (pixels at 640 px width)."""
     map_gate_px: float = 12.0
     """Largest distance of a match to the projection of its (already triangulated) point."""
     epipolar_gate_px: float = 3.0
@@ -72,7 +73,7 @@ class TrackerConfig:
     """ORB-SLAM culling: a point found in fewer than this share of the frames it should be seen in dies."""
     min_obs_publish: int = 3
     """Minimum track length (valid observations) of a published keypoint."""
-    max_sigma_publish_m: float = 4.0
+    max_sigma_publish_m: float = 2.0
     """Largest uncertainty (metres, RMS of the 3D covariance) of a published keypoint."""
     n_keypoints: int = 50
     """N: keypoints published per frame (VGF-Net default 50)."""
@@ -124,11 +125,14 @@ class SlamNodeConfig:
     """Configuration of the SLAM node (``vgf-slam run``)."""
 
     runtime: RuntimeConfig = field(default_factory=lambda: RuntimeConfig(service="slam", drone_id="drone1"))
-    """How to join Zenoh; ``runtime.drone_id`` picks ``vgf/<drone>/camera/frame`` -> ``vgf/<drone>/slam/keypoints``."""
+    """How to join Zenoh; ``runtime.drone_id`` picks the keys
+    ``vgf/<drone>/camera/frame`` -> ``vgf/<drone>/slam/keypoints``."""
     max_seq_gap_reset: int = 50
     """A jump of more than this many frames in ``seq`` restarts tracking (the local map is stale)."""
-    use_slam_image: bool = True
-    """Track on the frame's ``slam_image`` when it carries one (else on the mapper image)."""
+    use_slam_image: bool = False
+    """Track on the frame's ``slam_image`` when it carries one, else on the mapper image. Off by default so
+    that live keypoints match the dataset annotation (224x224); turn on together with
+    ``vgf-slam annotate --size WxH`` of the same size."""
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     """The core's parameters."""
 

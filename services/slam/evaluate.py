@@ -112,8 +112,14 @@ def summarize(errors: np.ndarray) -> dict:
     }
 
 
-def street_flight(city, altitude: float, n_frames: int, step_m: float = 1.0, pitch_deg: float = 45.0,
-                  edge: int | None = None) -> list[np.ndarray]:
+def street_flight(
+    city,
+    altitude: float,
+    n_frames: int,
+    step_m: float = 1.0,
+    pitch_deg: float = 45.0,
+    edge: int | None = None,
+) -> list[np.ndarray]:
     """Camera poses of a straight flight along a street of ``city`` (its longest graph edge by default).
 
     The drone flies at ``altitude`` metres, ``step_m`` metres per frame, camera pitched ``pitch_deg``
@@ -129,11 +135,15 @@ def street_flight(city, altitude: float, n_frames: int, step_m: float = 1.0, pit
     a, b = nodes[e[0]], nodes[e[1]]
     d = (b - a) / np.linalg.norm(b - a)
     yaw = float(np.arctan2(d[1], d[0]))
-    return [render.camera_pose(*(a + i * step_m * d), altitude, yaw, np.radians(pitch_deg)) for i in range(n_frames)]
+    return [
+        render.camera_pose(*(a + i * step_m * d), altitude, yaw, np.radians(pitch_deg))
+        for i in range(n_frames)
+    ]
 
 
-def measure_city_keypoints(city, poses, size=(224, 224), config: TrackerConfig | None = None, warmup: int = 4,
-                           truth_size=(224, 224)):
+def measure_city_keypoints(
+    city, poses, size=(224, 224), config: TrackerConfig | None = None, warmup: int = 4, truth_size=(224, 224)
+):
     """Run the core along ``poses`` over ``city`` and measure the published keypoints.
 
     Frames are rendered at ``size`` for SLAM; the error is measured against the exact depth of a

@@ -184,6 +184,8 @@ def test_height_queries_whole_region_world_and_wildcard():
     part = bus.query(keys.height_key("d1") + "?r0=4;c0=6;h=3;w=5", HeightMap)[0]
     assert part.heights.shape == (3, 5) and (part.x0, part.y0) == (12.0, 8.0)
     np.testing.assert_array_equal(part.heights, m.heights[4:7, 6:11])
+    amp = bus.query(keys.height_key("d1") + "?r0=4&c0=6&h=3&w=5", HeightMap)[0]
+    np.testing.assert_array_equal(amp.heights, part.heights)
     box = bus.query(keys.height_key("d1") + "?x0=10;y0=10;x1=20;y1=14", HeightMap)[0]
     assert box.heights.shape == (2, 5) and (box.x0, box.y0) == (10.0, 10.0)
     every = bus.query("vgf/*/map/height", HeightMap)
@@ -253,3 +255,38 @@ def test_worker_thread_processes_and_stop_saves(tmp_path):
         node.stop()
     assert (tmp_path / "d1.npz").is_file()
     assert bus.status().counters["processed"] == 1
+
+
+# --- config and CLI ---------------------------------------------------------------------------------
+
+
+def test_config_prior_entries_and_validation():
+    from services.mapper.config import MapperConfig
+
+    cfg = MapperConfig(prior=["maps/all.npz", "d1=maps/d1.tif", "/abs/a=b.npz"])
+    files = cfg.prior_files()
+    assert str(files["d1"]) == "maps/d1.tif" and str(files["*"]) == "/abs/a=b.npz"
+    for bad in ({"threads": 0}, {"prior": ["=x"]}, {"empty_origin": [1.0]}, {"save_interval_s": 0.0}):
+        with pytest.raises(ValueError):
+            MapperConfig(**bad)
+
+
+def test_build_core_checks_the_model_facts():
+    from services.mapper.__main__ import build_core
+    from services.mapper.config import MapperConfig
+
+    backend = ConstBackend(n=6, w=8)
+    core = build_core(MapperConfig(empty_rows=30, empty_origin=[0.0, 0.0], weight_cap=3.0), backend)
+    assert core.params.window.size == 8 and core.n_keypoints == 6 and core.params.weight_cap == 3.0
+    assert core.empty_map.shape == (30, 30) and core.empty_map.origin == (0.0, 0.0)
+    with pytest.raises(ValueError, match="window"):
+        build_core(MapperConfig(window=20), backend)
+    with pytest.raises(ValueError, match="n-keypoints"):
+        build_core(MapperConfig(n_keypoints=50), backend)
+
+
+def test_main_without_a_model_exits_2(tmp_path, capsys):
+    from services.mapper.__main__ import main
+
+    assert main(["--backend", "ort", "--model", str(tmp_path / "none.onnx")]) == 2
+    assert "not found" in capsys.readouterr().err

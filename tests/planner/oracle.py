@@ -69,7 +69,9 @@ def check_invariants(weights, g, rhs, queued, goal) -> None:  # type: ignore[no-
     exp = expected_rhs(weights, g)
     exp[goal] = 0
     bad = np.argwhere(exp != rhs)
-    assert bad.size == 0, f"rhs inconsistent at {bad[:5].tolist()}: {rhs[tuple(bad[0])]} != {exp[tuple(bad[0])]}"
+    assert bad.size == 0, (
+        f"rhs inconsistent at {bad[:5].tolist()}: {rhs[tuple(bad[0])]} != {exp[tuple(bad[0])]}"
+    )
     inconsistent = {(int(r), int(c)) for r, c in np.argwhere(g != rhs)}
     assert inconsistent == set(queued), (
         f"open list != inconsistent cells: missing {sorted(inconsistent - set(queued))[:5]}, "
@@ -87,5 +89,3 @@ def assert_valid_path(weights: NDArray[np.integer], path: NDArray[np.integer], s
     for (r, c), (dr, dc) in zip(path[:-1], steps):
         if dr != 0 and dc != 0:
             assert weights[r, c + dc] != BLOCKED and weights[r + dr, c] != BLOCKED, f"corner cut at {(r, c)}"
-
-

@@ -1,4 +1,4 @@
-"""Moving AI benchmark maps: optimal lengths of the .scen files (octile, sqrt 2 diagonals, no corner cutting)."""
+"""Moving AI maps: the .scen optimal lengths (octile, sqrt 2 diagonals, no corner cutting)."""
 
 from __future__ import annotations
 

@@ -59,7 +59,7 @@ def test_goal_pose_and_map_give_a_path() -> None:
 
 
 def test_tile_on_the_path_replans_and_publishes() -> None:
-    bus, _node = make()
+    bus, node = make()
     start_planning(bus)
     wall = np.full((5, 3), 50.0)
     bus.inject(keys.update_key(D), tile(wall, 0, 20))
@@ -68,7 +68,9 @@ def test_tile_on_the_path_replans_and_publishes() -> None:
     assert second.status == "ok" and second.cost > first.cost
     cols = np.floor(second.waypoints[:, 0] / RES).astype(int)
     rows = np.floor(second.waypoints[:, 1] / RES).astype(int)
-    assert not np.any((rows < 6) & (cols >= 19) & (cols <= 23))  # around the wall and its inflation
+    assert not np.any((rows < 5) & (cols >= 20) & (cols <= 22))  # around the wall
+    weights = node.cores[D].weights
+    assert weights is not None and np.all(weights[rows, cols] > 0)
 
 
 def test_unchanged_plan_is_not_republished() -> None:

@@ -151,3 +151,10 @@ def test_status_query_and_liveliness_of_an_in_process_service(router):
         assert rc == 0
         (line,) = out.getvalue().splitlines()
         assert json.loads(line)["instance"] == "l1"
+
+
+def test_wait_matching_is_false_without_a_subscriber(router):
+    with Service(client_config(router, "tester", "x-nomatch")) as svc:
+        t0 = time.monotonic()
+        assert svc.wait_matching("vgf/nobody/listens/here", timeout=0.3) is False
+        assert time.monotonic() - t0 >= 0.3

@@ -11,7 +11,7 @@ TEX_RES = 0.1
 
 
 def look_pose(pos, yaw: float, pitch_down: float) -> np.ndarray:
-    """``world_T_camera`` of a camera at ``pos`` heading ``yaw`` (ccw from east), tilted down ``pitch_down``."""
+    """``world_T_camera`` of a camera at ``pos`` heading ``yaw`` (ccw from east), pitched ``pitch_down``."""
     cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch_down), np.sin(pitch_down)
     z = np.array([cy * cp, sy * cp, -sp])
     x = np.array([sy, -cy, 0.0])
@@ -63,8 +63,14 @@ def intrinsics_for(size, hfov_deg: float = 70.0):
     return np.array([f, f, w / 2, h / 2])
 
 
-def straight_flight(n: int, altitude: float = 20.0, speed: float = 1.0, yaw: float = 0.3, pitch_deg: float = 45.0,
-                    start=(-40.0, -20.0)) -> list[np.ndarray]:
+def straight_flight(
+    n: int,
+    altitude: float = 20.0,
+    speed: float = 1.0,
+    yaw: float = 0.3,
+    pitch_deg: float = 45.0,
+    start=(-40.0, -20.0),
+) -> list[np.ndarray]:
     """Poses of a straight flight at constant altitude, ``speed`` metres per frame."""
     d = np.array([np.cos(yaw), np.sin(yaw), 0.0])
     p0 = np.array([start[0], start[1], altitude])

@@ -10,7 +10,7 @@ from services.slam.evaluate import keypoint_errors, summarize
 from tests.slam.scenes import PlaneScene, intrinsics_for, look_pose, straight_flight
 
 cv2.setNumThreads(1)
-WARMUP = 4
+WARMUP = 6
 
 
 @pytest.fixture(scope="module")
@@ -40,16 +40,16 @@ def run224(scene):
 def test_accuracy_224(run224):
     _, _, errs = run224
     s = summarize(np.concatenate(errs[WARMUP:]))
-    # Measured 0.37 / 1.78 m (20 m altitude, 1 m per frame, 224 px, 70 deg hfov).
+    # Measured 0.28 / 0.84 m (20 m altitude, 1 m per frame, 224 px, 70 deg hfov, sigma cap 2 m).
     assert s["n_inf"] == 0
-    assert s["median"] < 0.8
-    assert s["p90"] < 3.5
+    assert s["median"] < 0.6
+    assert s["p90"] < 2.0
 
 
 def test_accuracy_640x480(scene):
     _, _, errs = _fly(scene, (640, 480), n_frames=14, n_features=1500)
     s = summarize(np.concatenate(errs[WARMUP:]))
-    # Measured 0.12 / 0.45 m.
+    # Measured 0.12 / 0.39 m.
     assert s["median"] < 0.3
     assert s["p90"] < 1.0
 

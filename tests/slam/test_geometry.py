@@ -12,7 +12,9 @@ INTR = np.array([300.0, 300.0, 160.0, 120.0])
 def _views(n_views=4, seed=0):
     rng = np.random.default_rng(seed)
     K = geo.camera_matrix(INTR)
-    poses = [look_pose([0.0, i * 3.0, 20.0], 0.0, np.radians(45)) for i in range(n_views)]  # sideways baseline
+    poses = [
+        look_pose([0.0, i * 3.0, 20.0], 0.0, np.radians(45)) for i in range(n_views)
+    ]  # sideways baseline
     P = np.stack([geo.projection_matrix(K, T) for T in poses])
     # Points in the first camera's view, 15-40 m deep.
     zc = rng.uniform(15, 40, 200)
@@ -116,8 +118,13 @@ def test_pose_problem_accepts_rigid():
 
 @pytest.mark.parametrize(
     "intr, reason",
-    [([0, 300, 160, 120], "positive"), ([300, 300, 900, 120], "outside"), ([1e6, 1e6, 160, 120], "implausible"),
-     ([300, 300, 160], "4 values"), ([np.inf, 300, 160, 120], "non-finite")],
+    [
+        ([0, 300, 160, 120], "positive"),
+        ([300, 300, 900, 120], "outside"),
+        ([1e6, 1e6, 160, 120], "implausible"),
+        ([300, 300, 160], "4 values"),
+        ([np.inf, 300, 160, 120], "non-finite"),
+    ],
 )
 def test_intrinsics_problem(intr, reason):
     why = geo.intrinsics_problem(np.array(intr, dtype=float), 320, 240)

@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# Train the shipped lite VGF-Net and the paper's four ablations, export the full model to ONNX and
+# evaluate everything (Table 2 on the test styles + the sensitivity curve).
+#
+# Sized for about 40 minutes on 2 CPU cores: two training streams of one thread each
+# (stream 1: full, visual_only, fusion; stream 2: fusion_memory_exchange, fusion_memory). Every command resumes from
+# its run folder's last.pt, so the script can be re-run after an interruption.
+#
+#   DATA=data/ds_v1 RUNS=runs/lite EPOCHS=12 bash models/train_lite.sh
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+DATA=${DATA:-data/ds_v1}
+RUNS=${RUNS:-runs/lite}
+EPOCHS=${EPOCHS:-10}            # full model and the VG ablation
+ABL_EPOCHS=${ABL_EPOCHS:-10}    # cheaper ablations (no VG representation)
+PY=${PY:-.venv/bin/python}
+COMMON=(--data "$DATA" --size lite --optim adam --lr 1e-3 --lr-drop-at 0.75 --batch-size 4 --threads 1
+        --cache-shards --no-progress --seed 0 --max-val-seqs 40 --log-every 10 --resume)
+
+mkdir -p "$RUNS"
+train() {  # variant epochs
+  echo "$(date -u +%FT%TZ) train $1 ($2 epochs)"
+  "$PY" -m services.mapper.train "${COMMON[@]}" --variant "$1" --epochs "$2" --out "$RUNS/$1" \
+    > "$RUNS/$1.log" 2>&1
+}
+
+(
+  train full "$EPOCHS"
+  train visual_only "$ABL_EPOCHS"
+  train fusion "$ABL_EPOCHS"
+) &
+(
+  train fusion_memory_exchange "$EPOCHS"
+  train fusion_memory "$ABL_EPOCHS"
+) &
+wait
+
+"$PY" -m services.mapper.export --checkpoint "$RUNS/full/final.pt" --out models/vgfnet_lite.onnx --data "$DATA"
+cp "$RUNS/full/config.json" models/vgfnet_lite.config.json
+cp "$RUNS/full/args.json" models/vgfnet_lite.train_args.json
+
+"$PY" -m services.mapper.evaluate --data "$DATA" --threads 2 \
+  --model visual_only="$RUNS/visual_only/final.pt" \
+  --model fusion="$RUNS/fusion/final.pt" \
+  --model fusion_memory="$RUNS/fusion_memory/final.pt" \
+  --model fusion_memory_exchange="$RUNS/fusion_memory_exchange/final.pt" \
+  --model full="$RUNS/full/final.pt" \
+  --onnx shipped=models/vgfnet_lite.onnx \
+  --out "$RUNS/eval" --json "$RUNS/eval/table2.json" --sensitivity --sens-seqs 30
+cp "$RUNS/eval/table2.md" "$RUNS/eval/table2.csv" "$RUNS/eval/sensitivity.csv" "$RUNS/eval/sensitivity.png" models/
+echo "$(date -u +%FT%TZ) done: models/vgfnet_lite.onnx, models/table2.md"

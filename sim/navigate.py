@@ -1,0 +1,344 @@
+"""Navigation success rates (the paper's Table 3) on the held-out test styles.
+
+::
+
+    python -m sim.navigate --out runs/table3 --json runs/table3/table3.json        # the full table
+    python -m sim.navigate --quick --out runs/table3_quick                          # under a minute
+
+For every test style (:data:`sim.city.TEST_STYLES`) at each outdoor flight altitude (10-30 m), and
+for the indoor style at 0.5 m, ``--episodes`` episodes (:mod:`sim.episodes`) are drawn over
+``--cities`` generated cities per style; every mapping method flies the *same* episodes (same city,
+prior, start and goal). Output, in ``--out``:
+
+* ``table3.md``: success rate per method and style (outdoor altitudes pooled, then per altitude),
+* ``table3.csv``: one row per (method, style, altitude) with the counts,
+* ``episodes.csv``: one row per flown episode (outcome, reason, flown and shortest length, map error),
+* with ``--json PATH``: ``{"rows": [...], "config": {...}}``; every row has ``method, style,
+  altitude, episodes, success, collisions, timeouts, no_path`` (plus ``success_rate``, the mean map
+  error near the track ``map_l1_m`` and the prior's ``prior_l1_m`` there).
+
+The learned methods need the shipped ONNX models (``models/*.onnx``; ``--model-rgb`` / ``--model-rgbd``
+pick files); a method whose model is missing is skipped with a warning and listed in
+``config.skipped``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import logging
+import os
+import sys
+import time
+from collections import defaultdict
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict
+from pathlib import Path
+
+from sim import city as simcity
+from sim import episodes as E
+
+log = logging.getLogger("vgf.sim.navigate")
+
+OUTDOOR_ALTITUDES = (10.0, 20.0, 30.0)
+INDOOR_ALTITUDE = 0.5
+CITY_SEED_BASE = 9000
+"""Seeds of the evaluation cities (the dataset's training cities use other styles, and other seeds)."""
+ROW_KEYS = ("method", "style", "altitude", "episodes", "success", "collisions", "timeouts", "no_path")
+
+
+def plan_tasks(
+    styles, altitudes, episodes: int, cities: int, indoor: bool
+) -> list[tuple[str, int, float, int]]:
+    """``(style, city_seed, altitude, episode_seed)`` for every episode of the table."""
+    tasks = []
+    for style in styles:
+        alts = (INDOOR_ALTITUDE,) if style in simcity.INDOOR_STYLES else altitudes
+        for alt in alts:
+            for e in range(episodes):
+                tasks.append((style, CITY_SEED_BASE + e % max(cities, 1), float(alt), e))
+    if indoor and "indoor" not in styles:
+        for e in range(episodes):
+            tasks.append(("indoor", CITY_SEED_BASE + e % max(cities, 1), INDOOR_ALTITUDE, e))
+    return tasks
+
+
+# --- worker -------------------------------------------------------------------------------------------
+_CITY: dict = {}
+_METHODS: dict = {}
+
+
+def _get_city(style: str, seed: int, size_m: float | None) -> simcity.City:
+    key = (style, seed, size_m)
+    if key not in _CITY:
+        _CITY.clear()
+        _CITY[key] = simcity.generate(style, seed, size_m=None if style in simcity.INDOOR_STYLES else size_m)
+    return _CITY[key]
+
+
+def _get_method(name: str, opts: dict) -> E.MappingMethod:
+    if name not in _METHODS:
+        model = opts.get("model_rgbd") if name == "vgf_rgbd" else opts.get("model_rgb")
+        _METHODS[name] = E.make_method(name, models_dir=opts["models_dir"], model=model)
+    return _METHODS[name]
+
+
+def run_task(task: tuple[str, int, float, int], methods: list[str], opts: dict) -> list[dict]:
+    """Fly one episode with every method; returns one row per method (or one ``error`` row)."""
+    style, city_seed, alt, seed = task
+    city = _get_city(style, city_seed, opts["size_m"])
+    try:
+        ep = E.make_episode(city, seed, alt, disturb_share=opts["disturb"])
+    except E.EpisodeError as e:
+        log.warning("skipping %s: %s", task, e)
+        return [
+            {
+                "method": m,
+                "style": style,
+                "altitude": alt,
+                "seed": seed,
+                "city_seed": city_seed,
+                "outcome": "skipped",
+                "reason": str(e),
+            }
+            for m in methods
+        ]
+    cfg = E.RunConfig(keypoints=opts["keypoints"])
+    rows = []
+    for m in methods:
+        r = E.run_episode(city, ep, _get_method(m, opts), cfg)
+        row = r.row()
+        row.update(city_seed=city_seed, prior_share=round(ep.prior_share, 4), wall_s=round(r.wall_s, 2))
+        rows.append(row)
+    return rows
+
+
+# --- aggregation ----------------------------------------------------------------------------------------
+
+
+def aggregate(ep_rows: list[dict], methods: list[str]) -> list[dict]:
+    """One row per (method, style, altitude), plus pooled ``outdoor`` rows per (method, altitude) and
+    per method over all outdoor altitudes (``altitude`` = ``"10-30"``)."""
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for r in ep_rows:
+        if r["outcome"] == "skipped":
+            continue
+        groups[(r["method"], r["style"], r["altitude"])].append(r)
+        if r["style"] not in simcity.INDOOR_STYLES:
+            groups[(r["method"], "outdoor", r["altitude"])].append(r)
+            groups[(r["method"], "outdoor", "10-30")].append(r)
+    order = {m: i for i, m in enumerate(methods)}
+    out = []
+    for (m, style, alt), rs in groups.items():
+        n = len(rs)
+        cnt = defaultdict(int)
+        for r in rs:
+            cnt[r["outcome"]] += 1
+        out.append(
+            {
+                "method": m,
+                "style": style,
+                "altitude": alt,
+                "episodes": n,
+                "success": cnt["success"],
+                "collisions": cnt["collision"],
+                "timeouts": cnt["timeout"],
+                "no_path": cnt["no_path"],
+                "success_rate": round(cnt["success"] / n, 4) if n else 0.0,
+                "map_l1_m": round(sum(r["map_l1_m"] for r in rs) / n, 3),
+                "prior_l1_m": round(sum(r["prior_l1_m"] for r in rs) / n, 3),
+            }
+        )
+    out.sort(
+        key=lambda r: (order.get(r["method"], 99), r["style"] == "outdoor", r["style"], str(r["altitude"]))
+    )
+    return out
+
+
+def markdown(rows: list[dict], methods: list[str], styles: list[str]) -> str:
+    """Table 3: success rate (%) and episodes per method, per style, outdoor pooled and indoor."""
+    by = {(r["method"], r["style"], str(r["altitude"])): r for r in rows}
+    outdoor = [s for s in styles if s not in simcity.INDOOR_STYLES]
+    alts = sorted({r["altitude"] for r in rows if r["style"] == "outdoor" and r["altitude"] != "10-30"})
+    cols = [(s, "10-30", s) for s in outdoor] + [("outdoor", "10-30", "outdoor all")]
+    cols += [("outdoor", str(a), f"outdoor {a:g} m") for a in alts]
+    if any(r["style"] == "indoor" for r in rows):
+        cols.append(("indoor", str(INDOOR_ALTITUDE), "indoor 0.5 m"))
+    pooled = {}
+    for r in rows:  # per style pooled over altitudes
+        if r["style"] in outdoor:
+            k = (r["method"], r["style"])
+            p = pooled.setdefault(k, [0, 0])
+            p[0] += r["success"]
+            p[1] += r["episodes"]
+    head = "| method | " + " | ".join(c[2] for c in cols) + " |"
+    lines = [head, "|" + "---|" * (len(cols) + 1)]
+    for m in methods:
+        cells = []
+        for style, alt, _ in cols:
+            if style in outdoor:
+                s, n = pooled.get((m, style), (0, 0))
+            else:
+                r = by.get((m, style, alt))
+                s, n = (r["success"], r["episodes"]) if r else (0, 0)
+            cells.append(f"{100.0 * s / n:.0f}% (n={n})" if n else "-")
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    keys: list[str] = []
+    for r in rows:
+        for k in r:
+            if k not in keys:
+                keys.append(k)
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+
+
+# --- CLI -------------------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m sim.navigate", description=__doc__.split("\n\n")[0])
+    p.add_argument(
+        "--styles",
+        nargs="+",
+        default=[*simcity.TEST_STYLES, "indoor"],
+        help="city styles (default: the test styles and indoor)",
+    )
+    p.add_argument(
+        "--altitudes",
+        nargs="+",
+        type=float,
+        default=list(OUTDOOR_ALTITUDES),
+        help="outdoor flight altitudes in metres (10-30)",
+    )
+    p.add_argument("--episodes", type=int, default=10, help="episodes per style and altitude")
+    p.add_argument("--cities", type=int, default=5, help="generated cities per style")
+    p.add_argument("--methods", nargs="+", default=list(E.METHODS), choices=E.METHODS)
+    p.add_argument("--disturb", type=float, default=0.3, help="target share of wrong prior cells")
+    p.add_argument("--size-m", type=float, default=None, help="side of the outdoor cities (default 1024 m)")
+    p.add_argument(
+        "--keypoints",
+        choices=("sim", "slam"),
+        default="sim",
+        help="simulated SLAM keypoints (fast) or the real SLAM core on every frame (slow)",
+    )
+    p.add_argument("--models-dir", default="models")
+    p.add_argument("--model-rgb", default=None, help="ONNX file for vgf_rgb (default: found in --models-dir)")
+    p.add_argument("--model-rgbd", default=None, help="ONNX file for vgf_rgbd")
+    p.add_argument("--workers", type=int, default=1, help="worker processes")
+    p.add_argument("--out", default="runs/table3", help="folder for table3.md, table3.csv, episodes.csv")
+    p.add_argument("--json", default=None, metavar="PATH", help="also write {rows, config} JSON here")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="tiny run for tests: one test style at 20 m and indoor, 2 episodes, 384 m cities",
+    )
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.quick:
+        args.styles = [simcity.TEST_STYLES[0], "indoor"]
+        args.altitudes = [20.0]
+        args.episodes = min(args.episodes, 2)
+        args.cities = 1
+        args.size_m = args.size_m or 384.0
+    for s in args.styles:
+        if s not in simcity.STYLES:
+            print(f"unknown style {s!r}; choose from {simcity.STYLES}", file=sys.stderr)
+            return 2
+    methods, skipped = [], {}
+    opts = {
+        "models_dir": args.models_dir,
+        "model_rgb": args.model_rgb,
+        "model_rgbd": args.model_rgbd,
+        "size_m": args.size_m,
+        "disturb": args.disturb,
+        "keypoints": args.keypoints,
+    }
+    for m in args.methods:
+        if m in E.LEARNED:
+            try:
+                _get_method(m, opts)
+            except (FileNotFoundError, OSError, ValueError) as e:
+                log.warning("skipping %s: %s", m, e)
+                skipped[m] = str(e)
+                continue
+        methods.append(m)
+    tasks = plan_tasks(args.styles, args.altitudes, args.episodes, args.cities, indoor=False)
+    log.info("%d episodes x %d methods (%s)", len(tasks), len(methods), ", ".join(methods))
+    t0 = time.perf_counter()
+    ep_rows: list[dict] = []
+    done = 0
+    if args.workers > 1:
+        with ProcessPoolExecutor(args.workers) as ex:
+            futs = [ex.submit(run_task, t, methods, opts) for t in tasks]
+            for f in as_completed(futs):
+                ep_rows.extend(f.result())
+                done += 1
+                log.info("%d/%d episodes (%.0f s)", done, len(tasks), time.perf_counter() - t0)
+    else:
+        for t in tasks:
+            ep_rows.extend(run_task(t, methods, opts))
+            done += 1
+            log.info(
+                "%d/%d episodes (%.0f s) %s",
+                done,
+                len(tasks),
+                time.perf_counter() - t0,
+                " ".join(f"{r['method']}={r['outcome']}" for r in ep_rows[-len(methods) :]),
+            )
+    ep_rows.sort(key=lambda r: (r["style"], r["altitude"], r["seed"], methods.index(r["method"])))
+    rows = aggregate(ep_rows, methods)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    md = markdown(rows, methods, args.styles)
+    config = {
+        "styles": args.styles,
+        "altitudes": args.altitudes,
+        "indoor_altitude": INDOOR_ALTITUDE,
+        "episodes_per_style_altitude": args.episodes,
+        "cities_per_style": args.cities,
+        "city_seed_base": CITY_SEED_BASE,
+        "disturb_share": args.disturb,
+        "size_m": args.size_m,
+        "keypoints": args.keypoints,
+        "methods": methods,
+        "skipped": skipped,
+        "models": {m: str(getattr(_METHODS.get(m), "path", "")) for m in methods if m in E.LEARNED},
+        "run": asdict(E.RunConfig(keypoints=args.keypoints)),
+        "quick": bool(args.quick),
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "command": " ".join(["python -m sim.navigate", *(argv or sys.argv[1:])]),
+        "cpu_count": os.cpu_count(),
+    }
+    (out / "table3.md").write_text(
+        f"Navigation success (Table 3), disturbed share {args.disturb:.0%}, {args.episodes} episodes per style "
+        f"and altitude.\n\n{md}"
+    )
+    write_csv(out / "table3.csv", rows)
+    write_csv(out / "episodes.csv", ep_rows)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({"rows": rows, "config": config}, indent=2) + "\n")
+    print(md)
+    for m, why in skipped.items():
+        print(f"skipped {m}: {why}")
+    print(
+        f"wrote {out / 'table3.md'}, {out / 'table3.csv'}, {out / 'episodes.csv'}"
+        + (f", {args.json}" if args.json else "")
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

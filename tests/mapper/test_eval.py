@@ -1,0 +1,109 @@
+"""Evaluation: Table 2 rows for models and baselines, the non-learned fusion, re-disturbed priors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from services.mapper import data as D
+from services.mapper.evaluate import disturb_grid, keypoint_raster, main, redisturb_sequence
+from services.mapper.export import export_onnx
+from services.mapper.model import build_model
+from services.mapper.model_config import make_config
+from services.mapper.window import WindowSpec
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    return D.write_synthetic_dataset(tmp_path_factory.mktemp("ds"), {"test": 1}, n_seq=3, T=3)
+
+
+def test_keypoint_raster_median_per_cell() -> None:
+    prior = torch.zeros(1, 1, 4, 4)
+    kp = torch.tensor(
+        [[[0.5, 0.5, 10.0], [0.7, 0.2, 12.0], [0.1, 0.9, 30.0], [3.5, 2.5, -3.0], [9.0, 9.0, 50.0]]]
+    )
+    valid = torch.tensor([[1.0, 1.0, 1.0, 1.0, 1.0]])
+    out = keypoint_raster(prior, kp, valid)
+    assert float(out[0, 0, 0, 0]) == 12.0  # median of 10, 12, 30
+    assert float(out[0, 0, 2, 3]) == 0.0  # below ground clipped
+    assert float(out.sum()) == 12.0  # the keypoint outside the window is ignored
+    valid[0, :3] = 0.0
+    assert float(keypoint_raster(prior, kp, valid)[0, 0, 0, 0]) == 0.0
+
+
+def test_disturb_grid_reaches_share() -> None:
+    rng = np.random.default_rng(0)
+    h = np.zeros((60, 60), np.float32)
+    h[10:20, 10:25] = 30.0
+    h[35:50, 30:40] = 15.0
+    for share in (0.1, 0.4, 0.8):
+        out = disturb_grid(h, share, np.random.default_rng(1), px=2)
+        got = float((np.abs(out - h) > 1.0).mean())
+        assert share <= got <= share + 0.15, (share, got)
+    assert np.array_equal(disturb_grid(h, 0.0, rng), h)
+
+
+def test_redisturb_fallback_is_consistent_at_zero(synth) -> None:
+    with np.load(D.list_shards(synth, "test")[0]) as z:
+        shard = {k: z[k] for k in ("drone_pose", "gt_window")}
+    pri = redisturb_sequence(shard, 0, 0.0, 0, WindowSpec(20, 2.0))
+    assert pri.shape == shard["gt_window"][0].shape
+    # pasting rotated windows and cutting them again moves edges by at most a cell here and there
+    assert np.mean(np.abs(pri - shard["gt_window"][0]) <= 1.0) > 0.9
+    pri40 = redisturb_sequence(shard, 0, 0.4, 0, WindowSpec(20, 2.0))
+    assert np.mean(np.abs(pri40 - shard["gt_window"][0]) > 1.0) > 0.2
+
+
+def test_eval_cli_table_json_and_sensitivity(synth, tmp_path) -> None:
+    torch.manual_seed(0)
+    model = build_model(make_config("lite", "full"))
+    ck = tmp_path / "full.pt"
+    torch.save({"model": model.state_dict(), "config": model.cfg.to_dict()}, ck)
+    onnx_path = export_onnx(model, tmp_path / "full.onnx")
+    out = tmp_path / "eval"
+    rc = main(
+        [
+            "--data",
+            str(synth),
+            "--model",
+            f"full={ck}",
+            "--onnx",
+            f"onnx={onnx_path}",
+            "--out",
+            str(out),
+            "--json",
+            str(out / "t.json"),
+            "--sensitivity",
+            "--shares",
+            "0,0.4",
+            "--sens-seqs",
+            "2",
+        ]
+    )
+    assert rc == 0
+    doc = json.loads((out / "t.json").read_text())
+    rows = doc["rows"]
+    assert {r["method"] for r in rows} == {"full", "onnx", "prior", "kp-raster"}
+    assert all({"method", "style", "samples"} <= set(r) for r in rows)
+    by = {(r["method"], r["style"]): r for r in rows}
+    n_cells = 3 * 3 * 400
+    assert by[("prior", "all")]["samples"] == n_cells and by[("prior", "all")]["moments"] == 9
+    assert by[("onnx", "all")]["l1_m"] == pytest.approx(by[("full", "all")]["l1_m"], abs=1e-3)
+    assert (
+        0.0
+        <= by[("prior", "all")]["acc_3m"]
+        <= by[("prior", "all")]["acc_5m"]
+        <= by[("prior", "all")]["acc_10m"]
+    )
+    assert doc["config"]["kp_source"] == ["slam"]
+    sens = doc["config"]["sensitivity"]
+    assert sens["disturber"] == "mapper-fallback"  # synthetic styles: the simulator cannot regenerate them
+    prior_l1 = {r["share"]: r["l1_m"] for r in sens["rows"] if r["method"] == "prior"}
+    assert prior_l1[0.4] > prior_l1[0.0]
+    assert (out / "sensitivity.png").stat().st_size > 1000 and (out / "table2.md").exists()

@@ -1,0 +1,134 @@
+import json
+import os
+
+import numpy as np
+import pytest
+
+from services.mapper.window import WindowSpec, carry_index, cut_window
+from sim import city as C
+from sim import dataset as D
+from sim.cli import _share, main
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("ds") / "ds")
+    cfg = D.DatasetConfig(
+        out=out,
+        train_seqs=3,
+        val_seqs=1,
+        test_seqs=1,
+        T=3,
+        sub=2,
+        seqs_per_shard=2,
+        size_m=256,
+        workers=1,
+        train_disturb=(0.1, 0.5),
+    )
+    man = D.build(cfg, progress=False)
+    return cfg, man
+
+
+def test_shards_follow_the_contract(tiny):
+    cfg, man = tiny
+    paths = D.shard_paths(cfg.out, "train")
+    assert [os.path.basename(p) for p in paths] == ["shard_00000.npz", "shard_00001.npz"]
+    z = D.load_shard(paths[0])
+    S, T, W = 2, 3, 20
+    want = {
+        "images": (np.uint8, (S, T, 224, 224, 3)),
+        "depths": (np.float16, (S, T, 224, 224)),
+        "world_T_camera": (np.float32, (S, T, 4, 4)),
+        "intrinsics": (np.float32, (S, T, 4)),
+        "drone_pose": (np.float32, (S, T, 3)),
+        "gt_window": (np.float32, (S, T, W, W)),
+        "prior_window": (np.float32, (S, T, W, W)),
+        "carry_idx": (np.int32, (S, T, W, W)),
+        "frame_poses": (np.float32, (S, T * 2, 4, 4)),
+        "city_seed": (np.int64, (S,)),
+        "disturb_share": (np.float32, (S,)),
+        "disturb_seed": (np.int64, (S,)),
+    }
+    for k, (dt, shape) in want.items():
+        assert z[k].dtype == dt and z[k].shape == shape, k
+    assert z["style"].shape == (S,) and z["style"][0] in C.TRAIN_STYLES
+    assert np.all(z["carry_idx"][:, 0] == -1) and (z["carry_idx"][:, 1:] >= 0).any()
+    np.testing.assert_array_equal(z["world_T_camera"], z["frame_poses"][:, 1::2])
+    assert np.all((z["disturb_share"] >= 0.1) & (z["disturb_share"] <= 0.52))
+
+
+def test_sequence_regenerates_from_stored_seeds(tiny):
+    cfg, _ = tiny
+    z = D.load_shard(D.shard_paths(cfg.out, "train")[1])
+    city = C.generate(str(z["style"][0]), int(z["city_seed"][0]), size_m=256)
+    from sim.disturb import disturb_city
+    from sim.flight import sequence
+
+    fl = sequence(city, int(z["flight_seed"][0]), T=3, sub=2)
+    np.testing.assert_allclose(fl.frame_poses, z["frame_poses"][0], atol=1e-4)
+    spec = WindowSpec()
+    x, y, yaw = fl.drone_poses[fl.moment_frames[2]]
+    np.testing.assert_array_equal(
+        cut_window(city.height_map(), city.origin, 2.0, (x, y), yaw, spec), z["gt_window"][0, 2]
+    )
+    prior = disturb_city(city, float(z["disturb_target"][0]), int(z["disturb_seed"][0])).prior
+    np.testing.assert_array_equal(
+        cut_window(prior, city.origin, 2.0, (x, y), yaw, spec), z["prior_window"][0, 2]
+    )
+    x1, y1, yaw1 = fl.drone_poses[fl.moment_frames[1]]
+    np.testing.assert_array_equal(carry_index((x1, y1), yaw1, (x, y), yaw, spec), z["carry_idx"][0, 2])
+    assert np.all(np.isfinite(z["gt_window"]))
+
+
+def test_manifest_and_resume(tiny):
+    cfg, man = tiny
+    m = json.load(open(os.path.join(cfg.out, "manifest.json")))
+    assert m["complete"] and m["T"] == 3 and m["window"] == {"size": 20, "cell": 2.0}
+    assert m["splits"]["train"]["n_sequences"] == 3 and m["splits"]["val"]["styles"] == list(C.VAL_STYLES)
+    assert m["splits"]["test"]["disturb_target"]["low"] == 0.3
+    assert abs(m["splits"]["val"]["disturb_share_achieved"]["mean"] - 0.3) < 0.02
+    p = D.shard_paths(cfg.out, "val")[0]
+    before = os.stat(p).st_mtime_ns
+    D.build(cfg, progress=False)  # everything present: nothing rewritten
+    assert os.stat(p).st_mtime_ns == before
+    with pytest.raises(ValueError):
+        D.build(
+            D.DatasetConfig(out=cfg.out, train_seqs=1, val_seqs=0, test_seqs=0, size_m=256), progress=False
+        )
+
+
+def test_cli_city_and_share_parsing(tmp_path):
+    assert _share("0.3") == (0.3, 0.3) and _share("0.1-0.6") == (0.1, 0.6)
+    out = str(tmp_path / "m.npz")
+    assert main(["city", "--style", "lowrise_water", "--seed", "2", "--size-m", "128", "--out", out]) == 0
+    z = np.load(out)
+    assert z["heights"].shape == (64, 64) and float(z["res"]) == 2.0
+    png = str(tmp_path / "p.png")
+    assert (
+        main(
+            [
+                "preview",
+                "--style",
+                "sprawl_blocks",
+                "--seed",
+                "1",
+                "--size-m",
+                "256",
+                "--frames",
+                "2",
+                "--out",
+                png,
+            ]
+        )
+        == 0
+    )
+    import cv2
+
+    assert cv2.imread(png).shape[0] >= 256
+
+
+def test_bad_config():
+    with pytest.raises(ValueError):
+        D.DatasetConfig(out="x", train_disturb=(0.5, 0.2))
+    with pytest.raises(ValueError):
+        D.DatasetConfig(out="x", train_styles=("atlantis",))

@@ -1,0 +1,115 @@
+import numpy as np
+import pytest
+
+from sim import city as C
+from sim import render as R
+
+from .conftest import box_city
+
+
+def _analytic_depth(o, d, box):
+    """z-depth of the first hit with the box (AABB) or the ground plane, inf for sky."""
+    xa, xb, ya, yb, hb = box
+    lo, hi = np.array([xa, ya, 0.0]), np.array([xb, yb, hb])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0, t1 = (lo - o) / d, (hi - o) / d
+    tmin = np.nanmax(np.minimum(t0, t1), axis=1)
+    tmax = np.nanmin(np.maximum(t0, t1), axis=1)
+    t_box = np.where((tmax >= tmin) & (tmax > 0), np.maximum(tmin, 0), np.inf)
+    with np.errstate(divide="ignore"):
+        t_g = np.where(d[:, 2] < 0, -o[2] / d[:, 2], np.inf)
+    return np.minimum(t_box, t_g)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+@pytest.mark.parametrize(
+    "eye,yaw,pitch",
+    [
+        ((20.0, 50.0, 8.0), 0.0, 0.17),
+        ((30.0, 30.0, 25.0), 0.7, 0.6),
+        ((60.0, 62.0, 5.0), -2.3, -0.05),
+        ((45.0, 50.0, 30.0), 0.0, 1.5),
+    ],
+)
+def test_depth_exact_on_a_box(backend, eye, yaw, pitch):
+    box = (40.0, 50.0, 45.0, 55.0, 12.0)
+    city = box_city(box)
+    T = R.camera_pose(*eye, yaw, pitch)
+    K = R.camera_intrinsics(64, 48, 80.0)
+    rgb, depth = R.render(city, T, K, 64, 48, backend=backend)
+    d = R.ray_directions(T, K, 64, 48)
+    want = _analytic_depth(T[:3, 3], d, box).reshape(48, 64)
+    assert rgb.shape == (48, 64, 3) and rgb.dtype == np.uint8 and depth.dtype == np.float32
+    assert np.array_equal(np.isinf(depth), np.isinf(want))
+    fin = np.isfinite(want)
+    np.testing.assert_allclose(depth[fin], want[fin], rtol=1e-5, atol=1e-4)
+
+
+def test_depth_is_z_along_the_optical_axis_and_projects_back():
+    city = box_city()
+    T = R.camera_pose(20.0, 50.0, 6.0, 0.0, 0.0)  # looking east at the box face x = 40
+    K = R.camera_intrinsics(65, 65, 60.0)
+    _, depth = R.render(city, T, K, 65, 65)
+    # the face x = 40 is perpendicular to the optical axis: constant z-depth 20 m where it is seen
+    assert depth[32, 32] == pytest.approx(20.0, abs=1e-4)
+    assert depth[20, 25] == pytest.approx(20.0, abs=1e-4)
+    # a box corner (40, 45, 12) projects with the same intrinsics where the depth edge is
+    p_cam = np.linalg.inv(T) @ np.array([40.0, 45.0, 12.0, 1.0])
+    u = K[0] * p_cam[0] / p_cam[2] + K[2]
+    v = K[1] * p_cam[1] / p_cam[2] + K[3]
+    assert 0 < u < 64 and 0 < v < 64
+    assert depth[int(np.ceil(v)) + 1, int(np.floor(u)) - 1] == pytest.approx(20.0, abs=1e-4)
+
+
+def test_sky_is_inf_and_camera_pose_convention():
+    city = box_city()
+    T = R.camera_pose(5.0, 5.0, 5.0, np.pi / 4, -0.8)  # looking up
+    K = R.camera_intrinsics(32, 32, 60.0)
+    rgb, depth = R.render(city, T, K, 32, 32)
+    assert np.isinf(depth).all()
+    assert rgb[..., 2].mean() > rgb[..., 0].mean()  # blue sky
+    # the camera's z axis is the heading, x to the right, y down
+    Tp = R.camera_pose(0, 0, 0, 0.0, 0.0)
+    np.testing.assert_allclose(Tp[:3, 2], [1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(Tp[:3, 0], [0, -1, 0], atol=1e-12)
+    np.testing.assert_allclose(Tp[:3, 1], [0, 0, -1], atol=1e-12)
+
+
+@pytest.mark.skipif(not R.HAVE_NUMBA, reason="numba not installed")
+def test_numpy_and_numba_agree_on_a_city(small_city):
+    K = R.camera_intrinsics(96, 96)
+    for k, (x, y) in enumerate(small_city.graph_nodes[:3]):
+        T = R.camera_pose(x, y, 15.0 + 5 * k, 0.4 + k, np.deg2rad(30))
+        a_rgb, a_d = R.render(small_city, T, K, 96, 96, backend="numpy")
+        b_rgb, b_d = R.render(small_city, T, K, 96, 96, backend="numba")
+        assert np.array_equal(np.isinf(a_d), np.isinf(b_d))
+        fin = np.isfinite(a_d)
+        np.testing.assert_allclose(a_d[fin], b_d[fin], rtol=1e-6)
+        diff = np.abs(a_rgb.astype(int) - b_rgb.astype(int))
+        assert diff.max() <= 1 or np.mean(diff > 1) < 1e-3
+
+
+def test_a_street_view_looks_like_a_city(small_city):
+    x, y = small_city.graph_nodes[len(small_city.graph_nodes) // 2]
+    rgb, depth = R.render(small_city, R.camera_pose(x, y, 20.0, 0.3, np.deg2rad(30)))
+    assert rgb.shape == (224, 224, 3)
+    assert np.isinf(depth).any() and np.isfinite(depth).mean() > 0.5  # some sky, mostly scene
+    assert rgb.std() > 20  # texture, not a flat colour
+    import cv2
+
+    kp = cv2.ORB_create(500).detect(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), None)
+    assert len(kp) > 100  # enough corners for an ORB tracker
+
+
+def test_indoor_render_has_ceiling_not_sky():
+    c = C.generate("indoor", 1)
+    x, y = c.graph_nodes[0]
+    rgb, depth = R.render(c, R.camera_pose(x, y, 0.5, 0.3, -0.3), width=64, height=64)
+    assert np.isfinite(depth).all() and depth.max() < 50
+
+
+def test_bad_pose_is_rejected(small_city):
+    with pytest.raises(ValueError):
+        R.render(small_city, np.eye(3))
+    with pytest.raises(ValueError):
+        R.render(small_city, np.eye(4), backend="cuda")
