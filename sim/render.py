@@ -698,9 +698,33 @@ if HAVE_NUMBA:
         return np.float64(h & 0xFFFFFF) / 16777216.0
 
     @numba.njit(parallel=False, cache=True)
-    def _shade_numba_kernel(o, d, t, r, c, face, semantic, instance, colors, material, sh, sem_rgb, sem_noise,
-                            win_tab, L, indoor, fog_m, res, sky_h, sky_z, glass_rgb, lit_rgb, shop_rgb, roof_rgb,
-                            field_rgb):
+    def _shade_numba_kernel(
+        o,
+        d,
+        t,
+        r,
+        c,
+        face,
+        semantic,
+        instance,
+        colors,
+        material,
+        sh,
+        sem_rgb,
+        sem_noise,
+        win_tab,
+        L,
+        indoor,
+        fog_m,
+        res,
+        sky_h,
+        sky_z,
+        glass_rgb,
+        lit_rgb,
+        shop_rgb,
+        roof_rgb,
+        field_rgb,
+    ):
         n = d.shape[0]
         out = np.zeros((n, 3), dtype=np.uint8)
         Hh, Ww = sh.shape
@@ -782,7 +806,9 @@ if HAVE_NUMBA:
                     stripe = 1.0 if (math.floor(ms * 6 + pz * 4) % 2) == 0 else 0.6
                     for j in range(3):
                         base[j] = (_hash1(kk, kk, 21 + j) * 200 + 30) * stripe
-            if sem == C.FURNITURE and (np.mod(px, 0.5) < 0.03 or np.mod(py, 0.5) < 0.03 or np.mod(pz, 0.3) < 0.03):
+            if sem == C.FURNITURE and (
+                np.mod(px, 0.5) < 0.03 or np.mod(py, 0.5) < 0.03 or np.mod(pz, 0.3) < 0.03
+            ):
                 for j in range(3):
                     base[j] *= 0.6
             if top and sem == C.FLOOR:
@@ -838,7 +864,29 @@ def shade_numba(city: C.City, o, d, t, r, c, face, fog_m: float | None = None) -
     if fog_m is None:
         fog_m = INDOOR_FOG_M if city.indoor else OUTDOOR_FOG_M
     return _shade_numba_kernel(
-        np.asarray(o, np.float64), np.ascontiguousarray(d), t, r, c, face, city.semantic, city.instance,
-        city.colors.astype(np.float64), city.material.astype(np.int64), city.shadow_height, _SEM_RGB, _SEM_NOISE,
-        _WIN, _light_dir(city), bool(city.indoor), float(fog_m), float(city.res), _SKY_HORIZON, _SKY_ZENITH,
-        _GLASS_RGB, _LIT_RGB, _SHOP_RGB, _ROOF_RGB, _FIELD_RGB)
+        np.asarray(o, np.float64),
+        np.ascontiguousarray(d),
+        t,
+        r,
+        c,
+        face,
+        city.semantic,
+        city.instance,
+        city.colors.astype(np.float64),
+        city.material.astype(np.int64),
+        city.shadow_height,
+        _SEM_RGB,
+        _SEM_NOISE,
+        _WIN,
+        _light_dir(city),
+        bool(city.indoor),
+        float(fog_m),
+        float(city.res),
+        _SKY_HORIZON,
+        _SKY_ZENITH,
+        _GLASS_RGB,
+        _LIT_RGB,
+        _SHOP_RGB,
+        _ROOF_RGB,
+        _FIELD_RGB,
+    )
