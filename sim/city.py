@@ -86,7 +86,7 @@ INDOOR_CEILING_M = 2.8
 
 BLOCK = 8
 """Fine cells per side of a block of the renderer's per-block max-height map."""
-SUPER_BLOCK = 64
+SUPER_BLOCK = 32
 """Fine cells per side of a super block (the numba renderer's coarser skip level); a multiple of BLOCK."""
 
 

@@ -5,8 +5,8 @@ Five manipulations act on building instances (VGF-Net, Results, "Description of 
 * translation: the building moves by ``step_m`` (10 m) along a random axis direction;
 * height increase / decrease: its heights change by +-``step_m`` (10 m; a building pushed to the
   ground is gone);
-* size dilation / contraction: its footprint grows or shrinks by ``step_m / 2`` on each side
-  (``step_m`` in total across the building, at least one cell);
+* size dilation / contraction: its footprint grows or shrinks by ``step_m / 2`` on each side,
+  rounded half-to-even to whole cells (2 cells = 4 m at 2 m cells; at least one cell);
 * creation: a new box building (1-4 steps a side, 1-6 steps tall: 10-40 m, 10-60 m) appears anywhere;
 * deletion: the building disappears (the ground map shows through).
 

@@ -11,13 +11,14 @@ block it passes above, and inside a block the ray visits each fine cell it cross
 vertical column of its height, so a hit is either its side (the ray enters the column below its top)
 or its top. The depth is therefore exact against the grid (up to float64 rounding).
 
-Two casting backends give the same result: ``"numpy"`` (vectorised over rays, pure NumPy) and
-``"numba"`` (the same per-ray walk compiled with numba, with one more level of skipping: super blocks
-of ``SUPER_BLOCK x SUPER_BLOCK`` cells, which only changes where a ray resumes, never what it hits:
+Two backends give the same result: ``"numpy"`` (casting vectorised over rays and shading
+vectorised over pixels, pure NumPy) and ``"numba"`` (the same per-ray walk and the same per-pixel
+shading formulas compiled with numba; its walk has one more level of skipping, super blocks of
+``SUPER_BLOCK x SUPER_BLOCK`` cells, which only changes where a ray resumes, never what it hits:
 every hit is decided by the same fine-cell test and boundary formulas). ``"auto"`` picks numba when
-it imports.
-Shading (shared by both) is NumPy: facade colours with window grids, road markings, vegetation, sky
-gradient, Lambert sun shading, cast shadows from :attr:`City.shadow_height`, and distance fog.
+it imports. Shading: facade colours with window grids per material, shop fronts, road markings,
+sidewalk tiles, noisy vegetation, sky gradient, Lambert sun shading, cast shadows from
+:attr:`City.shadow_height`, distance fog; indoors a ceiling with light panels and pictures on walls.
 """
 
 from __future__ import annotations
@@ -281,6 +282,8 @@ if HAVE_NUMBA:
         face = np.full(n, -1, dtype=np.int8)  # -1: missed the map (finished in NumPy)
         r_all = np.zeros(n, dtype=np.int32)
         c_all = np.zeros(n, dtype=np.int32)
+        nbc = bmax.shape[1]
+        nsc = smax.shape[1]
         for k in range(n):
             te = t_exit[k]
             t_in = t_enter[k]
@@ -295,54 +298,64 @@ if HAVE_NUMBA:
             sy = 1 if dy > 0 else -1
             px = 1 if dx > 0 else 0
             py = 1 if dy > 0 else 0
+            known_sb = -1  # flat index of the super block known not to be skippable along this ray
+            known_b = -1  # same for the block
             while True:
                 if r < 0 or r >= H or c < 0 or c >= W or not (t_in < te):
                     break
-                # level 1: super blocks of SUPER x SUPER cells
-                sbr = r // SB
-                sbc = c // SB
-                tsx = (x0 + ((sbc + px) * SB) * res - ox) * ivx if dx != 0 else np.inf
-                tsy = (y0 + ((sbr + py) * SB) * res - oy) * ivy if dy != 0 else np.inf
-                tsb = min(min(tsx, tsy), te)
-                if oz + dz * (tsb if dz < 0 else t_in) > smax[sbr, sbc]:
-                    if tsb >= te:
-                        break
-                    if tsx <= tsy:
-                        yv = oy + dy * tsx
-                        c = (sbc + 1) * SB if sx > 0 else sbc * SB - 1
-                        r = int(min(max(math.floor((yv - y0) / res), sbr * SB), min(sbr * SB + SB, H) - 1))
-                        ax = 0
-                        t_in = tsx
-                    else:
-                        xv = ox + dx * tsy
-                        r = (sbr + 1) * SB if sy > 0 else sbr * SB - 1
-                        c = int(min(max(math.floor((xv - x0) / res), sbc * SB), min(sbc * SB + SB, W) - 1))
-                        ax = 1
-                        t_in = tsy
-                    continue
-                # level 2: blocks of B x B cells
                 br = r // B
                 bc = c // B
-                tbx = (x0 + ((bc + px) * B) * res - ox) * ivx if dx != 0 else np.inf
-                tby = (y0 + ((br + py) * B) * res - oy) * ivy if dy != 0 else np.inf
-                tb = min(min(tbx, tby), te)
-                zlow = oz + dz * (tb if dz < 0 else t_in)
-                if zlow > bmax[br, bc]:
-                    if tb >= te:
-                        break
-                    if tbx <= tby:
-                        yv = oy + dy * tbx
-                        c = (bc + 1) * B if sx > 0 else bc * B - 1
-                        r = int(min(max(math.floor((yv - y0) / res), br * B), min(br * B + B, H) - 1))
-                        ax = 0
-                        t_in = tbx
-                    else:
-                        xv = ox + dx * tby
-                        r = (br + 1) * B if sy > 0 else br * B - 1
-                        c = int(min(max(math.floor((xv - x0) / res), bc * B), min(bc * B + B, W) - 1))
-                        ax = 1
-                        t_in = tby
-                    continue
+                if br * nbc + bc != known_b:
+                    # level 1: super blocks of SB x SB cells
+                    sbr = r // SB
+                    sbc = c // SB
+                    if sbr * nsc + sbc != known_sb:
+                        tsx = (x0 + ((sbc + px) * SB) * res - ox) * ivx if dx != 0 else np.inf
+                        tsy = (y0 + ((sbr + py) * SB) * res - oy) * ivy if dy != 0 else np.inf
+                        tsb = min(min(tsx, tsy), te)
+                        if oz + dz * (tsb if dz < 0 else t_in) > smax[sbr, sbc]:
+                            if tsb >= te:
+                                break
+                            if tsx <= tsy:
+                                yv = oy + dy * tsx
+                                c = (sbc + 1) * SB if sx > 0 else sbc * SB - 1
+                                r = int(
+                                    min(max(math.floor((yv - y0) / res), sbr * SB), min(sbr * SB + SB, H) - 1)
+                                )
+                                ax = 0
+                                t_in = tsx
+                            else:
+                                xv = ox + dx * tsy
+                                r = (sbr + 1) * SB if sy > 0 else sbr * SB - 1
+                                c = int(
+                                    min(max(math.floor((xv - x0) / res), sbc * SB), min(sbc * SB + SB, W) - 1)
+                                )
+                                ax = 1
+                                t_in = tsy
+                            continue
+                        known_sb = sbr * nsc + sbc
+                    # level 2: blocks of B x B cells
+                    tbx = (x0 + ((bc + px) * B) * res - ox) * ivx if dx != 0 else np.inf
+                    tby = (y0 + ((br + py) * B) * res - oy) * ivy if dy != 0 else np.inf
+                    tb = min(min(tbx, tby), te)
+                    if oz + dz * (tb if dz < 0 else t_in) > bmax[br, bc]:
+                        if tb >= te:
+                            break
+                        if tbx <= tby:
+                            yv = oy + dy * tbx
+                            c = (bc + 1) * B if sx > 0 else bc * B - 1
+                            r = int(min(max(math.floor((yv - y0) / res), br * B), min(br * B + B, H) - 1))
+                            ax = 0
+                            t_in = tbx
+                        else:
+                            xv = ox + dx * tby
+                            r = (br + 1) * B if sy > 0 else br * B - 1
+                            c = int(min(max(math.floor((xv - x0) / res), bc * B), min(bc * B + B, W) - 1))
+                            ax = 1
+                            t_in = tby
+                        continue
+                    known_b = br * nbc + bc
+                # level 3: the fine cell
                 h = np.float64(heights[r, c])
                 z_in = oz + dz * t_in
                 if z_in <= h:

@@ -171,7 +171,8 @@ class Service(BaseBus):
         """Wait until some subscriber matches ``key`` (samples put before that are lost). True if matched."""
         pub = self._publisher(key)
         deadline = time.monotonic() + timeout
-        while not pub.matching_status.matching:
+        # The stubs say bool; zenoh 1.10 returns a MatchingStatus object (always truthy) with `.matching`.
+        while not getattr(pub.matching_status, "matching", False):
             if time.monotonic() >= deadline or self._stop.is_set():
                 return False
             time.sleep(0.01)

@@ -22,7 +22,7 @@ def tiny(tmp_path_factory):
         sub=2,
         seqs_per_shard=2,
         size_m=256,
-        workers=1,
+        workers=2,
         train_disturb=(0.1, 0.5),
     )
     man = D.build(cfg, progress=False)
