@@ -21,5 +21,15 @@ def box_city(size_x: float, size_y: float, boxes, res: float = 0.5, nav_res: flo
     n = len(boxes) + 1
     colors = np.full((n, 3), 180, np.uint8)
     material = np.zeros(n, np.uint8)
-    return simcity.City(style="test", seed=0, res=res, origin=(0.0, 0.0), heights=heights, semantic=semantic,
-                        instance=instance, colors=colors, material=material, nav_res=nav_res)
+    return simcity.City(
+        style="test",
+        seed=0,
+        res=res,
+        origin=(0.0, 0.0),
+        heights=heights,
+        semantic=semantic,
+        instance=instance,
+        colors=colors,
+        material=material,
+        nav_res=nav_res,
+    )

@@ -1,0 +1,243 @@
+"""Navigation episodes: outcomes on scenes with known answers, the mapping methods, the Table 3 CLI."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from services.mapper.backends import Backend
+from services.planner.core import PlannerCore
+from services.planner.costmap import build_weights
+from sim import city as simcity
+from sim import episodes as E
+from sim import navigate
+from tests.sim.scenes import box_city
+
+ALT = 20.0
+WALL = (70.0, 80.0, 16.0, 80.0, 40.0)  # a 40 m wall across the direct line, gaps north and south
+
+
+def wall_episode(prior_kind: str = "deleted"):
+    """A 160 m x 96 m scene; the start and goal are on either side of the wall."""
+    city = box_city(160.0, 96.0, [WALL])
+    true = city.height_map()
+    prior = np.zeros_like(true) if prior_kind == "deleted" else true.copy()
+    cm = E.costmap_for(False, ALT)
+    start, goal = (21.0, 49.0), (141.0, 49.0)
+    pl = PlannerCore(cm)
+    pl.set_map(E.MapMsg(0.0, 0.0, 2.0, true))
+    pl.set_goal(*goal)
+    pl.set_pose(*start)
+    shortest = pl.plan().cost
+    ep = E.Episode(
+        style="test",
+        city_seed=0,
+        seed=0,
+        altitude=ALT,
+        indoor=False,
+        origin=(0.0, 0.0),
+        res=2.0,
+        true_map=true,
+        prior=prior,
+        prior_share=float(np.mean(np.abs(prior - true) > 1)),
+        start=start,
+        goal=goal,
+        shortest_m=float(shortest),
+        costmap=cm,
+    )
+    return city, ep
+
+
+def test_true_map_reaches_the_goal_along_the_shortest_path():
+    city, ep = wall_episode()
+    r = E.run_episode(city, ep, E.TrueMapMethod())
+    assert r.outcome == "success", r.reason
+    assert ep.shortest_m > 120.0 + 10.0  # the wall forces a detour
+    assert r.flown_m == pytest.approx(ep.shortest_m, rel=0.06)
+    # the drone never entered a blocked cell
+    xy = r.trajectory[:, :2]
+    rc = np.floor(xy[:, ::-1] / ep.res).astype(int)
+    assert not ep.blocked_true()[rc[:, 0], rc[:, 1]].any()
+
+
+def test_prior_without_the_wall_collides_with_it():
+    city, ep = wall_episode()
+    r = E.run_episode(city, ep, E.PriorMethod())
+    assert r.outcome == "collision"
+    assert "40.0 m" in r.reason
+    assert 70.0 - 21.0 - 1.0 <= r.flown_m <= 70.0 - 21.0 + 1.0  # it hits the wall's west face
+
+
+def test_depth_projection_sees_the_wall_and_flies_around_it():
+    city, ep = wall_episode()
+    m = E.DepthProjection()
+    r = E.run_episode(city, ep, m)
+    assert r.outcome == "success", r.reason
+    # the wall's west face (column 35, rows 8..39) is now an obstacle in the belief
+    face = m.belief[10:38, 35]
+    assert np.all(face + ep.costmap.clearance >= ALT)
+    assert r.map_l1_m < r.prior_l1_m
+
+
+def test_depth_projection_carves_a_phantom_building():
+    city = box_city(160.0, 96.0, [])
+    true = city.height_map()
+    prior = true.copy()
+    prior[20:28, 30:36] = 35.0  # a phantom building 60-72 m east, 40-56 m north
+    ep = E.Episode(
+        style="test",
+        city_seed=0,
+        seed=0,
+        altitude=ALT,
+        indoor=False,
+        origin=(0.0, 0.0),
+        res=2.0,
+        true_map=true,
+        prior=prior,
+        prior_share=0.0,
+        start=(21.0, 49.0),
+        goal=(141.0, 49.0),
+        shortest_m=120.0,
+        costmap=E.costmap_for(False, ALT),
+    )
+    m = E.DepthProjection()
+    m.reset(ep)
+    sensor = E.Sensor(city, ep, E.RunConfig(), E.WindowSpec(20, 2.0))
+    from sim.drone import Body, Kinematics
+
+    body = Body(30.0, 48.0, ALT, yaw=0.0)
+    kin = Kinematics(pitch=math.radians(30))
+    obs = E.Observation(0, 0, body.pose(), ALT, body.camera(kin), sensor.intr)
+    box = m.observe(sensor.observe(obs, m.needs))
+    assert box is not None
+    assert np.all(m.belief[20:28, 30:36] < 2.0)  # carved down to near the ground (35 m before)
+    assert np.all(m.belief[:, :14] == prior[:, :14])  # behind the drone (x < 28 m) nothing changed
+
+
+def test_kp_fusion_takes_the_median_keypoint_height():
+    city, ep = wall_episode()
+    m = E.KeypointFusion()
+    m.reset(ep)
+    obs = E.Observation(0, 0, (21.0, 49.0, 0.0), ALT, np.eye(4), np.zeros(4, np.float32))
+    obs.kp_world = np.array([[71.0, 41.0, 30.0], [71.5, 41.5, 10.0], [71.2, 40.2, 12.0], [5.0, 5.0, -3.0]])
+    box = m.observe(obs)
+    assert m.belief[20, 35] == pytest.approx(12.0)
+    assert m.belief[2, 2] == 0.0  # clipped at the ground
+    assert box == (20, 21, 35, 36)  # the ground point changed nothing
+
+
+def test_depth_noise_is_monocular_like_and_seeded():
+    city, ep = wall_episode()
+    sensor = E.Sensor(city, ep, E.RunConfig(), E.WindowSpec(20, 2.0))
+    from sim.drone import Body, Kinematics
+
+    T = Body(30.0, 48.0, ALT).camera(Kinematics())
+    _, depth = sensor.frame(T, (30.0, 48.0, 0.0), frozenset({"depth"}))
+    noise = E.DepthNoise()
+    a = noise.apply(depth, np.random.default_rng(1))
+    b = noise.apply(depth, np.random.default_rng(1))
+    np.testing.assert_array_equal(a, b)
+    fin = np.isfinite(depth) & np.isfinite(a)
+    ratio = a[fin] / depth[fin]
+    assert 0.7 < np.median(ratio) < 1.3
+    absrel = np.median(np.abs(ratio - 1))
+    assert 0.03 < absrel < 0.4  # a few to tens of per cent, like single-image depth networks
+    assert np.median(a[~np.isfinite(depth)]) > 200.0  # the sky stays far (smeared at the horizon)
+
+
+def test_no_path_and_timeout_are_counted_apart():
+    city, ep = wall_episode()
+    closed = ep.prior.copy()
+    closed[:, 40] = 50.0  # a wall from border to border in the belief
+    r = E.run_episode(city, E.Episode(**{**ep.__dict__, "prior": closed}), E.PriorMethod())
+    assert r.outcome == "no_path" and r.reason == "goal unreachable"
+    r = E.run_episode(city, ep, E.TrueMapMethod(), E.RunConfig(budget_factor=0.2, budget_slack=0))
+    assert r.outcome == "timeout"
+
+
+def test_make_episode_start_and_goal_are_free_and_connected():
+    city = simcity.generate("sprawl_blocks", 9001, size_m=256.0)
+    ep = E.make_episode(city, 3, ALT, dist_m=(60.0, 150.0))
+    again = E.make_episode(city, 3, ALT, dist_m=(60.0, 150.0))
+    assert (ep.start, ep.goal) == (again.start, again.goal)
+    for grid in (ep.true_map, ep.prior):
+        w = build_weights(grid, ep.res, ep.costmap)
+        for p in (ep.start, ep.goal):
+            assert w[ep.cell(*p)] > 0
+    d = math.dist(ep.start, ep.goal)
+    assert 60.0 <= d <= 150.0 and ep.shortest_m >= d - ep.res * 1.5
+    assert 0.25 <= ep.prior_share <= 0.4
+
+
+class IdentityBackend(Backend):
+    """A stand-in model: returns the map it was given (known cells), records the inputs."""
+
+    kind = "fake"
+    n_keypoints = 50
+    window = 20
+
+    def __init__(self) -> None:
+        self.calls: list[dict] = []
+
+    def _run(self, inputs):
+        self.calls.append(inputs)
+        hm = inputs["height_map"]
+        return {"height_out": hm, "height_coarse": hm, "offset_out": np.zeros((1, 3), np.float32)}
+
+
+def test_vgf_method_drives_the_mappers_fusion_core():
+    city, ep = wall_episode(prior_kind="true")
+    fake = IdentityBackend()
+    m = E.VgfMethod(backend=fake)
+    assert m.needs == {"rgb", "keypoints"} and m.name == "vgf_rgb"
+    r = E.run_episode(city, ep, m)
+    assert r.outcome == "success", r.reason
+    assert len(fake.calls) == r.moments
+    first = fake.calls[0]
+    assert first["image"].shape == (1, 3, 224, 224) and first["keypoints"].shape == (1, 50, 3)
+    assert first["kp_valid"].sum() > 10  # simulated SLAM points inside the window
+    # identity model: the map is unchanged up to the nearest-cell resampling of rotated windows at edges
+    assert np.mean(np.abs(m.belief - ep.true_map) > 0.5) < 0.03
+
+
+def test_navigate_cli_writes_table_csv_and_json(tmp_path):
+    out = tmp_path / "t3"
+    rc = navigate.main(
+        [
+            "--styles",
+            "sprawl_blocks",
+            "--altitudes",
+            "20",
+            "--episodes",
+            "2",
+            "--cities",
+            "1",
+            "--methods",
+            "true_map",
+            "prior",
+            "--size-m",
+            "256",
+            "--out",
+            str(out),
+            "--json",
+            str(out / "t3.json"),
+            "--log-level",
+            "WARNING",
+        ]
+    )
+    assert rc == 0
+    doc = json.loads((out / "t3.json").read_text())
+    assert set(doc) == {"rows", "config"}
+    rows = {(r["method"], r["style"], str(r["altitude"])): r for r in doc["rows"]}
+    for key in navigate.ROW_KEYS:
+        assert all(key in r for r in doc["rows"])
+    tm = rows[("true_map", "sprawl_blocks", "20.0")]
+    assert tm["episodes"] == 2 and tm["success"] == 2
+    pr = rows[("prior", "sprawl_blocks", "20.0")]
+    assert pr["success"] + pr["collisions"] + pr["timeouts"] + pr["no_path"] == pr["episodes"] == 2
+    assert "| true_map | 100% (n=2)" in (out / "table3.md").read_text()
+    assert (out / "episodes.csv").read_text().count("\n") == 1 + 4
+    assert doc["config"]["methods"] == ["true_map", "prior"]
