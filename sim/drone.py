@@ -21,6 +21,7 @@ centre; a straight segment from any point of a cell to the centre of a neighbour
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,8 +44,9 @@ class Kinematics:
     """Frames (and kinematic steps) per second."""
     max_yaw_rate: float = math.radians(90.0)
     """Largest turn rate, radians per second."""
-    turn_in_place: float = math.radians(50.0)
-    """Heading error (radians) above which the drone stops and turns before it flies on."""
+    turn_in_place: float = math.radians(30.0)
+    """Heading error (radians) above which the drone stops and turns before it flies on; below the
+    camera's half field of view (45 degrees), so the drone only flies where its camera looks."""
     pitch: float = math.radians(30.0)
     """Camera pitch below the horizon, radians."""
     camera_up: float = 0.0
@@ -176,3 +178,367 @@ class PathFollower:
     def scan(self, body: Body, rate_share: float = 0.5) -> None:
         """Hover and turn at a share of the yaw rate (looking around while there is no path)."""
         body.yaw = wrap_angle(body.yaw + rate_share * self.kin.yaw_step)
+
+
+# =====================================================================================================
+# The live client over Zenoh
+# =====================================================================================================
+
+
+@dataclass
+class LiveDroneConfig:
+    """``python -m sim.drone``: a simulated drone flying one episode against the running services."""
+
+    drone: str = "d1"
+    """Drone id (the ``<drone>`` of every key)."""
+    connect: str = "tcp/127.0.0.1:7447"
+    """Zenoh router to join (client mode)."""
+    zenoh_config: str = ""
+    """Zenoh json5 file for the session (credentials, TLS); empty = the safe default."""
+    style: str = "sprawl_blocks"
+    """City style (sim.city.STYLES)."""
+    city_seed: int = 9000
+    size_m: float = 0.0
+    """Side of the outdoor city, metres; 0 = the default (1024 m)."""
+    episode_seed: int = 0
+    altitude: float = 20.0
+    """Flight altitude, metres (10-30 outdoors; the planner must run with the same)."""
+    disturb: float = 0.3
+    """Share of wrong cells in the prior the drone sends."""
+    rate_hz: float = 10.0
+    """Frames (and poses) published per second; the drone moves one kinematic step per frame."""
+    jpeg_quality: int = 90
+    send_depth: bool = False
+    """Attach the rendered depth to each frame (RGB-D models)."""
+    max_frames: int = 0
+    """Stop after this many frames; 0 = the episode's step budget."""
+    wait_s: float = 30.0
+    """How long to wait for the services (subscribers) and for the first path."""
+    resend_s: float = 5.0
+    """Re-send the goal (and the prior, which the mapper ignores when unchanged) this often while no path
+    arrives, and whenever a planner or mapper instance (re)appears."""
+
+
+class LiveDrone:
+    """Publishes Frames (JPEG) and Poses rendered from a city, sends a prior and a Goal, follows Paths.
+
+    The loop is lock-stepped by frames: every published frame advances the drone by one kinematic step
+    (``speed / fps`` metres), so a slow machine flies slower in wall time but sees the same sequence.
+    Malformed Path messages are counted (``bad_messages``) and ignored.
+    """
+
+    def __init__(self, cfg: LiveDroneConfig, city=None, episode=None, kin: Kinematics | None = None) -> None:
+        from sim import city as simcity
+        from sim import episodes as E
+
+        self.cfg = cfg
+        self.city = city or simcity.generate(cfg.style, cfg.city_seed, size_m=cfg.size_m or None)
+        self.episode = episode or E.make_episode(self.city, cfg.episode_seed, cfg.altitude, cfg.disturb)
+        ep = self.episode
+        self.kin = kin or (Kinematics.indoor() if ep.indoor else Kinematics.outdoor())
+        self.body = Body(
+            ep.start[0],
+            ep.start[1],
+            ep.altitude,
+            yaw=math.atan2(ep.goal[1] - ep.start[1], ep.goal[0] - ep.start[0]),
+        )
+        self.follower = PathFollower(self.kin)
+        self.counters = {
+            "frames": 0,
+            "paths": 0,
+            "paths_no_path": 0,
+            "tiles": 0,
+            "bad_messages": 0,
+            "goals_sent": 0,
+            "priors_sent": 0,
+            "overruns": 0,
+        }
+        self.paths: list[np.ndarray] = []
+        self.trajectory: list[tuple[float, float, float]] = [self.body.pose()]
+        self.frame_log: list[tuple[int, float, tuple[float, float, float]]] = []
+        """(seq, stamp, pose) of every published frame."""
+        self.path_log: list[tuple[float, int, int, str]] = []
+        """(arrival time, plan_seq, map_version, status) of every Path."""
+        self.tile_log: list[tuple[float, int, float, tuple[int, int, int, int]]] = []
+        """(arrival time, version, stamp, (row0, col0, h, w)) of every map tile."""
+        import threading
+
+        self._lock = threading.Lock()
+        self._latest_path = None
+        self._path_seen = 0
+        self._reappeared = threading.Event()
+        self.session = None
+
+    # ------------------------------------------------------------------ zenoh
+    def open(self) -> None:
+        import zenoh
+
+        from proto import HeightMapTile, Path, keys
+        from services.runtime.config import RuntimeConfig, open_session
+
+        d = self.cfg.drone
+        rc = RuntimeConfig(
+            service="drone",
+            instance=f"drone-{d}",
+            mode="client",
+            connect=[self.cfg.connect],
+            zenoh_config=self.cfg.zenoh_config or None,
+        )
+        self.session = open_session(rc)
+        s = self.session
+        self.pub_frame = s.declare_publisher(keys.frame_key(d))
+        self.pub_pose = s.declare_publisher(keys.pose_key(d))
+        self.pub_prior = s.declare_publisher(keys.prior_key(d))
+        self.pub_goal = s.declare_publisher(keys.goal_key(d))
+
+        def on_path(sample: zenoh.Sample) -> None:
+            from proto import ProtoError, decode
+
+            try:
+                msg = decode(sample.payload.to_bytes(), Path)
+            except ProtoError:
+                self.counters["bad_messages"] += 1
+                return
+            if msg.drone_id != d:
+                self.counters["bad_messages"] += 1
+                return
+            with self._lock:
+                self.counters["paths"] += 1
+                if msg.status != "ok":
+                    self.counters["paths_no_path"] += 1
+                self.path_log.append((time.time(), msg.plan_seq, msg.map_version, msg.status))
+                self._latest_path = msg
+
+        def on_tile(sample: zenoh.Sample) -> None:
+            from proto import ProtoError, decode
+
+            try:
+                msg = decode(sample.payload.to_bytes(), HeightMapTile)
+            except ProtoError:
+                self.counters["bad_messages"] += 1
+                return
+            with self._lock:
+                self.counters["tiles"] += 1
+                h, w = msg.heights.shape
+                self.tile_log.append((time.time(), msg.version, msg.stamp, (msg.row0, msg.col0, h, w)))
+
+        def on_alive(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._reappeared.set()
+
+        self._subs = [
+            s.declare_subscriber(keys.path_key(d), on_path),
+            s.declare_subscriber(keys.update_key(d), on_tile),
+            s.liveliness().declare_subscriber("vgf/alive/planner/**", on_alive, history=False),
+            s.liveliness().declare_subscriber("vgf/alive/mapper/**", on_alive, history=False),
+        ]
+
+    def close(self) -> None:
+        if self.session is not None:
+            for sub in getattr(self, "_subs", []):
+                try:
+                    sub.undeclare()
+                except Exception:  # noqa: BLE001 - closing anyway
+                    pass
+            self.session.close()
+            self.session = None
+
+    def __enter__(self) -> LiveDrone:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @staticmethod
+    def _wait_matching(pub, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while not getattr(pub.matching_status, "matching", False):
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.02)
+        return True
+
+    def prior_message(self):
+        from proto import HeightMap
+
+        ep = self.episode
+        return HeightMap(
+            drone_id=self.cfg.drone,
+            version=0,
+            x0=ep.origin[0],
+            y0=ep.origin[1],
+            res=ep.res,
+            heights=ep.prior.astype(np.float32),
+            confidence=np.ones_like(ep.prior, np.float32),
+        )
+
+    def send_prior_and_goal(self) -> None:
+        from proto import Goal, encode
+
+        ep = self.episode
+        self.pub_prior.put(encode(self.prior_message()))
+        self.counters["priors_sent"] += 1
+        self.publish_pose(0)
+        self.pub_goal.put(
+            encode(Goal(drone_id=self.cfg.drone, goal_id=1, x=ep.goal[0], y=ep.goal[1], z=ep.altitude))
+        )
+        self.counters["goals_sent"] += 1
+
+    def publish_pose(self, seq: int) -> None:
+        from proto import Pose, encode
+
+        b = self.body
+        self.pub_pose.put(encode(Pose(drone_id=self.cfg.drone, seq=seq, x=b.x, y=b.y, z=b.z, yaw=b.yaw)))
+
+    def publish_frame(self, seq: int) -> float:
+        """Render and publish one frame at the body's camera pose; returns its stamp."""
+        from proto import Frame, Intrinsics, encode, encode_image
+        from sim import render
+
+        n = 224
+        intr = render.camera_intrinsics(n, n)
+        T = self.body.camera(self.kin)
+        rgb, depth = render.render(self.city, T, intr, n, n)
+        stamp = time.time()
+        msg = Frame(
+            drone_id=self.cfg.drone,
+            seq=seq,
+            stamp=stamp,
+            image=encode_image(rgb, "jpeg", jpeg_quality=self.cfg.jpeg_quality),
+            intrinsics=Intrinsics(fx=float(intr[0]), fy=float(intr[1]), cx=float(intr[2]), cy=float(intr[3])),
+            world_T_camera=T.astype(np.float64),
+            depth=depth.astype(np.float32) if self.cfg.send_depth else None,
+            drone_pose=np.array([self.body.x, self.body.y, self.body.z, self.body.yaw], np.float64),
+        )
+        self.pub_frame.put(encode(msg))
+        self.counters["frames"] += 1
+        self.frame_log.append((seq, stamp, self.body.pose()))
+        return stamp
+
+    # ------------------------------------------------------------------ flight
+    def wait_services(self) -> bool:
+        """Wait until frames, priors and goals have subscribers (SLAM, mapper, planner)."""
+        t = self.cfg.wait_s
+        return all(self._wait_matching(p, t) for p in (self.pub_frame, self.pub_prior, self.pub_goal))
+
+    def fly(self, stop=None) -> dict:
+        """Fly the episode; returns ``{"outcome", "reason", "frames", "flown_m", ...}``."""
+        ep = self.episode
+        res, (x0, y0) = ep.res, ep.origin
+        blocked = ep.blocked_true()
+        H, W = blocked.shape
+        goal_cell = ep.cell(*ep.goal)
+        if not self.wait_services():
+            return self._result("no_services", "no subscriber for frames / priors / goals", 0.0)
+        self.send_prior_and_goal()
+        last_send = time.monotonic()
+        budget = self.cfg.max_frames or int(2.5 * ep.shortest_m / self.kin.step_m) + 200
+        period = 1.0 / self.cfg.rate_hz
+        flown = 0.0
+        outcome, reason = "timeout", f"{budget} frames"
+        have_path = False
+        t_first = time.monotonic()
+        next_t = time.monotonic()
+        seq = 0
+        while seq < budget:
+            if stop is not None and stop.is_set():
+                outcome, reason = "stopped", "asked to stop"
+                break
+            if self._reappeared.is_set() or (
+                not have_path and time.monotonic() - last_send > self.cfg.resend_s
+            ):
+                self._reappeared.clear()
+                self.send_prior_and_goal()
+                last_send = time.monotonic()
+            with self._lock:
+                msg = self._latest_path
+                self._latest_path = None
+            if msg is not None:
+                if msg.status == "ok" and len(msg.waypoints):
+                    wp = np.asarray(msg.waypoints, dtype=np.float64)
+                    self.follower.set_path(wp, self.body)
+                    self.paths.append(wp.copy())
+                    have_path = True
+                else:
+                    self.follower.clear()
+                    have_path = False
+            if not have_path and seq == 0 and time.monotonic() - t_first < self.cfg.wait_s:
+                time.sleep(0.05)  # hover at the start until the first path arrives
+                continue
+            seq += 1
+            self.publish_frame(seq)
+            self.publish_pose(seq)
+            px, py = self.body.x, self.body.y
+            if have_path and not self.follower.done:
+                flown += self.follower.step(self.body)
+            elif not have_path:
+                self.follower.scan(self.body)
+            self.trajectory.append(self.body.pose())
+            hit = None
+            seg = math.hypot(self.body.x - px, self.body.y - py)
+            n_chk = max(int(math.ceil(seg / (res / 4))), 1)
+            for i in range(1, n_chk + 1):
+                f = i / n_chk
+                r = int(math.floor((py + f * (self.body.y - py) - y0) / res))
+                c = int(math.floor((px + f * (self.body.x - px) - x0) / res))
+                if not (0 <= r < H and 0 <= c < W) or blocked[r, c]:
+                    hit = (r, c)
+                    break
+            if hit is not None:
+                outcome, reason = "collision", f"entered cell {hit}"
+                break
+            if ep.cell(self.body.x, self.body.y) == goal_cell:
+                outcome, reason = "success", ""
+                break
+            if have_path and self.follower.done:
+                have_path = False
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                self.counters["overruns"] += 1
+                next_t = time.monotonic()
+        if outcome == "timeout" and seq == 0:
+            outcome, reason = "no_path", "no path arrived"
+        return self._result(outcome, reason, flown)
+
+    def _result(self, outcome: str, reason: str, flown: float) -> dict:
+        return {
+            "outcome": outcome,
+            "reason": reason,
+            "frames": self.counters["frames"],
+            "flown_m": flown,
+            "shortest_m": self.episode.shortest_m,
+            "counters": dict(self.counters),
+        }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m sim.drone``: fly one episode against running services; prints a JSON result."""
+    import json
+    import logging
+
+    from services.runtime.configcli import parse_config
+
+    cfg = parse_config(
+        LiveDroneConfig,
+        argv,
+        prog="python -m sim.drone",
+        description="Simulated drone: JPEG frames and poses over Zenoh, follows the planned path",
+    )
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    with LiveDrone(cfg) as drone:
+        print(
+            f"drone {cfg.drone}: {cfg.style} seed {cfg.city_seed}, start {drone.episode.start}, "
+            f"goal {drone.episode.goal}, shortest {drone.episode.shortest_m:.0f} m",
+            flush=True,
+        )
+        result = drone.fly()
+    print(json.dumps(result), flush=True)
+    return 0 if result["outcome"] == "success" else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -3,7 +3,8 @@
 An episode (paper, Table 3) is a city (:mod:`sim.city`), its true navigation map, a rough prior made
 with the paper's disturbances (:mod:`sim.disturb`), and a start and a goal at a flight altitude
 (10-30 m outdoors, 0.5 m indoors), both in free space in the true map *and* in the prior (an operator
-picks them on the map they have) and connected in the true map. The drone starts with the prior as
+picks them on the map they have), connected in the true map, and (by default) connected in the prior
+too: a mission starts only when the map the drone has shows a way. The drone starts with the prior as
 its belief. At every moment (every ``sub`` frames) a *mapping method* updates the belief from what the
 drone observes, the planner (:class:`services.planner.core.PlannerCore`, D* Lite) repairs its plan
 on the changed cells, and the drone (:mod:`sim.drone`) follows the new path one frame at a time.
@@ -16,6 +17,11 @@ Outcomes, counted apart:
 * ``timeout``: the step budget (``budget_factor`` times the true shortest path, plus a slack) ran out;
 * ``no_path``: the planner found no path on the belief for ``no_path_patience`` moments in a row (the
   drone hovers and turns on the spot meanwhile, so a mapping method may still find a way).
+
+Moments come every ``sub`` frames (4 m at 5 m/s and 10 Hz, as in the training data) and also whenever
+the heading turned by more than ``turn_moment_deg`` since the last one; the drone turns on the spot
+before it flies off at a sharp corner (:class:`sim.drone.Kinematics`), so it never flies into a
+direction its camera has not looked at.
 
 Mapping methods (:data:`METHODS`): ``true_map`` (the upper bound), ``prior`` (no mapping),
 ``depth_true`` and ``depth_noisy`` (the depth image projected into heights, with the true depth and
@@ -373,7 +379,10 @@ def _depth_bounds_py(o, d, t, hit, rng_m, x0, y0, res, H, W, max_range, ceiling)
         dx, dy, dz = d[k, 0], d[k, 1], d[k, 2]
         n = math.sqrt(dx * dx + dy * dy + dz * dz)
         if hit[k]:
-            px, py, pz = o[0] + t[k] * dx, o[1] + t[k] * dy, o[2] + t[k] * dz
+            # nudged 2 cm past the surface: a facade hit lies on the boundary of its cell, and must count
+            # for the cell behind it, not the free one in front
+            tk = t[k] + 0.02 / n
+            px, py, pz = o[0] + tk * dx, o[1] + tk * dy, o[2] + tk * dz
             c = int(math.floor((px - x0) / res))
             r = int(math.floor((py - y0) / res))
             if 0 <= r < H and 0 <= c < W and pz < ceiling:
@@ -416,7 +425,10 @@ class DepthProjection(MappingMethod):
     * upper bounds ``U``: free-space carving: a ray that passed over a cell at height ``z`` without
       hitting anything says the column is lower than ``z`` (the lowest such ``z`` per cell; samples
       every ``res / 2`` along the ray, stopping ``res`` before its hit);
-    * update ``h <- max(min(h, U), L)``: evidence of an obstacle wins over carving.
+    * update ``h <- max(min(h, U), Lmax)``: evidence of an obstacle wins over carving, where ``Lmax`` is
+      the highest hit of the cell over the episode, forgotten only after the cell was carved below it
+      without a hit in ``clear_after`` moments (a ray grazing the free part of a partly built 2 m cell,
+      or one outlier, must not erase a facade seen before).
 
     Hits farther than ``max_range_m`` are not used (the carving stops there too). With ``noise``, the
     depth image is first corrupted by :class:`DepthNoise`.
@@ -430,7 +442,9 @@ class DepthProjection(MappingMethod):
         stride: int = 2,
         max_range_m: float | None = None,
         name: str | None = None,
+        clear_after: int = 3,
     ) -> None:
+        self.clear_after = int(clear_after)
         self.noise = noise
         self.stride = int(stride)
         self.max_range_m = max_range_m
@@ -442,6 +456,8 @@ class DepthProjection(MappingMethod):
         self._res = episode.res
         self._range = self.max_range_m or (10.0 if episode.indoor else 80.0)
         self._ceiling = episode.ceiling - 0.05 if episode.ceiling is not None else np.inf
+        self._lmax = np.full(episode.prior.size, -np.inf)
+        self._carves = np.zeros(episode.prior.size, np.int32)
         self._rng = _rng("depth-noise", episode.style, episode.city_seed, episode.seed, episode.altitude)
 
     @property
@@ -467,11 +483,23 @@ class DepthProjection(MappingMethod):
         L, U = _depth_bounds(
             o, d, t, hit, rng_m, self._origin[0], self._origin[1], self._res, H, W, self._range, self._ceiling
         )
+        # persistent lower bounds: a cell once hit keeps its highest hit until it has been seen free
+        # (carved below it, with no hit) in `clear_after` moments; a single grazing ray through the free
+        # part of a partly built cell must not erase a facade seen before
+        hit = np.isfinite(L)
+        self._lmax = np.where(hit, np.maximum(self._lmax, L), self._lmax)
+        self._carves[hit] = 0
+        carved = ~hit & np.isfinite(U) & (U < self._lmax - 0.5)
+        self._carves[carved] += 1
+        clear = self._carves >= self.clear_after
+        self._lmax[clear] = -np.inf
+        self._carves[clear] = 0
         b = self._b.reshape(-1)
         old = self._b.copy()
         known = np.isfinite(b)
         upd = np.where(known, np.minimum(b, U), b)
-        upd = np.where(np.isfinite(L), np.where(np.isfinite(upd), np.maximum(upd, L), L), upd)
+        low = self._lmax
+        upd = np.where(np.isfinite(low), np.where(np.isfinite(upd), np.maximum(upd, low), low), upd)
         self._b = upd.reshape(H, W).astype(np.float32)
         return _changed_box(old, self._b)
 
@@ -704,6 +732,9 @@ class RunConfig:
     on every frame (renders every frame: several times slower)."""
     pitch_deg: float | None = None
     """Camera pitch below the horizon; default 30 outdoors, 5 indoors."""
+    turn_moment_deg: float = 30.0
+    """Also take a moment when the heading turned this much since the last one (the drone looks before it
+    flies into a new direction); 0 = only every ``sub`` frames."""
     escape_cells: int = 3
     """When the belief blocks the drone's own cell, plan from the nearest free cell this close."""
     record: bool = False
@@ -890,12 +921,17 @@ def run_episode(
     moments = 0
     frame = 0
     check_step = res / 4.0
+    last_moment, last_yaw = 0, body.yaw
     for frame in range(budget + 1):
         rendered = None
         if sensor.every_frame and needs:
             rendered = sensor.frame(body.camera(kin), body.pose(), needs)
-        if frame % cfg.sub == 0:
+        turned = cfg.turn_moment_deg > 0 and abs(wrap_angle(body.yaw - last_yaw)) > math.radians(
+            cfg.turn_moment_deg
+        )
+        if frame - last_moment >= cfg.sub or frame == 0 or turned:
             # one moment: observe, update the belief, repair the plan
+            last_moment, last_yaw = frame, body.yaw
             moments += 1
             obs = Observation(
                 frame=frame,

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -59,7 +60,8 @@ def export_onnx(model: VGFNet, path: str | Path, batch: int = 2) -> Path:
     dyn = {n: {0: "batch"} for n in list(names) + list(OUTPUT_NAMES)}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with torch.no_grad():
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter (no onnxscript here)
         torch.onnx.export(
             OnnxWrapper(model),
             args,
@@ -160,18 +162,53 @@ def check_export(
     return worst
 
 
+def time_inference(model: VGFNet, path: str | Path, runs: int = 20, warmup: int = 3) -> dict:
+    """Median latency (ms) of one moment at batch 1, torch (eval) and onnxruntime, on the current threads."""
+    import time
+
+    x = dummy_inputs(model.cfg, 1, torch.Generator().manual_seed(5))
+    names = input_names(model.cfg)
+    sess = onnx_session(path, threads=torch.get_num_threads())
+    feed = {n: x[n].numpy() for n in names}
+    out = {}
+    with torch.no_grad():
+        for key, fn in (
+            ("torch_ms", lambda: model.eval()(**x)),
+            ("onnxruntime_ms", lambda: sess.run(None, feed)),
+        ):
+            for _ in range(warmup):
+                fn()
+            ts = []
+            for _ in range(runs):
+                t0 = time.perf_counter()
+                fn()
+                ts.append(1e3 * (time.perf_counter() - t0))
+            out[key] = float(np.median(ts))
+    out.update(batch=1, threads=torch.get_num_threads(), runs=runs)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="vgf-export", description=__doc__.split("\n")[0])
-    p.add_argument("--checkpoint", required=True, help="final.pt / last.pt written by vgf-train")
+    p.add_argument("--checkpoint", help="final.pt / last.pt written by vgf-train")
     p.add_argument("--out", required=True, help="ONNX file to write")
     p.add_argument("--data", help="dataset folder: also compare on real moments of its test split")
     p.add_argument("--keypoints", default="auto", help="keypoint source for the real-input check")
     p.add_argument("--tol", type=float, default=1e-3, help="max abs difference allowed (m / window units)")
+    p.add_argument("--time", action="store_true", help="also time one moment at batch 1 (torch, onnxruntime)")
+    p.add_argument("--config", help="export an untrained model of this config JSON instead of a checkpoint")
+    p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.threads)
+    from services.mapper.model import build_model
     from services.mapper.train import load_model
 
-    model = load_model(args.checkpoint)
+    if not args.config and not args.checkpoint:
+        p.error("give --checkpoint or --config")
+    if args.config:
+        model = build_model(ModelConfig.load(args.config)).eval()
+    else:
+        model = load_model(args.checkpoint)
     path = export_onnx(model, args.out)
     worst = check_export(model, path, args.data, keypoints=args.keypoints)
     ok = all(v <= args.tol for part in worst.values() for v in part.values())
@@ -186,6 +223,13 @@ def main(argv: list[str] | None = None) -> int:
         "parity_ok": ok,
         "size_bytes": Path(path).stat().st_size,
     }
+    if args.time:
+        meta["timing"] = time_inference(model, path)
+        t = meta["timing"]
+        print(
+            f"batch 1, {args.threads} thread(s): torch {t['torch_ms']:.1f} ms, "
+            f"onnxruntime {t['onnxruntime_ms']:.1f} ms"
+        )
     Path(str(path) + ".json").write_text(json.dumps(meta, indent=2) + "\n")
     for part, d in worst.items():
         print(f"{part:6s} max |torch - onnxruntime|: " + ", ".join(f"{k} {v:.2e}" for k, v in d.items()))

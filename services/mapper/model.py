@@ -253,7 +253,9 @@ class PerDirectionLinear(nn.Module):
         self.bias = nn.Parameter(torch.zeros(k, cout)) if bias else None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = torch.einsum("bnkc,kcd->bnkd", x, self.weight)
+        B, N, K, C = x.shape
+        y = torch.matmul(x.permute(2, 0, 1, 3).reshape(K, B * N, C), self.weight)  # (K, B*N, D)
+        y = y.reshape(K, B, N, -1).permute(1, 2, 0, 3)
         return y if self.bias is None else y + self.bias
 
 

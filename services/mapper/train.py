@@ -469,7 +469,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.spawn and args.spawn > 1:
         import torch.multiprocessing as mp
 
-        mp.spawn(_ddp_worker, args=(args.spawn, free_port(), args), nprocs=args.spawn, join=True)
+        # fork (Linux) starts the workers without re-importing torch; spawn elsewhere
+        method = "fork" if sys.platform.startswith("linux") and not torch.cuda.is_available() else "spawn"
+        mp.start_processes(
+            _ddp_worker,
+            args=(args.spawn, free_port(), args),
+            nprocs=args.spawn,
+            join=True,
+            start_method=method,
+        )
         return 0
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1:  # started by torchrun

@@ -94,7 +94,7 @@ def ray_distances(
     h = F.grid_sample(height, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
     z = (h.reshape(B, N, n_directions, S) - tau) / temp
     occ = torch.sigmoid(z)
-    log_free = -F.softplus(z)  # log(1 - occ), stable
+    log_free = torch.log(torch.clamp(1.0 - occ, min=1e-6))  # log(1 - occ); a sure hit stays a hit
     csum = torch.cumsum(log_free, dim=-1)
     free_before = torch.exp(csum - log_free)  # exclusive cumulative product of (1 - occ)
     hit = occ * free_before
@@ -197,7 +197,7 @@ def propagation_maps_knp(
     r = torch.sqrt(r2 + 1e-6)
     inv = torch.rsqrt(r2 + core * core)
     dirs = direction_vectors(K, uv.dtype).to(uv.device) * kappa  # (K, 2)
-    dot = torch.einsum("kc,bnpc->bknp", dirs, delta * inv[..., None])  # kappa * delta.e_k / norm
+    dot = torch.matmul(delta * inv[..., None], dirs.t()).permute(0, 3, 1, 2)  # kappa delta.e_k / norm
     bias = (kappa * (core * inv - 1.0))[:, None]  # (B, 1, N, P)
     reach = ((dist.transpose(1, 2) + margin) * (1.0 / sharpness))[..., None]  # (B, K, N, 1)
     return torch.exp(dot + bias) * torch.sigmoid(reach - (r * (1.0 / sharpness))[:, None])

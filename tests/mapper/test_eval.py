@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -107,3 +108,18 @@ def test_eval_cli_table_json_and_sensitivity(synth, tmp_path) -> None:
     prior_l1 = {r["share"]: r["l1_m"] for r in sens["rows"] if r["method"] == "prior"}
     assert prior_l1[0.4] > prior_l1[0.0]
     assert (out / "sensitivity.png").stat().st_size > 1000 and (out / "table2.md").exists()
+
+
+SHIPPED = Path(__file__).resolve().parents[2] / "models" / "vgfnet_lite.onnx"
+DS = Path(__file__).resolve().parents[2] / "data" / "ds_v1"
+
+
+@pytest.mark.skipif(
+    not SHIPPED.exists() or not (DS / "test").is_dir(), reason="needs the shipped model and ds_v1"
+)
+def test_shipped_model_beats_the_prior_on_a_small_test_set() -> None:
+    from services.mapper.evaluate import evaluate
+
+    rows, _ = evaluate(str(DS), [("shipped", str(SHIPPED), "onnx")], max_seqs=4, batch_size=4)
+    by = {(r["method"], r["style"]): r for r in rows}
+    assert by[("shipped", "all")]["l1_m"] < by[("prior", "all")]["l1_m"]

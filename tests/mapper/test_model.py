@@ -114,8 +114,8 @@ def test_ray_distances_simple_cases() -> None:
     h[:, 15:] = 10.0  # a wall from column 15 on
     uv = torch.tensor([[[5.5, 10.5], [16.5, 10.5]]])
     d = vg.ray_distances(torch.from_numpy(h)[None, None], uv, 16, 1.0, 1e-3, 0.25, 30.0)[0]
-    # east (k=0): bilinear height passes tau at u = 14.6 -> first sample beyond 9.0 cells
-    assert abs(float(d[0, 0]) - 9.0) <= 0.25
+    # east (k=0): the bilinear height passes tau at u = 14.6, i.e. 9.1 cells on: first sample 9.25
+    assert float(d[0, 0]) == pytest.approx(9.25, abs=1e-3)
     assert float(d[0, 8]) == pytest.approx(30.0)  # west: nothing until the window edge, no object outside
     assert float(d[1].max()) == pytest.approx(0.0, abs=1e-4)  # on the roof: hit at distance 0
 

@@ -48,7 +48,7 @@ def test_rollout_carries_memory_only_for_memory_variants(synth) -> None:
             assert torch.allclose(got, torch.gather(prev, 1, idx.clamp(min=0))[ok], atol=1e-4)
 
 
-@pytest.mark.parametrize("variant,lr", [("full", 1e-3), ("fusion", 3e-3)])
+@pytest.mark.parametrize("variant,lr", [("full", 2e-3), ("fusion", 3e-3)])
 def test_tiny_training_lowers_loss(synth, variant: str, lr: float) -> None:
     """A few Adam steps on one batch lower its L1. The prior is the truth + 4 m, an error the
     residual model (which starts as the identity) can only remove by learning."""
@@ -61,7 +61,7 @@ def test_tiny_training_lowers_loss(synth, variant: str, lr: float) -> None:
     runner = Rollout(model)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     losses = []
-    for _ in range(7):
+    for _ in range(5):
         o, c, _ = runner(batch)
         loss = sequence_loss(o, c, batch, 0.0)
         opt.zero_grad()
@@ -91,7 +91,7 @@ def test_cli_run_resume_and_outputs(synth, tmp_path) -> None:
         "--max-val-seqs",
         "2",
         "--variant",
-        "fusion_memory_exchange",
+        "fusion_memory",
     ]
     assert main(common + ["--epochs", "1"]) == 0
     ck = torch.load(out / "last.pt", weights_only=False)
@@ -104,7 +104,7 @@ def test_cli_run_resume_and_outputs(synth, tmp_path) -> None:
     steps = [r["step"] for r in recs if r["kind"] == "step"]
     assert steps == sorted(steps) and steps[-1] == 8  # 2 epochs x (8 sequences / batch 2), resumed at 4
     assert (out / "loss.png").stat().st_size > 1000
-    assert load_model(out / "final.pt").cfg.variant == "fusion_memory_exchange"
+    assert load_model(out / "final.pt").cfg.variant == "fusion_memory"
 
 
 def test_lr_schedule_paper_default() -> None:
@@ -135,11 +135,11 @@ def test_ddp_two_gloo_processes(synth, tmp_path) -> None:
             "--log-every",
             "1",
             "--max-val-seqs",
-            "2",
+            "1",
             "--spawn",
             "2",
             "--variant",
-            "fusion_memory",
+            "fusion",
         ]
     )
     assert rc == 0

@@ -1,0 +1,46 @@
+"""A stand-in VGF-Net ONNX for the integration tests: the contract's inputs and outputs, identity maths.
+
+``height_out = height_coarse = height_map`` and ``offset_out = offset_in``, so the mapper's fused map
+stays the prior wherever the prior is known. It lets the closed loop run before (and independently of)
+the trained model; the tests then fly in scenes whose prior is right.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def identity_vgf_onnx(path: Path, window: int = 20, n_keypoints: int = 50, depth: bool = False) -> Path:
+    import onnx
+    from onnx import TensorProto, helper
+
+    def inp(name, *shape):
+        return helper.make_tensor_value_info(name, TensorProto.FLOAT, ["B", *shape])
+
+    inputs = [inp("image", 3, 224, 224)]
+    if depth:
+        inputs.append(inp("depth", 1, 224, 224))
+    inputs += [
+        inp("height_map", 1, window, window),
+        inp("known", 1, window, window),
+        inp("keypoints", n_keypoints, 3),
+        inp("kp_valid", n_keypoints),
+        inp("offset_in", 3),
+    ]
+    outputs = [
+        inp("height_out", 1, window, window),
+        inp("height_coarse", 1, window, window),
+        inp("offset_out", 3),
+    ]
+    nodes = [
+        helper.make_node("Identity", ["height_map"], ["height_out"]),
+        helper.make_node("Identity", ["height_map"], ["height_coarse"]),
+        helper.make_node("Identity", ["offset_in"], ["offset_out"]),
+    ]
+    graph = helper.make_graph(nodes, "vgf_identity", inputs, outputs)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(model, str(path))
+    return path
