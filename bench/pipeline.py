@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import socket
 import sys
 import time
@@ -103,8 +104,14 @@ def run(frames: int, rate_hz: float, model: Path | None, log_dir: Path) -> dict:
         with LiveDrone(dcfg, city=city, episode=ep) as drone:
             if not drone.wait_services():
                 raise RuntimeError("services did not subscribe")
-            drone.send_prior_and_goal()
-            time.sleep(1.0)  # the prior's full tile and the first plan
+            # the first plan: re-send the prior and the goal until a path comes back (a put right after the
+            # first subscriber matched can miss a second subscriber whose route is not up yet)
+            deadline = time.monotonic() + 60
+            while not drone.path_log:
+                if time.monotonic() > deadline:
+                    raise RuntimeError("no path from the planner")
+                drone.send_prior_and_goal()
+                time.sleep(2.0)
             n_tiles0 = len(drone.tile_log)
             period = 1.0 / rate_hz
             t_start = time.monotonic()
@@ -146,6 +153,8 @@ def run(frames: int, rate_hz: float, model: Path | None, log_dir: Path) -> dict:
     out = {
         "frame_to_path_p50_ms": float(np.percentile(lat, 50)) if lat else float("nan"),
         "frame_to_path_p95_ms": float(np.percentile(lat, 95)) if lat else float("nan"),
+        "frame_to_path_p90_ms": float(np.percentile(lat, 90)) if lat else float("nan"),
+        "frame_to_path_max_ms": float(np.max(lat)) if lat else float("nan"),
         "frames_dropped": int(frames - len(matched)),
         "frames": frames,
         "warmup_frames": WARMUP,
@@ -159,6 +168,8 @@ def run(frames: int, rate_hz: float, model: Path | None, log_dir: Path) -> dict:
         "mapper_counters": dict(m.counters) if m else {},
         "planner_replan_ms": (p.metrics.get("d1.replan_ms") if p else None),
         "slam_p50_ms": (svc["slam"].latency_p50_ms if "slam" in svc else None),
+        "load_avg_1min": os.getloadavg()[0],
+        "cpu_count": os.cpu_count(),
     }
     return out
 
@@ -180,7 +191,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(
         f"frame -> path latency: p50 {res['frame_to_path_p50_ms']:.1f} ms, "
-        f"p95 {res['frame_to_path_p95_ms']:.1f} ms ({res['latencies']} frames measured)"
+        f"p90 {res['frame_to_path_p90_ms']:.1f} ms, p95 {res['frame_to_path_p95_ms']:.1f} ms, "
+        f"max {res['frame_to_path_max_ms']:.0f} ms ({res['latencies']} frames measured; "
+        f"load average {res['load_avg_1min']:.1f} on {res['cpu_count']} CPUs)"
     )
     print(f"frames dropped (never became a tile): {res['frames_dropped']} of {res['frames']}")
     print(

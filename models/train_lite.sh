@@ -3,7 +3,7 @@
 # evaluate everything (Table 2 on the test styles + the sensitivity curve).
 #
 # Sized for about 40 minutes on 2 CPU cores: two training streams of one thread each
-# (stream 1: full, visual_only, fusion; stream 2: fusion_memory_exchange, fusion_memory). Every command resumes from
+# (stream 1: full; stream 2: fusion_memory_exchange, fusion_memory, fusion, visual_only). Every command resumes from
 # its run folder's last.pt, so the script can be re-run after an interruption.
 #
 #   DATA=data/ds_v1 RUNS=runs/lite EPOCHS=12 bash models/train_lite.sh
@@ -27,12 +27,12 @@ train() {  # variant epochs
 
 (
   train full "$EPOCHS"
-  train visual_only "$ABL_EPOCHS"
-  train fusion "$ABL_EPOCHS"
 ) &
 (
   train fusion_memory_exchange "$EPOCHS"
   train fusion_memory "$ABL_EPOCHS"
+  train fusion "$ABL_EPOCHS"
+  train visual_only "$ABL_EPOCHS"
 ) &
 wait
 

@@ -2,6 +2,8 @@
 
 vgf router [--listen tcp/127.0.0.1:7447] [--connect ...] [--zenoh-config FILE]
 vgf status [SERVICE [INSTANCE]] [--connect tcp/127.0.0.1:7447] [--json]
+vgf up [--config deploy/vgf.toml]    (router + SLAM + mapper + planner as processes; services.launcher)
+vgf map get|watch DRONE ...          (query or follow a drone's height map; services.maptools)
 vgf echo ...                         (services.runtime.echo)
 vgf slam|mapper|planner ...          (services.<name>.__main__:main(argv))
 """
@@ -19,6 +21,11 @@ SERVICE_COMMANDS = {
     "mapper": "services.mapper.__main__",
     "planner": "services.planner.__main__",
     "echo": "services.runtime.echo",
+}
+# Tools that live beside the services: command -> (module, function taking argv).
+TOOL_COMMANDS = {
+    "up": ("services.launcher", "main_up"),
+    "map": ("services.maptools", "main_map"),
 }
 
 
@@ -112,7 +119,7 @@ def _status(argv: list[str]) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    commands = ["router", "status", *SERVICE_COMMANDS]
+    commands = ["router", "status", *TOOL_COMMANDS, *SERVICE_COMMANDS]
     if not argv or argv[0] in ("-h", "--help"):
         print(__doc__.strip())
         print("\ncommands: " + ", ".join(commands))
@@ -122,6 +129,9 @@ def main(argv: list[str] | None = None) -> int:
         return _router(rest)
     if cmd == "status":
         return _status(rest)
+    if cmd in TOOL_COMMANDS:
+        module_name, func = TOOL_COMMANDS[cmd]
+        return int(getattr(importlib.import_module(module_name), func)(rest) or 0)
     if cmd in SERVICE_COMMANDS:
         try:
             module = importlib.import_module(SERVICE_COMMANDS[cmd])

@@ -16,6 +16,9 @@ The split follows the paper: three styles to train on, three others to test on, 
 
 from __future__ import annotations
 
+import hashlib
+import os
+import re
 import zlib
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -511,15 +514,67 @@ def _rng_for(style: str, seed: int) -> np.random.Generator:
     return np.random.default_rng([zlib.crc32(style.encode()), int(seed) & 0xFFFFFFFF, int(seed) >> 32])
 
 
+# --- external styles: imported height maps (GeoTIFF) -----------------------------------------------------
+EXTERNAL_STYLES: dict[str, dict] = {}
+"""Registered external styles: name -> ``{"kind": "geotiff", "path": absolute path, "sha256": hex}``.
+
+:func:`generate` builds them with :func:`sim.geotiff.city_from_geotiff` (the seed only picks facade
+colours; ``size_m`` is ignored: the scene is the whole raster). Register with :func:`register_external`,
+or from a dataset's manifest with :func:`sim.dataset.register_from_manifest`."""
+
+_EXTERNAL_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
+def file_sha256(path: str) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def register_external(name: str, path: str, sha256: str | None = None) -> dict:
+    """Make ``generate(name, seed)`` build the city of the GeoTIFF height-above-ground raster ``path``.
+
+    ``sha256`` (if given) must match the file's checksum, else :class:`ValueError` (the raster changed
+    since a dataset was written over it). A name of a procedural style is refused; registering a name
+    again replaces the entry. Returns the entry (see :data:`EXTERNAL_STYLES`).
+    """
+    if name in STYLES or not _EXTERNAL_NAME.match(name or ""):
+        raise ValueError(f"bad external style name {name!r} (a procedural style name, or not [A-Za-z0-9_.-])")
+    path = os.path.abspath(os.path.expanduser(str(path)))
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"external style {name!r}: no file {path}")
+    digest = file_sha256(path)
+    if sha256 and digest != sha256.lower():
+        raise ValueError(f"external style {name!r}: {path} has sha256 {digest}, expected {sha256}")
+    entry = {"kind": "geotiff", "path": path, "sha256": digest}
+    EXTERNAL_STYLES[name] = entry
+    return dict(entry)
+
+
+def is_style(name: str) -> bool:
+    """A procedural style (:data:`STYLES`) or a registered external one (:data:`EXTERNAL_STYLES`)."""
+    return name in STYLES or name in EXTERNAL_STYLES
+
+
 def generate(style: str, seed: int, size_m: float | None = None, render_res: float | None = None) -> City:
     """Generate a city of ``style`` (one of :data:`STYLES`), deterministic in ``(style, seed)``.
 
     ``size_m`` is the side of the square scene (default 1024 m outdoors, 32 m indoors) and
     ``render_res`` the fine cell size (default 0.5 m outdoors, 0.05 m indoors). The side is rounded
     to a whole number of navigation cells (2 m outdoors, 0.25 m indoors).
+    A registered external style (:func:`register_external`) is its raster, whatever ``size_m``.
     """
+    if style in EXTERNAL_STYLES:
+        from sim.geotiff import city_from_geotiff
+
+        return city_from_geotiff(
+            EXTERNAL_STYLES[style]["path"], render_res=render_res, seed=seed, style=style
+        )
     if style not in STYLES:
-        raise ValueError(f"unknown style {style!r}; choose one of {STYLES}")
+        raise ValueError(f"unknown style {style!r}; choose one of {STYLES} or register an external one")
     if style in INDOOR_STYLES:
         return _generate_indoor(style, seed, size_m or INDOOR_SIZE_M, render_res or INDOOR_RENDER_RES)
     size_m = OUTDOOR_SIZE_M if size_m is None else float(size_m)

@@ -4,6 +4,8 @@
     vgf-sim preview --style highrise_grid --seed 1 --out city.png
     vgf-sim dataset --out data/ds --train-seqs 300 --val-seqs 60 --test-seqs 90 \\
         --train-disturb 0.1-0.6 --disturb 0.3 --workers 2
+    vgf-sim dataset --out data/real_alex --train-seqs 0 --val-seqs 0 --test-seqs 20 \
+        --geotiff alexandria=../shared/data/real/alexandria_ndsm/hag.tif --test-disturb 0.3
 """
 
 from __future__ import annotations
@@ -57,6 +59,15 @@ def _cmd_dataset(a) -> int:
         v = getattr(a, f"{split}_disturb")
         if v is not None:
             kw[f"{split}_disturb"] = _share(v)
+    if a.geotiff:
+        ext = {}
+        for item in a.geotiff:
+            name, sep, path = item.partition("=")
+            if not sep or not name or not path:
+                raise SystemExit(f"--geotiff wants NAME=PATH, got {item!r}")
+            ext[name] = path
+        kw["external"] = ext
+        kw["test_styles"] = tuple(ext)  # the named external cities are the test split's styles
     cfg = DatasetConfig(
         out=a.out,
         train_seqs=a.train_seqs,
@@ -133,6 +144,14 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--workers", type=int, default=2, help="worker processes (1: in-process)")
     d.add_argument("--no-progress", action="store_true")
+    d.add_argument(
+        "--geotiff",
+        action="append",
+        default=[],
+        metavar="NAME=PATH",
+        help="an imported height-above-ground GeoTIFF as external style NAME (repeatable); the named\n"
+        "cities become the test split's only styles (recorded in manifest.json with their sha256)",
+    )
     d.set_defaults(fn=_cmd_dataset)
     return p
 

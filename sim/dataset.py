@@ -11,6 +11,10 @@ target share (fixed, or drawn uniformly from a range).
 Writing is resumable: a shard is written to a temporary file and renamed, and shards already present
 are skipped. Everything needed to regenerate a sequence is stored: ``style``, ``city_seed``,
 ``flight_seed``, ``disturb_seed`` and ``disturb_target``.
+
+External styles (imported GeoTIFF height maps, ``DatasetConfig.external`` / ``vgf-sim dataset --geotiff
+NAME=PATH``) are recorded in the manifest (``external_styles``: name -> kind, path, path relative to the
+dataset, sha256); a consumer that regenerates cities calls :func:`register_from_manifest` first.
 """
 
 from __future__ import annotations
@@ -63,6 +67,9 @@ class DatasetConfig:
     test_styles: tuple[str, ...] = C.TEST_STYLES
     workers: int = 2
     extra: dict = field(default_factory=dict)
+    external: dict = field(default_factory=dict)
+    """External styles: name -> GeoTIFF path (or ``{"path", "sha256"}``), registered with
+    :func:`sim.city.register_external` so that the split styles may name them."""
 
     def __post_init__(self) -> None:
         for name in ("train_seqs", "val_seqs", "test_seqs"):
@@ -75,9 +82,15 @@ class DatasetConfig:
             if not 0.0 <= lo <= hi <= 0.8:
                 raise ValueError(f"DatasetConfig.{name} must satisfy 0 <= lo <= hi <= 0.8, got {(lo, hi)}")
             setattr(self, name, (float(lo), float(hi)))
+        ext = {}
+        for name, e in dict(self.external).items():
+            e = {"path": e} if isinstance(e, (str, os.PathLike)) else dict(e)
+            reg = C.register_external(name, e["path"], e.get("sha256"))
+            ext[name] = {"path": reg["path"], "sha256": reg["sha256"]}
+        self.external = ext
         for name in ("train_styles", "val_styles", "test_styles"):
             styles = tuple(getattr(self, name))
-            bad = [s for s in styles if s not in C.STYLES]
+            bad = [s for s in styles if not (s in C.STYLES or s in self.external)]
             if bad or not styles:
                 raise ValueError(f"DatasetConfig.{name} has unknown or no styles: {styles}")
             setattr(self, name, styles)
@@ -193,8 +206,39 @@ def make_sequence(
     return out
 
 
+def _register_external(cfg: DatasetConfig) -> None:
+    """Register ``cfg.external`` in this process (a spawned worker does not inherit the registry)."""
+    for name, e in cfg.external.items():
+        if C.EXTERNAL_STYLES.get(name, {}).get("sha256") != e["sha256"]:
+            C.register_external(name, e["path"], e["sha256"])
+
+
+def register_from_manifest(root: str) -> dict:
+    """Register the external styles recorded in ``root/manifest.json`` (:func:`sim.city.register_external`).
+
+    Every consumer that regenerates a dataset's cities with ``sim.city.generate(style, city_seed)``
+    calls this first. The raster is looked up at its recorded absolute path, else relative to
+    ``root``; its checksum must match (:class:`ValueError` otherwise). Returns name -> entry ({} when
+    there is no manifest or no external style).
+    """
+    mpath = os.path.join(root, "manifest.json")
+    if not os.path.exists(mpath):
+        return {}
+    with open(mpath) as f:
+        man = json.load(f)
+    ext = man.get("external_styles") or (man.get("config") or {}).get("external") or {}
+    out = {}
+    for name, e in ext.items():
+        path = e["path"]
+        if not os.path.isfile(path) and e.get("relpath"):
+            path = os.path.normpath(os.path.join(root, e["relpath"]))
+        out[name] = C.register_external(name, path, e.get("sha256"))
+    return out
+
+
 def write_shard(job: ShardJob, cfg: DatasetConfig) -> dict:
     """Write one shard (temp file + rename). Returns a small summary."""
+    _register_external(cfg)
     city = _city(job.style, job.city_seed, cfg.size_m)
     seqs = [
         make_sequence(city, fs, ds, tg, cfg)
@@ -224,6 +268,8 @@ def _config_json(cfg: DatasetConfig) -> dict:
     d = asdict(cfg)
     d.pop("workers")
     d.pop("out")
+    if not d["external"]:  # datasets without external styles keep the manifest they had
+        d.pop("external")
     return json.loads(json.dumps(d))
 
 
@@ -320,6 +366,16 @@ def _write_manifest(cfg: DatasetConfig, jobs: list[ShardJob], path: str, complet
         "splits": splits,
         "config": _config_json(cfg),
     }
+    if cfg.external:
+        man["external_styles"] = {
+            name: {
+                "kind": "geotiff",
+                "path": e["path"],
+                "relpath": os.path.relpath(e["path"], cfg.out),
+                "sha256": e["sha256"],
+            }
+            for name, e in cfg.external.items()
+        }
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
         json.dump(man, f, indent=1)

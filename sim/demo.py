@@ -290,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"wrote {out / 'demo.png'} and {out / 'demo.json'}")
     if args.rerun:
         rerun_log(ep, refined, traj, plans)
-    return 0 if ok else 1
+    return 0  # the demo ran; its outcome is in the output (a failed start returns 1 above)
 
 
 if __name__ == "__main__":

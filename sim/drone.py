@@ -440,17 +440,23 @@ class LiveDrone:
         have_path = False
         t_first = time.monotonic()
         next_t = time.monotonic()
+        resend_at: list[float] = []
         seq = 0
         while seq < budget:
             if stop is not None and stop.is_set():
                 outcome, reason = "stopped", "asked to stop"
                 break
-            if self._reappeared.is_set() or (
-                not have_path and time.monotonic() - last_send > self.cfg.resend_s
-            ):
+            now = time.monotonic()
+            if self._reappeared.is_set():
+                # a service instance (re)appeared: its token comes before its subscriptions, so send
+                # now and a few times more while its routes come up
                 self._reappeared.clear()
+                resend_at = [now, now + 0.5, now + 1.5, now + 3.0]
+            if (resend_at and now >= resend_at[0]) or (not have_path and now - last_send > self.cfg.resend_s):
+                while resend_at and now >= resend_at[0]:
+                    resend_at.pop(0)
                 self.send_prior_and_goal()
-                last_send = time.monotonic()
+                last_send = now
             with self._lock:
                 msg = self._latest_path
                 self._latest_path = None

@@ -158,7 +158,13 @@ def city_from_height_map(
     )
 
 
-def city_from_geotiff(path: str, render_res: float | None = None, seed: int = 0) -> C.City:
-    """:func:`read_geotiff` then :func:`city_from_height_map` (for a height-above-ground raster)."""
+def city_from_geotiff(
+    path: str, render_res: float | None = None, seed: int = 0, style: str = "real"
+) -> C.City:
+    """:func:`read_geotiff` then :func:`city_from_height_map` (for a height-above-ground raster).
+
+    No-data cells become ground (0 m): the true map is NaN-free and renders as paved ground there.
+    ``style`` names the city (flights and disturbances are seeded with it).
+    """
     g = read_geotiff(path)
-    return city_from_height_map(g.heights, g.origin, g.res, render_res=render_res, seed=seed)
+    return city_from_height_map(g.heights, g.origin, g.res, render_res=render_res, seed=seed, style=style)

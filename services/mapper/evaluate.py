@@ -215,6 +215,23 @@ def disturb_grid(
 _CITY: dict = {}
 
 
+def _register_external_styles(data) -> None:
+    """Register the dataset's external styles (imported GeoTIFF cities) so that ``sim.city.generate``
+    rebuilds them; without the simulator, or when the raster is missing or changed, the sensitivity
+    falls back to the mapper's own disturber (with a warning)."""
+    try:
+        from sim.dataset import register_from_manifest
+    except Exception:
+        return
+    try:
+        register_from_manifest(str(data))
+    except (OSError, ValueError) as e:
+        print(
+            f"warning: external styles of {data} not registered ({e}); sensitivity uses mapper-fallback",
+            file=sys.stderr,
+        )
+
+
 def sim_priors(
     shard: dict,
     share: float,
@@ -402,6 +419,8 @@ def sensitivity(
     paths = D.list_shards(data, "test")
     manifest = D.read_manifest(data)
     size_m = manifest.get("config", {}).get("size_m")
+    if use_sim:
+        _register_external_styles(data)
     rows, source = [], "sim.disturb.disturb_city" if use_sim else "mapper-fallback"
     for share in shares:
         override, done = {}, 0

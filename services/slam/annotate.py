@@ -1,10 +1,11 @@
 """Offline annotator: add SLAM keypoints to the simulator's dataset shards, through the live code path.
 
 For each shard ``<split>/shard_XXXXX.npz`` it regenerates every sequence's city
-(``sim.city.generate(style, city_seed)``), re-renders all ``F`` frames of ``frame_poses`` at the SLAM
-resolution, runs :class:`services.slam.core.SlamCore` over them exactly as the node does (one core per
-sequence, frames in order), and writes the keypoints of each moment ``t`` (frame ``t*sub + sub - 1``)
-to the sidecar ``shard_XXXXX.kp.npz`` (docs/CONTRACTS.md):
+(``sim.city.generate(style, city_seed)``; external styles such as an imported GeoTIFF city are first
+registered from the dataset's manifest, ``sim.dataset.register_from_manifest``), re-renders all ``F``
+frames of ``frame_poses`` at the SLAM resolution, runs :class:`services.slam.core.SlamCore` over them
+exactly as the node does (one core per sequence, frames in order), and writes the keypoints of each
+moment ``t`` (frame ``t*sub + sub - 1``) to the sidecar ``shard_XXXXX.kp.npz`` (docs/CONTRACTS.md):
 
 ``kp_world`` float32 (S, T, N, 3), ``kp_window`` float32 (S, T, N, 3), ``kp_valid`` bool (S, T, N),
 ``kp_sigma`` float32 (S, T, N), ``kp_track`` int64 (S, T, N); plus ``kp_meta`` (a JSON string: SLAM
@@ -150,7 +151,10 @@ def annotate_shard(
 ) -> dict:
     """Write the sidecar of one shard (atomically). Returns a summary dict."""
     from sim import render
+    from sim.dataset import register_from_manifest
 
+    shard = Path(shard)
+    register_from_manifest(str(shard.parent.parent))  # external styles (GeoTIFF cities), if any
     t0 = time.perf_counter()
     data = np.load(shard, allow_pickle=False)
     S, T = data["images"].shape[:2]
