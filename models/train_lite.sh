@@ -15,7 +15,7 @@ RUNS=${RUNS:-runs/lite}
 EPOCHS=${EPOCHS:-10}            # full model and the VG ablation
 ABL_EPOCHS=${ABL_EPOCHS:-10}    # cheaper ablations (no VG representation)
 PY=${PY:-.venv/bin/python}
-COMMON=(--data "$DATA" --size lite --optim adam --lr 1e-3 --lr-drop-at 0.75 --batch-size 4 --threads 1
+COMMON=(--data "$DATA" --keypoints slam --size lite --optim adam --lr 1e-3 --lr-drop-at 0.75 --batch-size 4 --threads 1
         --cache-shards --no-progress --seed 0 --max-val-seqs 40 --log-every 10 --resume)
 
 mkdir -p "$RUNS"
@@ -40,7 +40,7 @@ wait
 cp "$RUNS/full/config.json" models/vgfnet_lite.config.json
 cp "$RUNS/full/args.json" models/vgfnet_lite.train_args.json
 
-"$PY" -m services.mapper.evaluate --data "$DATA" --threads 2 \
+"$PY" -m services.mapper.evaluate --data "$DATA" --keypoints slam --threads 2 \
   --model visual_only="$RUNS/visual_only/final.pt" \
   --model fusion="$RUNS/fusion/final.pt" \
   --model fusion_memory="$RUNS/fusion_memory/final.pt" \

@@ -322,8 +322,8 @@ def main(argv: list[str] | None = None) -> int:
         "cpu_count": os.cpu_count(),
     }
     (out / "table3.md").write_text(
-        f"Navigation success (Table 3), disturbed share {args.disturb:.0%}, {args.episodes} episodes per style "
-        f"and altitude.\n\n{md}"
+        f"Navigation success (Table 3), disturbed share {args.disturb:.0%}, {args.episodes} episodes "
+        f"per style and altitude.\n\n{md}"
     )
     write_csv(out / "table3.csv", rows)
     write_csv(out / "episodes.csv", ep_rows)
