@@ -111,15 +111,60 @@ def test_eval_cli_table_json_and_sensitivity(synth, tmp_path) -> None:
 
 
 SHIPPED = Path(__file__).resolve().parents[2] / "models" / "vgfnet_lite.onnx"
-DS = Path(__file__).resolve().parents[2] / "data" / "ds_v1"
 
 
-@pytest.mark.skipif(
-    not SHIPPED.exists() or not (DS / "test").is_dir(), reason="needs the shipped model and ds_v1"
-)
-def test_shipped_model_beats_the_prior_on_a_small_test_set() -> None:
+@pytest.fixture(scope="module")
+def held_out_set(tmp_path_factory) -> Path:
+    """A small fixed test set made on the spot: one sequence of each held-out style, SLAM keypoints added.
+
+    Built with the same commands a user runs (``vgf-sim dataset`` then ``vgf-slam annotate``), on
+    smaller cities so that it takes seconds.
+    """
+    from services.slam.annotate import main as annotate_main
+    from sim.cli import main as sim_main
+
+    root = tmp_path_factory.mktemp("heldout") / "ds"
+    rc = sim_main(
+        [
+            "dataset",
+            "--out",
+            str(root),
+            "--train-seqs",
+            "0",
+            "--val-seqs",
+            "0",
+            "--test-seqs",
+            "3",
+            "--seqs-per-shard",
+            "1",
+            "--size-m",
+            "512",
+            "--test-disturb",
+            "0.3",
+            "--workers",
+            "1",
+            "--seed",
+            "7",
+            "--no-progress",
+        ]
+    )
+    assert rc in (0, None)
+    assert annotate_main([str(root), "--splits", "test"]) in (0, None)
+    assert len(list((root / "test").glob("*.kp.npz"))) == 3
+    return root
+
+
+@pytest.mark.skipif(not SHIPPED.exists(), reason="needs the shipped model models/vgfnet_lite.onnx")
+def test_shipped_model_beats_the_prior_on_a_small_test_set(held_out_set: Path) -> None:
     from services.mapper.evaluate import evaluate
 
-    rows, _ = evaluate(str(DS), [("shipped", str(SHIPPED), "onnx")], max_seqs=4, batch_size=4)
+    rows, cfg = evaluate(
+        str(held_out_set), [("shipped", str(SHIPPED), "onnx")], keypoints="slam", batch_size=4
+    )
     by = {(r["method"], r["style"]): r for r in rows}
-    assert by[("shipped", "all")]["l1_m"] < by[("prior", "all")]["l1_m"]
+    shipped, prior = by[("shipped", "all")], by[("prior", "all")]
+    assert shipped["sequences"] == prior["sequences"] == 3
+    # On the full test split (90 sequences) the shipped model's L1 is 0.45 of the prior's; on three
+    # sequences, ask for a clear margin, not the full one.
+    assert shipped["l1_m"] < 0.8 * prior["l1_m"], (shipped, prior)
+    assert shipped["acc_10m"] > prior["acc_10m"]

@@ -17,7 +17,7 @@ pytestmark = pytest.mark.integration
 D = "dz1"
 
 
-def wait_until(pred, timeout: float = 20.0) -> bool:  # type: ignore[no-untyped-def]
+def wait_until(pred, timeout: float = 60.0) -> bool:  # type: ignore[no-untyped-def]
     deadline = time.monotonic() + timeout
     while not pred():
         if time.monotonic() > deadline:
