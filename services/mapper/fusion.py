@@ -14,7 +14,10 @@ One mapping moment (:meth:`Fuser.step`):
    (:func:`services.mapper.window.window_footprint`) with the blending rule below, bump the map
    version and return the tile (bounding box of the changed cells).
 
-Blending rule (per global cell, documented in docs/CONTRACTS.md's mapper section)::
+Blending rule (per global cell, documented in docs/CONTRACTS.md's mapper section). The default,
+``blend="mean"``, is the running weighted mean below. ``blend="replace"`` is the memory the model is
+trained with: a cell seen in the window takes the model's output ``m`` (weight, count and confidence
+are kept as below)::
 
     w   = weight of the cell      (0 for unknown, prior_weight * prior confidence for a known prior cell)
     a   = obs_weight              (weight of one model observation)
@@ -55,8 +58,14 @@ class FusionParams:
     """Weight of one model observation."""
     weight_cap: float = 8.0
     """Largest weight a cell reaches; the newest observation always counts at least obs/(cap+obs)."""
+    blend: str = "mean"
+    """``mean``: running weighted mean (rule above, the default); ``replace``: a cell seen in the window
+    takes the model's output (the memory the model is trained with: M^r of one moment is the map of
+    the next). On the Table 3 episodes ``mean`` flew better (18 of 45 successes against 13)."""
 
     def __post_init__(self) -> None:
+        if self.blend not in ("replace", "mean"):
+            raise ValueError(f"FusionParams.blend must be 'replace' or 'mean', got {self.blend!r}")
         for name in ("prior_weight", "obs_weight", "weight_cap"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
@@ -452,8 +461,11 @@ class Fuser:
         w = m.weight[rows, cols]
         a = np.float32(p.obs_weight)
         unknown = ~np.isfinite(h) | (w <= 0)
-        blended = h + (obs - h) * (a / (w + a))
-        m.heights[rows, cols] = np.where(unknown, obs, blended)
+        if p.blend == "replace":
+            m.heights[rows, cols] = obs
+        else:
+            blended = h + (obs - h) * (a / (w + a))
+            m.heights[rows, cols] = np.where(unknown, obs, blended)
         m.weight[rows, cols] = np.minimum(np.where(unknown, 0, w) + a, np.float32(p.weight_cap))
         m.count[rows, cols] += 1
         m.version += 1

@@ -134,9 +134,28 @@ def test_select_keypoints_keeps_the_most_precise_when_truncating():
     assert n == 0 and valid.sum() == 0
 
 
+def test_replace_blending_takes_the_model_output_and_keeps_the_rest():
+    m = _prior(value=4.0)
+    f = Fuser(m, FusionParams(window=SPEC, weight_cap=3.0, blend="replace"), n_keypoints=N)
+    pose = (20.0, 20.0, 0.0)
+    rows, cols, _, _ = window_footprint(m.shape, m.origin, m.res, pose[:2], pose[2], SPEC)
+    outside = np.ones(m.shape, bool)
+    outside[rows, cols] = False
+    before = m.heights.copy()
+    f.step(ConstBackend(10.0), pose, IMG, None)
+    np.testing.assert_allclose(m.heights[rows, cols], 10.0)  # M^r of this moment is the map of the next
+    np.testing.assert_array_equal(m.heights[outside], before[outside])  # never seen: the prior (or NaN)
+    f.step(ConstBackend(6.0), pose, IMG, None)
+    np.testing.assert_allclose(m.heights[rows, cols], 6.0)
+    np.testing.assert_allclose(m.weight[rows, cols], 3.0)  # 1 (prior) + 1 + 1, capped at 3
+    assert np.all(m.count[rows, cols] == 2)
+    with pytest.raises(ValueError, match="blend"):
+        FusionParams(blend="max")
+
+
 def test_blending_rule_unknown_takes_observation_known_averages():
     m = _prior(value=4.0)
-    p = FusionParams(window=SPEC, prior_weight=1.0, obs_weight=1.0, weight_cap=3.0)
+    p = FusionParams(window=SPEC, prior_weight=1.0, obs_weight=1.0, weight_cap=3.0)  # blend="mean"
     f = Fuser(m, p, n_keypoints=N)
     b = ConstBackend(10.0)
     pose = (20.0, 20.0, 0.0)
