@@ -2,18 +2,19 @@
 # Train the shipped lite VGF-Net and the paper's four ablations, export the full model to ONNX and
 # evaluate everything (Table 2 on the test styles + the sensitivity curve).
 #
-# Sized for about 40 minutes on 2 CPU cores: two training streams of one thread each
+# About 45 minutes on 2 CPU cores (full and fusion_memory_exchange 22 min each, the rest 5-7 min): two
+# training streams of one thread each
 # (stream 1: full; stream 2: fusion_memory_exchange, fusion_memory, fusion, visual_only). Every command resumes from
 # its run folder's last.pt, so the script can be re-run after an interruption.
 #
-#   DATA=data/ds_v1 RUNS=runs/lite EPOCHS=12 bash models/train_lite.sh
+#   DATA=data/ds_v1 RUNS=runs/lite bash models/train_lite.sh    (needs SLAM sidecars: vgf-slam annotate data/ds_v1)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 DATA=${DATA:-data/ds_v1}
 RUNS=${RUNS:-runs/lite}
-EPOCHS=${EPOCHS:-10}            # full model and the VG ablation
-ABL_EPOCHS=${ABL_EPOCHS:-10}    # cheaper ablations (no VG representation)
+EPOCHS=${EPOCHS:-20}            # full model and the VG ablation (the shipped model: 20)
+ABL_EPOCHS=${ABL_EPOCHS:-20}    # the other ablations (shipped: 20)
 PY=${PY:-.venv/bin/python}
 COMMON=(--data "$DATA" --keypoints slam --size lite --optim adam --lr 1e-3 --lr-drop-at 0.75 --batch-size 4 --threads 1
         --cache-shards --no-progress --seed 0 --max-val-seqs 40 --log-every 10 --resume)
@@ -48,5 +49,5 @@ cp "$RUNS/full/args.json" models/vgfnet_lite.train_args.json
   --model full="$RUNS/full/final.pt" \
   --onnx shipped=models/vgfnet_lite.onnx \
   --out "$RUNS/eval" --json "$RUNS/eval/table2.json" --sensitivity --sens-seqs 30
-cp "$RUNS/eval/table2.md" "$RUNS/eval/table2.csv" "$RUNS/eval/sensitivity.csv" "$RUNS/eval/sensitivity.png" models/
+cp "$RUNS/eval/table2.md" "$RUNS/eval/table2.csv" "$RUNS/eval/table2.json" "$RUNS/eval/sensitivity.csv" "$RUNS/eval/sensitivity.png" models/
 echo "$(date -u +%FT%TZ) done: models/vgfnet_lite.onnx, models/table2.md"
