@@ -326,6 +326,11 @@ def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
         )
     from tqdm import tqdm
 
+    def write_step(epoch: int, step: int, lr: float, train_l1: float) -> None:
+        rec = {"kind": "step", "epoch": epoch, "step": step, "lr": lr, "train_l1": train_l1}
+        rec.update(time_s=time.time() - t0, kp_source=kp_source)
+        metrics.write(json.dumps(rec) + "\n")
+
     for epoch in range(start_epoch, args.epochs):
         lr = lr_at(args, epoch)
         for g in opt.param_groups:
@@ -388,20 +393,7 @@ def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
             bar.update(1)
             bar.set_postfix(l1=f"{per_moment:.3f}", lr=f"{lr:.0e}")
             if main_proc and step % args.log_every == 0:
-                metrics.write(
-                    json.dumps(
-                        {
-                            "kind": "step",
-                            "epoch": epoch,
-                            "step": step,
-                            "lr": lr,
-                            "train_l1": run_loss / run_n,
-                            "time_s": time.time() - t0,
-                            "kp_source": kp_source,
-                        }
-                    )
-                    + "\n"
-                )
+                write_step(epoch, step, lr, run_loss / run_n)
                 metrics.flush()
                 run_loss, run_n = 0.0, 0
             if main_proc and args.ckpt_every and step % args.ckpt_every == 0:
@@ -410,20 +402,7 @@ def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
         skip = 0
         if main_proc:
             if run_n:
-                metrics.write(
-                    json.dumps(
-                        {
-                            "kind": "step",
-                            "epoch": epoch,
-                            "step": step,
-                            "lr": lr,
-                            "train_l1": run_loss / run_n,
-                            "time_s": time.time() - t0,
-                            "kp_source": kp_source,
-                        }
-                    )
-                    + "\n"
-                )
+                write_step(epoch, step, lr, run_loss / run_n)
             v = validate(Rollout(model), val_paths, args, cfg, device, cache) if val_paths else {}
             rec = {
                 "kind": "epoch",

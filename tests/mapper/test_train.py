@@ -101,7 +101,9 @@ def test_cli_run_resume_and_outputs(synth, tmp_path) -> None:
     epochs = [r for r in recs if r["kind"] == "epoch"]
     assert [r["epoch"] for r in epochs] == [1, 2]
     assert all(r["kp_source"] == "slam" for r in epochs)
-    steps = [r["step"] for r in recs if r["kind"] == "step"]
+    step_recs = [r for r in recs if r["kind"] == "step"]
+    assert all(r["kp_source"] == "slam" and r["train_l1"] > 0 for r in step_recs)
+    steps = [r["step"] for r in step_recs]
     assert steps == sorted(steps) and steps[-1] == 8  # 2 epochs x (8 sequences / batch 2), resumed at 4
     assert (out / "loss.png").stat().st_size > 1000
     assert load_model(out / "final.pt").cfg.variant == "fusion_memory"
