@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
+from proto import HeightMap, HeightMapTile
 from services.mapper.window import WindowSpec, world_to_window
 from services.planner.core import PlannerCore
 from services.planner.costmap import CostmapConfig, build_weights
@@ -73,30 +74,42 @@ BORDER_M = {False: 40.0, True: 1.5}
 # =====================================================================================================
 
 
-@dataclass
-class MapTile:
-    """A block of new heights for the planner, shaped like ``proto.HeightMapTile``."""
-
-    x0: float
-    y0: float
-    res: float
-    grid_rows: int
-    grid_cols: int
-    row0: int
-    col0: int
-    heights: np.ndarray
-    version: int
+SIM_DRONE = "sim"
+"""Drone id of the in-process episodes (the planner core reads the same proto messages as the node)."""
 
 
-@dataclass
-class MapMsg:
-    """A whole height map for the planner, shaped like ``proto.HeightMap``."""
+def map_msg(x0: float, y0: float, res: float, heights: np.ndarray, version: int = 0) -> HeightMap:
+    """The whole belief map as the ``proto.HeightMap`` the planner node would receive (a copy)."""
+    h = np.array(heights, dtype=np.float32, order="C", copy=True)
+    conf = np.isfinite(h).astype(np.float32)
+    return HeightMap(drone_id=SIM_DRONE, version=version, x0=x0, y0=y0, res=res, heights=h, confidence=conf)
 
-    x0: float
-    y0: float
-    res: float
-    heights: np.ndarray
-    version: int = 0
+
+def map_tile(
+    x0: float,
+    y0: float,
+    res: float,
+    shape: tuple[int, int],
+    r0: int,
+    c0: int,
+    heights: np.ndarray,
+    version: int,
+) -> HeightMapTile:
+    """A changed block of the belief map as the ``proto.HeightMapTile`` the mapper would publish (a copy)."""
+    h = np.array(heights, dtype=np.float32, order="C", copy=True)
+    return HeightMapTile(
+        drone_id=SIM_DRONE,
+        version=version,
+        x0=x0,
+        y0=y0,
+        res=res,
+        grid_rows=shape[0],
+        grid_cols=shape[1],
+        row0=r0,
+        col0=c0,
+        heights=h,
+        confidence=np.isfinite(h).astype(np.float32),
+    )
 
 
 @dataclass
@@ -185,9 +198,9 @@ def make_episode(
     rng = _rng("episode", city.style, city.seed, seed, altitude)
     x0, y0 = city.origin
     planner = PlannerCore(cm)
-    planner.set_map(MapMsg(x0, y0, res, true))
+    planner.set_map(map_msg(x0, y0, res, true))
     on_prior = PlannerCore(cm)
-    on_prior.set_map(MapMsg(x0, y0, res, prior))
+    on_prior.set_map(map_msg(x0, y0, res, prior))
     for _ in range(tries):
         a = cells[rng.integers(len(cells))]
         d = np.hypot(*(cells - a).T) * res
@@ -897,7 +910,7 @@ def run_episode(
     sensor = Sensor(city, episode, cfg, spec)
     needs = frozenset(method.needs)
     planner = PlannerCore(episode.costmap)
-    planner.set_map(MapMsg(x0, y0, res, method.belief.copy(), version=0))
+    planner.set_map(map_msg(x0, y0, res, method.belief, version=0))
     planner.set_goal(*episode.goal)
     blocked = episode.blocked_true()
     H, W = blocked.shape
@@ -946,17 +959,7 @@ def run_episode(
                 r0, r1, c0, c1 = box
                 version += 1
                 planner.apply_tile(
-                    MapTile(
-                        x0,
-                        y0,
-                        res,
-                        H,
-                        W,
-                        r0,
-                        c0,
-                        np.asarray(method.belief[r0:r1, c0:c1], np.float32),
-                        version,
-                    )
+                    map_tile(x0, y0, res, (H, W), r0, c0, method.belief[r0:r1, c0:c1], version)
                 )
             planner.set_pose(body.x, body.y)
             plan = planner.plan()
@@ -1046,8 +1049,8 @@ __all__ = [
     "EpisodeError",
     "EpisodeResult",
     "KeypointFusion",
-    "MapMsg",
-    "MapTile",
+    "map_msg",
+    "map_tile",
     "MappingMethod",
     "Observation",
     "PriorMethod",

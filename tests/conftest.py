@@ -36,6 +36,19 @@ def get_free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def wait_until(pred: Callable[[], bool], timeout: float = 20.0, poll: float = 0.005) -> bool:
+    """Poll ``pred`` until it is true or ``timeout`` seconds pass; returns its last value.
+
+    Generous timeouts on purpose: they bound a hang, they do not measure speed (no timed assertions).
+    """
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            return bool(pred())
+        time.sleep(poll)
+    return True
+
+
 def child_env(**extra: str) -> dict[str, str]:
     """Environment for child processes: unbuffered output, no inherited ZENOH_CONFIG, repo importable."""
     env = dict(os.environ)

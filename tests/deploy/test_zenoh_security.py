@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from tests.conftest import ROOT, get_free_port
+from tests.conftest import ROOT, get_free_port, wait_until
 
 SECURE = ROOT / "deploy" / "zenoh" / "secure"
 CREDS = {
@@ -114,15 +114,6 @@ def client(endpoint: str, user: str | None, password: str | None, tls_ca: Path |
     return zenoh.open(conf)
 
 
-def wait_until(cond, timeout=5.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return cond()
-
-
 def check_rules(endpoint: str, tls_ca: Path | None = None) -> None:
     got: list[tuple[str, bytes]] = []
     ground = client(endpoint, "services", CREDS["services"], tls_ca)
@@ -140,7 +131,7 @@ def check_rules(endpoint: str, tls_ca: Path | None = None) -> None:
         try:
             # the authorised drone's own frame arrives (retry until routes exist)
             assert wait_until(
-                lambda: (drone.put("vgf/drone1/camera/frame", b"drone1") or True) and bool(got), 10
+                lambda: (drone.put("vgf/drone1/camera/frame", b"drone1") or True) and bool(got), 10, poll=0.05
             )
             assert got[-1] == ("vgf/drone1/camera/frame", b"drone1")
             n = len(got)

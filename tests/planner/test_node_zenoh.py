@@ -10,20 +10,11 @@ import pytest
 
 from proto import Goal, HeightMap, HeightMapTile, Path, Pose, Status, keys
 from services.runtime.service import Service
-from tests.conftest import client_config
+from tests.conftest import client_config, wait_until
 
 pytestmark = pytest.mark.integration
 
 D = "dz1"
-
-
-def wait_until(pred, timeout: float = 60.0) -> bool:  # type: ignore[no-untyped-def]
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.002)
-    return True
 
 
 def test_planner_process_replans_on_a_tile(zenoh_router, spawn) -> None:  # type: ignore[no-untyped-def]
@@ -50,7 +41,7 @@ def test_planner_process_replans_on_a_tile(zenoh_router, spawn) -> None:  # type
         )
         svc.publish(keys.pose_key(D), Pose(drone_id=D, seq=1, x=1.0, y=129.0, z=20.0, yaw=0.0))
         svc.publish(keys.goal_key(D), Goal(drone_id=D, goal_id=3, x=255.0, y=129.0, z=20.0))
-        assert wait_until(lambda: any(p.status == "ok" for _, p in got)), f"no path: {got}"
+        assert wait_until(lambda: any(p.status == "ok" for _, p in got), timeout=60.0), f"no path: {got}"
         first = [p for _, p in got if p.status == "ok"][-1]
         assert first.cost == pytest.approx(127 * 2.0)
         count = len(got)
@@ -63,7 +54,7 @@ def test_planner_process_replans_on_a_tile(zenoh_router, spawn) -> None:  # type
                 col0=80, heights=wall, confidence=np.ones_like(wall),
             ),
         )  # fmt: skip
-        assert wait_until(lambda: len(got) > count), "no new path after the tile"
+        assert wait_until(lambda: len(got) > count, timeout=60.0), "no new path after the tile"
         t_got, new = got[count]
         assert new.map_version == 2 and new.status == "ok" and new.cost > first.cost
         print(f"tile -> new path: {(t_got - t_sent) * 1e3:.1f} ms end to end, replan {new.replan_ms:.2f} ms")

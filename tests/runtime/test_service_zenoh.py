@@ -14,7 +14,7 @@ import pytest
 from proto import Goal, Pose, Status
 from services import cli
 from services.runtime.service import Service
-from tests.conftest import Proc, client_config, get_free_port
+from tests.conftest import Proc, client_config, get_free_port, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -39,15 +39,6 @@ def start_echo(spawn, endpoint: str, instance: str, *extra: str) -> Proc:
     args = ["-m", "services.runtime.echo", "--runtime.mode", "client", "--runtime.connect", endpoint]
     args += ["--runtime.instance", instance, "--in-key", IN_KEY, "--out-key", OUT_KEY, *extra]
     return spawn(args, ready="ready")
-
-
-def wait_until(pred, timeout: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.01)
-    return True
 
 
 def pose(seq: int, drone: str = "d1") -> Pose:

@@ -28,7 +28,7 @@ def wall_episode(prior_kind: str = "deleted"):
     cm = E.costmap_for(False, ALT)
     start, goal = (21.0, 49.0), (141.0, 49.0)
     pl = PlannerCore(cm)
-    pl.set_map(E.MapMsg(0.0, 0.0, 2.0, true))
+    pl.set_map(E.map_msg(0.0, 0.0, 2.0, true))
     pl.set_goal(*goal)
     pl.set_pose(*start)
     shortest = pl.plan().cost
