@@ -16,7 +16,7 @@ import numpy as np
 
 from proto.codec import encode
 from proto.messages import Frame, Image, Intrinsics
-from proto.schema import Struct, message_types
+from proto.schema import Struct, field_docs, message_types
 
 README = Path(__file__).with_name("README.md")
 
@@ -141,28 +141,8 @@ def _annotate_arrays(frame: Frame) -> str:
     )
 
 
-def _field_docs(cls: type) -> dict[str, str]:
-    import ast
-    import inspect
-    import textwrap
-
-    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
-    body = tree.body[0].body  # type: ignore[attr-defined]
-    docs: dict[str, str] = {}
-    for node, nxt in zip(body, body[1:]):
-        if (
-            isinstance(node, ast.AnnAssign)
-            and isinstance(node.target, ast.Name)
-            and isinstance(nxt, ast.Expr)
-            and isinstance(nxt.value, ast.Constant)
-            and isinstance(nxt.value.value, str)
-        ):
-            docs[node.target.id] = " ".join(nxt.value.value.split())
-    return docs
-
-
 def table(cls: type[Struct]) -> str:
-    docs = _field_docs(cls)
+    docs = field_docs(cls)
     rows = ["| field | wire type | required | meaning |", "|---|---|---|---|"]
     for name, spec in cls.SCHEMA.items():
         doc = docs.get(name, "").replace("|", "\\|").replace("``", "`")

@@ -20,17 +20,17 @@ nested tables in the file. ``--print-config`` prints the resolved config as JSON
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import inspect
 import json
 import sys
-import textwrap
 import tomllib
 import types
 import typing
 from pathlib import Path
 from typing import Any, TypeVar
+
+from proto.schema import field_docs
 
 T = TypeVar("T")
 
@@ -39,32 +39,6 @@ _SCALARS = (str, int, float)
 
 class ConfigError(ValueError):
     """A config file or option names an unknown field or holds a value of the wrong type."""
-
-
-def field_docs(cls: type) -> dict[str, str]:
-    """Docstrings written under the fields of a dataclass (and its bases), by field name."""
-    docs: dict[str, str] = {}
-    for klass in reversed(cls.__mro__):
-        if not dataclasses.is_dataclass(klass):
-            continue
-        try:
-            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
-        except (OSError, TypeError, SyntaxError):
-            continue
-        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
-        for node, nxt in zip(body, body[1:]):
-            if (
-                isinstance(node, ast.AnnAssign)
-                and isinstance(node.target, ast.Name)
-                and isinstance(nxt, ast.Expr)
-                and isinstance(nxt.value, ast.Constant)
-                and isinstance(nxt.value.value, str)
-            ):
-                docs[node.target.id] = " ".join(nxt.value.value.split())
-    for f in dataclasses.fields(cls):
-        if "help" in f.metadata:
-            docs[f.name] = str(f.metadata["help"])
-    return docs
 
 
 def _unwrap_optional(tp: Any) -> tuple[Any, bool]:
