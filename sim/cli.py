@@ -76,6 +76,7 @@ def _cmd_dataset(a) -> int:
         T=a.T,
         sub=a.sub,
         seqs_per_shard=a.seqs_per_shard,
+        mission_share=a.mission_share,
         width=a.width,
         height=a.height,
         window_size=a.window_size,
@@ -143,6 +144,13 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--size-m", type=float, default=None, help="city side in metres (default 1024)")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--workers", type=int, default=2, help="worker processes (1: in-process)")
+    d.add_argument(
+        "--mission-share",
+        type=float,
+        default=0.0,
+        help="share of training sequences flown as missions (sim.missions: the prior's planned path,\n"
+        "up to an obstacle the prior lacks) instead of street flights",
+    )
     d.add_argument("--no-progress", action="store_true")
     d.add_argument(
         "--geotiff",

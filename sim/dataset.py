@@ -30,6 +30,7 @@ from services.mapper.window import WindowSpec, carry_index, cut_window
 from sim import city as C
 from sim.disturb import WRONG_TOL_M, disturb_city
 from sim.flight import SUB, sequence
+from sim.missions import mission_flight
 from sim.render import camera_intrinsics, render
 
 SPLITS = ("train", "val", "test")
@@ -65,6 +66,10 @@ class DatasetConfig:
     train_styles: tuple[str, ...] = C.TRAIN_STYLES
     val_styles: tuple[str, ...] = C.VAL_STYLES
     test_styles: tuple[str, ...] = C.TEST_STYLES
+    mission_share: float = 0.0
+    """Share of training sequences flown as missions (:mod:`sim.missions`: the path planned on the
+    sequence's prior, up to an obstacle the prior lacks) instead of street flights; val and test
+    sequences are always street flights."""
     workers: int = 2
     extra: dict = field(default_factory=dict)
     external: dict = field(default_factory=dict)
@@ -82,6 +87,8 @@ class DatasetConfig:
             if not 0.0 <= lo <= hi <= 0.8:
                 raise ValueError(f"DatasetConfig.{name} must satisfy 0 <= lo <= hi <= 0.8, got {(lo, hi)}")
             setattr(self, name, (float(lo), float(hi)))
+        if not 0.0 <= self.mission_share <= 1.0:
+            raise ValueError(f"DatasetConfig.mission_share must be in [0, 1], got {self.mission_share}")
         ext = {}
         for name, e in dict(self.external).items():
             e = {"path": e} if isinstance(e, (str, os.PathLike)) else dict(e)
@@ -128,6 +135,8 @@ class ShardJob:
     flight_seeds: list
     disturb_seeds: list
     targets: list
+    kinds: list = field(default_factory=list)
+    """Flight kind per sequence: ``street`` (:func:`sim.flight.sequence`) or ``mission``."""
 
 
 def plan(cfg: DatasetConfig) -> list[ShardJob]:
@@ -146,8 +155,11 @@ def plan(cfg: DatasetConfig) -> list[ShardJob]:
             targets = [float(rng.uniform(lo, hi)) if hi > lo else lo for _ in range(s)]
             fseeds = [_derive(cfg.seed, split, j, k, "flight") % (1 << 31) for k in range(s)]
             dseeds = [_derive(cfg.seed, split, j, k, "disturb") % (1 << 31) for k in range(s)]
+            share = cfg.mission_share if split == "train" else 0.0
+            krng = np.random.default_rng(_derive(cfg.seed, split, j, "kinds"))
+            kinds = ["mission" if krng.random() < share else "street" for _ in range(s)]
             path = os.path.join(cfg.out, split, f"shard_{j:05d}.npz")
-            jobs.append(ShardJob(split, j, path, style, city_seed, fseeds, dseeds, targets))
+            jobs.append(ShardJob(split, j, path, style, city_seed, fseeds, dseeds, targets, kinds))
     return jobs
 
 
@@ -163,13 +175,24 @@ def _city(style: str, seed: int, size_m: float | None) -> C.City:
 
 
 def make_sequence(
-    city: C.City, flight_seed: int, disturb_seed: int, target: float, cfg: DatasetConfig
+    city: C.City,
+    flight_seed: int,
+    disturb_seed: int,
+    target: float,
+    cfg: DatasetConfig,
+    kind: str = "street",
 ) -> dict:
-    """One sequence's arrays (no leading S axis), see docs/CONTRACTS.md."""
+    """One sequence's arrays (no leading S axis), see docs/CONTRACTS.md. ``kind``: ``street`` or
+    ``mission`` (:func:`sim.missions.mission_flight` on this sequence's prior)."""
     spec = cfg.window
-    fl = sequence(city, flight_seed, T=cfg.T, sub=cfg.sub)
     true = city.height_map()
     dist = disturb_city(city, target, disturb_seed)
+    if kind == "mission":
+        fl = mission_flight(city, dist.prior, flight_seed, cfg.T * cfg.sub, sub=cfg.sub)
+    elif kind == "street":
+        fl = sequence(city, flight_seed, T=cfg.T, sub=cfg.sub)
+    else:
+        raise ValueError(f"unknown flight kind {kind!r}")
     K = camera_intrinsics(cfg.width, cfg.height, cfg.hfov_deg)
     res = city.nav_res
     T = cfg.T
@@ -240,9 +263,10 @@ def write_shard(job: ShardJob, cfg: DatasetConfig) -> dict:
     """Write one shard (temp file + rename). Returns a small summary."""
     _register_external(cfg)
     city = _city(job.style, job.city_seed, cfg.size_m)
+    kinds = job.kinds or ["street"] * len(job.targets)
     seqs = [
-        make_sequence(city, fs, ds, tg, cfg)
-        for fs, ds, tg in zip(job.flight_seeds, job.disturb_seeds, job.targets)
+        make_sequence(city, fs, ds, tg, cfg, kind)
+        for fs, ds, tg, kind in zip(job.flight_seeds, job.disturb_seeds, job.targets, kinds)
     ]
     arrays = {k: np.stack([s[k] for s in seqs]) for k in seqs[0]}
     S = len(seqs)
@@ -251,6 +275,8 @@ def write_shard(job: ShardJob, cfg: DatasetConfig) -> dict:
     arrays["flight_seed"] = np.array(job.flight_seeds, np.int64)
     arrays["disturb_seed"] = np.array(job.disturb_seeds, np.int64)
     arrays["disturb_target"] = np.array(job.targets, np.float32)
+    if "mission" in kinds:  # street-only shards keep the format they had
+        arrays["flight_kind"] = np.array(kinds)
     os.makedirs(os.path.dirname(job.path), exist_ok=True)
     tmp = job.path + f".tmp{os.getpid()}"
     with open(tmp, "wb") as f:
@@ -270,6 +296,8 @@ def _config_json(cfg: DatasetConfig) -> dict:
     d.pop("out")
     if not d["external"]:  # datasets without external styles keep the manifest they had
         d.pop("external")
+    if not d["mission_share"]:  # so do street-only datasets
+        d.pop("mission_share")
     return json.loads(json.dumps(d))
 
 

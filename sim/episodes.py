@@ -166,21 +166,29 @@ def make_episode(
     dist_m: tuple[float, float] | None = None,
     tries: int = 200,
     require_prior_path: bool = True,
+    prior: np.ndarray | None = None,
 ) -> Episode:
     """Draw a start and a goal in ``city`` (deterministic in ``(city, seed, altitude, disturb_share)``).
 
     Both lie in free space in the true map and in the prior (planner weights > 0), at a straight-line
     distance within ``dist_m``, and the goal is reachable from the start in the true map and (with
     ``require_prior_path``, the default: a mission starts only when the map it has shows a way) in
-    the prior.
+    the prior. ``prior`` replaces the episode's own disturbance (:func:`city_disturb` with
+    ``disturb_share``) by a given float32 (H, W) map, e.g. a dataset sequence's prior.
 
     Raises:
         EpisodeError: nothing found in ``tries`` draws.
     """
     res = city.nav_res
     true = city.height_map()
-    dist = city_disturb(city, disturb_share, seed)
-    prior = dist.prior
+    if prior is None:
+        dist = city_disturb(city, disturb_share, seed)
+        prior, share = dist.prior, float(dist.share)
+    else:
+        prior = np.asarray(prior, np.float32)
+        if prior.shape != true.shape:
+            raise ValueError(f"prior shape {prior.shape} is not the city's map shape {true.shape}")
+        share = simdisturb.wrong_share(prior, true)
     cm = costmap_for(city.indoor, altitude)
     w_true = build_weights(true, res, cm)
     w_prior = build_weights(prior, res, cm)
@@ -231,7 +239,7 @@ def make_episode(
             res=float(res),
             true_map=true,
             prior=prior,
-            prior_share=float(dist.share),
+            prior_share=share,
             start=start,
             goal=goal,
             shortest_m=float(plan.cost),
@@ -601,6 +609,7 @@ class VgfMethod(MappingMethod):
         cell: float | None = None,
         name: str | None = None,
         backend=None,
+        blend: str | None = None,
     ) -> None:
         if backend is None:
             from services.mapper.backends import OrtBackend
@@ -613,6 +622,7 @@ class VgfMethod(MappingMethod):
         self.name = name or ("vgf_rgbd" if backend.uses_depth else "vgf_rgb")
         self.needs = frozenset({"rgb", "keypoints", *(("depth",) if backend.uses_depth else ())})
         self.cell = cell
+        self.blend = blend
 
     def reset(self, episode: Episode) -> None:
         from services.mapper.fusion import Fuser, FusionParams, GridMap
@@ -621,7 +631,7 @@ class VgfMethod(MappingMethod):
         gmap = GridMap.from_prior(episode.prior, episode.origin, episode.res)
         self.fuser = Fuser(
             gmap,
-            FusionParams(window=spec),
+            FusionParams(window=spec, **({"blend": self.blend} if self.blend else {})),
             n_keypoints=self.backend.n_keypoints or 50,
             uses_depth=self.backend.uses_depth,
         )
@@ -643,10 +653,15 @@ class VgfMethod(MappingMethod):
 
 
 def make_method(
-    name: str, models_dir: str | Path = "models", model: str | Path | None = None, threads: int = 1
+    name: str,
+    models_dir: str | Path = "models",
+    model: str | Path | None = None,
+    threads: int = 1,
+    blend: str | None = None,
 ) -> MappingMethod:
     """Build a method of :data:`METHODS` by name. ``vgf_*`` need an ONNX file (``model`` or found in
-    ``models_dir``); a missing model raises ``FileNotFoundError``."""
+    ``models_dir``); a missing model raises ``FileNotFoundError``; ``blend`` is their
+    :class:`services.mapper.fusion.FusionParams` rule (default: the mapper's)."""
     if name == "true_map":
         return TrueMapMethod()
     if name == "prior":
@@ -663,7 +678,7 @@ def make_method(
             raise FileNotFoundError(
                 f"{name}: no {'RGB-D' if name == 'vgf_rgbd' else 'RGB'} ONNX model in {models_dir}"
             )
-        return VgfMethod(path, threads=threads, name=name)
+        return VgfMethod(path, threads=threads, name=name, blend=blend)
     raise ValueError(f"unknown mapping method {name!r}; choose one of {METHODS}")
 
 
@@ -890,6 +905,27 @@ def _escape_cell(weights: np.ndarray, cell: tuple[int, int], radius: int) -> tup
     return None if best is None else best[1]
 
 
+def first_blocked(
+    blocked: np.ndarray,
+    origin: tuple[float, float],
+    res: float,
+    a: tuple[float, float],
+    b: tuple[float, float],
+) -> tuple[int, int] | None:
+    """The first cell ``(r, c)`` on the straight move from ``a`` to ``b`` (world metres, sampled every
+    ``res / 4``, ``a`` itself excluded) that is ``blocked`` or off the map; None when the move is free."""
+    H, W = blocked.shape
+    seg = math.hypot(b[0] - a[0], b[1] - a[1])
+    n_chk = max(int(math.ceil(seg / (res / 4.0))), 1)
+    for i in range(1, n_chk + 1):
+        f = i / n_chk
+        r = int(math.floor((a[1] + f * (b[1] - a[1]) - origin[1]) / res))
+        c = int(math.floor((a[0] + f * (b[0] - a[0]) - origin[0]) / res))
+        if not (0 <= r < H and 0 <= c < W) or blocked[r, c]:
+            return r, c
+    return None
+
+
 def run_episode(
     city: simcity.City,
     episode: Episode,
@@ -933,7 +969,6 @@ def run_episode(
     have_path = False
     moments = 0
     frame = 0
-    check_step = res / 4.0
     last_moment, last_yaw = 0, body.yaw
     for frame in range(budget + 1):
         rendered = None
@@ -995,19 +1030,9 @@ def run_episode(
         elif not have_path:
             follower.scan(body)
         traj.append(body.pose())
-        seg = math.hypot(body.x - px, body.y - py)
-        n_chk = max(int(math.ceil(seg / check_step)), 1)
-        hit = False
-        for i in range(1, n_chk + 1):
-            f = i / n_chk
-            r, c = (
-                int(math.floor((py + f * (body.y - py) - y0) / res)),
-                int(math.floor((px + f * (body.x - px) - x0) / res)),
-            )
-            if not (0 <= r < H and 0 <= c < W) or blocked[r, c]:
-                hit = True
-                break
-        if hit:
+        hit = first_blocked(blocked, (x0, y0), res, (px, py), (body.x, body.y))
+        if hit is not None:
+            r, c = hit
             outcome = "collision"
             hh = float(episode.true_map[min(max(r, 0), H - 1), min(max(c, 0), W - 1)])
             reason = f"entered cell ({r}, {c}) with true height {hh:.1f} m"
@@ -1059,6 +1084,7 @@ __all__ = [
     "TrueMapMethod",
     "VgfMethod",
     "find_model",
+    "first_blocked",
     "make_episode",
     "make_method",
     "run_episode",

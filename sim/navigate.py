@@ -36,8 +36,11 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
 from pathlib import Path
 
+from services.mapper.fusion import BLENDS, FusionParams
 from sim import city as simcity
 from sim import episodes as E
+
+DEFAULT_BLEND = FusionParams().blend
 
 log = logging.getLogger("vgf.sim.navigate")
 
@@ -80,7 +83,9 @@ def _get_city(style: str, seed: int, size_m: float | None) -> simcity.City:
 def _get_method(name: str, opts: dict) -> E.MappingMethod:
     if name not in _METHODS:
         model = opts.get("model_rgbd") if name == "vgf_rgbd" else opts.get("model_rgb")
-        _METHODS[name] = E.make_method(name, models_dir=opts["models_dir"], model=model)
+        _METHODS[name] = E.make_method(
+            name, models_dir=opts["models_dir"], model=model, blend=opts.get("blend", "mean")
+        )
     return _METHODS[name]
 
 
@@ -228,6 +233,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="sim",
         help="simulated SLAM keypoints (fast) or the real SLAM core on every frame (slow)",
     )
+    p.add_argument(
+        "--blend",
+        choices=BLENDS,
+        default=DEFAULT_BLEND,
+        help="how the learned methods blend model windows into the map (services.mapper.fusion)",
+    )
     p.add_argument("--models-dir", default="models")
     p.add_argument("--model-rgb", default=None, help="ONNX file for vgf_rgb (default: found in --models-dir)")
     p.add_argument("--model-rgbd", default=None, help="ONNX file for vgf_rgbd")
@@ -264,6 +275,7 @@ def main(argv: list[str] | None = None) -> int:
         "size_m": args.size_m,
         "disturb": args.disturb,
         "keypoints": args.keypoints,
+        "blend": args.blend,
     }
     for m in args.methods:
         if m in E.LEARNED:

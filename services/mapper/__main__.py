@@ -52,6 +52,7 @@ def build_core(cfg: MapperConfig, backend: Backend) -> MapperCore:
         prior_weight=cfg.prior_weight,
         obs_weight=cfg.obs_weight,
         weight_cap=cfg.weight_cap,
+        blend=cfg.blend,
     )
     empty = None
     if cfg.empty_rows:

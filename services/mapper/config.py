@@ -39,6 +39,9 @@ class MapperConfig:
     """Blending weight of one model observation."""
     weight_cap: float = 8.0
     """Largest blending weight of a cell (confidence = weight / weight_cap)."""
+    blend: str = "mean"
+    """Blending rule (docs/CONTRACTS.md): mean (running weighted mean), raise (a cell the model raises
+    takes the model's height at once, lowering is the running mean), replace (the model's output)."""
     state_dir: str = ""
     """Folder where each drone's map is saved (<drone>.npz) and reloaded at start; empty = no persistence."""
     save_interval_s: float = 5.0

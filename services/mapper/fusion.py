@@ -45,6 +45,9 @@ import numpy as np
 from services.mapper.backends import IMAGE_SIZE, Backend
 from services.mapper.window import WindowSpec, cut_window, window_footprint, world_to_window
 
+BLENDS = ("mean", "raise", "replace")
+"""The blending rules of :class:`FusionParams` (module docstring)."""
+
 
 @dataclass(frozen=True)
 class FusionParams:
@@ -64,8 +67,8 @@ class FusionParams:
     the next). On the Table 3 episodes ``mean`` flew better (18 of 45 successes against 13)."""
 
     def __post_init__(self) -> None:
-        if self.blend not in ("replace", "mean"):
-            raise ValueError(f"FusionParams.blend must be 'replace' or 'mean', got {self.blend!r}")
+        if self.blend not in BLENDS:
+            raise ValueError(f"FusionParams.blend must be one of {BLENDS}, got {self.blend!r}")
         for name in ("prior_weight", "obs_weight", "weight_cap"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
@@ -465,6 +468,8 @@ class Fuser:
             m.heights[rows, cols] = obs
         else:
             blended = h + (obs - h) * (a / (w + a))
+            if p.blend == "raise":  # an obstacle seen is believed at once; lowering is averaged
+                blended = np.where(obs > h, obs, blended)
             m.heights[rows, cols] = np.where(unknown, obs, blended)
         m.weight[rows, cols] = np.minimum(np.where(unknown, 0, w) + a, np.float32(p.weight_cap))
         m.count[rows, cols] += 1

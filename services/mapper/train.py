@@ -83,18 +83,29 @@ class Rollout(nn.Module):
         return torch.stack(outs, 1), torch.stack(coarse, 1), torch.stack(offs, 1)
 
 
-def masked_l1(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """Mean absolute error over valid cells (metres)."""
-    return ((pred - gt).abs() * valid).sum() / valid.sum().clamp(min=1.0)
+def masked_l1(
+    pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, under_weight: float = 1.0
+) -> torch.Tensor:
+    """Mean absolute error over valid cells (metres); with ``under_weight`` != 1 a cell predicted below
+    its true height counts that many times (an asymmetric L1, whose minimiser is the
+    ``under_weight / (1 + under_weight)`` quantile instead of the median)."""
+    err = pred - gt
+    a = err.abs()
+    if under_weight != 1.0:
+        a = torch.where(err < 0, a * under_weight, a)
+    return (a * valid).sum() / valid.sum().clamp(min=1.0)
 
 
-def sequence_loss(out: torch.Tensor, coarse: torch.Tensor, batch: dict, coarse_weight: float) -> torch.Tensor:
-    """Paper's loss: L1 of ``M^r`` summed over the T moments (mean over cells and sequences)."""
+def sequence_loss(
+    out: torch.Tensor, coarse: torch.Tensor, batch: dict, coarse_weight: float, under_weight: float = 1.0
+) -> torch.Tensor:
+    """Paper's loss: L1 of ``M^r`` summed over the T moments (mean over cells and sequences).
+    ``under_weight`` > 1 makes it asymmetric (:func:`masked_l1`; paper: 1)."""
     T = out.shape[1]
     loss = out.new_zeros(())
     for t in range(T):
         gt, ok = batch["gt"][:, t], batch["gt_valid"][:, t]
-        loss = loss + masked_l1(out[:, t], gt, ok)
+        loss = loss + masked_l1(out[:, t], gt, ok, under_weight)
         if coarse_weight > 0:
             loss = loss + coarse_weight * masked_l1(coarse[:, t], gt, ok)
     return loss
@@ -195,6 +206,21 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--data", required=True, help="dataset folder (manifest.json + train/ val/ shards)")
+    p.add_argument(
+        "--extra-train",
+        action="append",
+        default=[],
+        metavar="FOLDER",
+        help="another dataset folder whose train/ shards join the training set (repeatable; validation\n"
+        "stays on --data); with --keypoints auto each shard uses its SLAM sidecar if it has one",
+    )
+    p.add_argument(
+        "--init",
+        default=None,
+        metavar="CKPT",
+        help="start from the weights of this checkpoint (fine-tuning; the optimiser starts afresh);\n"
+        "ignored when --resume finds OUT/last.pt",
+    )
     p.add_argument("--out", required=True, help="run folder (checkpoints, metrics, loss curve)")
     p.add_argument("--size", choices=SIZES, default="lite")
     p.add_argument("--variant", choices=VARIANTS, default="full")
@@ -216,6 +242,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weight-decay", type=float, default=0.0)
     p.add_argument("--grad-clip", type=float, default=10.0, help="0 = off")
     p.add_argument("--coarse-weight", type=float, default=0.0, help="extra L1 weight on M^c (paper: 0)")
+    p.add_argument(
+        "--under-weight",
+        type=float,
+        default=1.0,
+        help="weight of a cell predicted below its true height in the L1 (1 = the paper's L1; 3 trains\n"
+        "the 0.75 quantile: a map that errs on the side of obstacles, for navigation)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads per process")
     p.add_argument("--max-train-seqs", type=int, default=0, help="sequences per epoch (0 = all)")
@@ -289,6 +322,11 @@ def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
     torch.manual_seed(args.seed)  # identical initial weights on every rank
     model = build_model(cfg).to(device)
     train_paths = D.list_shards(args.data, "train")
+    for extra in getattr(args, "extra_train", None) or []:
+        more = D.list_shards(extra, "train")
+        if not more:
+            raise FileNotFoundError(f"no training shards in {extra}/train")
+        train_paths = train_paths + more
     val_paths = D.list_shards(args.data, "val")
     if not train_paths:
         raise FileNotFoundError(f"no training shards in {args.data}/train")
@@ -300,6 +338,14 @@ def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
         opt = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     start_epoch, step, skip = 0, 0, 0
     ck_path = out / "last.pt"
+    init = getattr(args, "init", None)
+    if init and not (args.resume and ck_path.exists()):
+        ck = torch.load(init, map_location=device, weights_only=False)
+        if ModelConfig.from_dict(ck["config"]) != cfg:
+            raise ValueError(f"--init {init}: its model config differs from this run's")
+        model.load_state_dict(ck["model"])
+        if main_proc:
+            print(f"initialised from {init}", flush=True)
     if args.resume and ck_path.exists():
         ck = torch.load(ck_path, map_location=device, weights_only=False)
         model.load_state_dict(ck["model"])
@@ -378,14 +424,17 @@ def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
             batch = to_device(batch, device)
             hout, hc, _ = runner(batch)
             T = hout.shape[1]
-            loss = sequence_loss(hout, hc, batch, args.coarse_weight)
+            uw = float(getattr(args, "under_weight", 1.0))
+            loss = sequence_loss(hout, hc, batch, args.coarse_weight, uw)
+            with torch.no_grad():  # the logged train_l1 is the plain L1 whatever the training loss
+                l1 = loss if uw == 1.0 else sequence_loss(hout, hc, batch, args.coarse_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if args.grad_clip > 0:
                 nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
             opt.step()
             step += 1
-            per_moment = float(loss.detach()) / T
+            per_moment = float(l1.detach()) / T
             if not math.isfinite(per_moment):
                 raise FloatingPointError(f"non-finite loss at step {step}")
             run_loss += per_moment

@@ -179,6 +179,21 @@ def test_blending_rule_unknown_takes_observation_known_averages():
     assert np.all(m.count[untouched] == 0)
 
 
+def test_raise_blending_takes_a_higher_observation_at_once_and_averages_a_lower_one():
+    m = _prior(value=4.0)
+    f = Fuser(m, FusionParams(window=SPEC, weight_cap=3.0, blend="raise"), n_keypoints=N)
+    pose = (20.0, 20.0, 0.0)
+    rows, cols, _, _ = window_footprint(m.shape, m.origin, m.res, pose[:2], pose[2], SPEC)
+    f.step(ConstBackend(10.0), pose, IMG, None)  # above the prior: taken at once (mean would give 7)
+    np.testing.assert_allclose(m.heights[rows, cols], 10.0)
+    np.testing.assert_allclose(m.weight[rows, cols], 2.0)
+    f.step(ConstBackend(4.0), pose, IMG, None)  # below: running mean, 10 + (4 - 10) / 3 = 8
+    np.testing.assert_allclose(m.heights[rows, cols], 8.0, atol=1e-5)
+    f.step(ConstBackend(8.5), pose, IMG, None)  # above again: at once
+    np.testing.assert_allclose(m.heights[rows, cols], 8.5, atol=1e-5)
+    assert np.all(m.count[rows, cols] == 3)
+
+
 def test_unknown_prior_cell_takes_the_first_observation():
     m = GridMap.empty((30, 30), (0.0, 0.0), 2.0)
     f = Fuser(m, FusionParams(window=SPEC), n_keypoints=N)

@@ -149,3 +149,53 @@ def test_ddp_two_gloo_processes(synth, tmp_path) -> None:
     # 2 train shards dealt one per rank: 4 sequences / batch 2 = 2 synchronised steps
     assert [r["step"] for r in recs if r["kind"] == "step"] == [1, 2]
     assert (out / "final.pt").exists()
+
+
+def test_init_and_extra_train(synth, tmp_path) -> None:
+    """--init starts from a checkpoint's weights (lr 0 keeps them), --extra-train adds a dataset's
+    train shards (twice the steps), and a checkpoint of another model config is refused."""
+    base = [
+        "--optim",
+        "adam",
+        "--batch-size",
+        "2",
+        "--no-progress",
+        "--log-every",
+        "1",
+        "--max-val-seqs",
+        "1",
+    ]
+    first = tmp_path / "first"
+    assert (
+        main(["--data", str(synth), "--out", str(first), "--epochs", "1", "--variant", "fusion"] + base) == 0
+    )
+    other = D.write_synthetic_dataset(tmp_path / "ds2", {"train": 1, "val": 0}, n_seq=4, T=4)
+    tuned = tmp_path / "tuned"
+    args = ["--data", str(synth), "--extra-train", str(other), "--out", str(tuned), "--epochs", "1"]
+    args += ["--variant", "fusion", "--init", str(first / "final.pt"), "--lr", "0"] + base
+    assert main(args) == 0
+    a = torch.load(first / "final.pt", weights_only=False)["model"]
+    b = torch.load(tuned / "final.pt", weights_only=False)["model"]
+    params = [k for k in a if "running_" not in k and "num_batches" not in k]  # batch-norm stats move
+    assert a.keys() == b.keys() and len(params) > 10
+    assert all(torch.equal(a[k], b[k]) for k in params)
+    recs = [json.loads(x) for x in (tuned / "metrics.jsonl").read_text().splitlines()]
+    assert max(r["step"] for r in recs if r["kind"] == "step") == 6  # (8 + 4 sequences) / batch 2
+    bad = ["--data", str(synth), "--out", str(tmp_path / "bad"), "--epochs", "1", "--variant", "full"]
+    with pytest.raises(ValueError, match="config"):
+        main(bad + ["--init", str(first / "final.pt")] + base)
+
+
+def test_under_weight_makes_the_l1_asymmetric() -> None:
+    from services.mapper.train import masked_l1
+
+    gt = torch.zeros(1, 1, 2, 2)
+    ok = torch.ones_like(gt)
+    pred = torch.tensor([[[[-2.0, 1.0], [0.0, 3.0]]]])  # one cell 2 m under, two over (1 m, 3 m)
+    assert float(masked_l1(pred, gt, ok)) == pytest.approx(6.0 / 4)
+    assert float(masked_l1(pred, gt, ok, under_weight=3.0)) == pytest.approx((3 * 2.0 + 1.0 + 0.0 + 3.0) / 4)
+    # the minimiser over a constant prediction is the 0.75 quantile of the targets with weight 3
+    t = torch.arange(100, dtype=torch.float32).reshape(1, 1, 10, 10)
+    c = torch.linspace(0, 99, 991)
+    best = min(c, key=lambda v: float(masked_l1(torch.full_like(t, float(v)), t, torch.ones_like(t), 3.0)))
+    assert 72.0 <= float(best) <= 76.0

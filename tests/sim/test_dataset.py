@@ -132,3 +132,37 @@ def test_bad_config():
         D.DatasetConfig(out="x", train_disturb=(0.5, 0.2))
     with pytest.raises(ValueError):
         D.DatasetConfig(out="x", train_styles=("atlantis",))
+
+
+def test_mission_share_writes_mission_flights(tmp_path):
+    cfg = D.DatasetConfig(
+        out=str(tmp_path / "m"),
+        train_seqs=2,
+        val_seqs=1,
+        test_seqs=0,
+        T=3,
+        sub=2,
+        seqs_per_shard=2,
+        size_m=256,
+        workers=1,
+        mission_share=1.0,
+    )
+    man = D.build(cfg, progress=False)
+    assert man["config"]["mission_share"] == 1.0
+    z = D.load_shard(D.shard_paths(cfg.out, "train")[0])
+    assert list(z["flight_kind"]) == ["mission", "mission"]
+    assert "flight_kind" not in D.load_shard(D.shard_paths(cfg.out, "val")[0])  # val: street flights
+    from sim.disturb import disturb_city
+    from sim.missions import mission_flight
+
+    city = C.generate(str(z["style"][0]), int(z["city_seed"][0]), size_m=256)
+    prior = disturb_city(city, float(z["disturb_target"][1]), int(z["disturb_seed"][1])).prior
+    fl = mission_flight(city, prior, int(z["flight_seed"][1]), 6, sub=2)
+    np.testing.assert_allclose(fl.frame_poses, z["frame_poses"][1], atol=1e-4)
+    with pytest.raises(ValueError, match="mission_share"):
+        D.DatasetConfig(out="x", mission_share=1.5)
+
+
+def test_street_only_manifest_has_no_mission_key(tiny):
+    cfg, man = tiny
+    assert "mission_share" not in man["config"]
