@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from services.planner.costmap import CostmapConfig
@@ -18,7 +19,16 @@ class PlannerConfig:
     """How heights become traversability (mode, flight altitude, clearance, drone radius, unknown cells)."""
     replan_on_pose: bool = True
     """Replan (and publish when the plan changes) on every pose that moves the drone to another cell."""
+    map_query_s: float = 5.0
+    """While a drone has a goal or pose but no map (a planner started after the mapper, e.g. a restart),
+    ask the mapper's ``map/height`` for the whole current map at most this often (seconds); 0 = never."""
+    map_query_timeout_s: float = 1.0
+    """How long one such query waits for the mapper's reply (seconds)."""
 
     def __post_init__(self) -> None:
+        for name in ("map_query_s", "map_query_timeout_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
         if not isinstance(self.costmap, CostmapConfig):
             raise ValueError(f"costmap: expected a CostmapConfig, got {type(self.costmap).__name__}")

@@ -8,6 +8,11 @@ Subscriptions, per drone (``vgf/<drone>/...`` with ``--runtime.drone-id``, else 
 * ``map/update`` (HeightMapTile, FIFO: every tile counts): the changed window; a tile whose grid shape,
   origin, resolution or bounds do not match the map is rejected (``tiles_rejected``) and the map kept.
 
+A planner that starts after the mapper (or restarts) has no map for a drone until the next prior: while
+a drone has a goal or a pose but no map, the node asks ``vgf/<drone>/map/height`` (the mapper's whole
+current map, refined cells included) at most every ``map_query_s`` seconds (``maps_queried``,
+``maps_recovered``), and plans on the reply.
+
 Output: ``vgf/<drone>/plan/path`` (Path: waypoints at cell centres and the flight altitude, cost in
 metres, status ``ok`` / ``no-path``, ``replan_ms``, ``map_version``) whenever the plan changes. The
 runtime's status queryable ``vgf/status/planner/<instance>`` shows the counters (``plans_published``,
@@ -19,6 +24,7 @@ Subscriptions run on their own threads; one lock serialises every core.
 from __future__ import annotations
 
 import threading
+import time
 
 from proto import Goal, HeightMap, HeightMapTile, Path, Pose, keys
 from services.planner.config import PlannerConfig
@@ -36,6 +42,7 @@ class PlannerNode:
         self._goal_ids: dict[str, int] = {}
         self._plan_seq = 0
         self._lock = threading.Lock()
+        self._last_query: dict[str, float] = {}
         drone = cfg.runtime.drone_id
 
         def key(stream: str) -> str:
@@ -57,6 +64,7 @@ class PlannerNode:
             self.core(msg.drone_id).set_goal(msg.x, msg.y)
             self._goal_ids[msg.drone_id] = msg.goal_id
             self.bus.count("goals")
+            self._recover_map(msg.drone_id)
             return self._replan(msg.drone_id)
 
     def on_pose(self, msg: Pose) -> Outputs:
@@ -64,6 +72,8 @@ class PlannerNode:
             core = self.core(msg.drone_id)
             before = core.last_plan
             core.set_pose(msg.x, msg.y)
+            if self._recover_map(msg.drone_id):
+                return self._replan(msg.drone_id)
             if not self.cfg.replan_on_pose and before is not None:
                 return None
             return self._replan(msg.drone_id)
@@ -87,6 +97,33 @@ class PlannerNode:
             self.bus.count("cells_changed", changed)
             self.bus.set_metric(f"{msg.drone_id}.update_ms", core.last_update_ms)
             return self._replan(msg.drone_id)
+
+    def _recover_map(self, drone_id: str) -> bool:
+        """Ask the mapper for the drone's current map when the core has none (rate-limited); True when
+        a map arrived."""
+        core = self.core(drone_id)
+        period = self.cfg.map_query_s
+        if core.has_map or period <= 0:
+            return False
+        now = time.monotonic()
+        if now - self._last_query.get(drone_id, -float("inf")) < period:
+            return False
+        self._last_query[drone_id] = now
+        self.bus.count("maps_queried")
+        try:
+            replies = self.bus.query(
+                keys.height_key(drone_id), HeightMap, timeout=self.cfg.map_query_timeout_s
+            )
+        except Exception as exc:  # no mapper, a bad reply: plan on the next prior instead
+            self.bus.log.info("map query for %s failed: %r", drone_id, exc)
+            return False
+        for reply in replies:
+            if isinstance(reply, HeightMap) and reply.drone_id == drone_id:
+                core.set_map(reply)
+                self.bus.count("maps_recovered")
+                self.bus.log.info("map of %s (version %d) from map/height", drone_id, reply.version)
+                return True
+        return False
 
     # ------------------------------------------------------------------ planning
     def _replan(self, drone_id: str) -> Outputs:

@@ -104,6 +104,10 @@ class BaseBus:
         """Answer queries on ``key`` with ``handler(key, params)`` (see module docstring)."""
         raise NotImplementedError
 
+    def query(self, selector: str, msg_type: type[Message] | None = None, timeout: float = 2.0) -> list[Any]:
+        """Ask the queryables matching ``selector`` and decode their replies (``msg_type``: as)."""
+        raise NotImplementedError
+
     # ----------------------------------------------------------------------------- common API
     def publish(self, key: str, msg: Message) -> None:
         """Encode ``msg`` and put it on the concrete ``key``. Raises ``ProtoError`` if it cannot encode."""

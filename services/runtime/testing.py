@@ -75,8 +75,8 @@ class FakeBus(BaseBus):
         self.counters.inc("received")
         self._route(key, bytes(data))
 
-    def query(self, selector: str, msg_type: type[Message] | None = None) -> list[Any]:
-        """Run matching queryables like ``session.get`` and decode the replies."""
+    def query(self, selector: str, msg_type: type[Message] | None = None, timeout: float = 2.0) -> list[Any]:
+        """Run matching queryables like ``session.get`` and decode the replies (``timeout`` unused)."""
         key, _, param_str = selector.partition("?")
         params = _params(param_str)
         out: list[Any] = []

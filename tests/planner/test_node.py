@@ -113,3 +113,31 @@ def test_serves_every_drone_without_a_drone_id() -> None:
     assert len(bus.messages(keys.path_key("b2"), Path)) == 1
     assert bus.messages(keys.path_key("a1"), Path) == []
     assert set(node.cores) == {"a1", "b2"}
+
+
+def test_a_planner_without_a_map_recovers_it_from_map_height() -> None:
+    """A (re)started planner that gets a goal and poses but no prior asks map/height once per
+    map_query_s, plans on the reply (the mapper's refined map: a wall here) and stops asking."""
+    bus, node = make()
+    refined = prior()
+    refined.heights[:, 20] = 50.0  # a wall across the map the prior did not have ...
+    refined.heights[25:, 20] = 0.0  # ... with a gap at the top
+    asked: list[str] = []
+
+    def answer(key: str, params: dict[str, str]):  # type: ignore[no-untyped-def]
+        asked.append(key)
+        return refined
+
+    bus.inject(keys.goal_key(D), Goal(drone_id=D, goal_id=7, x=79.0, y=1.0, z=20.0))
+    assert bus.counters.get("maps_queried") == 1 and not paths(bus)  # no mapper yet: nothing to plan on
+    bus.declare_queryable(keys.height_key(D), answer)
+    bus.inject(keys.pose_key(D), Pose(drone_id=D, seq=1, x=1.0, y=1.0, z=20.0, yaw=0.0))
+    assert bus.counters.get("maps_queried") == 1  # rate-limited: the next try waits map_query_s
+    node._last_query.clear()
+    bus.inject(keys.pose_key(D), Pose(drone_id=D, seq=2, x=1.0, y=1.0, z=20.0, yaw=0.0))
+    assert asked == [keys.height_key(D)] and bus.counters.get("maps_recovered") == 1
+    [path] = paths(bus)
+    assert path.status == "ok" and path.cost > 39 * RES + 20  # around the wall, through the gap
+    assert (path.waypoints[:, 1] >= 25 * RES).any()
+    bus.inject(keys.pose_key(D), Pose(drone_id=D, seq=3, x=3.0, y=1.0, z=20.0, yaw=0.0))
+    assert bus.counters.get("maps_queried") == 2 and asked == [keys.height_key(D)]  # has a map: no more
