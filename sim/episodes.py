@@ -609,7 +609,7 @@ class VgfMethod(MappingMethod):
         cell: float | None = None,
         name: str | None = None,
         backend=None,
-        blend: str | None = None,
+        fusion: dict | None = None,
     ) -> None:
         if backend is None:
             from services.mapper.backends import OrtBackend
@@ -622,7 +622,8 @@ class VgfMethod(MappingMethod):
         self.name = name or ("vgf_rgbd" if backend.uses_depth else "vgf_rgb")
         self.needs = frozenset({"rgb", "keypoints", *(("depth",) if backend.uses_depth else ())})
         self.cell = cell
-        self.blend = blend
+        self.fusion = dict(fusion or {})
+        """Overrides of :class:`services.mapper.fusion.FusionParams` (``blend``, ``kp_floor``, ...)."""
 
     def reset(self, episode: Episode) -> None:
         from services.mapper.fusion import Fuser, FusionParams, GridMap
@@ -631,7 +632,7 @@ class VgfMethod(MappingMethod):
         gmap = GridMap.from_prior(episode.prior, episode.origin, episode.res)
         self.fuser = Fuser(
             gmap,
-            FusionParams(window=spec, **({"blend": self.blend} if self.blend else {})),
+            FusionParams(window=spec, **self.fusion),
             n_keypoints=self.backend.n_keypoints or 50,
             uses_depth=self.backend.uses_depth,
         )
@@ -657,11 +658,11 @@ def make_method(
     models_dir: str | Path = "models",
     model: str | Path | None = None,
     threads: int = 1,
-    blend: str | None = None,
+    fusion: dict | None = None,
 ) -> MappingMethod:
     """Build a method of :data:`METHODS` by name. ``vgf_*`` need an ONNX file (``model`` or found in
-    ``models_dir``); a missing model raises ``FileNotFoundError``; ``blend`` is their
-    :class:`services.mapper.fusion.FusionParams` rule (default: the mapper's)."""
+    ``models_dir``); a missing model raises ``FileNotFoundError``; ``fusion`` overrides their
+    :class:`services.mapper.fusion.FusionParams` (default: the mapper's)."""
     if name == "true_map":
         return TrueMapMethod()
     if name == "prior":
@@ -678,7 +679,7 @@ def make_method(
             raise FileNotFoundError(
                 f"{name}: no {'RGB-D' if name == 'vgf_rgbd' else 'RGB'} ONNX model in {models_dir}"
             )
-        return VgfMethod(path, threads=threads, name=name, blend=blend)
+        return VgfMethod(path, threads=threads, name=name, fusion=fusion)
     raise ValueError(f"unknown mapping method {name!r}; choose one of {METHODS}")
 
 

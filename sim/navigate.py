@@ -40,7 +40,7 @@ from services.mapper.fusion import BLENDS, FusionParams
 from sim import city as simcity
 from sim import episodes as E
 
-DEFAULT_BLEND = FusionParams().blend
+DEFAULT_FUSION = FusionParams()
 
 log = logging.getLogger("vgf.sim.navigate")
 
@@ -83,9 +83,11 @@ def _get_city(style: str, seed: int, size_m: float | None) -> simcity.City:
 def _get_method(name: str, opts: dict) -> E.MappingMethod:
     if name not in _METHODS:
         model = opts.get("model_rgbd") if name == "vgf_rgbd" else opts.get("model_rgb")
-        _METHODS[name] = E.make_method(
-            name, models_dir=opts["models_dir"], model=model, blend=opts.get("blend", "mean")
-        )
+        fusion = {
+            "blend": opts.get("blend", DEFAULT_FUSION.blend),
+            "kp_floor": opts.get("kp_floor", DEFAULT_FUSION.kp_floor),
+        }
+        _METHODS[name] = E.make_method(name, models_dir=opts["models_dir"], model=model, fusion=fusion)
     return _METHODS[name]
 
 
@@ -236,8 +238,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--blend",
         choices=BLENDS,
-        default=DEFAULT_BLEND,
+        default=DEFAULT_FUSION.blend,
         help="how the learned methods blend model windows into the map (services.mapper.fusion)",
+    )
+    p.add_argument(
+        "--kp-floor",
+        type=float,
+        default=DEFAULT_FUSION.kp_floor,
+        help="keypoint floor of the learned methods in keypoint sigmas (FusionParams.kp_floor; 0 = off)",
     )
     p.add_argument("--models-dir", default="models")
     p.add_argument("--model-rgb", default=None, help="ONNX file for vgf_rgb (default: found in --models-dir)")
@@ -276,6 +284,7 @@ def main(argv: list[str] | None = None) -> int:
         "disturb": args.disturb,
         "keypoints": args.keypoints,
         "blend": args.blend,
+        "kp_floor": args.kp_floor,
     }
     for m in args.methods:
         if m in E.LEARNED:
@@ -324,6 +333,7 @@ def main(argv: list[str] | None = None) -> int:
         "disturb_share": args.disturb,
         "size_m": args.size_m,
         "keypoints": args.keypoints,
+        "fusion": {"blend": args.blend, "kp_floor": args.kp_floor},
         "methods": methods,
         "skipped": skipped,
         "models": {m: str(getattr(_METHODS.get(m), "path", "")) for m in methods if m in E.LEARNED},

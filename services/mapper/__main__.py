@@ -53,6 +53,7 @@ def build_core(cfg: MapperConfig, backend: Backend) -> MapperCore:
         obs_weight=cfg.obs_weight,
         weight_cap=cfg.weight_cap,
         blend=cfg.blend,
+        kp_floor=cfg.kp_floor,
     )
     empty = None
     if cfg.empty_rows:

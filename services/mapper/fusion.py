@@ -61,6 +61,10 @@ class FusionParams:
     """Weight of one model observation."""
     weight_cap: float = 8.0
     """Largest weight a cell reaches; the newest observation always counts at least obs/(cap+obs)."""
+    kp_floor: float = 0.0
+    """Keypoint floor, in keypoint sigmas; > 0: before blending, every window cell holding a keypoint is
+    raised to at least the keypoint's height minus ``kp_floor`` times its sigma (1 m when not given): a
+    surface point seen there bounds its column from below. 0 = off (the model's output as it is)."""
     blend: str = "mean"
     """``mean``: running weighted mean (rule above, the default); ``replace``: a cell seen in the window
     takes the model's output (the memory the model is trained with: M^r of one moment is the map of
@@ -69,7 +73,7 @@ class FusionParams:
     def __post_init__(self) -> None:
         if self.blend not in BLENDS:
             raise ValueError(f"FusionParams.blend must be one of {BLENDS}, got {self.blend!r}")
-        for name in ("prior_weight", "obs_weight", "weight_cap"):
+        for name in ("prior_weight", "obs_weight", "weight_cap", "kp_floor"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"FusionParams.{name} must be a finite number >= 0, got {v!r}")
@@ -309,6 +313,35 @@ def prepare_depth(depth: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(d[None, None])
 
 
+def keypoint_floor(
+    window: np.ndarray,
+    pose: tuple[float, float, float],
+    kp_world: np.ndarray,
+    kp_sigma: np.ndarray | None,
+    spec: WindowSpec,
+    n_sigma: float,
+    default_sigma: float = 1.0,
+) -> np.ndarray:
+    """``window`` (W, W) metres with every cell that holds a keypoint raised to at least
+    ``z - n_sigma * sigma`` of its highest such keypoint (heights below 0 are not used). A copy."""
+    out = np.array(window, dtype=np.float32, copy=True).reshape(spec.size, spec.size)
+    p = np.asarray(kp_world, dtype=np.float64).reshape(-1, 3)
+    sig = np.full(len(p), default_sigma) if kp_sigma is None else np.asarray(kp_sigma, np.float64).reshape(-1)
+    if sig.shape[0] != p.shape[0]:
+        raise ValueError(f"kp_sigma has {sig.shape[0]} values for {p.shape[0]} keypoints")
+    uvh = world_to_window(p, pose[:2], float(pose[2]), spec)
+    lb = uvh[:, 2] - n_sigma * np.where(np.isfinite(sig), sig, np.inf)
+    ok = np.isfinite(uvh).all(axis=1) & np.isfinite(lb) & (lb > 0)
+    j = np.floor(uvh[:, 0]).astype(np.int64)
+    i = np.floor(uvh[:, 1]).astype(np.int64)
+    ok &= (i >= 0) & (i < spec.size) & (j >= 0) & (j < spec.size)
+    if ok.any():
+        floor = np.full(out.shape, -np.inf)
+        np.maximum.at(floor, (i[ok], j[ok]), lb[ok])
+        out = np.where(np.isfinite(out), np.maximum(out, floor), out).astype(np.float32)
+    return out
+
+
 def select_keypoints(
     uvh: np.ndarray, n: int, window: int, sigma: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray, int]:
@@ -502,7 +535,12 @@ class Fuser:
         t1 = time.perf_counter()
         out = backend.step(inputs)
         t2 = time.perf_counter()
-        tile = self.write_back(pose, out["height_out"][0, 0], out["offset_out"][0])
+        refined = out["height_out"][0, 0]
+        if self.params.kp_floor > 0 and kp_world is not None and len(kp_world):
+            refined = keypoint_floor(
+                refined, pose, kp_world, kp_sigma, self.params.window, self.params.kp_floor
+            )
+        tile = self.write_back(pose, refined, out["offset_out"][0])
         t3 = time.perf_counter()
         return StepResult(
             tile=tile,

@@ -16,6 +16,7 @@ from ``prior_window``). The output folder gets ``config.json`` (model config), `
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -294,6 +295,37 @@ def save_checkpoint(
     os.replace(tmp, path)
 
 
+def init_weights(model: VGFNet, src_cfg: ModelConfig, state: dict, name: str = "checkpoint") -> None:
+    """Load ``state`` (a checkpoint of config ``src_cfg``) into ``model`` for fine-tuning.
+
+    The configs must be equal, or differ only in ``depth``: an RGB checkpoint then starts an RGB-D model
+    (every weight copied, the depth channel of the first image convolution starts at zero, so the
+    RGB-D model starts as the RGB one); the other way round drops that channel.
+
+    Raises:
+        ValueError: the configs differ in anything else.
+    """
+    cfg = model.cfg
+    if dataclasses.replace(src_cfg, depth=cfg.depth) != cfg:
+        raise ValueError(f"--init {name}: its model config differs from this run's (beyond depth)")
+    if src_cfg.depth == cfg.depth:
+        model.load_state_dict(state)
+        return
+    own = model.state_dict()
+    mixed = {}
+    for k, v in state.items():
+        w = own[k]
+        if v.shape != w.shape:  # the first image convolution: (out, 3 | 4, kh, kw)
+            if v.ndim != 4 or v.shape[0] != w.shape[0] or v.shape[2:] != w.shape[2:]:
+                raise ValueError(f"--init {name}: cannot adapt {k} from {tuple(v.shape)} to {tuple(w.shape)}")
+            n = min(v.shape[1], w.shape[1])
+            v2 = torch.zeros_like(w)
+            v2[:, :n] = v[:, :n]
+            v = v2
+        mixed[k] = v
+    model.load_state_dict(mixed)
+
+
 def load_model(path: str | Path, map_location: str = "cpu") -> VGFNet:
     """A trained model (eval mode) from a checkpoint written by ``vgf-train``."""
     ck = torch.load(path, map_location=map_location, weights_only=False)
@@ -341,9 +373,7 @@ def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
     init = getattr(args, "init", None)
     if init and not (args.resume and ck_path.exists()):
         ck = torch.load(init, map_location=device, weights_only=False)
-        if ModelConfig.from_dict(ck["config"]) != cfg:
-            raise ValueError(f"--init {init}: its model config differs from this run's")
-        model.load_state_dict(ck["model"])
+        init_weights(model, ModelConfig.from_dict(ck["config"]), ck["model"], str(init))
         if main_proc:
             print(f"initialised from {init}", flush=True)
     if args.resume and ck_path.exists():

@@ -319,3 +319,27 @@ def test_bad_pose_is_rejected():
     f = Fuser(_prior(), FusionParams(window=SPEC), n_keypoints=N)
     with pytest.raises(ValueError, match="pose"):
         f.prepare((np.nan, 0.0, 0.0), IMG, None)
+
+
+def test_keypoint_floor_raises_cells_holding_keypoints_only():
+    from services.mapper.fusion import keypoint_floor
+
+    pose = (20.0, 20.0, 0.0)  # heading east: window row i is x = 20 + 2 i .. , column j is y = 28 - 2 j ..
+    win = np.zeros((SPEC.size, SPEC.size), np.float32)
+    win[0, 0] = np.nan
+    # keypoints at x 25 (row 2), y 21 (column 3): 12 m and 6 m, sigma 1 and 0.5; one low, one outside
+    kp = np.array([[25.0, 21.0, 12.0], [25.0, 21.0, 6.0], [23.0, 27.0, 0.5], [90.0, 20.0, 30.0]])
+    sig = np.array([1.0, 0.5, 0.1, 1.0])
+    out = keypoint_floor(win, pose, kp, sig, SPEC, n_sigma=2.0)
+    assert out[2, 3] == pytest.approx(10.0)  # the highest bound of the cell: 12 - 2 x 1
+    assert out[1, 0] == pytest.approx(0.3)  # 0.5 - 2 x 0.1
+    changed = np.argwhere(~np.isclose(out, win, equal_nan=True))
+    assert sorted(map(tuple, changed.tolist())) == [(1, 0), (2, 3)]  # and the unknown (0, 0) stays NaN
+    higher = np.full_like(win, 15.0)
+    np.testing.assert_array_equal(keypoint_floor(higher, pose, kp, sig, SPEC, 2.0), higher)  # never lowers
+    # through the fuser: the floor is applied to the model output before blending
+    m = _prior(value=0.0)
+    f = Fuser(m, FusionParams(window=SPEC, blend="raise", kp_floor=2.0), n_keypoints=N)
+    f.step(ConstBackend(0.0), pose, IMG, kp[:1], sig[:1])
+    r, c = int(21.0 // 2), int(25.0 // 2)
+    assert m.heights[r, c] == pytest.approx(10.0) and m.heights[r, c + 1] == 0.0

@@ -199,3 +199,23 @@ def test_under_weight_makes_the_l1_asymmetric() -> None:
     c = torch.linspace(0, 99, 991)
     best = min(c, key=lambda v: float(masked_l1(torch.full_like(t, float(v)), t, torch.ones_like(t), 3.0)))
     assert 72.0 <= float(best) <= 76.0
+
+
+def test_init_weights_starts_an_rgbd_model_as_its_rgb_checkpoint() -> None:
+    import dataclasses
+
+    from services.mapper.model import dummy_inputs
+    from services.mapper.train import init_weights
+
+    torch.manual_seed(0)
+    rgb = build_model(make_config("lite", "full")).eval()
+    rgbd = build_model(make_config("lite", "full", depth=True)).eval()
+    init_weights(rgbd, rgb.cfg, rgb.state_dict())
+    x = dummy_inputs(rgbd.cfg, batch=2, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        a = rgb(**{k: v for k, v in x.items() if k != "depth"})
+        b = rgbd(**x)
+    for u, v in zip(a, b):
+        assert torch.allclose(u, v, atol=1e-5)
+    with pytest.raises(ValueError, match="beyond depth"):
+        init_weights(rgbd, dataclasses.replace(rgb.cfg, channels=16), rgb.state_dict())
