@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     store = MapStore(cfg.state_dir, cfg.weight_cap) if cfg.state_dir else None
     allowed = set(cfg.drones) if cfg.drones else None
-    with Service(cfg.runtime, configure_logging=True) as svc:
+    with Service(cfg.runtime, configure_logging=True, handle_signals=True) as svc:
         node = MapperNode(svc, core, backend, store, cfg.save_interval_s, allowed)
         n = node.restore()
         # Explicit per-drone prior files; a saved map that started from the same prior is kept.

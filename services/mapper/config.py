@@ -39,10 +39,10 @@ class MapperConfig:
     """Blending weight of one model observation."""
     weight_cap: float = 8.0
     """Largest blending weight of a cell (confidence = weight / weight_cap)."""
-    kp_floor: float = 0.0
+    kp_floor: float = 2.0
     """Keypoint floor in keypoint sigmas (docs/CONTRACTS.md): a window cell holding a keypoint is raised
     to at least its height minus kp_floor x sigma before blending; 0 = off."""
-    blend: str = "mean"
+    blend: str = "raise"
     """Blending rule (docs/CONTRACTS.md): mean (running weighted mean), raise (a cell the model raises
     takes the model's height at once, lowering is the running mean), replace (the model's output)."""
     state_dir: str = ""

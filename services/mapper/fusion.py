@@ -14,23 +14,32 @@ One mapping moment (:meth:`Fuser.step`):
    (:func:`services.mapper.window.window_footprint`) with the blending rule below, bump the map
    version and return the tile (bounding box of the changed cells).
 
-Blending rule (per global cell, documented in docs/CONTRACTS.md's mapper section). The default,
-``blend="mean"``, is the running weighted mean below. ``blend="replace"`` is the memory the model is
-trained with: a cell seen in the window takes the model's output ``m`` (weight, count and confidence
-are kept as below)::
+Blending rule (per global cell, documented in docs/CONTRACTS.md's mapper section). Before blending,
+with ``kp_floor`` > 0 (default 2), every window cell that holds a keypoint is raised to at least
+``z - kp_floor * sigma`` of its highest keypoint (:func:`keypoint_floor`: a surface point seen there
+bounds the column from below; sigma 1 m when the keypoints carry none). The default,
+``blend="raise"``, takes a model output ``m`` above the cell's height at once and averages one below
+it with the running weighted mean; ``blend="mean"`` averages both ways; ``blend="replace"`` is the
+memory the model is trained with: a cell seen in the window takes ``m``. Weight, count and confidence
+are kept as below in every rule::
 
     w   = weight of the cell      (0 for unknown, prior_weight * prior confidence for a known prior cell)
     a   = obs_weight              (weight of one model observation)
     h  <- m                              if the cell is unknown (w == 0 or h is NaN)
+    h  <- m                              if m > h and blend == "raise"
     h  <- h + (m - h) * a / (w + a)      otherwise (running weighted mean)
     w  <- min(w + a, weight_cap)
     n  <- n + 1                          (observation count)
     confidence = w / weight_cap          in [0, 1]
 
-The weight grows with every observation, so a well observed cell moves less at each moment
+The weight grows with every observation, so a well observed cell moves down less at each moment
 (noise averages out), but it is capped, so the newest observation always moves the cell by at least
-``a / (weight_cap + a)`` and the map still follows a changed scene. Cells the drone never saw keep the
-prior (height and confidence) untouched; cells unknown in the prior and never seen stay NaN.
+``a / (weight_cap + a)`` and the map still follows a changed scene. Raising at once is the
+navigation choice: a building the prior lacks must block the planner the first time the model sees
+it (with ``mean`` the prior's empty cell halves it), while a phantom building of the prior is worn
+down over a few moments. On the Table 3 episodes (README) ``raise`` with the keypoint floor flew
+best. Cells the drone never saw keep the prior (height and confidence) untouched; cells unknown in
+the prior and never seen stay NaN.
 """
 
 from __future__ import annotations
@@ -61,14 +70,14 @@ class FusionParams:
     """Weight of one model observation."""
     weight_cap: float = 8.0
     """Largest weight a cell reaches; the newest observation always counts at least obs/(cap+obs)."""
-    kp_floor: float = 0.0
+    kp_floor: float = 2.0
     """Keypoint floor, in keypoint sigmas; > 0: before blending, every window cell holding a keypoint is
     raised to at least the keypoint's height minus ``kp_floor`` times its sigma (1 m when not given): a
     surface point seen there bounds its column from below. 0 = off (the model's output as it is)."""
-    blend: str = "mean"
-    """``mean``: running weighted mean (rule above, the default); ``replace``: a cell seen in the window
-    takes the model's output (the memory the model is trained with: M^r of one moment is the map of
-    the next). On the Table 3 episodes ``mean`` flew better (18 of 45 successes against 13)."""
+    blend: str = "raise"
+    """``raise`` (the default): a higher model output is taken at once, a lower one averaged in with the
+    running weighted mean; ``mean``: running weighted mean both ways; ``replace``: a cell seen in the
+    window takes the model's output (the memory the model is trained with)."""
 
     def __post_init__(self) -> None:
         if self.blend not in BLENDS:

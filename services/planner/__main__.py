@@ -20,7 +20,7 @@ from services.runtime.service import Service
 def main(argv: list[str] | None = None) -> int:
     cfg = parse_config(PlannerConfig, argv, prog="vgf-planner", description="D* Lite planner service")
     warm_up()  # load (or compile) the numba code before the first message, not on it
-    with Service(cfg.runtime, configure_logging=True) as svc:
+    with Service(cfg.runtime, configure_logging=True, handle_signals=True) as svc:
         PlannerNode(svc, cfg)
         print(f"ready {svc.status_key}", flush=True)
         svc.run()

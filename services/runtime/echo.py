@@ -42,7 +42,7 @@ def echo_handler(out_key: str):
 
 def main(argv: list[str] | None = None) -> int:
     cfg = parse_config(EchoConfig, argv, prog="vgf echo")
-    with Service(cfg.runtime, configure_logging=True) as svc:
+    with Service(cfg.runtime, configure_logging=True, handle_signals=True) as svc:
         if cfg.raw:
             svc.subscribe(cfg.in_key, None, lambda data: svc.publish_raw(cfg.out_key, data))
         else:

@@ -106,7 +106,11 @@ class Service(BaseBus):
         session: zenoh.Session | None = None,
         *,
         configure_logging: bool = False,
+        handle_signals: bool = False,
     ) -> None:
+        """``handle_signals``: install the SIGINT / SIGTERM handlers of :meth:`run` now, before the
+        liveliness token is declared (main thread only), so that a signal sent as soon as the service
+        shows alive stops it cleanly even before :meth:`run` (restored at :meth:`close`)."""
         super().__init__(cfg.service, cfg.instance, cfg.drone_id)
         if configure_logging:
             setup_logging(cfg.service, cfg.drone_id, cfg.log_level)
@@ -122,6 +126,9 @@ class Service(BaseBus):
         self._threads: list[threading.Thread] = []
         self.status_key = status_key(cfg.service, cfg.instance)
         self.alive_key = alive_key(cfg.service, cfg.instance)
+        self._previous_signals: dict[signal.Signals, Any] = {}
+        if handle_signals:
+            self._install_signals()
         try:
             self._queryables.append(
                 self.session.declare_queryable(
@@ -261,24 +268,31 @@ class Service(BaseBus):
         """Block until :meth:`stop` (True) or ``timeout`` (False)."""
         return self._stop.wait(timeout)
 
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        self.log.info("signal %d: shutting down", signum)
+        self._stop.set()
+
+    def _install_signals(self) -> None:
+        if self._previous_signals or threading.current_thread() is not threading.main_thread():
+            return
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous_signals[sig] = signal.signal(sig, self._on_signal)
+
+    def _restore_signals(self) -> None:
+        previous, self._previous_signals = self._previous_signals, {}
+        if threading.current_thread() is threading.main_thread():
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
     def run(self, install_signals: bool = True) -> None:
         """Block until SIGINT / SIGTERM or :meth:`stop`, then :meth:`close`."""
-        previous: dict[signal.Signals, Any] = {}
-
-        def on_signal(signum: int, frame: FrameType | None) -> None:
-            self.log.info("signal %d: shutting down", signum)
-            self._stop.set()
-
-        if install_signals and threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                previous[sig] = signal.signal(sig, on_signal)
+        if install_signals:
+            self._install_signals()
         try:
             while not self._stop.wait(0.2):
                 pass
         finally:
             self.close()
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
 
     def close(self) -> None:
         """Undeclare everything and close the session (idempotent). Returns within about 1 s."""
@@ -309,6 +323,7 @@ class Service(BaseBus):
         for th in threads:
             if th is not threading.current_thread():
                 th.join(max(0.0, deadline - time.monotonic()))
+        self._restore_signals()
         self.log.info("closed")
 
     def _ensure_open(self) -> None:

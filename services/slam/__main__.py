@@ -20,7 +20,7 @@ def run(argv: list[str] | None = None) -> int:
     cfg = parse_config(
         SlamNodeConfig, argv, prog="vgf-slam run", description="SLAM keypoints from camera frames"
     )
-    with Service(cfg.runtime, configure_logging=True) as svc:
+    with Service(cfg.runtime, configure_logging=True, handle_signals=True) as svc:
         SlamNode(svc, cfg)
         print(f"ready {svc.status_key}", flush=True)
         svc.run()

@@ -155,7 +155,7 @@ def test_replace_blending_takes_the_model_output_and_keeps_the_rest():
 
 def test_blending_rule_unknown_takes_observation_known_averages():
     m = _prior(value=4.0)
-    p = FusionParams(window=SPEC, prior_weight=1.0, obs_weight=1.0, weight_cap=3.0)  # blend="mean"
+    p = FusionParams(window=SPEC, prior_weight=1.0, obs_weight=1.0, weight_cap=3.0, blend="mean")
     f = Fuser(m, p, n_keypoints=N)
     b = ConstBackend(10.0)
     pose = (20.0, 20.0, 0.0)

@@ -111,7 +111,7 @@ def test_two_drones_get_their_own_tiles_and_maps():
     np.testing.assert_array_equal(t.heights, m.heights[t.row0 : t.row0 + h, t.col0 : t.col0 + w])
     assert (t.grid_rows, t.grid_cols, t.res) == (40, 40, 2.0)
     rows, cols, _, _ = window_footprint(m.shape, m.origin, m.res, (40.0, 40.0), 0.0, SPEC)
-    np.testing.assert_allclose(m.heights[rows, cols], (5.0 + 10.0) / 2)  # prior weight 1, obs weight 1
+    np.testing.assert_allclose(m.heights[rows, cols], 10.0)  # blend "raise": a higher output at once
     # the keypoints reached the model in window coordinates
     kp_in = backend.seen[-1]["keypoints"][0]
     np.testing.assert_allclose(kp_in[0], [SPEC.size / 2, 2.0, 6.0], atol=1e-5)

@@ -149,3 +149,24 @@ def test_wait_matching_is_false_without_a_subscriber(router):
         t0 = time.monotonic()
         assert svc.wait_matching("vgf/nobody/listens/here", timeout=0.3) is False
         assert time.monotonic() - t0 >= 0.3
+
+
+def test_a_signal_before_run_stops_a_service_that_handles_signals(router):
+    """With handle_signals the SIGTERM handler is in place before the liveliness token shows the service
+    alive: a launcher's SIGTERM that comes before run() sets the stop flag (run returns at once) instead
+    of killing the process; close() puts the previous handler back."""
+    import os
+    import signal
+
+    before = signal.getsignal(signal.SIGTERM)
+    svc = Service(client_config(router, "tester", "sig1"), handle_signals=True)
+    try:
+        assert signal.getsignal(signal.SIGTERM) != before
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert wait_until(lambda: svc.stopping, 5.0)
+        t0 = time.monotonic()
+        svc.run()
+        assert time.monotonic() - t0 < 3.0
+    finally:
+        svc.close()
+    assert signal.getsignal(signal.SIGTERM) == before
