@@ -52,7 +52,7 @@ ROW_KEYS = ("method", "style", "altitude", "episodes", "success", "collisions", 
 
 
 def plan_tasks(
-    styles, altitudes, episodes: int, cities: int, indoor: bool
+    styles, altitudes, episodes: int, cities: int, indoor: bool, city_seed_base: int = CITY_SEED_BASE
 ) -> list[tuple[str, int, float, int]]:
     """``(style, city_seed, altitude, episode_seed)`` for every episode of the table."""
     tasks = []
@@ -60,10 +60,10 @@ def plan_tasks(
         alts = (INDOOR_ALTITUDE,) if style in simcity.INDOOR_STYLES else altitudes
         for alt in alts:
             for e in range(episodes):
-                tasks.append((style, CITY_SEED_BASE + e % max(cities, 1), float(alt), e))
+                tasks.append((style, city_seed_base + e % max(cities, 1), float(alt), e))
     if indoor and "indoor" not in styles:
         for e in range(episodes):
-            tasks.append(("indoor", CITY_SEED_BASE + e % max(cities, 1), INDOOR_ALTITUDE, e))
+            tasks.append(("indoor", city_seed_base + e % max(cities, 1), INDOOR_ALTITUDE, e))
     return tasks
 
 
@@ -226,6 +226,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--episodes", type=int, default=10, help="episodes per style and altitude")
     p.add_argument("--cities", type=int, default=5, help="generated cities per style")
+    p.add_argument(
+        "--city-seed-base",
+        type=int,
+        default=CITY_SEED_BASE,
+        help="seed of the first city of each style (seeds base .. base + cities - 1); another base gives\n"
+        "episodes in cities no earlier run looked at",
+    )
     p.add_argument("--methods", nargs="+", default=list(E.METHODS), choices=E.METHODS)
     p.add_argument("--disturb", type=float, default=0.3, help="target share of wrong prior cells")
     p.add_argument("--size-m", type=float, default=None, help="side of the outdoor cities (default 1024 m)")
@@ -295,7 +302,14 @@ def main(argv: list[str] | None = None) -> int:
                 skipped[m] = str(e)
                 continue
         methods.append(m)
-    tasks = plan_tasks(args.styles, args.altitudes, args.episodes, args.cities, indoor=False)
+    tasks = plan_tasks(
+        args.styles,
+        args.altitudes,
+        args.episodes,
+        args.cities,
+        indoor=False,
+        city_seed_base=args.city_seed_base,
+    )
     log.info("%d episodes x %d methods (%s)", len(tasks), len(methods), ", ".join(methods))
     t0 = time.perf_counter()
     ep_rows: list[dict] = []
@@ -329,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
         "indoor_altitude": INDOOR_ALTITUDE,
         "episodes_per_style_altitude": args.episodes,
         "cities_per_style": args.cities,
-        "city_seed_base": CITY_SEED_BASE,
+        "city_seed_base": args.city_seed_base,
         "disturb_share": args.disturb,
         "size_m": args.size_m,
         "keypoints": args.keypoints,

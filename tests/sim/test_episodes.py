@@ -241,3 +241,13 @@ def test_navigate_cli_writes_table_csv_and_json(tmp_path):
     assert "| true_map | 100% (n=2)" in (out / "table3.md").read_text()
     assert (out / "episodes.csv").read_text().count("\n") == 1 + 4
     assert doc["config"]["methods"] == ["true_map", "prior"]
+    assert doc["config"]["city_seed_base"] == navigate.CITY_SEED_BASE
+    assert doc["config"]["fusion"] == {"blend": "raise", "kp_floor": 2.0}
+
+
+def test_plan_tasks_city_seed_base_moves_every_city():
+    a = navigate.plan_tasks(["sprawl_blocks"], [20.0], 4, 2, indoor=True)
+    b = navigate.plan_tasks(["sprawl_blocks"], [20.0], 4, 2, indoor=True, city_seed_base=9100)
+    assert [t[1] for t in a] == [9000, 9001, 9000, 9001] * 2
+    assert [t[1] for t in b] == [9100, 9101, 9100, 9101] * 2
+    assert [(t[0], t[2], t[3]) for t in a] == [(t[0], t[2], t[3]) for t in b]
