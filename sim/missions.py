@@ -23,7 +23,10 @@ import zlib
 
 import numpy as np
 
+from services.planner.core import PlannerCore
+from sim import episodes as E
 from sim.city import City
+from sim.drone import Body, Kinematics, PathFollower
 from sim.flight import (
     FPS,
     INDOOR_ALTITUDE,
@@ -60,10 +63,6 @@ def mission_flight(
     Raises:
         FlightError: no mission of ``n_frames`` free frames found in ``max_tries`` draws.
     """
-    from services.planner.core import PlannerCore
-    from sim import episodes as E
-    from sim.drone import Body, Kinematics, PathFollower
-
     rng = np.random.default_rng(
         [int(seed) & 0xFFFFFFFF, zlib.crc32(city.style.encode()), int(city.seed) & 0xFFFFFFFF, 0x3155]
     )

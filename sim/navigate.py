@@ -83,10 +83,7 @@ def _get_city(style: str, seed: int, size_m: float | None) -> simcity.City:
 def _get_method(name: str, opts: dict) -> E.MappingMethod:
     if name not in _METHODS:
         model = opts.get("model_rgbd") if name == "vgf_rgbd" else opts.get("model_rgb")
-        fusion = {
-            "blend": opts.get("blend", DEFAULT_FUSION.blend),
-            "kp_floor": opts.get("kp_floor", DEFAULT_FUSION.kp_floor),
-        }
+        fusion = {"blend": opts["blend"], "kp_floor": opts["kp_floor"]}
         _METHODS[name] = E.make_method(name, models_dir=opts["models_dir"], model=model, fusion=fusion)
     return _METHODS[name]
 

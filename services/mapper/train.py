@@ -354,7 +354,7 @@ def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
     torch.manual_seed(args.seed)  # identical initial weights on every rank
     model = build_model(cfg).to(device)
     train_paths = D.list_shards(args.data, "train")
-    for extra in getattr(args, "extra_train", None) or []:
+    for extra in args.extra_train:
         more = D.list_shards(extra, "train")
         if not more:
             raise FileNotFoundError(f"no training shards in {extra}/train")
@@ -370,7 +370,7 @@ def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
         opt = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     start_epoch, step, skip = 0, 0, 0
     ck_path = out / "last.pt"
-    init = getattr(args, "init", None)
+    init = args.init
     if init and not (args.resume and ck_path.exists()):
         ck = torch.load(init, map_location=device, weights_only=False)
         init_weights(model, ModelConfig.from_dict(ck["config"]), ck["model"], str(init))
@@ -454,7 +454,7 @@ def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
             batch = to_device(batch, device)
             hout, hc, _ = runner(batch)
             T = hout.shape[1]
-            uw = float(getattr(args, "under_weight", 1.0))
+            uw = float(args.under_weight)
             loss = sequence_loss(hout, hc, batch, args.coarse_weight, uw)
             with torch.no_grad():  # the logged train_l1 is the plain L1 whatever the training loss
                 l1 = loss if uw == 1.0 else sequence_loss(hout, hc, batch, args.coarse_weight)

@@ -14,6 +14,9 @@ from services.mapper.train import Rollout, carry_memory, load_model, main, seque
 
 torch.set_num_threads(1)
 
+FAST = ["--optim", "adam", "--batch-size", "2", "--no-progress", "--log-every", "1"]
+"""vgf-train options of the small CLI runs below."""
+
 
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory):
@@ -81,13 +84,7 @@ def test_cli_run_resume_and_outputs(synth, tmp_path) -> None:
         str(synth),
         "--out",
         str(out),
-        "--optim",
-        "adam",
-        "--batch-size",
-        "2",
-        "--no-progress",
-        "--log-every",
-        "1",
+        *FAST,
         "--max-val-seqs",
         "2",
         "--variant",
@@ -154,17 +151,7 @@ def test_ddp_two_gloo_processes(synth, tmp_path) -> None:
 def test_init_and_extra_train(synth, tmp_path) -> None:
     """--init starts from a checkpoint's weights (lr 0 keeps them), --extra-train adds a dataset's
     train shards (twice the steps), and a checkpoint of another model config is refused."""
-    base = [
-        "--optim",
-        "adam",
-        "--batch-size",
-        "2",
-        "--no-progress",
-        "--log-every",
-        "1",
-        "--max-val-seqs",
-        "1",
-    ]
+    base = [*FAST, "--max-val-seqs", "1"]
     first = tmp_path / "first"
     assert (
         main(["--data", str(synth), "--out", str(first), "--epochs", "1", "--variant", "fusion"] + base) == 0

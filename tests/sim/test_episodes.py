@@ -20,19 +20,18 @@ ALT = 20.0
 WALL = (70.0, 80.0, 16.0, 80.0, 40.0)  # a 40 m wall across the direct line, gaps north and south
 
 
-def wall_episode(prior_kind: str = "deleted"):
-    """A 160 m x 96 m scene; the start and goal are on either side of the wall."""
-    city = box_city(160.0, 96.0, [WALL])
+START, GOAL = (21.0, 49.0), (141.0, 49.0)
+
+
+def scene_episode(city, prior: np.ndarray) -> E.Episode:
+    """An episode from START to GOAL at ALT on a synthetic ``city`` with a given ``prior``."""
     true = city.height_map()
-    prior = np.zeros_like(true) if prior_kind == "deleted" else true.copy()
     cm = E.costmap_for(False, ALT)
-    start, goal = (21.0, 49.0), (141.0, 49.0)
     pl = PlannerCore(cm)
     pl.set_map(E.map_msg(0.0, 0.0, 2.0, true))
-    pl.set_goal(*goal)
-    pl.set_pose(*start)
-    shortest = pl.plan().cost
-    ep = E.Episode(
+    pl.set_goal(*GOAL)
+    pl.set_pose(*START)
+    return E.Episode(
         style="test",
         city_seed=0,
         seed=0,
@@ -43,12 +42,19 @@ def wall_episode(prior_kind: str = "deleted"):
         true_map=true,
         prior=prior,
         prior_share=float(np.mean(np.abs(prior - true) > 1)),
-        start=start,
-        goal=goal,
-        shortest_m=float(shortest),
+        start=START,
+        goal=GOAL,
+        shortest_m=float(pl.plan().cost),
         costmap=cm,
     )
-    return city, ep
+
+
+def wall_episode(prior_kind: str = "deleted"):
+    """A 160 m x 96 m scene; the start and goal are on either side of the wall."""
+    city = box_city(160.0, 96.0, [WALL])
+    true = city.height_map()
+    prior = np.zeros_like(true) if prior_kind == "deleted" else true.copy()
+    return city, scene_episode(city, prior)
 
 
 def test_true_map_reaches_the_goal_along_the_shortest_path():
@@ -87,22 +93,7 @@ def test_depth_projection_carves_a_phantom_building():
     true = city.height_map()
     prior = true.copy()
     prior[20:28, 30:36] = 35.0  # a phantom building 60-72 m east, 40-56 m north
-    ep = E.Episode(
-        style="test",
-        city_seed=0,
-        seed=0,
-        altitude=ALT,
-        indoor=False,
-        origin=(0.0, 0.0),
-        res=2.0,
-        true_map=true,
-        prior=prior,
-        prior_share=0.0,
-        start=(21.0, 49.0),
-        goal=(141.0, 49.0),
-        shortest_m=120.0,
-        costmap=E.costmap_for(False, ALT),
-    )
+    ep = scene_episode(city, prior)
     m = E.DepthProjection()
     m.reset(ep)
     sensor = E.Sensor(city, ep, E.RunConfig(), E.WindowSpec(20, 2.0))

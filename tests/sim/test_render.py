@@ -3,8 +3,10 @@ import pytest
 
 from sim import city as C
 from sim import render as R
+from tests.sim.scenes import box_city
 
-from .conftest import box_city
+BOX = (40.0, 50.0, 45.0, 55.0, 12.0)
+"""One 12 m box building, x 40-50 m, y 45-55 m, on a 100 m x 100 m ground."""
 
 
 def _analytic_depth(o, d, box):
@@ -32,8 +34,8 @@ def _analytic_depth(o, d, box):
     ],
 )
 def test_depth_exact_on_a_box(backend, eye, yaw, pitch):
-    box = (40.0, 50.0, 45.0, 55.0, 12.0)
-    city = box_city(box)
+    box = BOX
+    city = box_city(100.0, 100.0, [box])
     T = R.camera_pose(*eye, yaw, pitch)
     K = R.camera_intrinsics(64, 48, 80.0)
     rgb, depth = R.render(city, T, K, 64, 48, backend=backend)
@@ -46,7 +48,7 @@ def test_depth_exact_on_a_box(backend, eye, yaw, pitch):
 
 
 def test_depth_is_z_along_the_optical_axis_and_projects_back():
-    city = box_city()
+    city = box_city(100.0, 100.0, [BOX])
     T = R.camera_pose(20.0, 50.0, 6.0, 0.0, 0.0)  # looking east at the box face x = 40
     K = R.camera_intrinsics(65, 65, 60.0)
     _, depth = R.render(city, T, K, 65, 65)
@@ -62,7 +64,7 @@ def test_depth_is_z_along_the_optical_axis_and_projects_back():
 
 
 def test_sky_is_inf_and_camera_pose_convention():
-    city = box_city()
+    city = box_city(100.0, 100.0, [BOX])
     T = R.camera_pose(5.0, 5.0, 5.0, np.pi / 4, -0.8)  # looking up
     K = R.camera_intrinsics(32, 32, 60.0)
     rgb, depth = R.render(city, T, K, 32, 32)
