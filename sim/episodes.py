@@ -47,6 +47,7 @@ import numpy as np
 from scipy import ndimage
 
 from proto import HeightMap, HeightMapTile
+from services.mapper.raycast import FreeSpace, ray_bounds
 from services.mapper.window import WindowSpec, world_to_window
 from services.planner.core import PlannerCore
 from services.planner.costmap import CostmapConfig, build_weights
@@ -58,7 +59,16 @@ from sim.drone import Body, Kinematics, PathFollower, wrap_angle
 log = logging.getLogger("vgf.sim.episodes")
 
 OUTCOMES = ("success", "collision", "timeout", "no_path")
-METHODS = ("true_map", "prior", "depth_true", "depth_noisy", "kp_fusion", "vgf_rgb", "vgf_rgbd")
+METHODS = (
+    "true_map",
+    "prior",
+    "depth_true",
+    "depth_noisy",
+    "kp_fusion",
+    "kp_carve",
+    "vgf_rgb",
+    "vgf_rgbd",
+)
 """Every mapping method of Table 3, in table order."""
 LEARNED = ("vgf_rgb", "vgf_rgbd")
 
@@ -150,8 +160,11 @@ class EpisodeError(RuntimeError):
     """No episode fits the request (e.g. no free connected start and goal)."""
 
 
-def costmap_for(indoor: bool, altitude: float) -> CostmapConfig:
-    return CostmapConfig(mode="indoor" if indoor else "outdoor", flight_altitude=float(altitude))
+def costmap_for(indoor: bool, altitude: float, standoff_m: float | None = None) -> CostmapConfig:
+    """The planner's costmap of an episode (``standoff_m`` None: the planner's default band)."""
+    return CostmapConfig(
+        mode="indoor" if indoor else "outdoor", flight_altitude=float(altitude), standoff_m=standoff_m
+    )
 
 
 def _rng(*parts) -> np.random.Generator:
@@ -167,6 +180,7 @@ def make_episode(
     tries: int = 200,
     require_prior_path: bool = True,
     prior: np.ndarray | None = None,
+    standoff_m: float | None = None,
 ) -> Episode:
     """Draw a start and a goal in ``city`` (deterministic in ``(city, seed, altitude, disturb_share)``).
 
@@ -174,7 +188,8 @@ def make_episode(
     distance within ``dist_m``, and the goal is reachable from the start in the true map and (with
     ``require_prior_path``, the default: a mission starts only when the map it has shows a way) in
     the prior. ``prior`` replaces the episode's own disturbance (:func:`city_disturb` with
-    ``disturb_share``) by a given float32 (H, W) map, e.g. a dataset sequence's prior.
+    ``disturb_share``) by a given float32 (H, W) map, e.g. a dataset sequence's prior. ``standoff_m``
+    sets the planner's standoff band (:class:`services.planner.costmap.CostmapConfig`; None: default).
 
     Raises:
         EpisodeError: nothing found in ``tries`` draws.
@@ -189,7 +204,7 @@ def make_episode(
         if prior.shape != true.shape:
             raise ValueError(f"prior shape {prior.shape} is not the city's map shape {true.shape}")
         share = simdisturb.wrong_share(prior, true)
-    cm = costmap_for(city.indoor, altitude)
+    cm = costmap_for(city.indoor, altitude, standoff_m)
     w_true = build_weights(true, res, cm)
     w_prior = build_weights(prior, res, cm)
     H, W = true.shape
@@ -389,54 +404,6 @@ class DepthNoise:
         return out
 
 
-def _depth_bounds_py(o, d, t, hit, rng_m, x0, y0, res, H, W, max_range, ceiling):
-    """Per-cell lower bounds ``L`` (highest hit) and upper bounds ``U`` (lowest free-space pass), flat
-    float64 ``(H*W,)``; -inf / +inf where a cell got none. ``d``: (R, 3) ray directions per unit z-depth,
-    ``t``: (R,) z-depths, ``hit``: (R,) usable hits, ``rng_m``: (R,) range of each hit (metres)."""
-    L = np.full(H * W, -np.inf)
-    U = np.full(H * W, np.inf)
-    step = res / 2.0
-    for k in range(d.shape[0]):
-        dx, dy, dz = d[k, 0], d[k, 1], d[k, 2]
-        n = math.sqrt(dx * dx + dy * dy + dz * dz)
-        if hit[k]:
-            # nudged 2 cm past the surface: a facade hit lies on the boundary of its cell, and must count
-            # for the cell behind it, not the free one in front
-            tk = t[k] + 0.02 / n
-            px, py, pz = o[0] + tk * dx, o[1] + tk * dy, o[2] + tk * dz
-            c = int(math.floor((px - x0) / res))
-            r = int(math.floor((py - y0) / res))
-            if 0 <= r < H and 0 <= c < W and pz < ceiling:
-                z = max(pz, 0.0)
-                if z > L[r * W + c]:
-                    L[r * W + c] = z
-            end = min(rng_m[k], max_range) - res
-        else:
-            end = max_range - res
-        s = step
-        while s < end:
-            qx = o[0] + s * dx / n
-            qy = o[1] + s * dy / n
-            qz = o[2] + s * dz / n
-            if qz < 0.0:
-                break
-            c = int(math.floor((qx - x0) / res))
-            r = int(math.floor((qy - y0) / res))
-            if 0 <= r < H and 0 <= c < W:
-                if qz < U[r * W + c]:
-                    U[r * W + c] = qz
-            s += step
-    return L, U
-
-
-try:
-    import numba
-
-    _depth_bounds = numba.njit(cache=True, nogil=True)(_depth_bounds_py)
-except Exception:  # pragma: no cover - numba is a dependency; keep a slow path anyway
-    _depth_bounds = _depth_bounds_py
-
-
 class DepthProjection(MappingMethod):
     """Project a depth image into the height map (non-learned, "depth projection" of Table 3).
 
@@ -501,7 +468,7 @@ class DepthProjection(MappingMethod):
         rng_m = np.where(np.isfinite(t), t * dn, np.inf)
         hit = np.isfinite(t) & (t > 0) & (rng_m <= self._range)
         H, W = self._b.shape
-        L, U = _depth_bounds(
+        L, U = ray_bounds(
             o, d, t, hit, rng_m, self._origin[0], self._origin[1], self._res, H, W, self._range, self._ceiling
         )
         # persistent lower bounds: a cell once hit keeps its highest hit until it has been seen free
@@ -529,16 +496,21 @@ class KeypointFusion(MappingMethod):
     """The non-learned fusion: each cell holding SLAM keypoints takes their median height (>= 0).
 
     The same rule as the Table 2 baseline (``services.mapper.evaluate.keypoint_raster``), written on the
-    global grid.
+    global grid. With ``carve_sigma`` (the ``kp_carve`` row) the map is first carved with the rays from
+    the camera to the keypoints (:func:`services.mapper.raycast.keypoint_carve`), as the mapper does.
     """
 
-    name = "kp_fusion"
     needs = frozenset({"keypoints"})
+
+    def __init__(self, carve_sigma: float | None = None) -> None:
+        self.carve_sigma = carve_sigma
+        self.name = "kp_fusion" if carve_sigma is None else "kp_carve"
 
     def reset(self, episode: Episode) -> None:
         self._b = episode.prior.copy()
         self._origin = episode.origin
         self._res = episode.res
+        self._free = FreeSpace(self._b.shape, self._origin, self._res)
 
     @property
     def belief(self) -> np.ndarray:
@@ -557,6 +529,12 @@ class KeypointFusion(MappingMethod):
         flat = r[ok] * W + c[ok]
         z = p[ok, 2]
         old = self._b.copy()
+        if self.carve_sigma is not None:
+            camera = np.asarray(obs.world_T_camera, dtype=np.float64)[:3, 3]
+            box = self._free.add(camera, p, obs.kp_sigma, self.carve_sigma)
+            if box is not None:
+                r0, r1, c0, c1 = box
+                np.minimum(self._b[r0:r1, c0:c1], self._free.bound(box), out=self._b[r0:r1, c0:c1])
         b = self._b.reshape(-1)
         for cell in np.unique(flat):
             b[cell] = max(float(np.median(z[flat == cell])), 0.0)
@@ -643,7 +621,10 @@ class VgfMethod(MappingMethod):
 
     def observe(self, obs: Observation) -> tuple[int, int, int, int] | None:
         assert obs.rgb is not None
-        res = self.fuser.step(self.backend, obs.pose, obs.rgb, obs.kp_world, obs.kp_sigma, obs.depth)
+        camera = np.asarray(obs.world_T_camera, dtype=np.float64)[:3, 3]
+        res = self.fuser.step(
+            self.backend, obs.pose, obs.rgb, obs.kp_world, obs.kp_sigma, obs.depth, camera=camera
+        )
         t = res.tile
         if t is None:
             return None
@@ -673,6 +654,10 @@ def make_method(
         return DepthProjection(DepthNoise())
     if name == "kp_fusion":
         return KeypointFusion()
+    if name == "kp_carve":
+        from services.mapper.fusion import FusionParams
+
+        return KeypointFusion(carve_sigma=FusionParams().carve_sigma)
     if name in LEARNED:
         path = Path(model) if model else find_model(models_dir, depth=name == "vgf_rgbd")
         if path is None or not path.is_file():

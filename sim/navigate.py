@@ -83,8 +83,9 @@ def _get_city(style: str, seed: int, size_m: float | None) -> simcity.City:
 def _get_method(name: str, opts: dict) -> E.MappingMethod:
     if name not in _METHODS:
         model = opts.get("model_rgbd") if name == "vgf_rgbd" else opts.get("model_rgb")
-        fusion = {"blend": opts["blend"], "kp_floor": opts["kp_floor"]}
-        _METHODS[name] = E.make_method(name, models_dir=opts["models_dir"], model=model, fusion=fusion)
+        _METHODS[name] = E.make_method(
+            name, models_dir=opts["models_dir"], model=model, fusion=opts["fusion"]
+        )
     return _METHODS[name]
 
 
@@ -93,7 +94,7 @@ def run_task(task: tuple[str, int, float, int], methods: list[str], opts: dict) 
     style, city_seed, alt, seed = task
     city = _get_city(style, city_seed, opts["size_m"])
     try:
-        ep = E.make_episode(city, seed, alt, disturb_share=opts["disturb"])
+        ep = E.make_episode(city, seed, alt, disturb_share=opts["disturb"], standoff_m=opts["standoff"])
     except E.EpisodeError as e:
         log.warning("skipping %s: %s", task, e)
         return [
@@ -251,6 +252,25 @@ def build_parser() -> argparse.ArgumentParser:
         default=DEFAULT_FUSION.kp_floor,
         help="keypoint floor of the learned methods in keypoint sigmas (FusionParams.kp_floor; 0 = off)",
     )
+    p.add_argument(
+        "--carve-sigma",
+        type=float,
+        default=DEFAULT_FUSION.carve_sigma,
+        help="free-space carving of the learned methods: a keypoint's ray counts as free up to this many "
+        "sigmas short of the point (FusionParams.carve_sigma)",
+    )
+    p.add_argument(
+        "--no-carve",
+        action="store_true",
+        help="no free-space carving in the learned methods (FusionParams.carve = False)",
+    )
+    p.add_argument(
+        "--standoff",
+        type=float,
+        default=None,
+        metavar="M",
+        help="the planner's standoff band, metres (CostmapConfig.standoff_m; default 6 outdoors, 0 indoors)",
+    )
     p.add_argument("--models-dir", default="models")
     p.add_argument("--model-rgb", default=None, help="ONNX file for vgf_rgb (default: found in --models-dir)")
     p.add_argument("--model-rgbd", default=None, help="ONNX file for vgf_rgbd")
@@ -280,6 +300,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"unknown style {s!r}; choose from {simcity.STYLES}", file=sys.stderr)
             return 2
     methods, skipped = [], {}
+    fusion = {
+        "blend": args.blend,
+        "kp_floor": args.kp_floor,
+        "carve": not args.no_carve,
+        "carve_sigma": args.carve_sigma,
+    }
     opts = {
         "models_dir": args.models_dir,
         "model_rgb": args.model_rgb,
@@ -287,8 +313,8 @@ def main(argv: list[str] | None = None) -> int:
         "size_m": args.size_m,
         "disturb": args.disturb,
         "keypoints": args.keypoints,
-        "blend": args.blend,
-        "kp_floor": args.kp_floor,
+        "fusion": fusion,
+        "standoff": args.standoff,
     }
     for m in args.methods:
         if m in E.LEARNED:
@@ -344,7 +370,11 @@ def main(argv: list[str] | None = None) -> int:
         "disturb_share": args.disturb,
         "size_m": args.size_m,
         "keypoints": args.keypoints,
-        "fusion": {"blend": args.blend, "kp_floor": args.kp_floor},
+        "fusion": fusion,
+        "standoff_m": {
+            "outdoor": E.costmap_for(False, 20.0, args.standoff).standoff,
+            "indoor": E.costmap_for(True, INDOOR_ALTITUDE, args.standoff).standoff,
+        },
         "methods": methods,
         "skipped": skipped,
         "models": {m: str(getattr(_METHODS.get(m), "path", "")) for m in methods if m in E.LEARNED},

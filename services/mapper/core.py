@@ -173,6 +173,8 @@ class Moment:
     """float (H, W) metres, RGB-D models only."""
     stamp: float = 0.0
     """Capture time of the frame, seconds."""
+    camera: np.ndarray | None = None
+    """float (3,) the camera centre in the world, metres (free-space carving; None: no carving)."""
 
 
 @dataclass
@@ -394,7 +396,13 @@ class MapperCore:
             assert st.fuser is not None
             try:
                 res = st.fuser.step(
-                    backend, moment.pose, moment.image, moment.kp_world, moment.kp_sigma, moment.depth
+                    backend,
+                    moment.pose,
+                    moment.image,
+                    moment.kp_world,
+                    moment.kp_sigma,
+                    moment.depth,
+                    camera=moment.camera,
                 )
             except (ValueError, RuntimeError) as e:
                 st.counters["step_errors"] += 1

@@ -12,7 +12,8 @@ One mapping moment (:meth:`Fuser.step`):
    state the paper carries; the map memory ``M^r_t`` is the global map itself, read back in 1.);
 5. write ``height_out`` back into every global cell whose centre lies in the window
    (:func:`services.mapper.window.window_footprint`) with the blending rule below, bump the map
-   version and return the tile (bounding box of the changed cells).
+   version;
+6. carve free space (below) and return the tile (bounding box of the changed cells).
 
 Blending rule (per global cell, documented in docs/CONTRACTS.md's mapper section). Before blending,
 with ``kp_floor`` > 0 (default 2), every window cell that holds a keypoint is raised to at least
@@ -40,6 +41,16 @@ it (with ``mean`` the prior's empty cell halves it), while a phantom building of
 down over a few moments. On the Table 3 episodes (README) ``raise`` with the keypoint floor flew
 best. Cells the drone never saw keep the prior (height and confidence) untouched; cells unknown in
 the prior and never seen stay NaN.
+
+Free-space carving (``carve``, default on; needs the camera centre): the ray from the camera to a
+keypoint crossed free space, up to ``carve_sigma`` of the keypoint's sigmas short of it (triangulation
+is least sure along the ray). :class:`services.mapper.raycast.FreeSpace` keeps, per cell, the lowest
+height a ray passed over it, over all moments; after blending a cell is lowered to the highest such
+evidence of its 3 x 3 neighbourhood when it is higher, never below the keypoint floor of a keypoint it
+holds. The neighbourhood rule is what makes it safe: a single ray proves free only the strip of a cell
+it crossed, and a 2 m cell on a building's edge is half street, half roof. The model sometimes raises
+a roof next to the drone to a wall (a hallucinated obstacle closes the street at 10 m); carving takes
+it down again once keypoint rays have passed over it, which a real wall never lets them do.
 """
 
 from __future__ import annotations
@@ -52,6 +63,7 @@ import cv2
 import numpy as np
 
 from services.mapper.backends import IMAGE_SIZE, Backend
+from services.mapper.raycast import FreeSpace
 from services.mapper.window import WindowSpec, cut_window, window_footprint, world_to_window
 
 BLENDS = ("mean", "raise", "replace")
@@ -74,6 +86,12 @@ class FusionParams:
     """Keypoint floor, in keypoint sigmas; > 0: before blending, every window cell holding a keypoint is
     raised to at least the keypoint's height minus ``kp_floor`` times its sigma (1 m when not given): a
     surface point seen there bounds its column from below. 0 = off (the model's output as it is)."""
+    carve: bool = True
+    """Free-space carving (module docstring): after blending, a cell that a ray from the camera to one of
+    the moment's keypoints passed over at height ``z`` is lowered to ``z`` when it is higher (needs the
+    camera centre: :meth:`Fuser.step`'s ``camera``)."""
+    carve_sigma: float = 3.0
+    """A keypoint's ray is taken as free up to ``carve_sigma`` of its sigmas short of the point."""
     blend: str = "raise"
     """``raise`` (the default): a higher model output is taken at once, a lower one averaged in with the
     running weighted mean; ``mean``: running weighted mean both ways; ``replace``: a cell seen in the
@@ -82,7 +100,7 @@ class FusionParams:
     def __post_init__(self) -> None:
         if self.blend not in BLENDS:
             raise ValueError(f"FusionParams.blend must be one of {BLENDS}, got {self.blend!r}")
-        for name in ("prior_weight", "obs_weight", "weight_cap", "kp_floor"):
+        for name in ("prior_weight", "obs_weight", "weight_cap", "kp_floor", "carve_sigma"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"FusionParams.{name} must be a finite number >= 0, got {v!r}")
@@ -422,10 +440,13 @@ class Fuser:
         self.offset = np.zeros(3, np.float32)
         """``offset_out`` of the previous moment, fed as the next ``offset_in``."""
         self.moments = 0
+        self.free: FreeSpace | None = None
+        """Free-space evidence of the keypoint rays so far (carving); made at the first carve."""
 
     def reset_state(self) -> None:
-        """Forget the carried keypoint offset (new prior, restarted drone)."""
+        """Forget the carried keypoint offset and the free-space evidence (new prior, restarted drone)."""
         self.offset = np.zeros(3, np.float32)
+        self.free = None
 
     def set_map(self, gmap: GridMap) -> None:
         self.map = gmap
@@ -516,18 +537,67 @@ class Fuser:
         m.weight[rows, cols] = np.minimum(np.where(unknown, 0, w) + a, np.float32(p.weight_cap))
         m.count[rows, cols] += 1
         m.version += 1
-        r0, r1 = int(rows.min()), int(rows.max()) + 1
-        c0, c1 = int(cols.min()), int(cols.max()) + 1
+        return self.tile(int(rows.min()), int(rows.max()) + 1, int(cols.min()), int(cols.max()) + 1)
+
+    def tile(self, r0: int, r1: int, c0: int, c1: int) -> Tile:
+        """Rows ``r0:r1``, cols ``c0:c1`` of the map as a :class:`Tile` (copies) at the current version."""
+        m = self.map
         return Tile(
             r0=r0,
             c0=c0,
             heights=m.heights[r0:r1, c0:c1].copy(),
-            confidence=np.clip(m.weight[r0:r1, c0:c1] / np.float32(p.weight_cap), 0, 1).astype(np.float32),
+            confidence=np.clip(m.weight[r0:r1, c0:c1] / np.float32(self.params.weight_cap), 0, 1).astype(
+                np.float32
+            ),
             version=m.version,
             origin=m.origin,
             res=m.res,
             map_shape=m.shape,
         )
+
+    def carve(
+        self,
+        camera: np.ndarray,
+        kp_world: np.ndarray,
+        kp_sigma: np.ndarray | None = None,
+        bump: bool = True,
+    ) -> tuple[int, int, int, int] | None:
+        """Free-space carving of the global map (module docstring); ``(r0, r1, c0, c1)`` of the lowered
+        cells, or None when none changed. Bumps the version when it changes the map and ``bump`` (a
+        moment whose write-back bumped it already counts once).
+
+        Args:
+            camera: (3,) camera centre in the world, metres.
+            kp_world: (M, 3) the moment's keypoints; kp_sigma: (M,) their sigmas (1 m when None).
+        """
+        p, m = self.params, self.map
+        if self.free is None or self.free.shape != m.shape:
+            self.free = FreeSpace(m.shape, m.origin, m.res)
+        pts = np.asarray(kp_world, dtype=np.float64).reshape(-1, 3)
+        box = self.free.add(camera, pts, kp_sigma, p.carve_sigma)
+        if box is None:
+            return None
+        r0, r1, c0, c1 = box
+        h = m.heights[r0:r1, c0:c1]
+        new = self.free.bound(box)
+        if p.kp_floor > 0:  # a cell holding a keypoint keeps its floor (evidence of a surface wins)
+            sig = np.ones(len(pts)) if kp_sigma is None else np.asarray(kp_sigma, np.float64).reshape(-1)
+            lb = pts[:, 2] - p.kp_floor * sig
+            c = np.floor((pts[:, 0] - m.origin[0]) / m.res) - c0
+            r = np.floor((pts[:, 1] - m.origin[1]) / m.res) - r0
+            ok = np.isfinite(lb) & np.isfinite(r) & np.isfinite(c) & (lb > 0)
+            ok &= (r >= 0) & (r < r1 - r0) & (c >= 0) & (c < c1 - c0)
+            floor = np.full(h.shape, -np.inf)
+            np.maximum.at(floor, (r[ok].astype(np.int64), c[ok].astype(np.int64)), lb[ok])
+            new = np.maximum(new, floor).astype(np.float32)
+        cut = np.isfinite(h) & (h > new)
+        if not cut.any():
+            return None
+        h[cut] = new[cut]
+        if bump:
+            m.version += 1
+        rr, cc = np.nonzero(cut)
+        return r0 + int(rr.min()), r0 + int(rr.max()) + 1, c0 + int(cc.min()), c0 + int(cc.max()) + 1
 
     def step(
         self,
@@ -537,8 +607,11 @@ class Fuser:
         kp_world: np.ndarray | None,
         kp_sigma: np.ndarray | None = None,
         depth: np.ndarray | None = None,
+        camera: np.ndarray | None = None,
     ) -> StepResult:
-        """One whole mapping moment: cut, model, write back (see the module docstring)."""
+        """One whole mapping moment: cut, model, write back, carve (see the module docstring).
+
+        ``camera`` is the camera centre in the world (x, y, z metres); without it nothing is carved."""
         t0 = time.perf_counter()
         inputs, win, n_used = self.prepare(pose, image, kp_world, kp_sigma, depth)
         t1 = time.perf_counter()
@@ -550,6 +623,18 @@ class Fuser:
                 refined, pose, kp_world, kp_sigma, self.params.window, self.params.kp_floor
             )
         tile = self.write_back(pose, refined, out["offset_out"][0])
+        if self.params.carve and camera is not None and kp_world is not None and len(kp_world):
+            box = self.carve(camera, kp_world, kp_sigma, bump=tile is None)
+            if box is not None:
+                if tile is not None:
+                    th, tw = tile.heights.shape
+                    box = (
+                        min(box[0], tile.r0),
+                        max(box[1], tile.r0 + th),
+                        min(box[2], tile.c0),
+                        max(box[3], tile.c0 + tw),
+                    )
+                tile = self.tile(*box)
         t3 = time.perf_counter()
         return StepResult(
             tile=tile,

@@ -105,6 +105,7 @@ def moment_of(frame: Frame, kp: Keypoints | None) -> Moment:
         kp_sigma=kp.sigma if kp is not None else None,
         depth=frame.depth,
         stamp=frame.stamp,
+        camera=np.asarray(frame.world_T_camera, dtype=np.float64)[:3, 3].copy(),
     )
 
 

@@ -2,8 +2,10 @@
 
 A cell is an obstacle where ``height + safety_clearance >= flight_altitude``; obstacles are inflated
 by the drone's radius (every cell whose centre is closer than the radius to an obstacle cell's square
-is blocked too). Unknown cells (NaN heights) are traversable at ``unknown_cost`` times the cost of a
-free cell, or obstacles when ``unknown_is_obstacle`` is set.
+is blocked too). Cells within ``standoff_m`` of the inflated obstacles cost ``1 + standoff_cost`` times
+more (outdoors: paths keep off the walls where the street allows). Unknown cells (NaN heights) are
+traversable at ``unknown_cost`` times the cost of a free cell, or obstacles when ``unknown_is_obstacle``
+is set.
 
 Two modes (DESIGN.md section 9, paper Table 3): ``outdoor`` flies at a fixed altitude of 10-30 m over
 the 2.5D city; ``indoor`` is 2D navigation at 0.5 m, where anything taller than 0.5 m minus the
@@ -20,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from services.planner.grid import BLOCKED, UNIT_WEIGHT
+from services.planner.grid import BLOCKED, MAX_WEIGHT, UNIT_WEIGHT
 
 OUTDOOR_ALTITUDE_RANGE = (10.0, 30.0)
 """Flight altitudes (m) of the paper's outdoor 3D experiments."""
@@ -42,6 +44,13 @@ class CostmapConfig:
     """Vertical margin (m) kept above obstacles; None picks 2.0 m outdoor, 0.1 m indoor."""
     drone_radius: float | None = None
     """Horizontal radius (m) by which obstacles are inflated; None picks 1.0 m outdoor, 0.3 m indoor."""
+    standoff_m: float | None = None
+    """Width (m) of the band around the inflated obstacles where a cell costs ``1 + standoff_cost``
+    times more; None picks 6.0 m outdoor, 0 indoor. Paths keep to the middle of a street when it costs
+    little, so a wall that the map has a cell or two wrong is not grazed (6 m was the best of 4, 6 and
+    8 m for VGF-Net on the validation-style episodes, README)."""
+    standoff_cost: float = 1.0
+    """Extra cost (>= 0) of a cell in the standoff band, in free-cell costs."""
     unknown_cost: float = 2.0
     """Cost multiplier (>= 1) of a cell whose height is unknown (NaN)."""
     unknown_is_obstacle: bool = False
@@ -61,6 +70,10 @@ class CostmapConfig:
             raise ValueError(f"safety_clearance: must be in [0, flight_altitude), got {self.clearance}")
         if not (math.isfinite(self.radius) and self.radius >= 0.0):
             raise ValueError(f"drone_radius: must be >= 0, got {self.radius}")
+        if not (math.isfinite(self.standoff) and self.standoff >= 0.0):
+            raise ValueError(f"standoff_m: must be >= 0, got {self.standoff}")
+        if not (math.isfinite(self.standoff_cost) and 0.0 <= self.standoff_cost <= MAX_UNKNOWN_COST):
+            raise ValueError(f"standoff_cost: must be in [0, {MAX_UNKNOWN_COST}], got {self.standoff_cost}")
         if not (math.isfinite(self.unknown_cost) and 1.0 <= self.unknown_cost <= MAX_UNKNOWN_COST):
             raise ValueError(f"unknown_cost: must be in [1, {MAX_UNKNOWN_COST}], got {self.unknown_cost}")
 
@@ -83,6 +96,11 @@ class CostmapConfig:
     def radius(self) -> float:
         """Drone radius in use, metres (1.0 outdoor, 0.3 indoor unless set)."""
         return self._pick(self.drone_radius, 1.0, 0.3)
+
+    @property
+    def standoff(self) -> float:
+        """Standoff band in use, metres (6.0 outdoor, 0 indoor unless set)."""
+        return self._pick(self.standoff_m, 6.0, 0.0)
 
     @property
     def unknown_weight(self) -> int:
@@ -133,13 +151,20 @@ def build_weights(heights: NDArray[np.floating], res: float, cfg: CostmapConfig)
         blocked = ndimage.binary_dilation(blocked, structure=kernel)
     weights = np.full(h.shape, UNIT_WEIGHT, dtype=np.int32)
     weights[~np.isfinite(h)] = cfg.unknown_weight
+    if cfg.standoff > 0 and cfg.standoff_cost > 0 and blocked.any():
+        band = ndimage.binary_dilation(blocked, structure=inflation_kernel(cfg.standoff, res)) & ~blocked
+        raised = np.round(weights[band] * (1.0 + cfg.standoff_cost))
+        weights[band] = np.minimum(raised, MAX_WEIGHT).astype(np.int32)
     weights[blocked] = BLOCKED
     return weights
 
 
 def inflation_margin(cfg: CostmapConfig, res: float) -> int:
-    """How many cells a height change can move the weights by (the kernel's half size)."""
-    return inflation_kernel(cfg.radius, res).shape[0] // 2
+    """How many cells a height change can move the weights by (the inflation and standoff reaches)."""
+    k = inflation_kernel(cfg.radius, res).shape[0] // 2
+    if cfg.standoff > 0 and cfg.standoff_cost > 0:
+        k += inflation_kernel(cfg.standoff, res).shape[0] // 2
+    return k
 
 
 def weights_window(

@@ -343,3 +343,56 @@ def test_keypoint_floor_raises_cells_holding_keypoints_only():
     f.step(ConstBackend(0.0), pose, IMG, kp[:1], sig[:1])
     r, c = int(21.0 // 2), int(25.0 // 2)
     assert m.heights[r, c] == pytest.approx(10.0) and m.heights[r, c + 1] == 0.0
+
+
+def test_carving_lowers_a_hallucinated_block_under_the_keypoint_rays():
+    # the model says 20 m across its whole window; ground keypoints 40 m east seen from 10 m up
+    pose = (4.0, 41.0, 0.0)
+    cam = np.array([4.0, 41.0, 10.0])
+    kp = np.array([[44.0, y, 0.0] for y in np.arange(37.0, 45.5, 0.5)])
+    sig = np.full(len(kp), 0.1)
+    spec = WindowSpec(size=20, cell=2.0)
+    runs = {}
+    for name, params, camera in (
+        ("carve", FusionParams(window=spec), cam),
+        ("off", FusionParams(window=spec, carve=False), cam),
+        ("no camera", FusionParams(window=spec), None),
+    ):
+        m = _prior(value=0.0)
+        f = Fuser(m, params, n_keypoints=N)
+        res = f.step(ConstBackend(20.0, w=20), pose, IMG, kp, sig, camera=camera)
+        runs[name] = (m.heights.copy(), res.tile)
+    hallucinated = runs["off"][0]
+    np.testing.assert_array_equal(runs["no camera"][0], hallucinated)
+    h, tile = runs["carve"]
+    assert hallucinated[20, 10] == 20.0
+    lowered = h < hallucinated
+    assert lowered.sum() >= 10
+    rows = np.flatnonzero(lowered.any(axis=1))
+    assert rows.min() >= 18 and rows.max() <= 22  # only under the fan of rays (y 37..45)
+    # each lowered cell is at most as high as the ray over it, give or take the 3 x 3 neighbourhood
+    r, c = np.nonzero(lowered)
+    x_far = 2.0 * c  # the ray descends 0.25 m per metre east, from 10 m over x = 4
+    assert np.all(h[r, c] <= 10.0 - 0.25 * (x_far - 4.0 - 2.0 * 2.0) + 1e-3)
+    assert np.all(h[r, c] >= 0.0)
+    # the tile covers every changed cell
+    assert tile.version == 1  # one moment, one version, carving or not
+    th, tw = tile.heights.shape
+    assert tile.r0 <= r.min() and r.max() < tile.r0 + th and tile.c0 <= c.min() and c.max() < tile.c0 + tw
+    np.testing.assert_array_equal(tile.heights, h[tile.r0 : tile.r0 + th, tile.c0 : tile.c0 + tw])
+
+
+def test_carving_keeps_the_keypoint_floor_and_the_evidence_resets_with_the_map():
+    spec = WindowSpec(size=20, cell=2.0)
+    m = _prior(value=0.0)
+    f = Fuser(m, FusionParams(window=spec, kp_floor=2.0), n_keypoints=N)
+    cam = np.array([4.0, 41.0, 10.0])
+    ground = [[44.0, y, 0.0] for y in np.arange(37.0, 45.5, 0.5)]
+    # a 9 m point inside the ray fan: its cell keeps 9 - 2 x 0.2 although rays pass lower beside it
+    kp = np.array([*ground, [30.5, 41.0, 9.0]])
+    sig = np.array([0.1] * len(ground) + [0.2])
+    f.step(ConstBackend(20.0, w=20), (4.0, 41.0, 0.0), IMG, kp, sig, camera=cam)
+    assert m.heights[20, 15] == pytest.approx(8.6)
+    assert f.free is not None and np.isfinite(f.free.evidence).any()
+    f.set_map(_prior(value=0.0))
+    assert f.free is None

@@ -10,7 +10,9 @@ from services.planner.grid import BLOCKED, UNIT_WEIGHT
 
 
 def test_obstacle_threshold_outdoor() -> None:
-    cfg = CostmapConfig(mode="outdoor", flight_altitude=20.0, safety_clearance=2.0, drone_radius=0.0)
+    cfg = CostmapConfig(
+        mode="outdoor", flight_altitude=20.0, safety_clearance=2.0, drone_radius=0.0, standoff_m=0.0
+    )
     heights = np.array([[0.0, 17.9, 18.0, 25.0]], dtype=np.float32)
     assert build_weights(heights, 2.0, cfg).tolist() == [[UNIT_WEIGHT, UNIT_WEIGHT, BLOCKED, BLOCKED]]
 
@@ -43,12 +45,33 @@ def test_zero_radius_blocks_only_the_cell() -> None:
     assert inflation_kernel(0.9, 2.0).sum() == 1  # 0.9 m < the 1 m to a neighbour's square
 
 
+def test_standoff_band_costs_more_next_to_obstacles_only() -> None:
+    heights = np.zeros((1, 11), dtype=np.float32)
+    heights[0, 5] = 30.0
+    heights[0, 0] = np.nan
+    cfg = CostmapConfig(flight_altitude=20.0, drone_radius=0.0, standoff_m=4.0, standoff_cost=1.0)
+    w = build_weights(heights, 2.0, cfg).tolist()[0]
+    # cells whose centre is within 4 m of the obstacle's square: 1 and 3 m away (two on each side)
+    assert w == [2000, 1000, 1000, 2000, 2000, BLOCKED, 2000, 2000, 1000, 1000, 1000]
+    # the band starts at the inflated obstacle and multiplies the unknown cost too
+    heights[0, 5], heights[0, 2] = 0.0, 30.0
+    w = build_weights(heights, 2.0, CostmapConfig(flight_altitude=20.0, drone_radius=1.5, standoff_m=2.0))
+    assert w.tolist()[0][:5] == [4000, BLOCKED, BLOCKED, BLOCKED, 2000]
+    assert CostmapConfig().standoff == 6.0 and CostmapConfig(mode="indoor").standoff == 0.0
+    with pytest.raises(ValueError, match="standoff_cost"):
+        CostmapConfig(standoff_cost=-1.0)
+    with pytest.raises(ValueError, match="standoff_m"):
+        CostmapConfig(standoff_m=float("nan"))
+
+
 def test_unknown_cells_cost_or_block() -> None:
     heights = np.zeros((5, 5), dtype=np.float32)
     heights[2, 2] = np.nan
     cost = build_weights(heights, 2.0, CostmapConfig(unknown_cost=2.5, drone_radius=1.5))
     assert cost[2, 2] == 2500 and (cost == BLOCKED).sum() == 0
-    block = build_weights(heights, 2.0, CostmapConfig(unknown_is_obstacle=True, drone_radius=1.5))
+    block = build_weights(
+        heights, 2.0, CostmapConfig(unknown_is_obstacle=True, drone_radius=1.5, standoff_m=0.0)
+    )
     assert block[2, 2] == BLOCKED and block[2, 3] == BLOCKED and block[0, 0] == UNIT_WEIGHT
 
 

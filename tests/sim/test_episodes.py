@@ -108,6 +108,29 @@ def test_depth_projection_carves_a_phantom_building():
     assert np.all(m.belief[:, :14] == prior[:, :14])  # behind the drone (x < 28 m) nothing changed
 
 
+def test_kp_carve_lowers_a_phantom_building_that_kp_fusion_keeps():
+    city = box_city(160.0, 96.0, [])
+    prior = city.height_map()
+    prior[20:28, 30:36] = 35.0  # a phantom building 60-72 m east, 40-56 m north
+    ep = scene_episode(city, prior)
+    from sim.drone import Body, Kinematics
+
+    beliefs = {}
+    for m in (E.KeypointFusion(), E.make_method("kp_carve")):
+        sensor = E.Sensor(city, ep, E.RunConfig(), E.WindowSpec(20, 2.0))  # the same keypoints for both
+        m.reset(ep)
+        for k, y in enumerate((44.0, 46.0, 48.0, 50.0, 52.0) * 2):
+            body = Body(40.0 + 2.0 * (k % 5), y, ALT, yaw=0.0)
+            obs = E.Observation(
+                k, k, body.pose(), ALT, body.camera(Kinematics(pitch=math.radians(30))), sensor.intr
+            )
+            m.observe(sensor.observe(obs, m.needs))
+        beliefs[m.name] = m.belief[20:28, 30:36]
+    freed = {name: int(np.sum(b + ep.costmap.clearance < ALT)) for name, b in beliefs.items()}
+    assert freed["kp_carve"] >= freed["kp_fusion"] + 8  # of 48 phantom cells (29 and 40 when written)
+    assert np.all(beliefs["kp_carve"] >= 0.0)
+
+
 def test_kp_fusion_takes_the_median_keypoint_height():
     city, ep = wall_episode()
     m = E.KeypointFusion()
@@ -233,7 +256,7 @@ def test_navigate_cli_writes_table_csv_and_json(tmp_path):
     assert (out / "episodes.csv").read_text().count("\n") == 1 + 4
     assert doc["config"]["methods"] == ["true_map", "prior"]
     assert doc["config"]["city_seed_base"] == navigate.CITY_SEED_BASE
-    assert doc["config"]["fusion"] == {"blend": "raise", "kp_floor": 2.0}
+    assert doc["config"]["fusion"] == {"blend": "raise", "kp_floor": 2.0, "carve": True, "carve_sigma": 3.0}
 
 
 def test_plan_tasks_city_seed_base_moves_every_city():

@@ -1,0 +1,177 @@
+"""Rays through a 2.5D grid: the surface each ray hit and the free space it passed through.
+
+Two users: the depth-projection baselines of the navigation episodes (:mod:`sim.episodes`, one ray per
+depth pixel) and the mapper's free-space carving (:func:`keypoint_carve`, one ray per SLAM keypoint,
+from the camera centre to the point).
+
+A ray that reached a point passed through free space on the way: every cell it crossed is lower than
+the ray's height there (in a 2.5D map a column is solid from the ground up to its height). The lowest
+such height over the rays is the cell's upper bound ``U``; the highest hit is its lower bound ``L``.
+:class:`FreeSpace` keeps the keypoint evidence of a map over the moments and turns it into bounds that
+hold for whole cells.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import ndimage
+
+
+def _ray_bounds_py(o, d, t, hit, rng_m, x0, y0, res, H, W, max_range, ceiling):
+    """Per-cell lower bounds ``L`` (highest hit) and upper bounds ``U`` (lowest free-space pass), flat
+    float64 ``(H*W,)``; -inf / +inf where a cell got none.
+
+    ``o``: (3,) ray origin; ``d``: (R, 3) ray directions per unit of ``t``; ``t``: (R,) the hit of ray k
+    is ``o + t[k] * d[k]``; ``hit``: (R,) usable hits; ``rng_m``: (R,) how far ray k is known free
+    (metres from ``o``). Samples every ``res / 2`` along each ray, stopping ``res`` before
+    ``min(rng_m, max_range)`` (``max_range`` for a ray without a hit) or below the ground; hits at or
+    above ``ceiling`` (an indoor ceiling) are not surfaces of the map."""
+    L = np.full(H * W, -np.inf)
+    U = np.full(H * W, np.inf)
+    step = res / 2.0
+    for k in range(d.shape[0]):
+        dx, dy, dz = d[k, 0], d[k, 1], d[k, 2]
+        n = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if n <= 0.0:
+            continue
+        if hit[k]:
+            # nudged 2 cm past the surface: a facade hit lies on the boundary of its cell, and must count
+            # for the cell behind it, not the free one in front
+            tk = t[k] + 0.02 / n
+            px, py, pz = o[0] + tk * dx, o[1] + tk * dy, o[2] + tk * dz
+            c = int(math.floor((px - x0) / res))
+            r = int(math.floor((py - y0) / res))
+            if 0 <= r < H and 0 <= c < W and pz < ceiling:
+                z = max(pz, 0.0)
+                if z > L[r * W + c]:
+                    L[r * W + c] = z
+            end = min(rng_m[k], max_range) - res
+        else:
+            end = max_range - res
+        if not end < 1e9:  # an unbounded ray (infinite range, NaN) is not sampled
+            continue
+        s = step
+        while s < end:
+            qx = o[0] + s * dx / n
+            qy = o[1] + s * dy / n
+            qz = o[2] + s * dz / n
+            if qz < 0.0:
+                break
+            c = int(math.floor((qx - x0) / res))
+            r = int(math.floor((qy - y0) / res))
+            if 0 <= r < H and 0 <= c < W:
+                if qz < U[r * W + c]:
+                    U[r * W + c] = qz
+            s += step
+    return L, U
+
+
+try:
+    import numba
+
+    ray_bounds = numba.njit(cache=True, nogil=True)(_ray_bounds_py)
+except Exception:  # pragma: no cover - numba is a dependency; keep a slow path anyway
+    ray_bounds = _ray_bounds_py
+
+
+def keypoint_carve(
+    camera: np.ndarray,
+    points: np.ndarray,
+    sigma: np.ndarray | None,
+    origin: tuple[float, float],
+    res: float,
+    shape: tuple[int, int],
+    n_sigma: float,
+    default_sigma: float = 1.0,
+) -> np.ndarray:
+    """Upper bounds (H, W) float64 from the rays camera -> keypoint (+inf where no ray passed).
+
+    Keypoint k is known only to ``sigma[k]`` along its ray (triangulation error is worst there), so
+    its ray is taken as free up to ``range - n_sigma * sigma`` and (:func:`ray_bounds`) sampled up to
+    ``res`` before that; a point closer than that carves nothing. Points or sigmas that are not finite
+    are skipped.
+    """
+    H, W = int(shape[0]), int(shape[1])
+    o = np.asarray(camera, dtype=np.float64).reshape(3)
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    sig = np.full(len(p), default_sigma) if sigma is None else np.asarray(sigma, np.float64).reshape(-1)
+    if sig.shape[0] != p.shape[0]:
+        raise ValueError(f"sigma has {sig.shape[0]} values for {p.shape[0]} keypoints")
+    if not np.isfinite(o).all():
+        raise ValueError(f"camera centre must be finite, got {o}")
+    ok = np.isfinite(p).all(axis=1) & np.isfinite(sig) & (sig >= 0)
+    d = p[ok] - o[None]
+    free = np.linalg.norm(d, axis=1) - n_sigma * sig[ok]
+    keep = free > res  # a ray known free for less than a cell carves nothing
+    d, free = d[keep], free[keep]
+    if d.shape[0] == 0:
+        return np.full((H, W), np.inf)
+    # every ray is a "hit": its sampling stops `res` before `free` (a ray without a hit would run to
+    # `max_range`, which is infinite here)
+    _, U = ray_bounds(
+        o,
+        np.ascontiguousarray(d),
+        np.ones(d.shape[0]),
+        np.ones(d.shape[0], dtype=np.bool_),
+        np.ascontiguousarray(free),
+        float(origin[0]),
+        float(origin[1]),
+        float(res),
+        H,
+        W,
+        np.inf,
+        np.inf,
+    )
+    return U.reshape(H, W)
+
+
+class FreeSpace:
+    """Free-space evidence of one map: the lowest height a keypoint ray passed over each cell, kept over
+    the moments (the scene is static), and the upper bound it gives a cell.
+
+    One ray is thin: it proves free only the strip of a cell it crossed, while a map cell's height is
+    that of the highest part of it (a cell on a building's edge is half street, half roof). A ray along
+    the street half would cut the roof. So a cell's bound is the *highest* evidence of its 3 x 3
+    neighbourhood (:meth:`bound`): a cell is lowered only once rays have passed low over it and over
+    every neighbour, which a cell beside a building never gets.
+
+    Args:
+        shape: the map's (H, W); origin, res: its grid.
+    """
+
+    def __init__(self, shape: tuple[int, int], origin: tuple[float, float], res: float) -> None:
+        self.shape = (int(shape[0]), int(shape[1]))
+        self.origin = (float(origin[0]), float(origin[1]))
+        self.res = float(res)
+        self.evidence = np.full(self.shape, np.inf, np.float32)
+        """float32 (H, W): the lowest ray height over each cell so far (+inf: no ray)."""
+
+    def add(
+        self, camera: np.ndarray, points: np.ndarray, sigma: np.ndarray | None, n_sigma: float
+    ) -> tuple[int, int, int, int] | None:
+        """Add one moment's rays (:func:`keypoint_carve`); the box ``(r0, r1, c0, c1)`` of the cells whose
+        :meth:`bound` may have changed (the new evidence grown by one cell), or None."""
+        U = keypoint_carve(camera, points, sigma, self.origin, self.res, self.shape, n_sigma)
+        rr, cc = np.nonzero(np.isfinite(U))
+        if rr.size == 0:
+            return None
+        np.minimum(self.evidence, U.astype(np.float32), out=self.evidence)
+        H, W = self.shape
+        return (
+            max(int(rr.min()) - 1, 0),
+            min(int(rr.max()) + 2, H),
+            max(int(cc.min()) - 1, 0),
+            min(int(cc.max()) + 2, W),
+        )
+
+    def bound(self, box: tuple[int, int, int, int]) -> np.ndarray:
+        """float32 upper bounds of the cells ``box`` (rows r0:r1, cols c0:c1): the highest evidence of
+        each cell's 3 x 3 neighbourhood (+inf where any of it has none, and off the map)."""
+        r0, r1, c0, c1 = box
+        H, W = self.shape
+        pad = np.full((r1 - r0 + 2, c1 - c0 + 2), np.inf, np.float32)
+        a0, a1, b0, b1 = max(r0 - 1, 0), min(r1 + 1, H), max(c0 - 1, 0), min(c1 + 1, W)
+        pad[a0 - (r0 - 1) : a1 - (r0 - 1), b0 - (c0 - 1) : b1 - (c0 - 1)] = self.evidence[a0:a1, b0:b1]
+        return ndimage.maximum_filter(pad, size=3, mode="constant", cval=np.inf)[1:-1, 1:-1]
