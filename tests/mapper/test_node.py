@@ -290,3 +290,30 @@ def test_main_without_a_model_exits_2(tmp_path, capsys):
 
     assert main(["--backend", "ort", "--model", str(tmp_path / "none.onnx")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_the_frames_camera_centre_reaches_the_carving():
+    from services.mapper.node import moment_of
+
+    f = frame("d1", 1, x=12.0, y=40.0)
+    np.testing.assert_allclose(moment_of(f, kps("d1", 1)).camera, [12.0, 40.0, 30.0])
+    # a model that says 20 m everywhere, ground keypoints 30 m ahead on a fan of rays from 30 m up
+    pts = np.array([[42.0, y, 0.0] for y in np.arange(24.0, 56.5, 0.5)], np.float32)
+    maps = {}
+    for carve in (True, False):
+        bus = FakeBus("mapper", "t")
+        core = MapperCore(FusionParams(window=SPEC, carve=carve), n_keypoints=6)
+        node = MapperNode(bus, core, ConstBackend(20.0, n=6, w=SPEC.size), clock=lambda: 100.0)
+        node.declare()
+        bus.inject(keys.prior_key("d1"), prior_msg("d1", 0.0))
+        bus.inject(keys.frame_key("d1"), f)
+        bus.inject(keys.keypoints_key("d1"), kps("d1", 1, pts))
+        assert node.process_pending() == 1
+        maps[carve] = core.drones["d1"].map.heights.copy()
+        tile = bus.messages(keys.update_key("d1"), HeightMapTile)[-1]
+        h, w = tile.heights.shape
+        np.testing.assert_array_equal(
+            tile.heights, maps[carve][tile.row0 : tile.row0 + h, tile.col0 : tile.col0 + w]
+        )
+    lowered = maps[True] < maps[False]
+    assert lowered.sum() >= 5 and np.all(maps[True][lowered] < 20.0)
