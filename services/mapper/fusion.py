@@ -298,6 +298,15 @@ class StepResult:
     write_ms: float
 
 
+def _union(
+    a: tuple[int, int, int, int] | None, b: tuple[int, int, int, int] | None
+) -> tuple[int, int, int, int] | None:
+    """The bounding box ``(r0, r1, c0, c1)`` of two boxes, either of which may be None."""
+    if a is None or b is None:
+        return b if a is None else a
+    return min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3])
+
+
 def prepare_image(image: np.ndarray) -> np.ndarray:
     """Camera image to the model's ``image`` input.
 
@@ -561,10 +570,15 @@ class Fuser:
         kp_world: np.ndarray,
         kp_sigma: np.ndarray | None = None,
         bump: bool = True,
+        also: tuple[int, int, int, int] | None = None,
     ) -> tuple[int, int, int, int] | None:
         """Free-space carving of the global map (module docstring); ``(r0, r1, c0, c1)`` of the lowered
         cells, or None when none changed. Bumps the version when it changes the map and ``bump`` (a
         moment whose write-back bumped it already counts once).
+
+        The bounds are applied where this moment's rays added evidence and, with ``also`` (the cells
+        the write-back just changed), there too: a cell carved before and raised again by the model
+        is carved again even when no ray of this moment passed over it.
 
         Args:
             camera: (3,) camera centre in the world, metres.
@@ -575,6 +589,7 @@ class Fuser:
             self.free = FreeSpace(m.shape, m.origin, m.res)
         pts = np.asarray(kp_world, dtype=np.float64).reshape(-1, 3)
         box = self.free.add(camera, pts, kp_sigma, p.carve_sigma)
+        box = _union(box, also)
         if box is None:
             return None
         r0, r1, c0, c1 = box
@@ -623,18 +638,15 @@ class Fuser:
                 refined, pose, kp_world, kp_sigma, self.params.window, self.params.kp_floor
             )
         tile = self.write_back(pose, refined, out["offset_out"][0])
-        if self.params.carve and camera is not None and kp_world is not None and len(kp_world):
-            box = self.carve(camera, kp_world, kp_sigma, bump=tile is None)
+        if self.params.carve and camera is not None:
+            written = None
+            if tile is not None:
+                th, tw = tile.heights.shape
+                written = (tile.r0, tile.r0 + th, tile.c0, tile.c0 + tw)
+            pts = np.zeros((0, 3)) if kp_world is None else kp_world
+            box = self.carve(camera, pts, kp_sigma, bump=tile is None, also=written)
             if box is not None:
-                if tile is not None:
-                    th, tw = tile.heights.shape
-                    box = (
-                        min(box[0], tile.r0),
-                        max(box[1], tile.r0 + th),
-                        min(box[2], tile.c0),
-                        max(box[3], tile.c0 + tw),
-                    )
-                tile = self.tile(*box)
+                tile = self.tile(*_union(box, written))
         t3 = time.perf_counter()
         return StepResult(
             tile=tile,

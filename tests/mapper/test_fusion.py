@@ -396,3 +396,27 @@ def test_carving_keeps_the_keypoint_floor_and_the_evidence_resets_with_the_map()
     assert f.free is not None and np.isfinite(f.free.evidence).any()
     f.set_map(_prior(value=0.0))
     assert f.free is None
+
+
+def test_a_carved_cell_raised_again_by_the_model_is_carved_again():
+    spec = WindowSpec(size=20, cell=2.0)
+    m = _prior(value=0.0)
+    f = Fuser(m, FusionParams(window=spec), n_keypoints=N)
+    pose, cam = (4.0, 41.0, 0.0), np.array([4.0, 41.0, 10.0])
+    kp = np.array([[44.0, y, 0.0] for y in np.arange(37.0, 45.5, 0.5)])
+    f.step(ConstBackend(20.0, w=20), pose, IMG, kp, np.full(len(kp), 0.1), camera=cam)
+    carved = m.heights.copy()
+    lowered = carved < 20.0
+    lowered &= np.isfinite(carved)
+    window = np.zeros(m.shape, bool)
+    rows, cols, _, _ = window_footprint(m.shape, m.origin, m.res, pose[:2], pose[2], spec)
+    window[rows, cols] = True
+    lowered &= window  # cells the model raised to 20 m and the rays took down
+    assert lowered.sum() >= 10
+    # the next moment sees no keypoints; the model raises its window to 20 m again
+    res = f.step(ConstBackend(20.0, w=20), pose, IMG, None, camera=cam)
+    np.testing.assert_array_equal(m.heights[lowered], carved[lowered])
+    assert res.tile is not None and res.tile.version == 2
+    # without the camera nothing is carved: the raise stands
+    f.step(ConstBackend(20.0, w=20), pose, IMG, None)
+    assert np.all(m.heights[lowered] == 20.0)
