@@ -47,7 +47,7 @@ import numpy as np
 from scipy import ndimage
 
 from proto import HeightMap, HeightMapTile
-from services.mapper.raycast import FreeSpace, ray_bounds
+from services.mapper.raycast import CameraView, FreeSpace, ray_bounds
 from services.mapper.window import WindowSpec, world_to_window
 from services.planner.core import PlannerCore
 from services.planner.costmap import CostmapConfig, build_weights
@@ -621,9 +621,9 @@ class VgfMethod(MappingMethod):
 
     def observe(self, obs: Observation) -> tuple[int, int, int, int] | None:
         assert obs.rgb is not None
-        camera = np.asarray(obs.world_T_camera, dtype=np.float64)[:3, 3]
+        view = CameraView(obs.world_T_camera, tuple(obs.intrinsics), obs.rgb.shape[1], obs.rgb.shape[0])
         res = self.fuser.step(
-            self.backend, obs.pose, obs.rgb, obs.kp_world, obs.kp_sigma, obs.depth, camera=camera
+            self.backend, obs.pose, obs.rgb, obs.kp_world, obs.kp_sigma, obs.depth, view=view
         )
         t = res.tile
         if t is None:

@@ -260,6 +260,11 @@ def build_parser() -> argparse.ArgumentParser:
         "sigmas short of the point (FusionParams.carve_sigma)",
     )
     p.add_argument(
+        "--no-view-mask",
+        action="store_true",
+        help="the learned methods write every window cell, seen or not (FusionParams.view_mask = False)",
+    )
+    p.add_argument(
         "--no-carve",
         action="store_true",
         help="no free-space carving in the learned methods (FusionParams.carve = False)",
@@ -303,6 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     fusion = {
         "blend": args.blend,
         "kp_floor": args.kp_floor,
+        "view_mask": not args.no_view_mask,
         "carve": not args.no_carve,
         "carve_sigma": args.carve_sigma,
     }

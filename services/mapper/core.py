@@ -21,6 +21,7 @@ import numpy as np
 
 from services.mapper.backends import Backend
 from services.mapper.fusion import Fuser, FusionParams, GridMap, StepResult
+from services.mapper.raycast import CameraView
 
 COUNTER_NAMES: tuple[str, ...] = (
     "frames",
@@ -173,8 +174,8 @@ class Moment:
     """float (H, W) metres, RGB-D models only."""
     stamp: float = 0.0
     """Capture time of the frame, seconds."""
-    camera: np.ndarray | None = None
-    """float (3,) the camera centre in the world, metres (free-space carving; None: no carving)."""
+    view: CameraView | None = None
+    """The frame's camera (pose, intrinsics, image size): view mask and carving (None: neither)."""
 
 
 @dataclass
@@ -402,7 +403,7 @@ class MapperCore:
                     moment.kp_world,
                     moment.kp_sigma,
                     moment.depth,
-                    camera=moment.camera,
+                    view=moment.view,
                 )
             except (ValueError, RuntimeError) as e:
                 st.counters["step_errors"] += 1

@@ -11,8 +11,8 @@ One mapping moment (:meth:`Fuser.step`):
 4. run the backend with ``offset_in`` = the ``offset_out`` of this drone's previous moment (the
    state the paper carries; the map memory ``M^r_t`` is the global map itself, read back in 1.);
 5. write ``height_out`` back into every global cell whose centre lies in the window
-   (:func:`services.mapper.window.window_footprint`) with the blending rule below, bump the map
-   version;
+   (:func:`services.mapper.window.window_footprint`) and that the camera saw (``view_mask``,
+   :func:`visible_only`) with the blending rule below, bump the map version;
 6. carve free space (below) and return the tile (bounding box of the changed cells).
 
 Blending rule (per global cell, documented in docs/CONTRACTS.md's mapper section). Before blending,
@@ -63,8 +63,14 @@ import cv2
 import numpy as np
 
 from services.mapper.backends import IMAGE_SIZE, Backend
-from services.mapper.raycast import FreeSpace
-from services.mapper.window import WindowSpec, cut_window, window_footprint, world_to_window
+from services.mapper.raycast import CameraView, FreeSpace
+from services.mapper.window import (
+    WindowSpec,
+    cut_window,
+    window_cell_centers,
+    window_footprint,
+    world_to_window,
+)
 
 BLENDS = ("mean", "raise", "replace")
 """The blending rules of :class:`FusionParams` (module docstring)."""
@@ -86,10 +92,15 @@ class FusionParams:
     """Keypoint floor, in keypoint sigmas; > 0: before blending, every window cell holding a keypoint is
     raised to at least the keypoint's height minus ``kp_floor`` times its sigma (1 m when not given): a
     surface point seen there bounds its column from below. 0 = off (the model's output as it is)."""
+    view_mask: bool = True
+    """Write back only the window cells the camera saw: a cell whose centre, on the ground or at the
+    model's height, projects into the image (needs :meth:`Fuser.step`'s ``view``). The near corners of
+    the window (about a fifth of it with a 90 degree camera pitched 30 degrees down) are outside the
+    image; what the model says there is a guess, and a guessed wall beside the drone closes streets."""
     carve: bool = True
     """Free-space carving (module docstring): after blending, a cell that a ray from the camera to one of
     the moment's keypoints passed over at height ``z`` is lowered to ``z`` when it is higher (needs the
-    camera centre: :meth:`Fuser.step`'s ``camera``)."""
+    camera: :meth:`Fuser.step`'s ``view``)."""
     carve_sigma: float = 3.0
     """A keypoint's ray is taken as free up to ``carve_sigma`` of its sigmas short of the point."""
     blend: str = "raise"
@@ -296,6 +307,19 @@ class StepResult:
     prepare_ms: float
     model_ms: float
     write_ms: float
+
+
+def visible_only(
+    window: np.ndarray, pose: tuple[float, float, float], view: CameraView, spec: WindowSpec
+) -> np.ndarray:
+    """``window`` (W, W) metres with NaN in every cell the camera did not see: neither the cell's
+    centre on the ground nor at its height in ``window`` projects into the image. A copy."""
+    out = np.array(window, dtype=np.float32, copy=True).reshape(spec.size, spec.size)
+    c = window_cell_centers(pose[:2], float(pose[2]), spec).reshape(-1, 2)
+    top = np.nan_to_num(out.reshape(-1), nan=0.0, posinf=0.0, neginf=0.0)
+    seen = view.sees(np.c_[c, np.zeros(len(c))]) | view.sees(np.c_[c, top])
+    out[~seen.reshape(out.shape)] = np.nan
+    return out
 
 
 def _union(
@@ -622,11 +646,12 @@ class Fuser:
         kp_world: np.ndarray | None,
         kp_sigma: np.ndarray | None = None,
         depth: np.ndarray | None = None,
-        camera: np.ndarray | None = None,
+        view: CameraView | None = None,
     ) -> StepResult:
         """One whole mapping moment: cut, model, write back, carve (see the module docstring).
 
-        ``camera`` is the camera centre in the world (x, y, z metres); without it nothing is carved."""
+        ``view`` is the moment's camera (pose, intrinsics, image size); without it every window cell
+        is written and nothing is carved."""
         t0 = time.perf_counter()
         inputs, win, n_used = self.prepare(pose, image, kp_world, kp_sigma, depth)
         t1 = time.perf_counter()
@@ -637,14 +662,16 @@ class Fuser:
             refined = keypoint_floor(
                 refined, pose, kp_world, kp_sigma, self.params.window, self.params.kp_floor
             )
+        if self.params.view_mask and view is not None:
+            refined = visible_only(refined, pose, view, self.params.window)
         tile = self.write_back(pose, refined, out["offset_out"][0])
-        if self.params.carve and camera is not None:
+        if self.params.carve and view is not None:
             written = None
             if tile is not None:
                 th, tw = tile.heights.shape
                 written = (tile.r0, tile.r0 + th, tile.c0, tile.c0 + tw)
             pts = np.zeros((0, 3)) if kp_world is None else kp_world
-            box = self.carve(camera, pts, kp_sigma, bump=tile is None, also=written)
+            box = self.carve(view.centre, pts, kp_sigma, bump=tile is None, also=written)
             if box is not None:
                 tile = self.tile(*_union(box, written))
         t3 = time.perf_counter()

@@ -35,6 +35,7 @@ from services.mapper.backends import Backend
 from services.mapper.core import DroneState, MapperCore, Moment, parse_query_params, parse_region
 from services.mapper.fusion import GridMap, Tile, pose_from_camera
 from services.mapper.persist import MapStore
+from services.mapper.raycast import CameraView
 from services.runtime.bus import BaseBus, Outputs
 from services.runtime.log import RateLimitedLog
 
@@ -97,15 +98,17 @@ def frame_pose(frame: Frame) -> tuple[float, float, float]:
 
 def moment_of(frame: Frame, kp: Keypoints | None) -> Moment:
     """Decode a pair into plain data (raises ``ProtoError`` for an image that does not decode)."""
+    image = decode_image(frame.image)
+    k = frame.intrinsics
     return Moment(
         seq=frame.seq,
         pose=frame_pose(frame),
-        image=decode_image(frame.image),
+        image=image,
         kp_world=kp.points if kp is not None else None,
         kp_sigma=kp.sigma if kp is not None else None,
         depth=frame.depth,
         stamp=frame.stamp,
-        camera=np.asarray(frame.world_T_camera, dtype=np.float64)[:3, 3].copy(),
+        view=CameraView(frame.world_T_camera, (k.fx, k.fy, k.cx, k.cy), image.shape[1], image.shape[0]),
     )
 
 

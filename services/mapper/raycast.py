@@ -14,6 +14,7 @@ hold for whole cells.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
@@ -175,3 +176,48 @@ class FreeSpace:
         a0, a1, b0, b1 = max(r0 - 1, 0), min(r1 + 1, H), max(c0 - 1, 0), min(c1 + 1, W)
         pad[a0 - (r0 - 1) : a1 - (r0 - 1), b0 - (c0 - 1) : b1 - (c0 - 1)] = self.evidence[a0:a1, b0:b1]
         return ndimage.maximum_filter(pad, size=3, mode="constant", cval=np.inf)[1:-1, 1:-1]
+
+
+@dataclass(frozen=True)
+class CameraView:
+    """Where the camera of a moment was and what it could see (a pinhole camera, OpenCV axes: x right,
+    y down, z forward)."""
+
+    world_T_camera: np.ndarray
+    """float (4, 4) camera-to-world pose."""
+    intrinsics: tuple[float, float, float, float]
+    """``(fx, fy, cx, cy)`` pixels, of an image of ``width`` x ``height``."""
+    width: int
+    height: int
+
+    def __post_init__(self) -> None:
+        T = np.asarray(self.world_T_camera, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError(f"world_T_camera must be a finite 4x4 matrix, got shape {T.shape}")
+        k = tuple(float(v) for v in self.intrinsics)
+        if len(k) != 4 or not np.isfinite(k).all() or k[0] <= 0 or k[1] <= 0:
+            raise ValueError(
+                f"intrinsics must be finite (fx, fy, cx, cy) with fx, fy > 0, got {self.intrinsics}"
+            )
+        if self.width < 1 or self.height < 1:
+            raise ValueError(f"image size must be positive, got {self.width} x {self.height}")
+        object.__setattr__(self, "world_T_camera", T)
+        object.__setattr__(self, "intrinsics", k)
+
+    @property
+    def centre(self) -> np.ndarray:
+        """float64 (3,) the camera centre in the world, metres."""
+        return self.world_T_camera[:3, 3].copy()
+
+    def sees(self, points: np.ndarray) -> np.ndarray:
+        """bool (N,): which world points (N, 3) lie in front of the camera and project into the image
+        (occlusion is not checked)."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        R, t = self.world_T_camera[:3, :3], self.world_T_camera[:3, 3]
+        pc = (p - t) @ R
+        fx, fy, cx, cy = self.intrinsics
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = fx * pc[:, 0] / z + cx
+            v = fy * pc[:, 1] / z + cy
+        return (z > 0.1) & (u >= 0) & (u < self.width) & (v >= 0) & (v < self.height)

@@ -15,8 +15,16 @@ from services.mapper.fusion import (
     prepare_depth,
     prepare_image,
     select_keypoints,
+    visible_only,
 )
-from services.mapper.window import WindowSpec, cut_window, window_footprint, world_to_window
+from services.mapper.raycast import CameraView
+from services.mapper.window import (
+    WindowSpec,
+    cut_window,
+    window_cell_centers,
+    window_footprint,
+    world_to_window,
+)
 
 SPEC = WindowSpec(size=8, cell=2.0)
 N = 6
@@ -345,25 +353,65 @@ def test_keypoint_floor_raises_cells_holding_keypoints_only():
     assert m.heights[r, c] == pytest.approx(10.0) and m.heights[r, c + 1] == 0.0
 
 
+def view_at(x: float, y: float, z: float, yaw: float = 0.0, pitch_deg: float = 30.0) -> CameraView:
+    """The simulator's camera (224 x 224, 90 degree field of view) at a pose."""
+    from sim import render
+
+    T = render.camera_pose(x, y, z, yaw, np.deg2rad(pitch_deg))
+    return CameraView(T, tuple(render.camera_intrinsics(224, 224)), 224, 224)
+
+
+def test_view_mask_writes_only_the_window_cells_the_camera_saw():
+    spec = WindowSpec(size=20, cell=2.0)
+    pose = (4.0, 41.0, 0.0)
+    view = view_at(4.0, 41.0, 10.0)
+    win = np.full((20, 20), 20.0, np.float32)
+    vis = visible_only(win, pose, view, spec)
+    # the near corners (close ahead, far to the side) are outside a 90 degree image; far ahead is in
+    assert np.isnan(vis[0, 0]) and np.isnan(vis[0, 19]) and np.isnan(vis[2, 0])
+    assert np.all(vis[10:, 5:15] == 20.0) and np.all(vis[1, 7:13] == 20.0)
+    assert np.all(np.isnan(vis[0]))  # 1 m ahead is under the camera's lower edge (2.7 m ahead at 10 m)
+    assert 0.6 < np.isfinite(vis).mean() < 0.9
+    # cell centres projected by hand: in front of the camera and inside the image
+    T = view.world_T_camera
+    centres = window_cell_centers(pose[:2], pose[2], spec).reshape(-1, 2)
+    pc = (np.c_[centres, np.zeros(len(centres))] - T[:3, 3]) @ T[:3, :3]
+    fx, fy, cx, cy = view.intrinsics
+    u, v = fx * pc[:, 0] / pc[:, 2] + cx, fy * pc[:, 1] / pc[:, 2] + cy
+    ground = ((pc[:, 2] > 0.1) & (u >= 0) & (u < 224) & (v >= 0) & (v < 224)).reshape(20, 20)
+    assert np.all(np.isfinite(vis)[ground])  # every cell whose ground is in view is kept
+    # through the fuser: unseen cells keep the prior, seen ones take the model's 20 m
+    m = _prior(value=0.0)
+    f = Fuser(m, FusionParams(window=spec, carve=False), n_keypoints=N)
+    f.step(ConstBackend(20.0, w=20), pose, IMG, None, view=view)
+    rows, cols, i, j = window_footprint(m.shape, m.origin, m.res, pose[:2], pose[2], spec)
+    keep = np.isfinite(m.heights[rows, cols])
+    seen = np.isfinite(vis[i, j])
+    assert np.all(m.heights[rows, cols][seen & keep] == 20.0)
+    assert np.all(m.heights[rows, cols][~seen & keep] == 0.0) and (~seen & keep).sum() > 10
+
+
 def test_carving_lowers_a_hallucinated_block_under_the_keypoint_rays():
     # the model says 20 m across its whole window; ground keypoints 40 m east seen from 10 m up
     pose = (4.0, 41.0, 0.0)
-    cam = np.array([4.0, 41.0, 10.0])
+    view = view_at(4.0, 41.0, 10.0)
     kp = np.array([[44.0, y, 0.0] for y in np.arange(37.0, 45.5, 0.5)])
     sig = np.full(len(kp), 0.1)
     spec = WindowSpec(size=20, cell=2.0)
     runs = {}
-    for name, params, camera in (
-        ("carve", FusionParams(window=spec), cam),
-        ("off", FusionParams(window=spec, carve=False), cam),
-        ("no camera", FusionParams(window=spec), None),
+    for name, params, v in (
+        ("carve", FusionParams(window=spec), view),
+        ("off", FusionParams(window=spec, carve=False), view),
+        ("no view", FusionParams(window=spec), None),
     ):
         m = _prior(value=0.0)
         f = Fuser(m, params, n_keypoints=N)
-        res = f.step(ConstBackend(20.0, w=20), pose, IMG, kp, sig, camera=camera)
+        res = f.step(ConstBackend(20.0, w=20), pose, IMG, kp, sig, view=v)
         runs[name] = (m.heights.copy(), res.tile)
     hallucinated = runs["off"][0]
-    np.testing.assert_array_equal(runs["no camera"][0], hallucinated)
+    rows, cols, _, _ = window_footprint(hallucinated.shape, (0.0, 0.0), 2.0, pose[:2], pose[2], spec)
+    blind = runs["no view"][0][rows, cols]
+    assert np.all(blind[np.isfinite(blind)] == 20.0)  # no view: every window cell written, none carved
     h, tile = runs["carve"]
     assert hallucinated[20, 10] == 20.0
     lowered = h < hallucinated
@@ -386,12 +434,11 @@ def test_carving_keeps_the_keypoint_floor_and_the_evidence_resets_with_the_map()
     spec = WindowSpec(size=20, cell=2.0)
     m = _prior(value=0.0)
     f = Fuser(m, FusionParams(window=spec, kp_floor=2.0), n_keypoints=N)
-    cam = np.array([4.0, 41.0, 10.0])
     ground = [[44.0, y, 0.0] for y in np.arange(37.0, 45.5, 0.5)]
     # a 9 m point inside the ray fan: its cell keeps 9 - 2 x 0.2 although rays pass lower beside it
     kp = np.array([*ground, [30.5, 41.0, 9.0]])
     sig = np.array([0.1] * len(ground) + [0.2])
-    f.step(ConstBackend(20.0, w=20), (4.0, 41.0, 0.0), IMG, kp, sig, camera=cam)
+    f.step(ConstBackend(20.0, w=20), (4.0, 41.0, 0.0), IMG, kp, sig, view=view_at(4.0, 41.0, 10.0))
     assert m.heights[20, 15] == pytest.approx(8.6)
     assert f.free is not None and np.isfinite(f.free.evidence).any()
     f.set_map(_prior(value=0.0))
@@ -402,9 +449,9 @@ def test_a_carved_cell_raised_again_by_the_model_is_carved_again():
     spec = WindowSpec(size=20, cell=2.0)
     m = _prior(value=0.0)
     f = Fuser(m, FusionParams(window=spec), n_keypoints=N)
-    pose, cam = (4.0, 41.0, 0.0), np.array([4.0, 41.0, 10.0])
+    pose, view = (4.0, 41.0, 0.0), view_at(4.0, 41.0, 10.0)
     kp = np.array([[44.0, y, 0.0] for y in np.arange(37.0, 45.5, 0.5)])
-    f.step(ConstBackend(20.0, w=20), pose, IMG, kp, np.full(len(kp), 0.1), camera=cam)
+    f.step(ConstBackend(20.0, w=20), pose, IMG, kp, np.full(len(kp), 0.1), view=view)
     carved = m.heights.copy()
     lowered = carved < 20.0
     lowered &= np.isfinite(carved)
@@ -414,9 +461,9 @@ def test_a_carved_cell_raised_again_by_the_model_is_carved_again():
     lowered &= window  # cells the model raised to 20 m and the rays took down
     assert lowered.sum() >= 10
     # the next moment sees no keypoints; the model raises its window to 20 m again
-    res = f.step(ConstBackend(20.0, w=20), pose, IMG, None, camera=cam)
+    res = f.step(ConstBackend(20.0, w=20), pose, IMG, None, view=view)
     np.testing.assert_array_equal(m.heights[lowered], carved[lowered])
     assert res.tile is not None and res.tile.version == 2
-    # without the camera nothing is carved: the raise stands
+    # without the view nothing is masked or carved: the raise stands
     f.step(ConstBackend(20.0, w=20), pose, IMG, None)
     assert np.all(m.heights[lowered] == 20.0)

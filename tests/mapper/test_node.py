@@ -15,7 +15,9 @@ from services.runtime.testing import FakeBus
 from tests.mapper.test_fusion import ConstBackend
 
 SPEC = WindowSpec(size=8, cell=2.0)
-PARAMS = FusionParams(window=SPEC, weight_cap=4.0)
+PARAMS = FusionParams(
+    window=SPEC, weight_cap=4.0, view_mask=False
+)  # the node tests below write whole windows
 INTR = Intrinsics(fx=100.0, fy=100.0, cx=32.0, cy=32.0)
 
 
@@ -292,11 +294,14 @@ def test_main_without_a_model_exits_2(tmp_path, capsys):
     assert "not found" in capsys.readouterr().err
 
 
-def test_the_frames_camera_centre_reaches_the_carving():
+def test_the_frames_camera_reaches_the_carving():
     from services.mapper.node import moment_of
 
     f = frame("d1", 1, x=12.0, y=40.0)
-    np.testing.assert_allclose(moment_of(f, kps("d1", 1)).camera, [12.0, 40.0, 30.0])
+    mo = moment_of(f, kps("d1", 1))
+    assert mo.view is not None and (mo.view.width, mo.view.height) == (64, 64)
+    np.testing.assert_allclose(mo.view.centre, [12.0, 40.0, 30.0])
+    assert mo.view.intrinsics == (INTR.fx, INTR.fy, INTR.cx, INTR.cy)
     # a model that says 20 m everywhere, ground keypoints 30 m ahead on a fan of rays from 30 m up
     pts = np.array([[42.0, y, 0.0] for y in np.arange(24.0, 56.5, 0.5)], np.float32)
     maps = {}

@@ -166,7 +166,7 @@ def _reference(model: Path, moments) -> dict[str, GridMap]:
             gmap = GridMap.from_prior(p.heights, (p.x0, p.y0), p.res, 1.0, p.confidence)
             fusers[drone] = Fuser(gmap, params, backend.n_keypoints)
         m = moment_of(f, k)
-        fusers[drone].step(backend, m.pose, m.image, m.kp_world, m.kp_sigma, camera=m.camera)
+        fusers[drone].step(backend, m.pose, m.image, m.kp_world, m.kp_sigma, view=m.view)
     return {d: fu.map for d, fu in fusers.items()}
 
 

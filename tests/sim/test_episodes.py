@@ -256,7 +256,13 @@ def test_navigate_cli_writes_table_csv_and_json(tmp_path):
     assert (out / "episodes.csv").read_text().count("\n") == 1 + 4
     assert doc["config"]["methods"] == ["true_map", "prior"]
     assert doc["config"]["city_seed_base"] == navigate.CITY_SEED_BASE
-    assert doc["config"]["fusion"] == {"blend": "raise", "kp_floor": 2.0, "carve": True, "carve_sigma": 3.0}
+    assert doc["config"]["fusion"] == {
+        "blend": "raise",
+        "kp_floor": 2.0,
+        "view_mask": True,
+        "carve": True,
+        "carve_sigma": 3.0,
+    }
 
 
 def test_plan_tasks_city_seed_base_moves_every_city():
