@@ -3,12 +3,14 @@
     python bench/mapper.py [--quick] [--json PATH] [--threads 2] [--steps N]
 
 * ``ort_lite_p50_ms`` / ``torch_lite_p50_ms``: the whole mapping moment (:meth:`Fuser.step`: window cut
-  and model inputs, the model including the VG representation and the DAM, blending write-back) on a
+  and model inputs, the model including the VG representation and the DAM, blending write-back under
+  the view mask, free-space carving) on a
   256 x 256 map at 2 m, the drone moving, 50 keypoints, for the ``lite`` config with onnxruntime and with
   the torch fallback; ``ort_speedup_vs_torch`` = torch / onnxruntime, measured in the same run.
 * ``ort_paper_p50_ms``: the same with the ``paper`` config (ResNet-18) on onnxruntime
   (``torch_paper_p50_ms`` too, without ``--quick``).
-* ``window_io_ms``: the moment without the model (cut, keypoint projection, image resize, write-back).
+* ``window_io_ms``: the moment without the model (cut, keypoint projection, image resize, write-back,
+  view mask and carving).
 * ``frame_to_tile_p50_ms``: a real ``vgf-mapper`` process (lite, onnxruntime) and this process over
   Zenoh (a direct TCP link on loopback): from putting a Frame whose Keypoints are already there to
   receiving the HeightMapTile, one pair at a time.
@@ -42,7 +44,9 @@ if str(REPO) not in sys.path:  # run as a script from anywhere: python bench/map
 
 from services.mapper.backends import Backend, OrtBackend, TorchBackend  # noqa: E402
 from services.mapper.fusion import Fuser, FusionParams, GridMap  # noqa: E402
+from services.mapper.raycast import CameraView  # noqa: E402
 from services.mapper.window import WindowSpec  # noqa: E402
+from sim.render import camera_intrinsics, camera_pose  # noqa: E402
 
 SHIPPED_LITE = REPO / "models" / "vgfnet_lite.onnx"
 MAP_CELLS = 256
@@ -112,6 +116,10 @@ def flight(rng, steps: int):
     return out
 
 
+INTR = tuple(float(v) for v in camera_intrinsics(224, 224))
+"""The simulator's camera (90 degree field of view) at 20 m, 30 degrees down: view mask and carving."""
+
+
 def time_steps(backend: Backend, steps: int, warmup: int = 3) -> dict[str, float]:
     """Median of whole mapping moments (and of their parts), milliseconds."""
     gmap, image, rng = scene()
@@ -123,7 +131,8 @@ def time_steps(backend: Backend, steps: int, warmup: int = 3) -> dict[str, float
     for k, (pose, pts, sig) in enumerate(poses):
         c = time.process_time()
         t = time.perf_counter()
-        r = fuser.step(backend, pose, image, pts, sig)
+        view = CameraView(camera_pose(pose[0], pose[1], 20.0, pose[2], np.deg2rad(30.0)), INTR, 224, 224)
+        r = fuser.step(backend, pose, image, pts, sig, view=view)
         dt = (time.perf_counter() - t) * 1e3
         dc = (time.process_time() - c) * 1e3
         if k >= warmup:
