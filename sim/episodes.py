@@ -26,7 +26,8 @@ direction its camera has not looked at.
 Mapping methods (:data:`METHODS`): ``true_map`` (the upper bound), ``prior`` (no mapping),
 ``depth_true`` and ``depth_noisy`` (the depth image projected into heights, with the true depth and
 with a monocular-like noisy depth), ``kp_fusion`` (the non-learned fusion: SLAM keypoint heights
-rasterised into the map) and ``vgf_rgb`` / ``vgf_rgbd`` (the mapper's fusion core,
+rasterised into the map), ``kp_carve`` (the same after the mapper's free-space carving from the
+keypoint rays) and ``vgf_rgb`` / ``vgf_rgbd`` (the mapper's fusion core,
 :class:`services.mapper.fusion.Fuser`, with an ONNX model). A method is any object with the
 :class:`MappingMethod` interface; the runner gives it only the inputs it declares in ``needs``.
 
