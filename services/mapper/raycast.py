@@ -77,7 +77,7 @@ except Exception:  # pragma: no cover - numba is a dependency; keep a slow path 
     ray_bounds = _ray_bounds_py
 
 
-def keypoint_carve(
+def keypoint_carve_box(
     camera: np.ndarray,
     points: np.ndarray,
     sigma: np.ndarray | None,
@@ -86,8 +86,10 @@ def keypoint_carve(
     shape: tuple[int, int],
     n_sigma: float,
     default_sigma: float = 1.0,
-) -> np.ndarray:
-    """Upper bounds (H, W) float64 from the rays camera -> keypoint (+inf where no ray passed).
+) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
+    """Upper bounds from the rays camera -> keypoint, on the part of the grid the rays can reach:
+    ``(U, (r0, r1, c0, c1))`` with ``U`` float64 ``(r1 - r0, c1 - c0)`` (+inf where no ray passed), or
+    None when no ray carves (whole-map arrays would cost a pass over the map at every moment).
 
     Keypoint k is known only to ``sigma[k]`` along its ray (triangulation error is worst there), so
     its ray is taken as free up to ``range - n_sigma * sigma`` and (:func:`ray_bounds`) sampled up to
@@ -108,7 +110,15 @@ def keypoint_carve(
     keep = free > res  # a ray known free for less than a cell carves nothing
     d, free = d[keep], free[keep]
     if d.shape[0] == 0:
-        return np.full((H, W), np.inf)
+        return None
+    # the rays stay inside the box of the camera and the points
+    xy = np.vstack([o[None, :2], o[None, :2] + d[:, :2]])
+    c0 = max(int(np.floor((xy[:, 0].min() - origin[0]) / res)) - 1, 0)
+    c1 = min(int(np.floor((xy[:, 0].max() - origin[0]) / res)) + 2, W)
+    r0 = max(int(np.floor((xy[:, 1].min() - origin[1]) / res)) - 1, 0)
+    r1 = min(int(np.floor((xy[:, 1].max() - origin[1]) / res)) + 2, H)
+    if r0 >= r1 or c0 >= c1:
+        return None
     # every ray is a "hit": its sampling stops `res` before `free` (a ray without a hit would run to
     # `max_range`, which is infinite here)
     _, U = ray_bounds(
@@ -117,15 +127,35 @@ def keypoint_carve(
         np.ones(d.shape[0]),
         np.ones(d.shape[0], dtype=np.bool_),
         np.ascontiguousarray(free),
-        float(origin[0]),
-        float(origin[1]),
+        float(origin[0]) + c0 * res,
+        float(origin[1]) + r0 * res,
         float(res),
-        H,
-        W,
+        r1 - r0,
+        c1 - c0,
         np.inf,
         np.inf,
     )
-    return U.reshape(H, W)
+    return U.reshape(r1 - r0, c1 - c0), (r0, r1, c0, c1)
+
+
+def keypoint_carve(
+    camera: np.ndarray,
+    points: np.ndarray,
+    sigma: np.ndarray | None,
+    origin: tuple[float, float],
+    res: float,
+    shape: tuple[int, int],
+    n_sigma: float,
+    default_sigma: float = 1.0,
+) -> np.ndarray:
+    """:func:`keypoint_carve_box` on the whole grid: upper bounds (H, W) float64, +inf where no ray
+    passed."""
+    U = np.full((int(shape[0]), int(shape[1])), np.inf)
+    got = keypoint_carve_box(camera, points, sigma, origin, res, shape, n_sigma, default_sigma)
+    if got is not None:
+        sub, (r0, r1, c0, c1) = got
+        U[r0:r1, c0:c1] = sub
+    return U
 
 
 class FreeSpace:
@@ -152,13 +182,18 @@ class FreeSpace:
     def add(
         self, camera: np.ndarray, points: np.ndarray, sigma: np.ndarray | None, n_sigma: float
     ) -> tuple[int, int, int, int] | None:
-        """Add one moment's rays (:func:`keypoint_carve`); the box ``(r0, r1, c0, c1)`` of the cells whose
+        """Add one moment's rays (:func:`keypoint_carve_box`); the box ``(r0, r1, c0, c1)`` of the cells whose
         :meth:`bound` may have changed (the new evidence grown by one cell), or None."""
-        U = keypoint_carve(camera, points, sigma, self.origin, self.res, self.shape, n_sigma)
-        rr, cc = np.nonzero(np.isfinite(U))
+        got = keypoint_carve_box(camera, points, sigma, self.origin, self.res, self.shape, n_sigma)
+        if got is None:
+            return None
+        sub, (b0, _, d0, _) = got
+        rr, cc = np.nonzero(np.isfinite(sub))
         if rr.size == 0:
             return None
-        np.minimum(self.evidence, U.astype(np.float32), out=self.evidence)
+        ev = self.evidence[b0 : b0 + sub.shape[0], d0 : d0 + sub.shape[1]]
+        np.minimum(ev, sub.astype(np.float32), out=ev)
+        rr, cc = rr + b0, cc + d0
         H, W = self.shape
         return (
             max(int(rr.min()) - 1, 0),

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from services.mapper.raycast import FreeSpace, _ray_bounds_py, keypoint_carve, ray_bounds
+from services.mapper.raycast import FreeSpace, _ray_bounds_py, keypoint_carve, keypoint_carve_box, ray_bounds
 
 RES = 2.0
 
@@ -28,6 +28,11 @@ def test_keypoint_ray_bounds_follow_the_ray_and_stop_short_of_the_point():
         if lo >= x_end:
             assert U[0, c] == np.inf, c  # at and past the point: nothing
     assert np.all(U[1:] == np.inf)  # other rows untouched
+    # the box variant computes the same bounds on the cells around the camera and the point only
+    sub, (r0, r1, c0, c1) = keypoint_carve_box(cam, pt, np.array([0.5]), (0.0, 0.0), RES, (4, 16), 2.0)
+    assert (r0, r1, c0, c1) == (0, 2, 0, 12)
+    np.testing.assert_array_equal(sub, U[r0:r1, c0:c1])
+    assert np.all(U[:, c1:] == np.inf) and np.all(U[r1:] == np.inf)
     # a point closer than its uncertainty carves nothing; NaN points and sigmas are skipped
     near = keypoint_carve(cam, np.array([[2.0, 1.0, 9.0]]), np.array([1.0]), (0.0, 0.0), RES, (4, 16), 3.0)
     assert np.all(near == np.inf)
