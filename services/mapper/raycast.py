@@ -77,7 +77,7 @@ except Exception:  # pragma: no cover - numba is a dependency; keep a slow path 
     ray_bounds = _ray_bounds_py
 
 
-def keypoint_carve_box(
+def keypoint_carve(
     camera: np.ndarray,
     points: np.ndarray,
     sigma: np.ndarray | None,
@@ -138,26 +138,6 @@ def keypoint_carve_box(
     return U.reshape(r1 - r0, c1 - c0), (r0, r1, c0, c1)
 
 
-def keypoint_carve(
-    camera: np.ndarray,
-    points: np.ndarray,
-    sigma: np.ndarray | None,
-    origin: tuple[float, float],
-    res: float,
-    shape: tuple[int, int],
-    n_sigma: float,
-    default_sigma: float = 1.0,
-) -> np.ndarray:
-    """:func:`keypoint_carve_box` on the whole grid: upper bounds (H, W) float64, +inf where no ray
-    passed."""
-    U = np.full((int(shape[0]), int(shape[1])), np.inf)
-    got = keypoint_carve_box(camera, points, sigma, origin, res, shape, n_sigma, default_sigma)
-    if got is not None:
-        sub, (r0, r1, c0, c1) = got
-        U[r0:r1, c0:c1] = sub
-    return U
-
-
 class FreeSpace:
     """Free-space evidence of one map: the lowest height a keypoint ray passed over each cell, kept over
     the moments (the scene is static), and the upper bound it gives a cell.
@@ -182,9 +162,9 @@ class FreeSpace:
     def add(
         self, camera: np.ndarray, points: np.ndarray, sigma: np.ndarray | None, n_sigma: float
     ) -> tuple[int, int, int, int] | None:
-        """Add one moment's rays (:func:`keypoint_carve_box`); the box ``(r0, r1, c0, c1)`` of the cells whose
+        """Add one moment's rays (:func:`keypoint_carve`); the box ``(r0, r1, c0, c1)`` of the cells whose
         :meth:`bound` may have changed (the new evidence grown by one cell), or None."""
-        got = keypoint_carve_box(camera, points, sigma, self.origin, self.res, self.shape, n_sigma)
+        got = keypoint_carve(camera, points, sigma, self.origin, self.res, self.shape, n_sigma)
         if got is None:
             return None
         sub, (b0, _, d0, _) = got

@@ -7,9 +7,20 @@ import math
 import numpy as np
 import pytest
 
-from services.mapper.raycast import FreeSpace, _ray_bounds_py, keypoint_carve, keypoint_carve_box, ray_bounds
+from services.mapper.raycast import FreeSpace, _ray_bounds_py, ray_bounds
+from services.mapper.raycast import keypoint_carve as carve_box
 
 RES = 2.0
+
+
+def keypoint_carve(camera, points, sigma, origin, res, shape, n_sigma) -> np.ndarray:
+    """The bounds of :func:`services.mapper.raycast.keypoint_carve` on the whole grid (+inf elsewhere)."""
+    U = np.full(shape, np.inf)
+    got = carve_box(camera, points, sigma, origin, res, shape, n_sigma)
+    if got is not None:
+        sub, (r0, r1, c0, c1) = got
+        U[r0:r1, c0:c1] = sub
+    return U
 
 
 def test_keypoint_ray_bounds_follow_the_ray_and_stop_short_of_the_point():
@@ -28,11 +39,10 @@ def test_keypoint_ray_bounds_follow_the_ray_and_stop_short_of_the_point():
         if lo >= x_end:
             assert U[0, c] == np.inf, c  # at and past the point: nothing
     assert np.all(U[1:] == np.inf)  # other rows untouched
-    # the box variant computes the same bounds on the cells around the camera and the point only
-    sub, (r0, r1, c0, c1) = keypoint_carve_box(cam, pt, np.array([0.5]), (0.0, 0.0), RES, (4, 16), 2.0)
-    assert (r0, r1, c0, c1) == (0, 2, 0, 12)
-    np.testing.assert_array_equal(sub, U[r0:r1, c0:c1])
-    assert np.all(U[:, c1:] == np.inf) and np.all(U[r1:] == np.inf)
+    # the bounds come on the box of cells around the camera and the point only
+    _, box = carve_box(cam, pt, np.array([0.5]), (0.0, 0.0), RES, (4, 16), 2.0)
+    assert box == (0, 2, 0, 12)
+    assert np.all(U[:, 12:] == np.inf) and np.all(U[2:] == np.inf)
     # a point closer than its uncertainty carves nothing; NaN points and sigmas are skipped
     near = keypoint_carve(cam, np.array([[2.0, 1.0, 9.0]]), np.array([1.0]), (0.0, 0.0), RES, (4, 16), 3.0)
     assert np.all(near == np.inf)
