@@ -161,10 +161,16 @@ class EpisodeError(RuntimeError):
     """No episode fits the request (e.g. no free connected start and goal)."""
 
 
-def costmap_for(indoor: bool, altitude: float, standoff_m: float | None = None) -> CostmapConfig:
-    """The planner's costmap of an episode (``standoff_m`` None: the planner's default band)."""
+def costmap_for(
+    indoor: bool, altitude: float, standoff_m: float | None = None, **overrides
+) -> CostmapConfig:
+    """The planner's costmap of an episode (``standoff_m`` None: the planner's default band; other
+    :class:`CostmapConfig` fields in ``overrides``)."""
     return CostmapConfig(
-        mode="indoor" if indoor else "outdoor", flight_altitude=float(altitude), standoff_m=standoff_m
+        mode="indoor" if indoor else "outdoor",
+        flight_altitude=float(altitude),
+        standoff_m=standoff_m,
+        **overrides,
     )
 
 
@@ -182,6 +188,7 @@ def make_episode(
     require_prior_path: bool = True,
     prior: np.ndarray | None = None,
     standoff_m: float | None = None,
+    costmap: dict | None = None,
 ) -> Episode:
     """Draw a start and a goal in ``city`` (deterministic in ``(city, seed, altitude, disturb_share)``).
 
@@ -190,7 +197,8 @@ def make_episode(
     ``require_prior_path``, the default: a mission starts only when the map it has shows a way) in
     the prior. ``prior`` replaces the episode's own disturbance (:func:`city_disturb` with
     ``disturb_share``) by a given float32 (H, W) map, e.g. a dataset sequence's prior. ``standoff_m``
-    sets the planner's standoff band (:class:`services.planner.costmap.CostmapConfig`; None: default).
+    sets the planner's standoff band (:class:`services.planner.costmap.CostmapConfig`; None: default)
+    and ``costmap`` any other of its fields.
 
     Raises:
         EpisodeError: nothing found in ``tries`` draws.
@@ -205,7 +213,7 @@ def make_episode(
         if prior.shape != true.shape:
             raise ValueError(f"prior shape {prior.shape} is not the city's map shape {true.shape}")
         share = simdisturb.wrong_share(prior, true)
-    cm = costmap_for(city.indoor, altitude, standoff_m)
+    cm = costmap_for(city.indoor, altitude, standoff_m, **(costmap or {}))
     w_true = build_weights(true, res, cm)
     w_prior = build_weights(prior, res, cm)
     H, W = true.shape
@@ -511,7 +519,7 @@ class KeypointFusion(MappingMethod):
         self._b = episode.prior.copy()
         self._origin = episode.origin
         self._res = episode.res
-        self._free = FreeSpace(self._b.shape, self._origin, self._res)
+        self._free = FreeSpace.for_map(self._b.shape, self._origin, self._res)
 
     @property
     def belief(self) -> np.ndarray:

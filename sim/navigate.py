@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import logging
 import os
@@ -37,6 +38,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from services.mapper.fusion import BLENDS, FusionParams
+from services.planner.costmap import CostmapConfig
 from sim import city as simcity
 from sim import episodes as E
 
@@ -94,7 +96,14 @@ def run_task(task: tuple[str, int, float, int], methods: list[str], opts: dict) 
     style, city_seed, alt, seed = task
     city = _get_city(style, city_seed, opts["size_m"])
     try:
-        ep = E.make_episode(city, seed, alt, disturb_share=opts["disturb"], standoff_m=opts["standoff"])
+        ep = E.make_episode(
+            city,
+            seed,
+            alt,
+            disturb_share=opts["disturb"],
+            standoff_m=opts["standoff"],
+            costmap=opts["costmap"],
+        )
     except E.EpisodeError as e:
         log.warning("skipping %s: %s", task, e)
         return [
@@ -109,7 +118,7 @@ def run_task(task: tuple[str, int, float, int], methods: list[str], opts: dict) 
             }
             for m in methods
         ]
-    cfg = E.RunConfig(keypoints=opts["keypoints"])
+    cfg = E.RunConfig(keypoints=opts["keypoints"], sub=opts["sub"])
     rows = []
     for m in methods:
         r = E.run_episode(city, ep, _get_method(m, opts), cfg)
@@ -207,6 +216,27 @@ def write_csv(path: Path, rows: list[dict]) -> None:
 # --- CLI -------------------------------------------------------------------------------------------------
 
 
+def field_overrides(items: list[str], default, skip: tuple[str, ...] = ()) -> dict:
+    """``KEY=VALUE`` strings to overrides of the dataclass instance ``default``'s fields, each value
+    parsed as the type of the field's value in ``default`` (a None default takes a float)."""
+    names = {f.name for f in dataclasses.fields(default)} - set(skip)
+    out: dict = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or key not in names:
+            raise ValueError(f"{item!r}: expected KEY=VALUE with KEY one of {sorted(names)}")
+        value = getattr(default, key)
+        kind = float if value is None else type(value)
+        if kind is bool:
+            if text.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(f"{item!r}: {key} takes true or false")
+            out[key] = text.lower() in ("true", "1")
+        else:
+            out[key] = kind(text)
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sim.navigate", description=__doc__.split("\n\n")[0])
     p.add_argument(
@@ -239,6 +269,12 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("sim", "slam"),
         default="sim",
         help="simulated SLAM keypoints (fast) or the real SLAM core on every frame (slow)",
+    )
+    p.add_argument(
+        "--sub",
+        type=int,
+        default=E.RunConfig.sub,
+        help="frames per mapping moment (RunConfig.sub: the mapping method and the planner run once per moment)",
     )
     p.add_argument(
         "--blend",
@@ -276,6 +312,20 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="M",
         help="the planner's standoff band, metres (CostmapConfig.standoff_m; default 6 outdoors, 0 indoors)",
     )
+    p.add_argument(
+        "--fusion",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any other FusionParams field of the learned methods, e.g. --fusion weight_cap=4 (repeatable)",
+    )
+    p.add_argument(
+        "--costmap",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any other CostmapConfig field of the planner, e.g. --costmap margin_m=2 (repeatable)",
+    )
     p.add_argument("--models-dir", default="models")
     p.add_argument("--model-rgb", default=None, help="ONNX file for vgf_rgb (default: found in --models-dir)")
     p.add_argument("--model-rgbd", default=None, help="ONNX file for vgf_rgbd")
@@ -312,6 +362,12 @@ def main(argv: list[str] | None = None) -> int:
         "carve": not args.no_carve,
         "carve_sigma": args.carve_sigma,
     }
+    try:
+        fusion.update(field_overrides(args.fusion, DEFAULT_FUSION, skip=("window",)))
+        costmap = field_overrides(args.costmap, CostmapConfig(), skip=("mode", "flight_altitude", "standoff_m"))
+    except ValueError as e:
+        print(f"--fusion/--costmap: {e}", file=sys.stderr)
+        return 2
     opts = {
         "models_dir": args.models_dir,
         "model_rgb": args.model_rgb,
@@ -321,6 +377,8 @@ def main(argv: list[str] | None = None) -> int:
         "keypoints": args.keypoints,
         "fusion": fusion,
         "standoff": args.standoff,
+        "costmap": costmap,
+        "sub": args.sub,
     }
     for m in args.methods:
         if m in E.LEARNED:
@@ -381,10 +439,11 @@ def main(argv: list[str] | None = None) -> int:
             "outdoor": E.costmap_for(False, 20.0, args.standoff).standoff,
             "indoor": E.costmap_for(True, INDOOR_ALTITUDE, args.standoff).standoff,
         },
+        "costmap": costmap,
         "methods": methods,
         "skipped": skipped,
         "models": {m: str(getattr(_METHODS.get(m), "path", "")) for m in methods if m in E.LEARNED},
-        "run": asdict(E.RunConfig(keypoints=args.keypoints)),
+        "run": asdict(E.RunConfig(keypoints=args.keypoints, sub=args.sub)),
         "quick": bool(args.quick),
         "wall_s": round(time.perf_counter() - t0, 1),
         "command": " ".join(["python -m sim.navigate", *(argv or sys.argv[1:])]),

@@ -10,15 +10,14 @@ One mapping moment (:meth:`Fuser.step`):
 3. resize the camera image to 224 x 224 RGB float in [0, 1];
 4. run the backend with ``offset_in`` = the ``offset_out`` of this drone's previous moment (the
    state the paper carries; the map memory ``M^r_t`` is the global map itself, read back in 1.);
-5. write ``height_out`` back into every global cell whose centre lies in the window
-   (:func:`services.mapper.window.window_footprint`) and that the camera saw (``view_mask``,
-   :func:`visible_only`) with the blending rule below, bump the map version;
-6. carve free space (below) and return the tile (bounding box of the changed cells).
+5. write each window cell of ``height_out`` that the camera saw (``view_mask``, :func:`visible_only`)
+   back into the global cell it was cut from (:func:`services.mapper.window.window_sampled_cells`,
+   the exact inverse of step 1, so a rotated window does not move building edges) with the blending
+   rule below, bump the map version;
+6. raise the cells holding keypoints to their keypoint floor (below);
+7. carve free space (below) and return the tile (bounding box of the changed cells).
 
-Blending rule (per global cell, documented in docs/CONTRACTS.md's mapper section). Before blending,
-with ``kp_floor`` > 0 (default 2), every window cell that holds a keypoint is raised to at least
-``z - kp_floor * sigma`` of its highest keypoint (:func:`keypoint_floor`: a surface point seen there
-bounds the column from below; sigma 1 m when the keypoints carry none). The default,
+Blending rule (per global cell, documented in docs/CONTRACTS.md's mapper section). The default,
 ``blend="raise"``, takes a model output ``m`` above the cell's height at once and averages one below
 it with the running weighted mean; ``blend="mean"`` averages both ways; ``blend="replace"`` is the
 memory the model is trained with: a cell seen in the window takes ``m``. Weight, count and confidence
@@ -42,13 +41,19 @@ down over a few moments. On the Table 3 episodes (README) ``raise`` with the key
 best. Cells the drone never saw keep the prior (height and confidence) untouched; cells unknown in
 the prior and never seen stay NaN.
 
+Keypoint floor (``kp_floor`` > 0, default 2): after blending, every global cell that holds a keypoint
+is raised to at least ``z - kp_floor * sigma`` of its highest keypoint (:func:`grid_keypoint_floor`:
+a surface point seen there bounds the column from below; sigma 1 m when the keypoints carry none).
+It works on the global grid, the cell the point lies in, not on the rotated window.
+
 Free-space carving (``carve``, default on; needs the camera centre): the ray from the camera to a
 keypoint crossed free space, up to ``carve_sigma`` of the keypoint's sigmas short of it (triangulation
-is least sure along the ray). :class:`services.mapper.raycast.FreeSpace` keeps, per cell, the lowest
-height a ray passed over it, over all moments; after blending a cell is lowered to the highest such
-evidence of its 3 x 3 neighbourhood when it is higher, never below the keypoint floor of a keypoint it
-holds. The neighbourhood rule is what makes it safe: a single ray proves free only the strip of a cell
-it crossed, and a 2 m cell on a building's edge is half street, half roof. The model sometimes raises
+is least sure along the ray). :class:`services.mapper.raycast.FreeSpace` keeps, per 0.5 m sub-cell
+(``carve_cell_m``), the lowest height a ray passed over it, over all moments; after blending a cell is
+lowered to the highest such evidence of its sub-cells when it is higher (only once every sub-cell has
+some), never below the keypoint floor of a keypoint it holds. The sub-cell rule is what makes it safe:
+a single ray proves free only the strip it crossed, and a 2 m cell on a building's edge is half
+street, half roof; a street cell beside a wall is still freed once rays covered it. The model sometimes raises
 a roof next to the drone to a wall (a hallucinated obstacle closes the street at 10 m); carving takes
 it down again once keypoint rays have passed over it, which a real wall never lets them do.
 """
@@ -68,7 +73,7 @@ from services.mapper.window import (
     WindowSpec,
     cut_window,
     window_cell_centers,
-    window_footprint,
+    window_sampled_cells,
     world_to_window,
 )
 
@@ -103,6 +108,11 @@ class FusionParams:
     camera: :meth:`Fuser.step`'s ``view``)."""
     carve_sigma: float = 3.0
     """A keypoint's ray is taken as free up to ``carve_sigma`` of its sigmas short of the point."""
+    carve_cell_m: float = 0.5
+    """Side (m) of the sub-cells the free-space evidence is kept on (:class:`FreeSpace.for_map`): a cell
+    is carved once rays passed low over each of its sub-cells. On the 2 m navigation grid 0.5 m (4 x 4
+    sub-cells) freed 62 of 80 validation episodes at 10 m against 57 with whole cells and their 3 x 3
+    neighbourhood (README)."""
     blend: str = "raise"
     """``raise`` (the default): a higher model output is taken at once, a lower one averaged in with the
     running weighted mean; ``mean``: running weighted mean both ways; ``replace``: a cell seen in the
@@ -111,7 +121,7 @@ class FusionParams:
     def __post_init__(self) -> None:
         if self.blend not in BLENDS:
             raise ValueError(f"FusionParams.blend must be one of {BLENDS}, got {self.blend!r}")
-        for name in ("prior_weight", "obs_weight", "weight_cap", "kp_floor", "carve_sigma"):
+        for name in ("prior_weight", "obs_weight", "weight_cap", "kp_floor", "carve_sigma", "carve_cell_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"FusionParams.{name} must be a finite number >= 0, got {v!r}")
@@ -291,6 +301,12 @@ class Tile:
     res: float
     map_shape: tuple[int, int]
 
+    @property
+    def box(self) -> tuple[int, int, int, int]:
+        """``(r0, r1, c0, c1)`` of the tile in the global grid."""
+        h, w = self.heights.shape
+        return self.r0, self.r0 + h, self.c0, self.c0 + w
+
 
 @dataclass
 class StepResult:
@@ -373,33 +389,31 @@ def prepare_depth(depth: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(d[None, None])
 
 
-def keypoint_floor(
-    window: np.ndarray,
-    pose: tuple[float, float, float],
-    kp_world: np.ndarray,
-    kp_sigma: np.ndarray | None,
-    spec: WindowSpec,
+def grid_keypoint_floor(
+    pts: np.ndarray,
+    sigma: np.ndarray | None,
     n_sigma: float,
+    origin: tuple[float, float],
+    res: float,
+    box: tuple[int, int, int, int],
     default_sigma: float = 1.0,
 ) -> np.ndarray:
-    """``window`` (W, W) metres with every cell that holds a keypoint raised to at least
-    ``z - n_sigma * sigma`` of its highest such keypoint (heights below 0 are not used). A copy."""
-    out = np.array(window, dtype=np.float32, copy=True).reshape(spec.size, spec.size)
-    p = np.asarray(kp_world, dtype=np.float64).reshape(-1, 3)
-    sig = np.full(len(p), default_sigma) if kp_sigma is None else np.asarray(kp_sigma, np.float64).reshape(-1)
+    """float64 ``(r1 - r0, c1 - c0)``: in each global cell of ``box = (r0, r1, c0, c1)`` the highest
+    ``z - n_sigma * sigma`` of the keypoints ``pts`` (M, 3) world metres that fall in it, ``-inf``
+    where none does (or only ones whose bound is not above 0)."""
+    r0, r1, c0, c1 = box
+    p = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
+    sig = np.full(len(p), default_sigma) if sigma is None else np.asarray(sigma, np.float64).reshape(-1)
     if sig.shape[0] != p.shape[0]:
         raise ValueError(f"kp_sigma has {sig.shape[0]} values for {p.shape[0]} keypoints")
-    uvh = world_to_window(p, pose[:2], float(pose[2]), spec)
-    lb = uvh[:, 2] - n_sigma * np.where(np.isfinite(sig), sig, np.inf)
-    ok = np.isfinite(uvh).all(axis=1) & np.isfinite(lb) & (lb > 0)
-    j = np.floor(uvh[:, 0]).astype(np.int64)
-    i = np.floor(uvh[:, 1]).astype(np.int64)
-    ok &= (i >= 0) & (i < spec.size) & (j >= 0) & (j < spec.size)
-    if ok.any():
-        floor = np.full(out.shape, -np.inf)
-        np.maximum.at(floor, (i[ok], j[ok]), lb[ok])
-        out = np.where(np.isfinite(out), np.maximum(out, floor), out).astype(np.float32)
-    return out
+    lb = p[:, 2] - n_sigma * np.where(np.isfinite(sig), sig, np.inf)
+    c = np.floor((p[:, 0] - origin[0]) / res) - c0
+    r = np.floor((p[:, 1] - origin[1]) / res) - r0
+    ok = np.isfinite(lb) & np.isfinite(r) & np.isfinite(c) & (lb > 0)
+    ok &= (r >= 0) & (r < r1 - r0) & (c >= 0) & (c < c1 - c0)
+    floor = np.full((r1 - r0, c1 - c0), -np.inf)
+    np.maximum.at(floor, (r[ok].astype(np.int64), c[ok].astype(np.int64)), lb[ok])
+    return floor
 
 
 def select_keypoints(
@@ -547,7 +561,7 @@ class Fuser:
             off = np.asarray(offset_out, dtype=np.float32).reshape(-1)[:3]
             self.offset = off.copy() if np.isfinite(off).all() else np.zeros(3, np.float32)
         self.moments += 1
-        rows, cols, i, j = window_footprint(m.shape, m.origin, m.res, pose[:2], float(pose[2]), spec)
+        rows, cols, i, j = window_sampled_cells(m.shape, m.origin, m.res, pose[:2], float(pose[2]), spec)
         if rows.size == 0:
             return None
         obs = out[i, j]
@@ -588,6 +602,35 @@ class Fuser:
             map_shape=m.shape,
         )
 
+    def raise_floor(
+        self, kp_world: np.ndarray, kp_sigma: np.ndarray | None = None, bump: bool = True
+    ) -> tuple[int, int, int, int] | None:
+        """Raise every global cell holding a keypoint to its keypoint floor (:func:`grid_keypoint_floor`);
+        ``(r0, r1, c0, c1)`` of the raised cells or None."""
+        m = self.map
+        pts = np.asarray(kp_world, dtype=np.float64).reshape(-1, 3)
+        fin = np.isfinite(pts).all(axis=1)
+        if not fin.any():
+            return None
+        H, W = m.shape
+        c = np.floor((pts[fin, 0] - m.origin[0]) / m.res)
+        r = np.floor((pts[fin, 1] - m.origin[1]) / m.res)
+        r0, r1 = int(np.clip(r.min(), 0, H)), int(np.clip(r.max() + 1, 0, H))
+        c0, c1 = int(np.clip(c.min(), 0, W)), int(np.clip(c.max() + 1, 0, W))
+        if r0 >= r1 or c0 >= c1:
+            return None
+        box = (r0, r1, c0, c1)
+        floor = grid_keypoint_floor(pts, kp_sigma, self.params.kp_floor, m.origin, m.res, box)
+        h = m.heights[r0:r1, c0:c1]
+        up = np.isfinite(h) & (floor > h)
+        if not up.any():
+            return None
+        h[up] = floor[up]
+        if bump:
+            m.version += 1
+        rr, cc = np.nonzero(up)
+        return r0 + int(rr.min()), r0 + int(rr.max()) + 1, c0 + int(cc.min()), c0 + int(cc.max()) + 1
+
     def carve(
         self,
         camera: np.ndarray,
@@ -610,7 +653,7 @@ class Fuser:
         """
         p, m = self.params, self.map
         if self.free is None or self.free.shape != m.shape:
-            self.free = FreeSpace(m.shape, m.origin, m.res)
+            self.free = FreeSpace.for_map(m.shape, m.origin, m.res, p.carve_cell_m)
         pts = np.asarray(kp_world, dtype=np.float64).reshape(-1, 3)
         box = self.free.add(camera, pts, kp_sigma, p.carve_sigma)
         box = _union(box, also)
@@ -620,14 +663,7 @@ class Fuser:
         h = m.heights[r0:r1, c0:c1]
         new = self.free.bound(box)
         if p.kp_floor > 0:  # a cell holding a keypoint keeps its floor (evidence of a surface wins)
-            sig = np.ones(len(pts)) if kp_sigma is None else np.asarray(kp_sigma, np.float64).reshape(-1)
-            lb = pts[:, 2] - p.kp_floor * sig
-            c = np.floor((pts[:, 0] - m.origin[0]) / m.res) - c0
-            r = np.floor((pts[:, 1] - m.origin[1]) / m.res) - r0
-            ok = np.isfinite(lb) & np.isfinite(r) & np.isfinite(c) & (lb > 0)
-            ok &= (r >= 0) & (r < r1 - r0) & (c >= 0) & (c < c1 - c0)
-            floor = np.full(h.shape, -np.inf)
-            np.maximum.at(floor, (r[ok].astype(np.int64), c[ok].astype(np.int64)), lb[ok])
+            floor = grid_keypoint_floor(pts, kp_sigma, p.kp_floor, m.origin, m.res, box)
             new = np.maximum(new, floor).astype(np.float32)
         cut = np.isfinite(h) & (h > new)
         if not cut.any():
@@ -658,18 +694,15 @@ class Fuser:
         out = backend.step(inputs)
         t2 = time.perf_counter()
         refined = out["height_out"][0, 0]
-        if self.params.kp_floor > 0 and kp_world is not None and len(kp_world):
-            refined = keypoint_floor(
-                refined, pose, kp_world, kp_sigma, self.params.window, self.params.kp_floor
-            )
         if self.params.view_mask and view is not None:
             refined = visible_only(refined, pose, view, self.params.window)
         tile = self.write_back(pose, refined, out["offset_out"][0])
+        if self.params.kp_floor > 0 and kp_world is not None and len(kp_world):
+            fbox = self.raise_floor(kp_world, kp_sigma, bump=tile is None)
+            if fbox is not None:
+                tile = self.tile(*_union(fbox, None if tile is None else tile.box))
         if self.params.carve and view is not None:
-            written = None
-            if tile is not None:
-                th, tw = tile.heights.shape
-                written = (tile.r0, tile.r0 + th, tile.c0, tile.c0 + tw)
+            written = None if tile is None else tile.box
             pts = np.zeros((0, 3)) if kp_world is None else kp_world
             box = self.carve(view.centre, pts, kp_sigma, bump=tile is None, also=written)
             if box is not None:

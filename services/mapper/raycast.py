@@ -139,58 +139,130 @@ def keypoint_carve(
 
 
 class FreeSpace:
-    """Free-space evidence of one map: the lowest height a keypoint ray passed over each cell, kept over
-    the moments (the scene is static), and the upper bound it gives a cell.
+    """Free-space evidence of one map: the lowest height a keypoint ray passed over each part of it, kept
+    over the moments (the scene is static), and the upper bound it gives a cell.
 
-    One ray is thin: it proves free only the strip of a cell it crossed, while a map cell's height is
-    that of the highest part of it (a cell on a building's edge is half street, half roof). A ray along
-    the street half would cut the roof. So a cell's bound is the *highest* evidence of its 3 x 3
-    neighbourhood (:meth:`bound`): a cell is lowered only once rays have passed low over it and over
-    every neighbour, which a cell beside a building never gets.
+    One ray is thin: it proves free only the strip it crossed, while a map cell's height is that of
+    the highest part of it (a cell on a building's edge is half street, half roof; a ray along the
+    street half must not cut the roof). So the evidence is kept on sub-cells ``sub`` times finer than
+    the map, and a cell's bound (:meth:`bound`) is the *highest* evidence of its own sub-cells, once
+    every one of them has some: it holds for anything as wide as a sub-cell, and frees a street cell
+    beside a wall once rays covered it. A map with ``sub=1`` (a map already as fine as its obstacles,
+    indoors) uses the 3 x 3 rule instead: the highest evidence of the cell's whole 3 x 3 neighbourhood,
+    which never frees a cell beside a building. (Taking the lower of both rules on sub-cell evidence
+    was tried and dropped: a cell partly covered by a small building has low rays over every cell of
+    its neighbourhood, and the 3 x 3 rule then cuts it; 11 collisions against 3 in 80 validation
+    episodes at 10 m.)
+
+    The evidence is stored in blocks of ``BLOCK x BLOCK`` sub-cells made when a ray first reaches
+    them, so a large map costs only the part of it the drone saw.
 
     Args:
-        shape: the map's (H, W); origin, res: its grid.
+        shape: the map's (H, W); origin, res: its grid; sub: sub-cells per cell side.
     """
 
-    def __init__(self, shape: tuple[int, int], origin: tuple[float, float], res: float) -> None:
+    BLOCK = 256
+
+    def __init__(
+        self, shape: tuple[int, int], origin: tuple[float, float], res: float, sub: int = 1
+    ) -> None:
+        if sub < 1:
+            raise ValueError(f"FreeSpace needs sub >= 1, got {sub}")
         self.shape = (int(shape[0]), int(shape[1]))
         self.origin = (float(origin[0]), float(origin[1]))
         self.res = float(res)
-        self.evidence = np.full(self.shape, np.inf, np.float32)
-        """float32 (H, W): the lowest ray height over each cell so far (+inf: no ray)."""
+        self.sub = int(sub)
+        self.fine_shape = (self.shape[0] * self.sub, self.shape[1] * self.sub)
+        self._blocks: dict[tuple[int, int], np.ndarray] = {}
+
+    @classmethod
+    def for_map(
+        cls, shape: tuple[int, int], origin: tuple[float, float], res: float, cell_m: float = 0.5
+    ) -> FreeSpace:
+        """Evidence on sub-cells of about ``cell_m`` metres (``sub = round(res / cell_m)``, at least 1: a
+        map already that fine has the 3 x 3 rule)."""
+        if not (math.isfinite(cell_m) and cell_m > 0):
+            raise ValueError(f"cell_m must be a positive number of metres, got {cell_m}")
+        return cls(shape, origin, res, sub=max(int(round(res / cell_m)), 1))
+
+    def _spans(self, f0: int, f1: int, e0: int, e1: int):
+        """The blocks a fine region ``rows f0:f1, cols e0:e1`` (inside the map) overlaps: ``(key, region
+        slices, block slices)``."""
+        B = self.BLOCK
+        for br in range(f0 // B, (f1 - 1) // B + 1):
+            r0, r1 = max(f0, br * B), min(f1, (br + 1) * B)
+            for bc in range(e0 // B, (e1 - 1) // B + 1):
+                c0, c1 = max(e0, bc * B), min(e1, (bc + 1) * B)
+                yield (
+                    (br, bc),
+                    (slice(r0 - f0, r1 - f0), slice(c0 - e0, c1 - e0)),
+                    (slice(r0 - br * B, r1 - br * B), slice(c0 - bc * B, c1 - bc * B)),
+                )
+
+    def read(self, f0: int, f1: int, e0: int, e1: int) -> np.ndarray:
+        """float32 evidence of sub-cell rows ``f0:f1``, cols ``e0:e1`` (+inf where no ray passed and off
+        the map)."""
+        out = np.full((f1 - f0, e1 - e0), np.inf, np.float32)
+        Hf, Wf = self.fine_shape
+        a0, a1, b0, b1 = max(f0, 0), min(f1, Hf), max(e0, 0), min(e1, Wf)
+        if a0 >= a1 or b0 >= b1:
+            return out
+        part = out[a0 - f0 : a1 - f0, b0 - e0 : b1 - e0]
+        for key, reg, blk in self._spans(a0, a1, b0, b1):
+            block = self._blocks.get(key)
+            if block is not None:
+                part[reg] = block[blk]
+        return out
+
+    @property
+    def evidence(self) -> np.ndarray:
+        """float32 (H * sub, W * sub): the lowest ray height over each sub-cell so far (+inf: no ray).
+        The whole map at once: for small maps and tests."""
+        return self.read(0, self.fine_shape[0], 0, self.fine_shape[1])
 
     def add(
         self, camera: np.ndarray, points: np.ndarray, sigma: np.ndarray | None, n_sigma: float
     ) -> tuple[int, int, int, int] | None:
         """Add one moment's rays (:func:`keypoint_carve`); the box ``(r0, r1, c0, c1)`` of the cells whose
-        :meth:`bound` may have changed (the new evidence grown by one cell), or None."""
-        got = keypoint_carve(camera, points, sigma, self.origin, self.res, self.shape, n_sigma)
+        :meth:`bound` may have changed (with ``sub=1`` grown by one cell), or None."""
+        got = keypoint_carve(camera, points, sigma, self.origin, self.res / self.sub, self.fine_shape, n_sigma)
         if got is None:
             return None
-        sub, (b0, _, d0, _) = got
-        rr, cc = np.nonzero(np.isfinite(sub))
+        fine, (f0, f1, e0, e1) = got
+        rr, cc = np.nonzero(np.isfinite(fine))
         if rr.size == 0:
             return None
-        ev = self.evidence[b0 : b0 + sub.shape[0], d0 : d0 + sub.shape[1]]
-        np.minimum(ev, sub.astype(np.float32), out=ev)
-        rr, cc = rr + b0, cc + d0
+        fine = fine.astype(np.float32)
+        B = self.BLOCK
+        for key, reg, blk in self._spans(f0, f1, e0, e1):
+            sub = fine[reg]
+            if not np.isfinite(sub).any():
+                continue
+            block = self._blocks.get(key)
+            if block is None:
+                block = self._blocks[key] = np.full((B, B), np.inf, np.float32)
+            np.minimum(block[blk], sub, out=block[blk])
+        rr, cc = rr + f0, cc + e0
         H, W = self.shape
+        k, g = self.sub, int(self.sub == 1)  # the 3 x 3 rule reaches one cell further
         return (
-            max(int(rr.min()) - 1, 0),
-            min(int(rr.max()) + 2, H),
-            max(int(cc.min()) - 1, 0),
-            min(int(cc.max()) + 2, W),
+            max(int(rr.min()) // k - g, 0),
+            min(int(rr.max()) // k + 1 + g, H),
+            max(int(cc.min()) // k - g, 0),
+            min(int(cc.max()) // k + 1 + g, W),
         )
 
     def bound(self, box: tuple[int, int, int, int]) -> np.ndarray:
-        """float32 upper bounds of the cells ``box`` (rows r0:r1, cols c0:c1): the highest evidence of
-        each cell's 3 x 3 neighbourhood (+inf where any of it has none, and off the map)."""
+        """float32 upper bounds of the cells ``box`` (rows r0:r1, cols c0:c1), by the sub-cell rule or,
+        with ``sub=1``, the 3 x 3 rule (class docstring); +inf where the rule needs evidence that is
+        missing (and off the map)."""
         r0, r1, c0, c1 = box
-        H, W = self.shape
-        pad = np.full((r1 - r0 + 2, c1 - c0 + 2), np.inf, np.float32)
-        a0, a1, b0, b1 = max(r0 - 1, 0), min(r1 + 1, H), max(c0 - 1, 0), min(c1 + 1, W)
-        pad[a0 - (r0 - 1) : a1 - (r0 - 1), b0 - (c0 - 1) : b1 - (c0 - 1)] = self.evidence[a0:a1, b0:b1]
-        return ndimage.maximum_filter(pad, size=3, mode="constant", cval=np.inf)[1:-1, 1:-1]
+        k = self.sub
+        if k > 1:
+            fine = self.read(r0 * k, r1 * k, c0 * k, c1 * k)
+            return fine.reshape(r1 - r0, k, c1 - c0, k).max(axis=(1, 3))
+        ev = self.read(r0 - 1, r1 + 1, c0 - 1, c1 + 1)
+        return ndimage.maximum_filter(ev, size=3, mode="constant", cval=np.inf)[1:-1, 1:-1]
 
 
 @dataclass(frozen=True)

@@ -144,6 +144,45 @@ def window_footprint(
     return rr.ravel()[ok], cc.ravel()[ok], i[ok], j[ok]
 
 
+def window_sampled_cells(
+    shape: tuple[int, int],
+    origin: tuple[float, float],
+    res: float,
+    xy: tuple[float, float] | np.ndarray,
+    yaw: float,
+    spec: WindowSpec,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The inverse of :func:`cut_window`: each global cell that a window cell was sampled from, and
+    that window cell. Returns ``(rows, cols, i, j)``, int64 arrays of equal length, one entry per
+    global cell.
+
+    Window cell ``(i, j)`` holds the height of the global cell its centre falls in, in the training
+    targets (``cut_window`` of the true map) as in the model's input, so that is the cell its output
+    belongs to. Where two window cells fall in one global cell (the window is rotated) the one whose
+    centre is nearer the cell's centre is kept; a global cell no window centre falls in is not in the
+    result (at most a few per cent of the window's footprint, at 45 degrees). Writing back with
+    :func:`window_footprint` instead (each global cell takes the window cell over its centre) moves a
+    building edge by up to a cell into the street when the window is rotated.
+    """
+    H, Wg = shape
+    rc = world_to_grid(window_cell_centers(xy, yaw, spec), origin, res).reshape(-1, 2)
+    r = np.floor(rc[:, 0]).astype(np.int64)
+    c = np.floor(rc[:, 1]).astype(np.int64)
+    ok = (r >= 0) & (r < H) & (c >= 0) & (c < Wg)
+    k = np.flatnonzero(ok)
+    if k.size == 0:
+        e = np.zeros(0, dtype=np.int64)
+        return e, e, e, e
+    off = np.hypot(rc[k, 0] - (r[k] + 0.5), rc[k, 1] - (c[k] + 0.5))
+    flat = r[k] * Wg + c[k]
+    order = np.lexsort((off, flat))  # by cell, nearest centre first
+    first = np.ones(order.size, dtype=bool)
+    first[1:] = flat[order][1:] != flat[order][:-1]
+    keep = k[order[first]]
+    i, j = np.divmod(keep, spec.size)
+    return r[keep], c[keep], i.astype(np.int64), j.astype(np.int64)
+
+
 def carry_index(
     prev_xy: tuple[float, float] | np.ndarray,
     prev_yaw: float,

@@ -51,6 +51,12 @@ class CostmapConfig:
     8 m for VGF-Net on the validation-style episodes, README)."""
     standoff_cost: float = 1.0
     """Extra cost (>= 0) of a cell in the standoff band, in free-cell costs."""
+    margin_m: float | None = None
+    """Height margin (m): a known cell lower than the blocking height by less than this costs
+    ``1 + margin_cost`` times more (a roof just under the flight level is flown over only when the way
+    round costs more); None picks 0 (off)."""
+    margin_cost: float = 1.0
+    """Extra cost (>= 0) of a cell in the height margin, in free-cell costs."""
     unknown_cost: float = 2.0
     """Cost multiplier (>= 1) of a cell whose height is unknown (NaN)."""
     unknown_is_obstacle: bool = False
@@ -72,6 +78,10 @@ class CostmapConfig:
             raise ValueError(f"drone_radius: must be >= 0, got {self.radius}")
         if not (math.isfinite(self.standoff) and self.standoff >= 0.0):
             raise ValueError(f"standoff_m: must be >= 0, got {self.standoff}")
+        if not (math.isfinite(self.margin) and self.margin >= 0.0):
+            raise ValueError(f"margin_m: must be >= 0, got {self.margin}")
+        if not (math.isfinite(self.margin_cost) and 0.0 <= self.margin_cost <= MAX_UNKNOWN_COST):
+            raise ValueError(f"margin_cost: must be in [0, {MAX_UNKNOWN_COST}], got {self.margin_cost}")
         if not (math.isfinite(self.standoff_cost) and 0.0 <= self.standoff_cost <= MAX_UNKNOWN_COST):
             raise ValueError(f"standoff_cost: must be in [0, {MAX_UNKNOWN_COST}], got {self.standoff_cost}")
         if not (math.isfinite(self.unknown_cost) and 1.0 <= self.unknown_cost <= MAX_UNKNOWN_COST):
@@ -101,6 +111,11 @@ class CostmapConfig:
     def standoff(self) -> float:
         """Standoff band in use, metres (6.0 outdoor, 0 indoor unless set)."""
         return self._pick(self.standoff_m, 6.0, 0.0)
+
+    @property
+    def margin(self) -> float:
+        """Height margin in use, metres (0 unless set)."""
+        return self._pick(self.margin_m, 0.0, 0.0)
 
     @property
     def unknown_weight(self) -> int:
@@ -151,10 +166,18 @@ def build_weights(heights: NDArray[np.floating], res: float, cfg: CostmapConfig)
         blocked = ndimage.binary_dilation(blocked, structure=kernel)
     weights = np.full(h.shape, UNIT_WEIGHT, dtype=np.int32)
     weights[~np.isfinite(h)] = cfg.unknown_weight
+    extra = np.zeros(h.shape, dtype=np.float64)
     if cfg.standoff > 0 and cfg.standoff_cost > 0 and blocked.any():
         band = ndimage.binary_dilation(blocked, structure=inflation_kernel(cfg.standoff, res)) & ~blocked
-        raised = np.round(weights[band] * (1.0 + cfg.standoff_cost))
-        weights[band] = np.minimum(raised, MAX_WEIGHT).astype(np.int32)
+        extra[band] += cfg.standoff_cost
+    if cfg.margin > 0 and cfg.margin_cost > 0:
+        with np.errstate(invalid="ignore"):
+            near = np.asarray(h, np.float64) + cfg.clearance + cfg.margin >= cfg.altitude
+        extra[near & np.isfinite(h)] += cfg.margin_cost
+    costly = extra > 0
+    if costly.any():
+        raised = np.round(weights[costly] * (1.0 + extra[costly]))
+        weights[costly] = np.minimum(raised, MAX_WEIGHT).astype(np.int32)
     weights[blocked] = BLOCKED
     return weights
 

@@ -14,7 +14,7 @@ from services.mapper.core import (
     parse_region,
 )
 from services.mapper.fusion import FusionParams, GridMap
-from services.mapper.window import WindowSpec, window_footprint
+from services.mapper.window import WindowSpec, window_sampled_cells
 from tests.mapper.test_fusion import ConstBackend
 
 SPEC = WindowSpec(size=8, cell=2.0)
@@ -160,7 +160,7 @@ def test_no_map_without_prior_unless_an_empty_map_is_configured():
     assert m.shape == (50, 60)
     # centred on the first pose
     assert m.origin == (100.0 - 60.0, 200.0 - 50.0)
-    rows, cols, _, _ = window_footprint(m.shape, m.origin, m.res, (100.0, 200.0), 0.3, SPEC)
+    rows, cols, _, _ = window_sampled_cells(m.shape, m.origin, m.res, (100.0, 200.0), 0.3, SPEC)
     np.testing.assert_allclose(m.heights[rows, cols], 3.0)
 
 

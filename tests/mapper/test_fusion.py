@@ -23,6 +23,7 @@ from services.mapper.window import (
     cut_window,
     window_cell_centers,
     window_footprint,
+    window_sampled_cells,
     world_to_window,
 )
 
@@ -146,7 +147,7 @@ def test_replace_blending_takes_the_model_output_and_keeps_the_rest():
     m = _prior(value=4.0)
     f = Fuser(m, FusionParams(window=SPEC, weight_cap=3.0, blend="replace"), n_keypoints=N)
     pose = (20.0, 20.0, 0.0)
-    rows, cols, _, _ = window_footprint(m.shape, m.origin, m.res, pose[:2], pose[2], SPEC)
+    rows, cols, _, _ = window_sampled_cells(m.shape, m.origin, m.res, pose[:2], pose[2], SPEC)
     outside = np.ones(m.shape, bool)
     outside[rows, cols] = False
     before = m.heights.copy()
@@ -167,7 +168,7 @@ def test_blending_rule_unknown_takes_observation_known_averages():
     f = Fuser(m, p, n_keypoints=N)
     b = ConstBackend(10.0)
     pose = (20.0, 20.0, 0.0)
-    rows, cols, _, _ = window_footprint(m.shape, m.origin, m.res, pose[:2], pose[2], SPEC)
+    rows, cols, _, _ = window_sampled_cells(m.shape, m.origin, m.res, pose[:2], pose[2], SPEC)
     f.step(b, pose, IMG, None)
     # weighted mean of prior (w=1, 4 m) and observation (a=1, 10 m): 7 m, weight 2
     np.testing.assert_allclose(m.heights[rows, cols], 7.0)
@@ -191,7 +192,7 @@ def test_raise_blending_takes_a_higher_observation_at_once_and_averages_a_lower_
     m = _prior(value=4.0)
     f = Fuser(m, FusionParams(window=SPEC, weight_cap=3.0, blend="raise"), n_keypoints=N)
     pose = (20.0, 20.0, 0.0)
-    rows, cols, _, _ = window_footprint(m.shape, m.origin, m.res, pose[:2], pose[2], SPEC)
+    rows, cols, _, _ = window_sampled_cells(m.shape, m.origin, m.res, pose[:2], pose[2], SPEC)
     f.step(ConstBackend(10.0), pose, IMG, None)  # above the prior: taken at once (mean would give 7)
     np.testing.assert_allclose(m.heights[rows, cols], 10.0)
     np.testing.assert_allclose(m.weight[rows, cols], 2.0)
@@ -206,7 +207,7 @@ def test_unknown_prior_cell_takes_the_first_observation():
     m = GridMap.empty((30, 30), (0.0, 0.0), 2.0)
     f = Fuser(m, FusionParams(window=SPEC), n_keypoints=N)
     tile = f.step(ConstBackend(12.5), (30.0, 30.0, 1.0), IMG, None).tile
-    rows, cols, _, _ = window_footprint(m.shape, m.origin, m.res, (30.0, 30.0), 1.0, SPEC)
+    rows, cols, _, _ = window_sampled_cells(m.shape, m.origin, m.res, (30.0, 30.0), 1.0, SPEC)
     np.testing.assert_allclose(m.heights[rows, cols], 12.5)
     assert tile is not None and tile.version == 1
 
@@ -220,6 +221,29 @@ def test_write_back_puts_window_cells_where_they_were_cut():
         res = f.step(PatternBackend(), pose, IMG, None)
         back = cut_window(m.heights, m.origin, m.res, pose[:2], yaw, SPEC)
         np.testing.assert_allclose(back, res.window_out, atol=1e-4, err_msg=f"yaw {yaw}")
+
+
+def test_sampled_write_back_is_the_exact_inverse_of_the_cut_at_any_heading():
+    """A window cut from a map and written straight back leaves the map as it was when each window cell
+    goes to the global cell it was sampled from; the footprint write moves edges when rotated."""
+    rng = np.random.default_rng(3)
+    truth = np.where(rng.random((40, 40)) < 0.3, 9.0, 0.0).astype(np.float32)
+    spec = WindowSpec(size=12, cell=2.0)
+    moved = 0
+    for yaw in (0.0, 0.4, np.pi / 4, 2.0, -2.7):
+        pose = (40.0, 38.0, yaw)
+        win = cut_window(truth, (0.0, 0.0), 2.0, pose[:2], yaw, spec)
+        m = GridMap.from_prior(truth.copy(), (0.0, 0.0), 2.0)
+        Fuser(m, FusionParams(window=spec, blend="replace"), n_keypoints=N).write_back(pose, win)
+        np.testing.assert_array_equal(m.heights, truth, err_msg=f"yaw {yaw}")
+        # each global cell taking the window cell over its centre instead moves edges
+        rows, cols, i, j = window_footprint((40, 40), (0.0, 0.0), 2.0, pose[:2], yaw, spec)
+        moved += int(np.sum(win[i, j] != truth[rows, cols]))
+        rows, cols, i, j = window_sampled_cells((40, 40), (0.0, 0.0), 2.0, pose[:2], yaw, spec)
+        assert len(set(zip(rows.tolist(), cols.tolist()))) == rows.size  # one window cell per global cell
+        foot = window_footprint((40, 40), (0.0, 0.0), 2.0, pose[:2], yaw, spec)[0].size
+        assert rows.size >= 0.8 * foot  # few global cells of the footprint are left out
+    assert moved > 0
 
 
 def test_tile_is_the_bounding_box_of_changed_cells():
@@ -329,28 +353,30 @@ def test_bad_pose_is_rejected():
         f.prepare((np.nan, 0.0, 0.0), IMG, None)
 
 
-def test_keypoint_floor_raises_cells_holding_keypoints_only():
-    from services.mapper.fusion import keypoint_floor
+def test_grid_keypoint_floor_raises_the_global_cell_each_keypoint_lies_in():
+    from services.mapper.fusion import grid_keypoint_floor
 
-    pose = (20.0, 20.0, 0.0)  # heading east: window row i is x = 20 + 2 i .. , column j is y = 28 - 2 j ..
-    win = np.zeros((SPEC.size, SPEC.size), np.float32)
-    win[0, 0] = np.nan
-    # keypoints at x 25 (row 2), y 21 (column 3): 12 m and 6 m, sigma 1 and 0.5; one low, one outside
-    kp = np.array([[25.0, 21.0, 12.0], [25.0, 21.0, 6.0], [23.0, 27.0, 0.5], [90.0, 20.0, 30.0]])
+    kp = np.array([[25.0, 21.0, 12.0], [25.9, 21.5, 6.0], [23.0, 27.0, 0.5], [90.0, 20.0, 30.0]])
     sig = np.array([1.0, 0.5, 0.1, 1.0])
-    out = keypoint_floor(win, pose, kp, sig, SPEC, n_sigma=2.0)
-    assert out[2, 3] == pytest.approx(10.0)  # the highest bound of the cell: 12 - 2 x 1
-    assert out[1, 0] == pytest.approx(0.3)  # 0.5 - 2 x 0.1
-    changed = np.argwhere(~np.isclose(out, win, equal_nan=True))
-    assert sorted(map(tuple, changed.tolist())) == [(1, 0), (2, 3)]  # and the unknown (0, 0) stays NaN
-    higher = np.full_like(win, 15.0)
-    np.testing.assert_array_equal(keypoint_floor(higher, pose, kp, sig, SPEC, 2.0), higher)  # never lowers
-    # through the fuser: the floor is applied to the model output before blending
-    m = _prior(value=0.0)
-    f = Fuser(m, FusionParams(window=SPEC, blend="raise", kp_floor=2.0), n_keypoints=N)
-    f.step(ConstBackend(0.0), pose, IMG, kp[:1], sig[:1])
-    r, c = int(21.0 // 2), int(25.0 // 2)
-    assert m.heights[r, c] == pytest.approx(10.0) and m.heights[r, c + 1] == 0.0
+    floor = grid_keypoint_floor(kp, sig, 2.0, (0.0, 0.0), 2.0, (8, 16, 10, 14))
+    assert floor.shape == (8, 4)
+    assert floor[10 - 8, 12 - 10] == pytest.approx(10.0)  # cell (10, 12): max(12 - 2, 6 - 1)
+    assert floor[13 - 8, 11 - 10] == pytest.approx(0.3)  # cell (13, 11): 0.5 - 2 x 0.1
+    assert np.isfinite(floor).sum() == 2  # the far point is outside the box
+    # through the fuser, after the blend: the cell the keypoint lies in, whatever the window's heading
+    for yaw in (0.0, 0.5, np.pi / 4):
+        m = _prior(value=0.0)
+        f = Fuser(m, FusionParams(window=SPEC, kp_floor=2.0), n_keypoints=N)
+        res = f.step(ConstBackend(0.0), (20.0, 20.0, yaw), IMG, kp[:1], sig[:1])
+        assert m.heights[10, 12] == pytest.approx(10.0)
+        assert np.sum(m.heights > 0) == 1
+        assert res.tile is not None and res.tile.box[0] <= 10 < res.tile.box[1]
+        assert res.tile.heights[10 - res.tile.r0, 12 - res.tile.c0] == pytest.approx(10.0)
+    # a cell already higher is not lowered; an unknown cell stays unknown
+    m = _prior(value=15.0)
+    m.heights[10, 12] = np.nan
+    f = Fuser(m, FusionParams(window=SPEC, kp_floor=2.0), n_keypoints=N)
+    assert f.raise_floor(kp[:2], sig[:2]) is None and np.isnan(m.heights[10, 12])
 
 
 def view_at(x: float, y: float, z: float, yaw: float = 0.0, pitch_deg: float = 30.0) -> CameraView:
@@ -384,7 +410,7 @@ def test_view_mask_writes_only_the_window_cells_the_camera_saw():
     m = _prior(value=0.0)
     f = Fuser(m, FusionParams(window=spec, carve=False), n_keypoints=N)
     f.step(ConstBackend(20.0, w=20), pose, IMG, None, view=view)
-    rows, cols, i, j = window_footprint(m.shape, m.origin, m.res, pose[:2], pose[2], spec)
+    rows, cols, i, j = window_sampled_cells(m.shape, m.origin, m.res, pose[:2], pose[2], spec)
     keep = np.isfinite(m.heights[rows, cols])
     seen = np.isfinite(vis[i, j])
     assert np.all(m.heights[rows, cols][seen & keep] == 20.0)
@@ -409,7 +435,7 @@ def test_carving_lowers_a_hallucinated_block_under_the_keypoint_rays():
         res = f.step(ConstBackend(20.0, w=20), pose, IMG, kp, sig, view=v)
         runs[name] = (m.heights.copy(), res.tile)
     hallucinated = runs["off"][0]
-    rows, cols, _, _ = window_footprint(hallucinated.shape, (0.0, 0.0), 2.0, pose[:2], pose[2], spec)
+    rows, cols, _, _ = window_sampled_cells(hallucinated.shape, (0.0, 0.0), 2.0, pose[:2], pose[2], spec)
     blind = runs["no view"][0][rows, cols]
     assert np.all(blind[np.isfinite(blind)] == 20.0)  # no view: every window cell written, none carved
     h, tile = runs["carve"]
@@ -456,7 +482,7 @@ def test_a_carved_cell_raised_again_by_the_model_is_carved_again():
     lowered = carved < 20.0
     lowered &= np.isfinite(carved)
     window = np.zeros(m.shape, bool)
-    rows, cols, _, _ = window_footprint(m.shape, m.origin, m.res, pose[:2], pose[2], spec)
+    rows, cols, _, _ = window_sampled_cells(m.shape, m.origin, m.res, pose[:2], pose[2], spec)
     window[rows, cols] = True
     lowered &= window  # cells the model raised to 20 m and the rays took down
     assert lowered.sum() >= 10

@@ -10,7 +10,7 @@ from services.mapper.core import MapperCore
 from services.mapper.fusion import FusionParams
 from services.mapper.node import MapperNode, frame_pose
 from services.mapper.persist import MapStore
-from services.mapper.window import WindowSpec, window_footprint
+from services.mapper.window import WindowSpec, window_sampled_cells
 from services.runtime.testing import FakeBus
 from tests.mapper.test_fusion import ConstBackend
 
@@ -112,7 +112,7 @@ def test_two_drones_get_their_own_tiles_and_maps():
     h, w = t.heights.shape
     np.testing.assert_array_equal(t.heights, m.heights[t.row0 : t.row0 + h, t.col0 : t.col0 + w])
     assert (t.grid_rows, t.grid_cols, t.res) == (40, 40, 2.0)
-    rows, cols, _, _ = window_footprint(m.shape, m.origin, m.res, (40.0, 40.0), 0.0, SPEC)
+    rows, cols, _, _ = window_sampled_cells(m.shape, m.origin, m.res, (40.0, 40.0), 0.0, SPEC)
     np.testing.assert_allclose(m.heights[rows, cols], 10.0)  # blend "raise": a higher output at once
     # the keypoints reached the model in window coordinates
     kp_in = backend.seen[-1]["keypoints"][0]

@@ -110,9 +110,28 @@ def test_free_space_bounds_a_cell_only_with_evidence_over_its_whole_neighbourhoo
     assert np.all(fs.evidence <= before)
 
 
-def test_free_space_never_cuts_a_true_building_where_single_rays_do():
+def test_sub_cell_evidence_bounds_a_cell_once_rays_crossed_all_its_sub_cells():
+    fs = FreeSpace((6, 6), (0.0, 0.0), RES, sub=4)
+    assert fs.evidence.shape == (24, 24)
+    # rays east along y = 4.25, 4.75, 5.25, 5.75: the four sub-cell rows of cell row 2
+    for y in (4.25, 4.75, 5.25):
+        fs.add(np.array([0.1, y, 3.0]), np.array([[11.9, y, 0.0]]), np.array([0.0]), 0.0)
+    assert np.all(fs.bound((0, 6, 0, 6)) == np.inf)  # one sub-cell row of each cell still unseen
+    box = fs.add(np.array([0.1, 5.75, 3.0]), np.array([[11.9, 5.75, 0.0]]), np.array([0.0]), 0.0)
+    assert box is not None and box[0] <= 2 < box[1]
+    b = fs.bound((0, 6, 0, 6))
+    assert np.all(np.flatnonzero(np.isfinite(b).any(axis=1)) == [2])
+    for j in np.flatnonzero(np.isfinite(b[2])):
+        assert b[2, j] == pytest.approx(fs.evidence[8:12, 4 * j : 4 * j + 4].max())
+    assert FreeSpace.for_map((6, 6), (0.0, 0.0), RES).sub == 4
+    assert FreeSpace.for_map((6, 6), (0.0, 0.0), 0.25).sub == 1  # a fine indoor map: 3 x 3 rule only
+
+
+@pytest.mark.parametrize("sub", [1, 4])
+def test_free_space_never_cuts_a_true_building_where_single_rays_do(sub):
     """Exact keypoints on a rendered scene whose buildings do not line up with the 2 m cells: the raw
-    per-ray bounds cut partly built cells (a ray along the street half), the FreeSpace bounds never do."""
+    per-ray bounds cut partly built cells (a ray along the street half), the FreeSpace bounds never do
+    (the 3 x 3 rule of whole cells, and the rule of 0.5 m sub-cells, the scene's own resolution)."""
     from sim import episodes as E
     from sim import render
     from sim.drone import Body, Kinematics
@@ -124,7 +143,9 @@ def test_free_space_never_cuts_a_true_building_where_single_rays_do():
     intr = render.camera_intrinsics(224, 224)
     exact = E.SimKeypoints(n=400, sigma_a=0.0, sigma_b=0.0)
     rng = np.random.default_rng(0)
-    fs = FreeSpace(true.shape, (0.0, 0.0), RES)
+    fs = FreeSpace(true.shape, (0.0, 0.0), RES, sub=sub)
+    small = FreeSpace(true.shape, (0.0, 0.0), RES, sub=sub)
+    small.BLOCK = 7  # many blocks, rays across their edges: the same evidence
     raw_cut = 0
     for k in range(12):
         body = Body(8.0 + 4.0 * (k % 4), 20.0 + 20.0 * (k // 4), 10.0, yaw=float(rng.uniform(-0.6, 0.6)))
@@ -134,8 +155,11 @@ def test_free_space_never_cuts_a_true_building_where_single_rays_do():
         pts, sig = exact.sample(obs, depth, E.WindowSpec(30, RES), rng)
         U = keypoint_carve(T[:3, 3], pts, sig, (0.0, 0.0), RES, true.shape, 0.0)
         raw_cut += int(np.sum(U < true - 0.5))
-        fs.add(T[:3, 3], pts, sig, 0.0)
+        assert fs.add(T[:3, 3], pts, sig, 0.0) == small.add(T[:3, 3], pts, sig, 0.0)
     b = fs.bound((0, true.shape[0], 0, true.shape[1]))
+    np.testing.assert_array_equal(small.evidence, fs.evidence)
+    np.testing.assert_array_equal(small.bound((3, 40, 5, 50)), b[3:40, 5:50])
+    assert len(small._blocks) > 4
     assert raw_cut > 0  # single rays do cut partly built cells
     assert np.isfinite(b).sum() > 50  # the neighbourhood rule still bounds many cells
     assert np.all(b >= true - 1e-3)

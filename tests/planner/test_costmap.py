@@ -64,6 +64,18 @@ def test_standoff_band_costs_more_next_to_obstacles_only() -> None:
         CostmapConfig(standoff_m=float("nan"))
 
 
+def test_height_margin_costs_more_just_under_the_blocking_height() -> None:
+    # at 10 m with 2 m clearance a cell blocks from 8 m; a 2 m margin costs 6-8 m cells twice
+    heights = np.array([[0.0, 5.9, 6.0, 7.9, 8.0, np.nan]], dtype=np.float32)
+    cfg = CostmapConfig(flight_altitude=10.0, drone_radius=0.0, standoff_m=0.0, margin_m=2.0)
+    assert build_weights(heights, 2.0, cfg).tolist()[0] == [1000, 1000, 2000, 2000, BLOCKED, 2000]
+    both = CostmapConfig(flight_altitude=10.0, drone_radius=0.0, standoff_m=2.0, margin_m=2.0, margin_cost=0.5)
+    assert build_weights(heights, 2.0, both).tolist()[0] == [1000, 1000, 1500, 2500, BLOCKED, 4000]
+    assert CostmapConfig().margin == 0.0
+    with pytest.raises(ValueError, match="margin_m"):
+        CostmapConfig(margin_m=-1.0)
+
+
 def test_unknown_cells_cost_or_block() -> None:
     heights = np.zeros((5, 5), dtype=np.float32)
     heights[2, 2] = np.nan

@@ -113,22 +113,23 @@ def test_kp_carve_lowers_a_phantom_building_that_kp_fusion_keeps():
     prior = city.height_map()
     prior[20:28, 30:36] = 35.0  # a phantom building 60-72 m east, 40-56 m north
     ep = scene_episode(city, prior)
-    from sim.drone import Body, Kinematics
-
     beliefs = {}
     for m in (E.KeypointFusion(), E.make_method("kp_carve")):
-        sensor = E.Sensor(city, ep, E.RunConfig(), E.WindowSpec(20, 2.0))  # the same keypoints for both
         m.reset(ep)
-        for k, y in enumerate((44.0, 46.0, 48.0, 50.0, 52.0) * 2):
-            body = Body(40.0 + 2.0 * (k % 5), y, ALT, yaw=0.0)
-            obs = E.Observation(
-                k, k, body.pose(), ALT, body.camera(Kinematics(pitch=math.radians(30))), sensor.intr
-            )
-            m.observe(sensor.observe(obs, m.needs))
+        # cameras at x = 40 m, 20 m up, every 0.25 m from y = 39 to 57, each with a ground point due east
+        # at x = 100 m: the rays cross every 0.5 m sub-cell of the phantom, at 20 (100 - x) / 60 m
+        for k, y in enumerate(np.arange(39.0, 57.25, 0.25)):
+            T = np.eye(4)
+            T[:3, 3] = (40.0, y, ALT)
+            obs = E.Observation(k, k, (40.0, y, 0.0), ALT, T, np.zeros(4, np.float32))
+            obs.kp_world, obs.kp_sigma = np.array([[100.0, y, 0.0]]), np.array([0.1])
+            m.observe(obs)
         beliefs[m.name] = m.belief[20:28, 30:36]
-    freed = {name: int(np.sum(b + ep.costmap.clearance < ALT)) for name, b in beliefs.items()}
-    assert freed["kp_carve"] >= freed["kp_fusion"] + 8  # of 48 phantom cells (29 and 40 when written)
-    assert np.all(beliefs["kp_carve"] >= 0.0)
+    assert np.all(beliefs["kp_fusion"] == 35.0)  # no keypoint lies in the phantom
+    carved = beliefs["kp_carve"]
+    west = 60.0 + 2.0 * np.arange(6)  # each cell's bound: the highest ray over it, at its west edge
+    np.testing.assert_allclose(carved, np.broadcast_to(20.0 * (100.0 - west) / 60.0, carved.shape), atol=0.2)
+    assert np.all(carved + ep.costmap.clearance < ALT)
 
 
 def test_kp_fusion_takes_the_median_keypoint_height():
@@ -238,6 +239,10 @@ def test_navigate_cli_writes_table_csv_and_json(tmp_path):
             str(out),
             "--json",
             str(out / "t3.json"),
+            "--fusion",
+            "weight_cap=4",
+            "--costmap",
+            "margin_m=2",
             "--log-level",
             "WARNING",
         ]
@@ -262,7 +267,23 @@ def test_navigate_cli_writes_table_csv_and_json(tmp_path):
         "view_mask": True,
         "carve": True,
         "carve_sigma": 3.0,
+        "weight_cap": 4.0,
     }
+    assert doc["config"]["costmap"] == {"margin_m": 2.0} and doc["config"]["run"]["sub"] == E.RunConfig.sub
+
+
+def test_field_overrides_parse_each_value_as_its_field_type():
+    from services.mapper.fusion import FusionParams
+    from services.planner.costmap import CostmapConfig
+
+    got = navigate.field_overrides(["carve=false", "weight_cap=4", "blend=mean"], FusionParams())
+    assert got == {"carve": False, "weight_cap": 4.0, "blend": "mean"}
+    assert navigate.field_overrides(["margin_m=1.5"], CostmapConfig()) == {"margin_m": 1.5}  # None default
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        navigate.field_overrides(["window=3"], FusionParams(), skip=("window",))
+    with pytest.raises(ValueError, match="true or false"):
+        navigate.field_overrides(["carve=maybe"], FusionParams())
+    assert navigate.main(["--fusion", "nonsense=1", "--quick"]) == 2
 
 
 def test_plan_tasks_city_seed_base_moves_every_city():
