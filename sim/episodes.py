@@ -161,9 +161,7 @@ class EpisodeError(RuntimeError):
     """No episode fits the request (e.g. no free connected start and goal)."""
 
 
-def costmap_for(
-    indoor: bool, altitude: float, standoff_m: float | None = None, **overrides
-) -> CostmapConfig:
+def costmap_for(indoor: bool, altitude: float, standoff_m: float | None = None, **overrides) -> CostmapConfig:
     """The planner's costmap of an episode (``standoff_m`` None: the planner's default band; other
     :class:`CostmapConfig` fields in ``overrides``)."""
     return CostmapConfig(

@@ -274,7 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--sub",
         type=int,
         default=E.RunConfig.sub,
-        help="frames per mapping moment (RunConfig.sub: the mapping method and the planner run once per moment)",
+        help="frames per mapping moment (RunConfig.sub: the mapping method and the planner run each moment)",
     )
     p.add_argument(
         "--blend",
@@ -364,7 +364,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     try:
         fusion.update(field_overrides(args.fusion, DEFAULT_FUSION, skip=("window",)))
-        costmap = field_overrides(args.costmap, CostmapConfig(), skip=("mode", "flight_altitude", "standoff_m"))
+        fixed = ("mode", "flight_altitude", "standoff_m")
+        costmap = field_overrides(args.costmap, CostmapConfig(), skip=fixed)
     except ValueError as e:
         print(f"--fusion/--costmap: {e}", file=sys.stderr)
         return 2
@@ -438,6 +439,10 @@ def main(argv: list[str] | None = None) -> int:
         "standoff_m": {
             "outdoor": E.costmap_for(False, 20.0, args.standoff).standoff,
             "indoor": E.costmap_for(True, INDOOR_ALTITUDE, args.standoff).standoff,
+        },
+        "margin_m": {
+            "outdoor": E.costmap_for(False, 20.0, args.standoff, **costmap).margin,
+            "indoor": E.costmap_for(True, INDOOR_ALTITUDE, args.standoff, **costmap).margin,
         },
         "costmap": costmap,
         "methods": methods,

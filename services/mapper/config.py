@@ -40,11 +40,12 @@ class MapperConfig:
     weight_cap: float = 8.0
     """Largest blending weight of a cell (confidence = weight / weight_cap)."""
     kp_floor: float = 2.0
-    """Keypoint floor in keypoint sigmas (docs/CONTRACTS.md): a window cell holding a keypoint is raised
-    to at least its height minus kp_floor x sigma before blending; 0 = off."""
-    blend: str = "raise"
-    """Blending rule (docs/CONTRACTS.md): mean (running weighted mean), raise (a cell the model raises
-    takes the model's height at once, lowering is the running mean), replace (the model's output)."""
+    """Keypoint floor in keypoint sigmas (docs/CONTRACTS.md): a map cell holding a keypoint is raised
+    to at least its height minus kp_floor x sigma after blending; 0 = off."""
+    blend: str = "mean"
+    """Blending rule (docs/CONTRACTS.md): mean (running weighted mean, the default), raise (a cell the
+    model raises takes the model's height at once, lowering is the running mean), replace (the model's
+    output)."""
     state_dir: str = ""
     """Folder where each drone's map is saved (<drone>.npz) and reloaded at start; empty = no persistence."""
     save_interval_s: float = 5.0

@@ -18,8 +18,8 @@ One mapping moment (:meth:`Fuser.step`):
 7. carve free space (below) and return the tile (bounding box of the changed cells).
 
 Blending rule (per global cell, documented in docs/CONTRACTS.md's mapper section). The default,
-``blend="raise"``, takes a model output ``m`` above the cell's height at once and averages one below
-it with the running weighted mean; ``blend="mean"`` averages both ways; ``blend="replace"`` is the
+``blend="mean"``, is the running weighted mean both ways; ``blend="raise"`` takes a model output ``m``
+above the cell's height at once and averages one below it; ``blend="replace"`` is the
 memory the model is trained with: a cell seen in the window takes ``m``. Weight, count and confidence
 are kept as below in every rule::
 
@@ -34,11 +34,12 @@ are kept as below in every rule::
 
 The weight grows with every observation, so a well observed cell moves down less at each moment
 (noise averages out), but it is capped, so the newest observation always moves the cell by at least
-``a / (weight_cap + a)`` and the map still follows a changed scene. Raising at once is the
-navigation choice: a building the prior lacks must block the planner the first time the model sees
-it (with ``mean`` the prior's empty cell halves it), while a phantom building of the prior is worn
-down over a few moments. On the Table 3 episodes (README) ``raise`` with the keypoint floor flew
-best. Cells the drone never saw keep the prior (height and confidence) untouched; cells unknown in
+``a / (weight_cap + a)`` and the map still follows a changed scene. Raising at once (``raise``) makes a
+building the prior lacks block the planner the first time the model sees it, but also keeps every
+cell the model once blurred a wall into, and at 10 m such a cell closes a street; with the keypoint
+floor on the global grid catching the buildings the keypoints see, and the planner's height margin
+keeping paths off roofs just under the flight level, ``mean`` flew better on the validation episodes
+(README). Cells the drone never saw keep the prior (height and confidence) untouched; cells unknown in
 the prior and never seen stay NaN.
 
 Keypoint floor (``kp_floor`` > 0, default 2): after blending, every global cell that holds a keypoint
@@ -94,7 +95,7 @@ class FusionParams:
     weight_cap: float = 8.0
     """Largest weight a cell reaches; the newest observation always counts at least obs/(cap+obs)."""
     kp_floor: float = 2.0
-    """Keypoint floor, in keypoint sigmas; > 0: before blending, every window cell holding a keypoint is
+    """Keypoint floor, in keypoint sigmas; > 0: after blending, every map cell holding a keypoint is
     raised to at least the keypoint's height minus ``kp_floor`` times its sigma (1 m when not given): a
     surface point seen there bounds its column from below. 0 = off (the model's output as it is)."""
     view_mask: bool = True
@@ -111,11 +112,11 @@ class FusionParams:
     carve_cell_m: float = 0.5
     """Side (m) of the sub-cells the free-space evidence is kept on (:class:`FreeSpace.for_map`): a cell
     is carved once rays passed low over each of its sub-cells. On the 2 m navigation grid 0.5 m (4 x 4
-    sub-cells) freed 62 of 80 validation episodes at 10 m against 57 with whole cells and their 3 x 3
+    sub-cells) flew 62 of 80 validation episodes at 10 m against 57 with whole cells and their 3 x 3
     neighbourhood (README)."""
-    blend: str = "raise"
-    """``raise`` (the default): a higher model output is taken at once, a lower one averaged in with the
-    running weighted mean; ``mean``: running weighted mean both ways; ``replace``: a cell seen in the
+    blend: str = "mean"
+    """``mean`` (the default): running weighted mean both ways; ``raise``: a higher model output is taken
+    at once, a lower one averaged in with the running weighted mean; ``replace``: a cell seen in the
     window takes the model's output (the memory the model is trained with)."""
 
     def __post_init__(self) -> None:

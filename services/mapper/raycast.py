@@ -163,9 +163,7 @@ class FreeSpace:
 
     BLOCK = 256
 
-    def __init__(
-        self, shape: tuple[int, int], origin: tuple[float, float], res: float, sub: int = 1
-    ) -> None:
+    def __init__(self, shape: tuple[int, int], origin: tuple[float, float], res: float, sub: int = 1) -> None:
         if sub < 1:
             raise ValueError(f"FreeSpace needs sub >= 1, got {sub}")
         self.shape = (int(shape[0]), int(shape[1]))
@@ -225,7 +223,8 @@ class FreeSpace:
     ) -> tuple[int, int, int, int] | None:
         """Add one moment's rays (:func:`keypoint_carve`); the box ``(r0, r1, c0, c1)`` of the cells whose
         :meth:`bound` may have changed (with ``sub=1`` grown by one cell), or None."""
-        got = keypoint_carve(camera, points, sigma, self.origin, self.res / self.sub, self.fine_shape, n_sigma)
+        fine_res = self.res / self.sub
+        got = keypoint_carve(camera, points, sigma, self.origin, fine_res, self.fine_shape, n_sigma)
         if got is None:
             return None
         fine, (f0, f1, e0, e1) = got

@@ -3,7 +3,10 @@
 A cell is an obstacle where ``height + safety_clearance >= flight_altitude``; obstacles are inflated
 by the drone's radius (every cell whose centre is closer than the radius to an obstacle cell's square
 is blocked too). Cells within ``standoff_m`` of the inflated obstacles cost ``1 + standoff_cost`` times
-more (outdoors: paths keep off the walls where the street allows). Unknown cells (NaN heights) are
+more (outdoors: paths keep off the walls where the street allows), and a cell less than ``margin_m``
+under the blocking height costs ``margin_cost`` more on top (outdoors: a roof just under the flight
+level, where a height error of a metre is a collision, is flown over only when the way round costs
+more). Unknown cells (NaN heights) are
 traversable at ``unknown_cost`` times the cost of a free cell, or obstacles when ``unknown_is_obstacle``
 is set.
 
@@ -53,8 +56,8 @@ class CostmapConfig:
     """Extra cost (>= 0) of a cell in the standoff band, in free-cell costs."""
     margin_m: float | None = None
     """Height margin (m): a known cell lower than the blocking height by less than this costs
-    ``1 + margin_cost`` times more (a roof just under the flight level is flown over only when the way
-    round costs more); None picks 0 (off)."""
+    ``margin_cost`` free-cell costs more (a roof just under the flight level is flown over only when the
+    way round costs more); None picks 2.0 outdoors, 0 indoors."""
     margin_cost: float = 1.0
     """Extra cost (>= 0) of a cell in the height margin, in free-cell costs."""
     unknown_cost: float = 2.0
@@ -114,8 +117,8 @@ class CostmapConfig:
 
     @property
     def margin(self) -> float:
-        """Height margin in use, metres (0 unless set)."""
-        return self._pick(self.margin_m, 0.0, 0.0)
+        """Height margin in use, metres (2.0 outdoor, 0 indoor unless set)."""
+        return self._pick(self.margin_m, 2.0, 0.0)
 
     @property
     def unknown_weight(self) -> int:

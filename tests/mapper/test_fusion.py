@@ -406,9 +406,9 @@ def test_view_mask_writes_only_the_window_cells_the_camera_saw():
     u, v = fx * pc[:, 0] / pc[:, 2] + cx, fy * pc[:, 1] / pc[:, 2] + cy
     ground = ((pc[:, 2] > 0.1) & (u >= 0) & (u < 224) & (v >= 0) & (v < 224)).reshape(20, 20)
     assert np.all(np.isfinite(vis)[ground])  # every cell whose ground is in view is kept
-    # through the fuser: unseen cells keep the prior, seen ones take the model's 20 m
+    # through the fuser: unseen cells keep the prior, seen ones take the model's 20 m (raise)
     m = _prior(value=0.0)
-    f = Fuser(m, FusionParams(window=spec, carve=False), n_keypoints=N)
+    f = Fuser(m, FusionParams(window=spec, carve=False, blend="raise"), n_keypoints=N)
     f.step(ConstBackend(20.0, w=20), pose, IMG, None, view=view)
     rows, cols, i, j = window_sampled_cells(m.shape, m.origin, m.res, pose[:2], pose[2], spec)
     keep = np.isfinite(m.heights[rows, cols])
@@ -425,10 +425,10 @@ def test_carving_lowers_a_hallucinated_block_under_the_keypoint_rays():
     sig = np.full(len(kp), 0.1)
     spec = WindowSpec(size=20, cell=2.0)
     runs = {}
-    for name, params, v in (
-        ("carve", FusionParams(window=spec), view),
-        ("off", FusionParams(window=spec, carve=False), view),
-        ("no view", FusionParams(window=spec), None),
+    for name, params, v in (  # raise: the model's 20 m is taken at once
+        ("carve", FusionParams(window=spec, blend="raise"), view),
+        ("off", FusionParams(window=spec, carve=False, blend="raise"), view),
+        ("no view", FusionParams(window=spec, blend="raise"), None),
     ):
         m = _prior(value=0.0)
         f = Fuser(m, params, n_keypoints=N)
@@ -474,7 +474,7 @@ def test_carving_keeps_the_keypoint_floor_and_the_evidence_resets_with_the_map()
 def test_a_carved_cell_raised_again_by_the_model_is_carved_again():
     spec = WindowSpec(size=20, cell=2.0)
     m = _prior(value=0.0)
-    f = Fuser(m, FusionParams(window=spec), n_keypoints=N)
+    f = Fuser(m, FusionParams(window=spec, blend="raise"), n_keypoints=N)
     pose, view = (4.0, 41.0, 0.0), view_at(4.0, 41.0, 10.0)
     kp = np.array([[44.0, y, 0.0] for y in np.arange(37.0, 45.5, 0.5)])
     f.step(ConstBackend(20.0, w=20), pose, IMG, kp, np.full(len(kp), 0.1), view=view)

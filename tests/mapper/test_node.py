@@ -16,8 +16,8 @@ from tests.mapper.test_fusion import ConstBackend
 
 SPEC = WindowSpec(size=8, cell=2.0)
 PARAMS = FusionParams(
-    window=SPEC, weight_cap=4.0, view_mask=False
-)  # the node tests below write whole windows
+    window=SPEC, weight_cap=4.0, view_mask=False, blend="raise"
+)  # the node tests below write whole windows, and a higher output is taken at once
 INTR = Intrinsics(fx=100.0, fy=100.0, cx=32.0, cy=32.0)
 
 
@@ -307,7 +307,7 @@ def test_the_frames_camera_reaches_the_carving():
     maps = {}
     for carve in (True, False):
         bus = FakeBus("mapper", "t")
-        core = MapperCore(FusionParams(window=SPEC, carve=carve), n_keypoints=6)
+        core = MapperCore(FusionParams(window=SPEC, carve=carve, blend="raise"), n_keypoints=6)
         node = MapperNode(bus, core, ConstBackend(20.0, n=6, w=SPEC.size), clock=lambda: 100.0)
         node.declare()
         bus.inject(keys.prior_key("d1"), prior_msg("d1", 0.0))

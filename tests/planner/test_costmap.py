@@ -11,7 +11,12 @@ from services.planner.grid import BLOCKED, UNIT_WEIGHT
 
 def test_obstacle_threshold_outdoor() -> None:
     cfg = CostmapConfig(
-        mode="outdoor", flight_altitude=20.0, safety_clearance=2.0, drone_radius=0.0, standoff_m=0.0
+        mode="outdoor",
+        flight_altitude=20.0,
+        safety_clearance=2.0,
+        drone_radius=0.0,
+        standoff_m=0.0,
+        margin_m=0.0,
     )
     heights = np.array([[0.0, 17.9, 18.0, 25.0]], dtype=np.float32)
     assert build_weights(heights, 2.0, cfg).tolist() == [[UNIT_WEIGHT, UNIT_WEIGHT, BLOCKED, BLOCKED]]
@@ -69,9 +74,11 @@ def test_height_margin_costs_more_just_under_the_blocking_height() -> None:
     heights = np.array([[0.0, 5.9, 6.0, 7.9, 8.0, np.nan]], dtype=np.float32)
     cfg = CostmapConfig(flight_altitude=10.0, drone_radius=0.0, standoff_m=0.0, margin_m=2.0)
     assert build_weights(heights, 2.0, cfg).tolist()[0] == [1000, 1000, 2000, 2000, BLOCKED, 2000]
-    both = CostmapConfig(flight_altitude=10.0, drone_radius=0.0, standoff_m=2.0, margin_m=2.0, margin_cost=0.5)
+    both = CostmapConfig(
+        flight_altitude=10.0, drone_radius=0.0, standoff_m=2.0, margin_m=2.0, margin_cost=0.5
+    )
     assert build_weights(heights, 2.0, both).tolist()[0] == [1000, 1000, 1500, 2500, BLOCKED, 4000]
-    assert CostmapConfig().margin == 0.0
+    assert CostmapConfig().margin == 2.0 and CostmapConfig(mode="indoor").margin == 0.0
     with pytest.raises(ValueError, match="margin_m"):
         CostmapConfig(margin_m=-1.0)
 

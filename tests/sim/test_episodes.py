@@ -262,14 +262,15 @@ def test_navigate_cli_writes_table_csv_and_json(tmp_path):
     assert doc["config"]["methods"] == ["true_map", "prior"]
     assert doc["config"]["city_seed_base"] == navigate.CITY_SEED_BASE
     assert doc["config"]["fusion"] == {
-        "blend": "raise",
+        "blend": "mean",
         "kp_floor": 2.0,
         "view_mask": True,
         "carve": True,
         "carve_sigma": 3.0,
         "weight_cap": 4.0,
     }
-    assert doc["config"]["costmap"] == {"margin_m": 2.0} and doc["config"]["run"]["sub"] == E.RunConfig.sub
+    assert doc["config"]["costmap"] == {"margin_m": 2.0} and doc["config"]["margin_m"]["indoor"] == 2.0
+    assert doc["config"]["run"]["sub"] == E.RunConfig.sub
 
 
 def test_field_overrides_parse_each_value_as_its_field_type():
