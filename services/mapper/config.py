@@ -42,8 +42,8 @@ class MapperConfig:
     kp_floor: float = 2.0
     """Keypoint floor in keypoint sigmas (docs/CONTRACTS.md): a map cell holding a keypoint is raised
     to at least its height minus kp_floor x sigma after blending; 0 = off."""
-    blend: str = "mean"
-    """Blending rule (docs/CONTRACTS.md): mean (running weighted mean, the default), raise (a cell the
+    blend: str = "raise"
+    """Blending rule (docs/CONTRACTS.md): mean (running weighted mean), raise (the default: a cell the
     model raises takes the model's height at once, lowering is the running mean), replace (the model's
     output)."""
     state_dir: str = ""

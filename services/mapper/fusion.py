@@ -18,8 +18,8 @@ One mapping moment (:meth:`Fuser.step`):
 7. carve free space (below) and return the tile (bounding box of the changed cells).
 
 Blending rule (per global cell, documented in docs/CONTRACTS.md's mapper section). The default,
-``blend="mean"``, is the running weighted mean both ways; ``blend="raise"`` takes a model output ``m``
-above the cell's height at once and averages one below it; ``blend="replace"`` is the
+``blend="raise"``, takes a model output ``m`` above the cell's height at once and averages one below
+it with the running weighted mean; ``blend="mean"`` averages both ways; ``blend="replace"`` is the
 memory the model is trained with: a cell seen in the window takes ``m``. Weight, count and confidence
 are kept as below in every rule::
 
@@ -36,11 +36,11 @@ The weight grows with every observation, so a well observed cell moves down less
 (noise averages out), but it is capped, so the newest observation always moves the cell by at least
 ``a / (weight_cap + a)`` and the map still follows a changed scene. Raising at once (``raise``) makes a
 building the prior lacks block the planner the first time the model sees it, but also keeps every
-cell the model once blurred a wall into, and at 10 m such a cell closes a street; with the keypoint
-floor on the global grid catching the buildings the keypoints see, and the planner's height margin
-keeping paths off roofs just under the flight level, ``mean`` flew better on the validation episodes
-(README). Cells the drone never saw keep the prior (height and confidence) untouched; cells unknown in
-the prior and never seen stay NaN.
+cell the model once blurred a wall into (at 10 m such a cell closes a street). With simulated
+keypoints, whose floor catches the buildings, ``mean`` flew a few more validation episodes; with the
+SLAM service's sparser, later keypoints it collided with buildings the prior lacks (the first
+sight halves them), 32 of 40 against 36 with ``raise`` (README). Cells the drone never saw keep the
+prior (height and confidence) untouched; cells unknown in the prior and never seen stay NaN.
 
 Keypoint floor (``kp_floor`` > 0, default 2): after blending, every global cell that holds a keypoint
 is raised to at least ``z - kp_floor * sigma`` of its highest keypoint (:func:`grid_keypoint_floor`:
@@ -114,9 +114,9 @@ class FusionParams:
     is carved once rays passed low over each of its sub-cells. On the 2 m navigation grid 0.5 m (4 x 4
     sub-cells) flew 62 of 80 validation episodes at 10 m against 57 with whole cells and their 3 x 3
     neighbourhood (README)."""
-    blend: str = "mean"
-    """``mean`` (the default): running weighted mean both ways; ``raise``: a higher model output is taken
-    at once, a lower one averaged in with the running weighted mean; ``replace``: a cell seen in the
+    blend: str = "raise"
+    """``raise`` (the default): a higher model output is taken at once, a lower one averaged in with the
+    running weighted mean; ``mean``: running weighted mean both ways; ``replace``: a cell seen in the
     window takes the model's output (the memory the model is trained with)."""
 
     def __post_init__(self) -> None:

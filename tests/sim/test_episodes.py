@@ -262,7 +262,7 @@ def test_navigate_cli_writes_table_csv_and_json(tmp_path):
     assert doc["config"]["methods"] == ["true_map", "prior"]
     assert doc["config"]["city_seed_base"] == navigate.CITY_SEED_BASE
     assert doc["config"]["fusion"] == {
-        "blend": "mean",
+        "blend": "raise",
         "kp_floor": 2.0,
         "view_mask": True,
         "carve": True,
