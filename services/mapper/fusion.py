@@ -623,14 +623,7 @@ class Fuser:
         box = (r0, r1, c0, c1)
         floor = grid_keypoint_floor(pts, kp_sigma, self.params.kp_floor, m.origin, m.res, box)
         h = m.heights[r0:r1, c0:c1]
-        up = np.isfinite(h) & (floor > h)
-        if not up.any():
-            return None
-        h[up] = floor[up]
-        if bump:
-            m.version += 1
-        rr, cc = np.nonzero(up)
-        return r0 + int(rr.min()), r0 + int(rr.max()) + 1, c0 + int(cc.min()), c0 + int(cc.max()) + 1
+        return self._set_cells(box, floor, np.isfinite(h) & (floor > h), bump)
 
     def carve(
         self,
@@ -666,13 +659,20 @@ class Fuser:
         if p.kp_floor > 0:  # a cell holding a keypoint keeps its floor (evidence of a surface wins)
             floor = grid_keypoint_floor(pts, kp_sigma, p.kp_floor, m.origin, m.res, box)
             new = np.maximum(new, floor).astype(np.float32)
-        cut = np.isfinite(h) & (h > new)
-        if not cut.any():
+        return self._set_cells(box, new, np.isfinite(h) & (h > new), bump)
+
+    def _set_cells(
+        self, box: tuple[int, int, int, int], values: np.ndarray, mask: np.ndarray, bump: bool
+    ) -> tuple[int, int, int, int] | None:
+        """Set the ``mask`` cells of the map's ``box`` to ``values`` (both box-shaped); bump the version
+        when any changed and ``bump``; the box of the changed cells, or None."""
+        if not mask.any():
             return None
-        h[cut] = new[cut]
+        r0, r1, c0, c1 = box
+        self.map.heights[r0:r1, c0:c1][mask] = values[mask]
         if bump:
-            m.version += 1
-        rr, cc = np.nonzero(cut)
+            self.map.version += 1
+        rr, cc = np.nonzero(mask)
         return r0 + int(rr.min()), r0 + int(rr.max()) + 1, c0 + int(cc.min()), c0 + int(cc.max()) + 1
 
     def step(
