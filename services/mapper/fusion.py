@@ -14,8 +14,9 @@ One mapping moment (:meth:`Fuser.step`):
    back into the global cell it was cut from (:func:`services.mapper.window.window_sampled_cells`,
    the exact inverse of step 1, so a rotated window does not move building edges) with the blending
    rule below, bump the map version;
-6. raise the cells holding keypoints to their keypoint floor (below);
-7. carve free space (below) and return the tile (bounding box of the changed cells).
+6. carve free space (below);
+7. raise the cells holding keypoints to their keypoint floor (below) and return the tile (bounding
+   box of the changed cells).
 
 Blending rule (per global cell, documented in docs/CONTRACTS.md's mapper section). The default,
 ``blend="raise"``, takes a model output ``m`` above the cell's height at once and averages one below
@@ -52,11 +53,12 @@ keypoint crossed free space, up to ``carve_sigma`` of the keypoint's sigmas shor
 is least sure along the ray). :class:`services.mapper.raycast.FreeSpace` keeps, per 0.5 m sub-cell
 (``carve_cell_m``), the lowest height a ray passed over it, over all moments; after blending a cell is
 lowered to the highest such evidence of its sub-cells when it is higher (only once every sub-cell has
-some), never below the keypoint floor of a keypoint it holds. The sub-cell rule is what makes it safe:
-a single ray proves free only the strip it crossed, and a 2 m cell on a building's edge is half
-street, half roof; a street cell beside a wall is still freed once rays covered it. The model sometimes raises
-a roof next to the drone to a wall (a hallucinated obstacle closes the street at 10 m); carving takes
-it down again once keypoint rays have passed over it, which a real wall never lets them do.
+some); the keypoint floor, applied after it, keeps a cell holding a keypoint at its floor. The
+sub-cell rule is what makes it safe: a single ray proves free only the strip it crossed, and a 2 m
+cell on a building's edge is half street, half roof; a street cell beside a wall is still freed once
+rays covered it. The model sometimes raises a roof next to the drone to a wall (a hallucinated
+obstacle closes the street at 10 m); carving takes it down again once keypoint rays have passed over
+it, which a real wall never lets them do.
 """
 
 from __future__ import annotations
@@ -104,9 +106,9 @@ class FusionParams:
     the window (about a fifth of it with a 90 degree camera pitched 30 degrees down) are outside the
     image; what the model says there is a guess, and a guessed wall beside the drone closes streets."""
     carve: bool = True
-    """Free-space carving (module docstring): after blending, a cell that a ray from the camera to one of
-    the moment's keypoints passed over at height ``z`` is lowered to ``z`` when it is higher (needs the
-    camera: :meth:`Fuser.step`'s ``view``)."""
+    """Free-space carving (module docstring): after blending, a cell is lowered to the highest height the
+    rays from the camera to the keypoints passed over its sub-cells, once all of them have some (needs
+    the camera: :meth:`Fuser.step`'s ``view``)."""
     carve_sigma: float = 3.0
     """A keypoint's ray is taken as free up to ``carve_sigma`` of its sigmas short of the point."""
     carve_cell_m: float = 0.5
@@ -396,25 +398,29 @@ def grid_keypoint_floor(
     n_sigma: float,
     origin: tuple[float, float],
     res: float,
-    box: tuple[int, int, int, int],
+    shape: tuple[int, int],
     default_sigma: float = 1.0,
-) -> np.ndarray:
-    """float64 ``(r1 - r0, c1 - c0)``: in each global cell of ``box = (r0, r1, c0, c1)`` the highest
-    ``z - n_sigma * sigma`` of the keypoints ``pts`` (M, 3) world metres that fall in it, ``-inf``
-    where none does (or only ones whose bound is not above 0)."""
-    r0, r1, c0, c1 = box
+) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
+    """The keypoint floor on a global grid of ``shape``: ``(box, floor)`` with ``box = (r0, r1, c0, c1)``
+    the cells holding a usable keypoint and ``floor`` float64 ``(r1 - r0, c1 - c0)`` the highest
+    ``z - n_sigma * sigma`` of the keypoints ``pts`` (M, 3) world metres in each cell (``-inf`` where
+    none); None when no keypoint on the map has a bound above 0."""
     p = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
     sig = np.full(len(p), default_sigma) if sigma is None else np.asarray(sigma, np.float64).reshape(-1)
     if sig.shape[0] != p.shape[0]:
         raise ValueError(f"kp_sigma has {sig.shape[0]} values for {p.shape[0]} keypoints")
     lb = p[:, 2] - n_sigma * np.where(np.isfinite(sig), sig, np.inf)
-    c = np.floor((p[:, 0] - origin[0]) / res) - c0
-    r = np.floor((p[:, 1] - origin[1]) / res) - r0
+    c = np.floor((p[:, 0] - origin[0]) / res)
+    r = np.floor((p[:, 1] - origin[1]) / res)
     ok = np.isfinite(lb) & np.isfinite(r) & np.isfinite(c) & (lb > 0)
-    ok &= (r >= 0) & (r < r1 - r0) & (c >= 0) & (c < c1 - c0)
-    floor = np.full((r1 - r0, c1 - c0), -np.inf)
-    np.maximum.at(floor, (r[ok].astype(np.int64), c[ok].astype(np.int64)), lb[ok])
-    return floor
+    ok &= (r >= 0) & (r < shape[0]) & (c >= 0) & (c < shape[1])
+    if not ok.any():
+        return None
+    r, c, lb = r[ok].astype(np.int64), c[ok].astype(np.int64), lb[ok]
+    r0, c0 = int(r.min()), int(c.min())
+    floor = np.full((int(r.max()) + 1 - r0, int(c.max()) + 1 - c0), -np.inf)
+    np.maximum.at(floor, (r - r0, c - c0), lb)
+    return (r0, r0 + floor.shape[0], c0, c0 + floor.shape[1]), floor
 
 
 def select_keypoints(
@@ -609,21 +615,12 @@ class Fuser:
         """Raise every global cell holding a keypoint to its keypoint floor (:func:`grid_keypoint_floor`);
         ``(r0, r1, c0, c1)`` of the raised cells or None."""
         m = self.map
-        pts = np.asarray(kp_world, dtype=np.float64).reshape(-1, 3)
-        fin = np.isfinite(pts).all(axis=1)
-        if not fin.any():
+        got = grid_keypoint_floor(kp_world, kp_sigma, self.params.kp_floor, m.origin, m.res, m.shape)
+        if got is None:
             return None
-        H, W = m.shape
-        c = np.floor((pts[fin, 0] - m.origin[0]) / m.res)
-        r = np.floor((pts[fin, 1] - m.origin[1]) / m.res)
-        r0, r1 = int(np.clip(r.min(), 0, H)), int(np.clip(r.max() + 1, 0, H))
-        c0, c1 = int(np.clip(c.min(), 0, W)), int(np.clip(c.max() + 1, 0, W))
-        if r0 >= r1 or c0 >= c1:
-            return None
-        box = (r0, r1, c0, c1)
-        floor = grid_keypoint_floor(pts, kp_sigma, self.params.kp_floor, m.origin, m.res, box)
+        (r0, r1, c0, c1), floor = got
         h = m.heights[r0:r1, c0:c1]
-        return self._set_cells(box, floor, np.isfinite(h) & (floor > h), bump)
+        return self._set_cells((r0, r1, c0, c1), floor, np.isfinite(h) & (floor > h), bump)
 
     def carve(
         self,
@@ -656,9 +653,6 @@ class Fuser:
         r0, r1, c0, c1 = box
         h = m.heights[r0:r1, c0:c1]
         new = self.free.bound(box)
-        if p.kp_floor > 0:  # a cell holding a keypoint keeps its floor (evidence of a surface wins)
-            floor = grid_keypoint_floor(pts, kp_sigma, p.kp_floor, m.origin, m.res, box)
-            new = np.maximum(new, floor).astype(np.float32)
         return self._set_cells(box, new, np.isfinite(h) & (h > new), bump)
 
     def _set_cells(
@@ -698,16 +692,17 @@ class Fuser:
         if self.params.view_mask and view is not None:
             refined = visible_only(refined, pose, view, self.params.window)
         tile = self.write_back(pose, refined, out["offset_out"][0])
-        if self.params.kp_floor > 0 and kp_world is not None and len(kp_world):
-            fbox = self.raise_floor(kp_world, kp_sigma, bump=tile is None)
-            if fbox is not None:
-                tile = self.tile(*_union(fbox, None if tile is None else tile.box))
         if self.params.carve and view is not None:
             written = None if tile is None else tile.box
             pts = np.zeros((0, 3)) if kp_world is None else kp_world
             box = self.carve(view.centre, pts, kp_sigma, bump=tile is None, also=written)
             if box is not None:
                 tile = self.tile(*_union(box, written))
+        # the floor last: a cell holding a keypoint ends at least at its floor, carved or not
+        if self.params.kp_floor > 0 and kp_world is not None and len(kp_world):
+            fbox = self.raise_floor(kp_world, kp_sigma, bump=tile is None)
+            if fbox is not None:
+                tile = self.tile(*_union(fbox, None if tile is None else tile.box))
         t3 = time.perf_counter()
         return StepResult(
             tile=tile,

@@ -358,11 +358,14 @@ def test_grid_keypoint_floor_raises_the_global_cell_each_keypoint_lies_in():
 
     kp = np.array([[25.0, 21.0, 12.0], [25.9, 21.5, 6.0], [23.0, 27.0, 0.5], [90.0, 20.0, 30.0]])
     sig = np.array([1.0, 0.5, 0.1, 1.0])
-    floor = grid_keypoint_floor(kp, sig, 2.0, (0.0, 0.0), 2.0, (8, 16, 10, 14))
-    assert floor.shape == (8, 4)
-    assert floor[10 - 8, 12 - 10] == pytest.approx(10.0)  # cell (10, 12): max(12 - 2, 6 - 1)
-    assert floor[13 - 8, 11 - 10] == pytest.approx(0.3)  # cell (13, 11): 0.5 - 2 x 0.1
-    assert np.isfinite(floor).sum() == 2  # the far point is outside the box
+    got = grid_keypoint_floor(kp, sig, 2.0, (0.0, 0.0), 2.0, (16, 40))
+    assert got is not None
+    box, floor = got
+    assert box == (10, 14, 11, 13) and floor.shape == (4, 2)  # the far point is off the 16 x 40 map
+    assert floor[10 - 10, 12 - 11] == pytest.approx(10.0)  # cell (10, 12): max(12 - 2, 6 - 1)
+    assert floor[13 - 10, 11 - 11] == pytest.approx(0.3)  # cell (13, 11): 0.5 - 2 x 0.1
+    assert np.isfinite(floor).sum() == 2
+    assert grid_keypoint_floor(kp[2:3], sig[2:3], 6.0, (0.0, 0.0), 2.0, (16, 40)) is None  # bound <= 0
     # through the fuser, after the blend: the cell the keypoint lies in, whatever the window's heading
     for yaw in (0.0, 0.5, np.pi / 4):
         m = _prior(value=0.0)
