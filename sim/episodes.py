@@ -756,8 +756,6 @@ class RunConfig:
     turn_moment_deg: float = 30.0
     """Also take a moment when the heading turned this much since the last one (the drone looks before it
     flies into a new direction); 0 = only every ``sub`` frames."""
-    escape_cells: int = 3
-    """When the belief blocks the drone's own cell, plan from the nearest free cell this close."""
     record: bool = False
     """Keep the planned paths of every moment in the result (for pictures)."""
 
@@ -881,23 +879,6 @@ class Sensor:
         return obs
 
 
-def _escape_cell(weights: np.ndarray, cell: tuple[int, int], radius: int) -> tuple[int, int] | None:
-    """The nearest traversable cell within ``radius`` cells when ``cell`` itself is blocked, else None."""
-    H, W = weights.shape
-    r, c = cell
-    if not (0 <= r < H and 0 <= c < W) or weights[r, c] > 0:
-        return None
-    best = None
-    for dr in range(-radius, radius + 1):
-        for dc in range(-radius, radius + 1):
-            rr, cc = r + dr, c + dc
-            if 0 <= rr < H and 0 <= cc < W and weights[rr, cc] > 0:
-                d = dr * dr + dc * dc
-                if best is None or d < best[0]:
-                    best = (d, (rr, cc))
-    return None if best is None else best[1]
-
-
 def first_blocked(
     blocked: np.ndarray,
     origin: tuple[float, float],
@@ -990,18 +971,9 @@ def run_episode(
                     map_tile(x0, y0, res, (H, W), r0, c0, method.belief[r0:r1, c0:c1], version)
                 )
             planner.set_pose(body.x, body.y)
-            plan = planner.plan()
-            escape = None
-            if plan is not None and plan.status != "ok" and planner.weights is not None:
-                escape = _escape_cell(planner.weights, episode.cell(body.x, body.y), cfg.escape_cells)
-                if escape is not None:  # the belief blocks the drone's own cell: plan from a free one
-                    planner.set_pose(x0 + (escape[1] + 0.5) * res, y0 + (escape[0] + 0.5) * res)
-                    plan = planner.plan()
+            plan = planner.plan()  # escapes when the belief blocks the drone's cell (CostmapConfig.escape_m)
             if plan is not None and plan.status == "ok":
-                if escape is not None:
-                    here = np.array([[body.x, body.y, episode.altitude]])
-                    follower.set_path(np.vstack([here, plan.waypoints]), body)
-                elif plan.changed or not have_path:
+                if plan.changed or not have_path:
                     follower.set_path(plan.waypoints, body)
                 have_path = True
                 no_path_run = 0

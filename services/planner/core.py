@@ -19,6 +19,7 @@ from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
 from services.planner.costmap import CostmapConfig, build_weights, inflation_margin, weights_window
 from services.planner.dstar import STATUS_NO_PATH, STATUS_OK, DStarLite
@@ -83,7 +84,8 @@ class PlanResult:
     expansions: int
     map_version: int
     reason: str = ""
-    """Why there is no path (empty when ``status == "ok"``)."""
+    """Why there is no path; with ``status == "ok"`` empty, or why the path begins with an escape from a
+    blocked start cell (``CostmapConfig.escape_m``)."""
     changed: bool = True
     """Whether this plan differs from the previous one (status, cells or cost)."""
 
@@ -295,13 +297,23 @@ class PlannerCore:
         start = self.world_to_cell(*self._pose)
         goal = self.world_to_cell(*self._goal)
         t0 = time.perf_counter()
+        escape = None
         if not self._inside(start):
             result = self._no_path("start outside the map")
         elif not self._inside(goal):
             result = self._no_path("goal outside the map")
         else:
-            if self._dstar is None or self._dstar.goal != goal:
-                self._dstar = DStarLite(self._weights, start, goal)
+            if self._weights[start] == BLOCKED:
+                out = self._nearest_unblocked(start, self.cfg.escape)
+                if out is not None:
+                    n = max(abs(out[0] - start[0]), abs(out[1] - start[1]))
+                    escape = np.rint(np.linspace(start, out, n + 1)).astype(np.int64)
+                    start = out
+            target = goal
+            if self._weights[goal] == BLOCKED and self._weights[start] != BLOCKED:
+                target = self._nearest_unblocked(goal, self.cfg.goal_tolerance, reach_from=start) or goal
+            if self._dstar is None or self._dstar.goal != target:
+                self._dstar = DStarLite(self._weights, start, target)
             elif self._dstar.start != start:
                 self._dstar.move_start(start)
             dstar = self._dstar
@@ -310,18 +322,32 @@ class PlannerCore:
             ms = (time.perf_counter() - t0) * 1e3
             if status == STATUS_OK and len(cells) > 0:
                 cost_int = dstar.cost
+                cost = cost_int / STRAIGHT * self._res if cost_int < INF else math.inf
+                notes = []
+                if escape is not None:
+                    steps = np.abs(np.diff(escape, axis=0))
+                    cost += float(np.hypot(steps[:, 0], steps[:, 1]).sum()) * self._res
+                    cells = np.concatenate([escape[:-1], cells])
+                    notes.append(f"start in an obstacle: {len(escape) - 1} cells out to the nearest free one")
+                    self._count("escapes")
+                if target != goal:
+                    d = math.hypot(target[0] - goal[0], target[1] - goal[1]) * self._res
+                    notes.append(f"goal in an obstacle: to the nearest free cell, {d:.1f} m from it")
+                    self._count("near_goal")
+                note = "; ".join(notes)
                 result = PlanResult(
                     status=STATUS_OK,
                     waypoints=self.cells_to_world(cells),
                     cells=cells,
-                    cost=cost_int / STRAIGHT * self._res if cost_int < INF else math.inf,
+                    cost=cost,
                     replan_ms=ms,
                     expansions=dstar.last_expansions,
                     map_version=self._version,
+                    reason=note,
                 )
             elif self._weights[start] == BLOCKED:
                 result = self._no_path("start in an obstacle", ms)
-            elif self._weights[goal] == BLOCKED:
+            elif self._weights[target] == BLOCKED:
                 result = self._no_path("goal in an obstacle", ms)
             else:
                 result = self._no_path("goal unreachable", ms, dstar.last_expansions)
@@ -336,6 +362,33 @@ class PlannerCore:
         if result.status != STATUS_OK:
             self.counters.no_path += 1
         return result
+
+    def _nearest_unblocked(
+        self, cell: tuple[int, int], reach_m: float, reach_from: tuple[int, int] | None = None
+    ) -> tuple[int, int] | None:
+        """The unblocked cell nearest to ``cell`` (Euclidean; the first in row order on ties) at most
+        ``k = floor(reach_m / res)`` cells away along each axis, or None when there is none. With
+        ``reach_from`` (an unblocked cell), only cells a path from it can reach count."""
+        assert self._weights is not None
+        k = int(math.floor(reach_m / self._res + 1e-9))
+        if k < 1:
+            return None
+        hh, ww = self._weights.shape
+        r, c = cell
+        r0, r1, c0, c1 = max(0, r - k), min(hh, r + k + 1), max(0, c - k), min(ww, c + k + 1)
+        ok = self._weights[r0:r1, c0:c1] != BLOCKED
+        if reach_from is not None and ok.any():
+            # without corner cutting, a path exists exactly where the 4-connected free cells connect
+            labels, _ = ndimage.label(self._weights != BLOCKED)
+            ok &= labels[r0:r1, c0:c1] == labels[reach_from]
+        free = np.argwhere(ok) + np.array([r0, c0])
+        if free.size == 0:
+            return None
+        best = free[int(np.argmin(((free - np.array([r, c])) ** 2).sum(axis=1)))]
+        return (int(best[0]), int(best[1]))
+
+    def _count(self, name: str) -> None:
+        self.counters.extra[name] = self.counters.extra.get(name, 0) + 1
 
     @property
     def last_plan(self) -> PlanResult | None:

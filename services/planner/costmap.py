@@ -60,6 +60,17 @@ class CostmapConfig:
     way round costs more); None picks 2.0 outdoors, 0 indoors."""
     margin_cost: float = 1.0
     """Extra cost (>= 0) of a cell in the height margin, in free-cell costs."""
+    escape_m: float | None = None
+    """When the drone's own cell is blocked on the map (a change put an obstacle or its inflation under
+    a drone that is flying there), the plan starts with a straight escape to the nearest unblocked cell
+    at most ``floor(escape_m / res)`` cells away along each axis; with none there the plan is
+    ``no-path`` (start in an obstacle). None picks 6.0 outdoors and 0.75 indoors (3 cells of the
+    simulated cities' 2 m and 0.25 m grids); 0 never escapes."""
+    goal_tolerance_m: float | None = None
+    """When the goal cell is blocked on the map, plan to the nearest unblocked cell at most
+    ``floor(goal_tolerance_m / res)`` cells away along each axis instead (the drone closes in and looks;
+    the plan goes to the goal itself once the map frees it); with none there the plan is ``no-path``
+    (goal in an obstacle). None picks 6.0 outdoors and 0.75 indoors; 0 never substitutes."""
     unknown_cost: float = 2.0
     """Cost multiplier (>= 1) of a cell whose height is unknown (NaN)."""
     unknown_is_obstacle: bool = False
@@ -83,6 +94,10 @@ class CostmapConfig:
             raise ValueError(f"standoff_m: must be >= 0, got {self.standoff}")
         if not (math.isfinite(self.margin) and self.margin >= 0.0):
             raise ValueError(f"margin_m: must be >= 0, got {self.margin}")
+        if not (math.isfinite(self.escape) and self.escape >= 0.0):
+            raise ValueError(f"escape_m: must be >= 0, got {self.escape}")
+        if not (math.isfinite(self.goal_tolerance) and self.goal_tolerance >= 0.0):
+            raise ValueError(f"goal_tolerance_m: must be >= 0, got {self.goal_tolerance}")
         if not (math.isfinite(self.margin_cost) and 0.0 <= self.margin_cost <= MAX_UNKNOWN_COST):
             raise ValueError(f"margin_cost: must be in [0, {MAX_UNKNOWN_COST}], got {self.margin_cost}")
         if not (math.isfinite(self.standoff_cost) and 0.0 <= self.standoff_cost <= MAX_UNKNOWN_COST):
@@ -119,6 +134,16 @@ class CostmapConfig:
     def margin(self) -> float:
         """Height margin in use, metres (2.0 outdoor, 0 indoor unless set)."""
         return self._pick(self.margin_m, 2.0, 0.0)
+
+    @property
+    def escape(self) -> float:
+        """Escape reach in use, metres (6.0 outdoor, 0.75 indoor unless set)."""
+        return self._pick(self.escape_m, 6.0, 0.75)
+
+    @property
+    def goal_tolerance(self) -> float:
+        """Goal tolerance in use, metres (6.0 outdoor, 0.75 indoor unless set)."""
+        return self._pick(self.goal_tolerance_m, 6.0, 0.75)
 
     @property
     def unknown_weight(self) -> int:

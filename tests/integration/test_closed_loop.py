@@ -37,10 +37,33 @@ def counters(stack) -> dict[str, dict[str, int]]:
     return {st.service: st.counters for st in stack.status(timeout=3.0)}
 
 
+def failure_report(stack, result: dict, episode=None) -> str:
+    """What a failed flight needs for a diagnosis: the result, the fused map's wrong cells, each service's
+    counters and log tail."""
+    parts = [json.dumps(result, default=str)]
+    if episode is not None:
+        try:
+            hm = maptools.query_map(stack.session, "d1")
+            wrong = np.argwhere(np.asarray(hm.heights) > episode.true_map + 3.0)
+            top = np.asarray(hm.heights)[tuple(wrong.T)] - episode.true_map[tuple(wrong.T)]
+            order = np.argsort(-top)[:20]
+            worst = f"{wrong[order].tolist()} by {top[order].round(1).tolist()}"
+            parts.append(f"{len(wrong)} cells >3 m above the truth; worst {worst}")
+        except Exception as e:  # noqa: BLE001
+            parts.append(f"no map: {e!r}")
+    try:
+        parts.append(json.dumps(counters(stack)))
+    except Exception as e:  # noqa: BLE001 - the report must not hide the failure
+        parts.append(f"no status: {e!r}")
+    for name, child in stack.children.items():
+        parts.append(f"--- {name}.log ---\n{child.log_tail(3000)}")
+    return "\n".join(parts)
+
+
 def test_end_to_end_episode_and_the_map_tools(stack, short_episode, tmp_path, capsys):
     with drone_for(stack, short_episode) as drone:
         result = drone.fly()
-    assert result["outcome"] == "success", result
+    assert result["outcome"] == "success", failure_report(stack, result, short_episode[1])
     assert result["flown_m"] == pytest.approx(short_episode[1].shortest_m, rel=0.1)
     c = result["counters"]
     assert c["paths"] >= 1 and c["tiles"] >= result["frames"] // 4 and c["bad_messages"] == 0
@@ -164,7 +187,9 @@ def test_planner_killed_mid_run_is_restarted_and_planning_resumes(stack, short_e
     assert after, "no path after the restart"
     assert after[0][1] == 1  # a fresh planner process (plan_seq restarts)...
     assert len(drone.path_log) > n_before
-    assert result["outcome"] == "success", result  # ...that brought the drone to the goal
+    assert result["outcome"] == "success", failure_report(
+        stack, result, short_episode[1]
+    )  # ...that brought the drone to the goal
     assert drone.counters["goals_sent"] >= 2  # the drone re-sent its goal when the planner came back
 
 
@@ -220,7 +245,7 @@ def test_a_flood_of_malformed_messages_is_counted_and_the_drone_keeps_flying(sta
     finally:
         stop.set()
         flooder.close()
-    assert result["outcome"] == "success", result
+    assert result["outcome"] == "success", failure_report(stack, result, short_episode[1])
     assert drone.counters["bad_messages"] > 0  # garbage on plan/path and map/update, counted and ignored
     assert min(sent.values()) > 50
     svc = counters(stack)

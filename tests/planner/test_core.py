@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
 
 from services.planner.core import PlannerCore, TileRejected
 from services.planner.costmap import CostmapConfig, build_weights
-from services.planner.grid import STRAIGHT
+from services.planner.grid import BLOCKED, STRAIGHT
 from tests.planner.oracle import assert_valid_path, oracle_cost
 
 RES = 2.0
@@ -167,16 +167,79 @@ def test_no_path_reasons() -> None:
     result = core.plan()
     assert result is not None and result.status == "no-path" and result.reason == "goal unreachable"
     assert result.waypoints.shape == (0, 3) and result.cost == math.inf
-    core.set_pose(*centre(0, 20))
+    core.apply_tile(Tile(np.full((9, 9), 50.0, dtype=np.float32), 10, 2, 40, 50))  # a block
+    core.set_pose(*centre(14, 6))  # 5 cells (10 m) deep: farther than the 3 cells (6 m) of the escape
     assert core.plan().reason == "start in an obstacle"  # type: ignore[union-attr]
     core.set_pose(*centre(0, 0))
-    core.set_goal(*centre(5, 21))
+    core.set_goal(*centre(14, 6))  # deep in the block: no free cell within the goal tolerance
     assert core.plan().reason == "goal in an obstacle"  # type: ignore[union-attr]
+    core.set_goal(*centre(5, 21))  # in the wall: the nearest free cell the drone can reach is before it
+    result = core.plan()
+    assert result is not None and result.status == "ok" and "goal in an obstacle" in result.reason
+    np.testing.assert_array_equal(result.cells[-1], [5, 19])
+    core.set_goal(*centre(5, 23))  # behind the wall: free, and unreachable
+    assert core.plan().reason == "goal unreachable"  # type: ignore[union-attr]
     core.set_goal(1e6, 0.0)
     assert core.plan().reason == "goal outside the map"  # type: ignore[union-attr]
     core.set_goal(*centre(5, 5))
     core.set_pose(-1e6, 0.0)
     assert core.plan().reason == "start outside the map"  # type: ignore[union-attr]
+
+
+def test_a_drone_on_a_blocked_cell_escapes_to_the_nearest_free_cell() -> None:
+    heights = np.zeros((40, 50), dtype=np.float32)
+    core = make_core(heights, start=(10, 10))
+    core.apply_tile(Tile(np.full((3, 3), 50.0, dtype=np.float32), 9, 9, 40, 50))  # appears under the drone
+    assert core.weights is not None and core.weights[10, 10] == BLOCKED
+    result = core.plan()
+    assert result is not None and result.status == "ok" and result.reason.startswith("start in an obstacle")
+    # the nearest unblocked cells are 2 cells away; (8, 10) is the first of them
+    np.testing.assert_array_equal(result.cells[:3], [[10, 10], [9, 10], [8, 10]])
+    assert_valid_path(core.weights, result.cells[2:], (8, 10), (38, 48))
+    expected = 2 * RES + oracle_cost(core.weights, (8, 10), (38, 48)) / STRAIGHT * RES
+    assert result.cost == pytest.approx(expected, rel=1e-12)
+    assert core.counters.extra["escapes"] == 1
+    # the drone moves one cell: it escapes again from there, on the same search
+    core.set_pose(*centre(9, 10))
+    again = core.plan()
+    assert again is not None and again.status == "ok"
+    np.testing.assert_array_equal(again.cells[:2], [[9, 10], [8, 10]])
+    # no escape with escape_m=0
+    off = PlannerCore(replace(CFG, escape_m=0.0))
+    off.set_map(Map(np.where(np.arange(50) == 10, 50.0, 0.0).astype(np.float32)[None].repeat(40, 0)))
+    off.set_pose(*centre(10, 10))
+    off.set_goal(*centre(38, 48))
+    assert off.plan().reason == "start in an obstacle"  # type: ignore[union-attr]
+    with pytest.raises(ValueError, match="escape_m"):
+        CostmapConfig(escape_m=-1.0)
+
+
+def test_a_blocked_goal_is_approached_until_the_map_frees_it() -> None:
+    heights = np.zeros((40, 50), dtype=np.float32)
+    core = make_core(heights, start=(1, 1), goal=(20, 20))
+    core.apply_tile(Tile(np.full((3, 3), 50.0, dtype=np.float32), 19, 19, 40, 50))  # over the goal
+    result = core.plan()
+    assert result is not None and result.status == "ok" and "goal in an obstacle" in result.reason
+    assert core.weights is not None
+    # the path ends at the free cell nearest the goal (2 cells away; (18, 20) is the first of them)
+    np.testing.assert_array_equal(result.cells[-1], [18, 20])
+    assert_valid_path(core.weights, result.cells, (1, 1), (18, 20))
+    assert result.cost == pytest.approx(oracle_cost(core.weights, (1, 1), (18, 20)) / STRAIGHT * RES)
+    assert core.counters.extra["near_goal"] == 1
+    # the map frees the goal: the next plan goes to the goal itself
+    core.apply_tile(Tile(np.zeros((3, 3), dtype=np.float32), 19, 19, 40, 50))
+    result = core.plan()
+    assert result is not None and result.status == "ok" and result.reason == ""
+    np.testing.assert_array_equal(result.cells[-1], [20, 20])
+    assert result.cost == pytest.approx(oracle_cost(core.weights, (1, 1), (20, 20)) / STRAIGHT * RES)
+    # no substitute with goal_tolerance_m=0
+    off = PlannerCore(replace(CFG, goal_tolerance_m=0.0))
+    off.set_map(Map(np.where(np.arange(50) == 20, 50.0, 0.0).astype(np.float32)[None].repeat(40, 0)))
+    off.set_pose(*centre(1, 1))
+    off.set_goal(*centre(20, 20))
+    assert off.plan().reason == "goal in an obstacle"  # type: ignore[union-attr]
+    with pytest.raises(ValueError, match="goal_tolerance_m"):
+        CostmapConfig(goal_tolerance_m=float("nan"))
 
 
 def test_changed_flag_only_when_the_plan_changes() -> None:
