@@ -440,9 +440,16 @@ def main(argv: list[str] | None = None) -> int:
             "outdoor": E.costmap_for(False, 20.0, args.standoff).standoff,
             "indoor": E.costmap_for(True, INDOOR_ALTITUDE, args.standoff).standoff,
         },
-        "margin_m": {
-            "outdoor": E.costmap_for(False, 20.0, args.standoff, **costmap).margin,
-            "indoor": E.costmap_for(True, INDOOR_ALTITUDE, args.standoff, **costmap).margin,
+        **{
+            name: {
+                "outdoor": getattr(E.costmap_for(False, 20.0, args.standoff, **costmap), prop),
+                "indoor": getattr(E.costmap_for(True, INDOOR_ALTITUDE, args.standoff, **costmap), prop),
+            }
+            for name, prop in (
+                ("margin_m", "margin"),
+                ("escape_m", "escape"),
+                ("goal_tolerance_m", "goal_tolerance"),
+            )
         },
         "costmap": costmap,
         "methods": methods,

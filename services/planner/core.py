@@ -88,6 +88,11 @@ class PlanResult:
     blocked start cell (``CostmapConfig.escape_m``)."""
     changed: bool = True
     """Whether this plan differs from the previous one (status, cells or cost)."""
+    escaped: bool = False
+    """The path begins with an escape from the drone's blocked cell (``CostmapConfig.escape_m``)."""
+    near_goal: bool = False
+    """The goal cell is blocked: the path ends at the nearest reachable free cell
+    (``CostmapConfig.goal_tolerance_m``)."""
 
 
 @dataclass
@@ -344,6 +349,8 @@ class PlannerCore:
                     expansions=dstar.last_expansions,
                     map_version=self._version,
                     reason=note,
+                    escaped=escape is not None,
+                    near_goal=target != goal,
                 )
             elif self._weights[start] == BLOCKED:
                 result = self._no_path("start in an obstacle", ms)

@@ -16,7 +16,8 @@ current map, refined cells included) at most every ``map_query_s`` seconds (``ma
 Output: ``vgf/<drone>/plan/path`` (Path: waypoints at cell centres and the flight altitude, cost in
 metres, status ``ok`` / ``no-path``, ``replan_ms``, ``map_version``) whenever the plan changes. The
 runtime's status queryable ``vgf/status/planner/<instance>`` shows the counters (``plans_published``,
-``tiles_applied``, ``tiles_rejected``, ``no_path``, ``escapes``, ...) and the last replan time per drone.
+``tiles_applied``, ``tiles_rejected``, ``no_path``, ``escapes``, ``near_goal``, ...) and the last
+replan time per drone.
 
 Subscriptions run on their own threads; one lock serialises every core.
 """
@@ -138,9 +139,13 @@ class PlannerNode:
         if result.status != "ok":
             self.bus.count("no_path")
             self.bus.log.info("no path for %s: %s", drone_id, result.reason)
-        elif result.reason:  # a path that begins with an escape from a blocked cell
-            self.bus.count("escapes")
-            self.bus.log.info("plan for %s: %s", drone_id, result.reason)
+        else:
+            if result.escaped:
+                self.bus.count("escapes")
+            if result.near_goal:
+                self.bus.count("near_goal")
+            if result.reason:
+                self.bus.log.info("plan for %s: %s", drone_id, result.reason)
         self._plan_seq += 1
         path = Path(
             drone_id=drone_id,

@@ -104,6 +104,22 @@ def test_no_path_is_published_with_infinite_cost() -> None:
     assert f"{D}.replan_ms" in status.metrics
 
 
+def test_escape_and_near_goal_are_counted() -> None:
+    bus, _node = make()
+    start_planning(bus)  # drone in cell (0, 0), goal in cell (0, 39)
+    bus.inject(keys.update_key(D), tile(np.full((2, 2), 50.0), 0, 0))  # a block under the drone
+    escaped = paths(bus)[-1]
+    assert escaped.status == "ok" and escaped.waypoints[0].tolist() == [1.0, 1.0, 20.0]
+    # out along the row to (0, 2), the first of the nearest free cells, and on to the goal
+    assert escaped.waypoints[1:3, :2].tolist() == [[3.0, 1.0], [5.0, 1.0]]
+    bus.inject(keys.update_key(D), tile(np.full((1, 2), 50.0), 0, 38))  # a block over the goal
+    near = paths(bus)[-1]
+    assert near.status == "ok" and near.waypoints[-1].tolist() == [79.0, 3.0, 20.0]  # cell (1, 39)
+    [status] = bus.query(bus.status_key, Status)
+    assert status.counters["escapes"] == 2 and status.counters["near_goal"] == 1
+    assert status.counters.get("no_path", 0) == 0
+
+
 def test_serves_every_drone_without_a_drone_id() -> None:
     bus, node = make(None)
     for drone in ("a1", "b2"):

@@ -270,6 +270,7 @@ def test_navigate_cli_writes_table_csv_and_json(tmp_path):
         "weight_cap": 4.0,
     }
     assert doc["config"]["costmap"] == {"margin_m": 2.0} and doc["config"]["margin_m"]["indoor"] == 2.0
+    assert doc["config"]["escape_m"] == {"outdoor": 6.0, "indoor": 0.75}
     assert doc["config"]["run"]["sub"] == E.RunConfig.sub
 
 
