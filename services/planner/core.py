@@ -84,8 +84,8 @@ class PlanResult:
     expansions: int
     map_version: int
     reason: str = ""
-    """Why there is no path; with ``status == "ok"`` empty, or why the path begins with an escape from a
-    blocked start cell (``CostmapConfig.escape_m``)."""
+    """Why there is no path; with ``status == "ok"`` empty, or what the path does about a blocked start
+    or goal cell (``escaped``, ``near_goal``)."""
     changed: bool = True
     """Whether this plan differs from the previous one (status, cells or cost)."""
     escaped: bool = False
