@@ -51,6 +51,12 @@ class RateLimitedLog:
         self._lock = threading.Lock()
 
     def warning(self, topic: str, msg: str, *args: object) -> None:
+        self.log(logging.WARNING, topic, msg, *args)
+
+    def info(self, topic: str, msg: str, *args: object) -> None:
+        self.log(logging.INFO, topic, msg, *args)
+
+    def log(self, level: int, topic: str, msg: str, *args: object) -> None:
         now = time.monotonic()
         with self._lock:
             last = self._last.get(topic)
@@ -61,4 +67,4 @@ class RateLimitedLog:
             n = self._suppressed.pop(topic, 0)
         if n:
             msg = msg + f" ({n} similar suppressed)"
-        self.logger.warning(msg, *args)
+        self.logger.log(level, msg, *args)

@@ -205,6 +205,11 @@ class Service(BaseBus):
                 t = time.perf_counter()
                 try:
                     replies = self._answer(declared, handler, key, params)
+                except LookupError as e:  # nothing to answer for that key (yet): an answer, not a fault
+                    self.counters.inc("queries_not_found")
+                    self._ratelog.info(f"notfound:{declared}", "query on %s: %s", key, e)
+                    query.reply_err(f"{type(e).__name__}: {e}".encode())
+                    return
                 except Exception as e:
                     self.counters.inc("handler_errors")
                     self.log.error("queryable %s failed on %s: %r", declared, key, e, exc_info=True)
@@ -227,9 +232,14 @@ class Service(BaseBus):
         self._ensure_open()
         out, errors = get_messages(self.session, selector, msg_type, timeout)
         if errors:
-            self.counters.inc("decode_errors", len(errors))
+            n_err = sum(e.startswith(ERROR_REPLY) for e in errors)
+            if n_err:
+                self.counters.inc("error_replies", n_err)
+            if len(errors) > n_err:
+                self.counters.inc("decode_errors", len(errors) - n_err)
             for err in errors:
-                self._ratelog.warning(f"reply:{selector}", "bad reply to %s: %s", selector, err)
+                log = self._ratelog.info if err.startswith(ERROR_REPLY) else self._ratelog.warning
+                log(f"reply:{selector}", "bad reply to %s: %s", selector, err)
         return out
 
     # ------------------------------------------------------------------------------ periodic work
@@ -337,6 +347,10 @@ class Service(BaseBus):
         self.close()
 
 
+ERROR_REPLY = "error reply: "
+"""How :func:`get_messages` words a queryable's error reply (a ``LookupError`` there is "not found")."""
+
+
 def get_messages(
     session: zenoh.Session, selector: str, msg_type: type[Message] | None = None, timeout: float = 2.0
 ) -> tuple[list[Any], list[str]]:
@@ -346,7 +360,7 @@ def get_messages(
     for reply in session.get(selector, timeout=timeout):
         if reply.ok is None:
             err = reply.err
-            errors.append(f"error reply: {err.payload.to_bytes().decode(errors='replace') if err else '?'}")
+            errors.append(f"{ERROR_REPLY}{err.payload.to_bytes().decode(errors='replace') if err else '?'}")
             continue
         data = reply.ok.payload.to_bytes()
         if msg_type is None:

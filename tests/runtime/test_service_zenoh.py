@@ -144,6 +144,24 @@ def test_status_query_and_liveliness_of_an_in_process_service(router):
         assert json.loads(line)["instance"] == "l1"
 
 
+def test_a_lookup_error_is_a_not_found_reply_not_a_fault(router):
+    with (
+        Service(client_config(router, "finder", "f1")) as svc,
+        Service(client_config(router, "asker", "a1")) as peer,
+    ):
+
+        def answer(key: str, params: dict[str, str]) -> Pose:
+            if key.endswith("/known"):
+                return pose(1)
+            raise LookupError(f"nothing at {key}")
+
+        svc.declare_queryable("vgf/finder/*", answer)
+        assert wait_until(lambda: len(peer.query("vgf/finder/known", Pose)) == 1)
+        assert peer.query("vgf/finder/missing", Pose) == []
+        assert svc.counters.get("queries_not_found") == 1 and svc.counters.get("handler_errors") == 0
+        assert peer.counters.get("error_replies") == 1 and peer.counters.get("decode_errors") == 0
+
+
 def test_wait_matching_is_false_without_a_subscriber(router):
     with Service(client_config(router, "tester", "x-nomatch")) as svc:
         t0 = time.monotonic()
