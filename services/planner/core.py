@@ -138,6 +138,9 @@ class PlannerCore:
         self._goal: tuple[float, float] | None = None
         self._dstar: DStarLite | None = None
         self._last: PlanResult | None = None
+        self._labels: NDArray[np.int32] | None = None
+        """Free components of the current weights (``ndimage.label``), made when a blocked goal needs
+        them and dropped on every weight change."""
         self.last_update_ms = 0.0
 
     # ------------------------------------------------------------------ geometry
@@ -204,6 +207,7 @@ class PlannerCore:
         else:
             self._dstar = None  # new geometry: the next plan starts a fresh search
         self._weights = weights
+        self._labels = None
         self.counters.maps += 1
         self.last_update_ms = (time.perf_counter() - t0) * 1e3
 
@@ -255,6 +259,8 @@ class PlannerCore:
         else:
             changed = int(np.count_nonzero(self._weights[wr0:wr1, wc0:wc1] != block))
         self._weights[wr0:wr1, wc0:wc1] = block
+        if changed:
+            self._labels = None
         self._version = max(self._version, int(tile.version))
         self.counters.tiles += 1
         self.counters.cells_changed += changed
@@ -386,7 +392,9 @@ class PlannerCore:
         ok = self._weights[r0:r1, c0:c1] != BLOCKED
         if reach_from is not None and ok.any():
             # without corner cutting, a path exists exactly where the 4-connected free cells connect
-            labels, _ = ndimage.label(self._weights != BLOCKED)
+            if self._labels is None:
+                self._labels = ndimage.label(self._weights != BLOCKED)[0]
+            labels = self._labels
             ok &= labels[r0:r1, c0:c1] == labels[reach_from]
         free = np.argwhere(ok) + np.array([r0, c0])
         if free.size == 0:

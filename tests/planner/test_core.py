@@ -226,6 +226,11 @@ def test_a_blocked_goal_is_approached_until_the_map_frees_it() -> None:
     assert_valid_path(core.weights, result.cells, (1, 1), (18, 20))
     assert result.cost == pytest.approx(oracle_cost(core.weights, (1, 1), (18, 20)) / STRAIGHT * RES)
     assert core.counters.extra["near_goal"] == 1 and result.near_goal and not result.escaped
+    # a wall across the map cuts the drone off from every free cell near the goal, then goes again
+    core.apply_tile(Tile(np.full((1, 50), 50.0, dtype=np.float32), 17, 0, 40, 50))
+    assert core.plan().reason == "goal in an obstacle"  # type: ignore[union-attr]
+    core.apply_tile(Tile(np.zeros((1, 50), dtype=np.float32), 17, 0, 40, 50))
+    np.testing.assert_array_equal(core.plan().cells[-1], [18, 20])  # type: ignore[union-attr]
     # the map frees the goal: the next plan goes to the goal itself
     core.apply_tile(Tile(np.zeros((3, 3), dtype=np.float32), 19, 19, 40, 50))
     result = core.plan()
