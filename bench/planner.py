@@ -7,7 +7,9 @@ rectangular blocks otherwise), outdoor costmap at 20 m: the initial D* Lite plan
 then, with the drone moved along the path, a 7x7 and a 31x31 block of new obstacles on the path
 ahead of it and the D* Lite replan (move + update + repair + path extraction); and A* from scratch
 from the drone to the goal on the changed map, built from the same numba heap, neighbour and cost
-code. ``replan_speedup_vs_astar`` = A* scratch time / 7x7 replan time. ``pyastar2d`` (a C++ A*
+code. ``replan_speedup_vs_astar`` = A* scratch time / 7x7 replan time. ``core_replan_goal_*``: the
+planner core's tile + replan with the goal cell free and roofed over (the path then ends at the nearest
+reachable free cell, ``CostmapConfig.goal_tolerance_m``). ``pyastar2d`` (a C++ A*
 that cuts corners, so not an oracle) is timed on the same changed map when it is installed.
 
 Every figure is a median over ``--reps`` repetitions, each at a different spot along the path, in
@@ -143,6 +145,61 @@ def bench_size(n: int, reps: int, seed: int, pyastar, ahead: int = AHEAD) -> dic
     return out
 
 
+class _Grid:
+    """The map or a tile as ``PlannerCore`` reads them (heights, origin 0, ``RES``)."""
+
+    def __init__(self, heights: np.ndarray, version: int, row0: int = 0, col0: int = 0, shape=None) -> None:  # type: ignore[no-untyped-def]
+        self.heights, self.version, self.row0, self.col0 = heights, version, row0, col0
+        self.x0 = self.y0 = 0.0
+        self.res = RES
+        self.grid_rows, self.grid_cols = shape or heights.shape
+
+
+def bench_blocked_goal(n: int, reps: int, seed: int, ahead: int = AHEAD) -> dict[str, float]:
+    """``PlannerCore`` replans after a 7x7 tile ahead of the drone, with the goal cell free and with a
+    roof over it (the plan then ends at the nearest reachable free cell, whose search labels the free
+    components once per weight change). Same tiles, same drone positions."""
+    from services.planner.core import PlannerCore
+
+    heights, _ = city_heights(n, seed)
+    weights = build_weights(heights, RES, CFG)
+    start = nearest_free(weights, int(0.04 * n), int(0.04 * n))
+    goal = nearest_free(weights, int(0.96 * n), int(0.96 * n))
+    times: dict[str, list[float]] = {"free": [], "roofed": []}
+    for case in times:
+        h = heights.copy()
+        if case == "roofed":
+            h[goal[0] - 1 : goal[0] + 2, goal[1] - 1 : goal[1] + 2] = 100.0
+        core = PlannerCore(CFG)
+        core.set_map(_Grid(h, 1))
+        core.set_goal((goal[1] + 0.5) * RES, (goal[0] + 0.5) * RES)
+        core.set_pose((start[1] + 0.5) * RES, (start[0] + 0.5) * RES)
+        first = core.plan()
+        if first is None or first.status != "ok" or first.near_goal != (case == "roofed"):
+            raise SystemExit(f"no plan to benchmark ({case} goal): {first}")
+        path = first.cells
+        for rep in range(reps):
+            k = int((0.1 + 0.6 * rep / max(1, reps - 1)) * (len(path) - 2 * ahead - 7))
+            cr, cc = (int(x) for x in path[k + ahead + 3])
+            core.set_pose((path[k, 1] + 0.5) * RES, (path[k, 0] + 0.5) * RES)
+            core.plan()
+            tile = _Grid(np.full((7, 7), 100.0, np.float32), 2 + rep, cr - 3, cc - 3, (n, n))
+            t0 = time.perf_counter()
+            core.apply_tile(tile)
+            result = core.plan()
+            times[case].append(ms(t0))
+            if result is None or result.status != "ok":
+                raise SystemExit(f"the tile left no path ({case} goal)")
+            core.apply_tile(
+                _Grid(h[cr - 3 : cr + 4, cc - 3 : cc + 4].copy(), 100 + rep, cr - 3, cc - 3, (n, n))
+            )
+    free, roofed = statistics.median(times["free"]), statistics.median(times["roofed"])
+    print(
+        f"  PlannerCore tile + replan: goal free {free:.2f} ms, roofed {roofed:.2f} ms ({roofed / free:.1f}x)"
+    )
+    return {f"core_replan_goal_free_ms_{n}": free, f"core_replan_goal_roofed_ms_{n}": roofed}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer repetitions (under a minute)")
@@ -164,6 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, float] = {}
     for n in args.sizes:
         results.update(bench_size(n, reps, args.seed, pyastar2d, args.ahead))
+        results.update(bench_blocked_goal(n, reps, args.seed, args.ahead))
         if f"replan_7x7_ms_{n}" in results:
             suffix = "" if n == 512 else f"_{n}"
             results[f"replan_speedup_vs_astar{suffix}"] = (
