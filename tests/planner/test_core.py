@@ -53,10 +53,12 @@ def city(rng: np.random.Generator, h: int = 40, w: int = 50) -> np.ndarray:
     return heights
 
 
-def make_core(heights: np.ndarray, start=(1, 1), goal=(38, 48)) -> PlannerCore:  # type: ignore[no-untyped-def]
+def make_core(heights: np.ndarray, start=(1, 1), goal=(38, 48), cfg=CFG, clear=True) -> PlannerCore:  # type: ignore[no-untyped-def]
+    """A core on ``heights`` with the drone at ``start`` and the goal set; ``clear``: both cells free."""
     heights = heights.copy()
-    heights[start] = heights[goal] = 0.0
-    core = PlannerCore(CFG)
+    if clear:
+        heights[start] = heights[goal] = 0.0
+    core = PlannerCore(cfg)
     core.set_map(Map(heights))
     core.set_pose(*centre(*start))
     core.set_goal(*centre(*goal))
@@ -205,10 +207,8 @@ def test_a_drone_on_a_blocked_cell_escapes_to_the_nearest_free_cell() -> None:
     assert again is not None and again.status == "ok"
     np.testing.assert_array_equal(again.cells[:2], [[9, 10], [8, 10]])
     # no escape with escape_m=0
-    off = PlannerCore(replace(CFG, escape_m=0.0))
-    off.set_map(Map(np.where(np.arange(50) == 10, 50.0, 0.0).astype(np.float32)[None].repeat(40, 0)))
-    off.set_pose(*centre(10, 10))
-    off.set_goal(*centre(38, 48))
+    wall = np.where(np.arange(50) == 10, 50.0, 0.0).astype(np.float32)[None].repeat(40, 0)  # column 10
+    off = make_core(wall, start=(10, 10), cfg=replace(CFG, escape_m=0.0), clear=False)
     assert off.plan().reason == "start in an obstacle"  # type: ignore[union-attr]
     with pytest.raises(ValueError, match="escape_m"):
         CostmapConfig(escape_m=-1.0)
@@ -238,10 +238,8 @@ def test_a_blocked_goal_is_approached_until_the_map_frees_it() -> None:
     np.testing.assert_array_equal(result.cells[-1], [20, 20])
     assert result.cost == pytest.approx(oracle_cost(core.weights, (1, 1), (20, 20)) / STRAIGHT * RES)
     # no substitute with goal_tolerance_m=0
-    off = PlannerCore(replace(CFG, goal_tolerance_m=0.0))
-    off.set_map(Map(np.where(np.arange(50) == 20, 50.0, 0.0).astype(np.float32)[None].repeat(40, 0)))
-    off.set_pose(*centre(1, 1))
-    off.set_goal(*centre(20, 20))
+    wall = np.where(np.arange(50) == 20, 50.0, 0.0).astype(np.float32)[None].repeat(40, 0)  # column 20
+    off = make_core(wall, goal=(20, 20), cfg=replace(CFG, goal_tolerance_m=0.0), clear=False)
     assert off.plan().reason == "goal in an obstacle"  # type: ignore[union-attr]
     with pytest.raises(ValueError, match="goal_tolerance_m"):
         CostmapConfig(goal_tolerance_m=float("nan"))
