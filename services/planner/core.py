@@ -340,11 +340,9 @@ class PlannerCore:
                     cost += float(np.hypot(steps[:, 0], steps[:, 1]).sum()) * self._res
                     cells = np.concatenate([escape[:-1], cells])
                     notes.append(f"start in an obstacle: {len(escape) - 1} cells out to the nearest free one")
-                    self._count("escapes")
                 if target != goal:
                     d = math.hypot(target[0] - goal[0], target[1] - goal[1]) * self._res
                     notes.append(f"goal in an obstacle: to the nearest free cell, {d:.1f} m from it")
-                    self._count("near_goal")
                 note = "; ".join(notes)
                 result = PlanResult(
                     status=STATUS_OK,
@@ -401,9 +399,6 @@ class PlannerCore:
             return None
         best = free[int(np.argmin(((free - np.array([r, c])) ** 2).sum(axis=1)))]
         return (int(best[0]), int(best[1]))
-
-    def _count(self, name: str) -> None:
-        self.counters.extra[name] = self.counters.extra.get(name, 0) + 1
 
     @property
     def last_plan(self) -> PlanResult | None:

@@ -88,22 +88,22 @@ class CostmapConfig:
             raise ValueError(f"flight_altitude: indoor mode flies at 0-5 m (0.5 by default), got {alt}")
         if not (math.isfinite(self.clearance) and 0.0 <= self.clearance < alt):
             raise ValueError(f"safety_clearance: must be in [0, flight_altitude), got {self.clearance}")
-        if not (math.isfinite(self.radius) and self.radius >= 0.0):
-            raise ValueError(f"drone_radius: must be >= 0, got {self.radius}")
-        if not (math.isfinite(self.standoff) and self.standoff >= 0.0):
-            raise ValueError(f"standoff_m: must be >= 0, got {self.standoff}")
-        if not (math.isfinite(self.margin) and self.margin >= 0.0):
-            raise ValueError(f"margin_m: must be >= 0, got {self.margin}")
-        if not (math.isfinite(self.escape) and self.escape >= 0.0):
-            raise ValueError(f"escape_m: must be >= 0, got {self.escape}")
-        if not (math.isfinite(self.goal_tolerance) and self.goal_tolerance >= 0.0):
-            raise ValueError(f"goal_tolerance_m: must be >= 0, got {self.goal_tolerance}")
-        if not (math.isfinite(self.margin_cost) and 0.0 <= self.margin_cost <= MAX_UNKNOWN_COST):
-            raise ValueError(f"margin_cost: must be in [0, {MAX_UNKNOWN_COST}], got {self.margin_cost}")
-        if not (math.isfinite(self.standoff_cost) and 0.0 <= self.standoff_cost <= MAX_UNKNOWN_COST):
-            raise ValueError(f"standoff_cost: must be in [0, {MAX_UNKNOWN_COST}], got {self.standoff_cost}")
-        if not (math.isfinite(self.unknown_cost) and 1.0 <= self.unknown_cost <= MAX_UNKNOWN_COST):
-            raise ValueError(f"unknown_cost: must be in [1, {MAX_UNKNOWN_COST}], got {self.unknown_cost}")
+        for name, v in (
+            ("drone_radius", self.radius),
+            ("standoff_m", self.standoff),
+            ("margin_m", self.margin),
+            ("escape_m", self.escape),
+            ("goal_tolerance_m", self.goal_tolerance),
+        ):
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name}: must be >= 0, got {v}")
+        for name, v, lo in (
+            ("margin_cost", self.margin_cost, 0.0),
+            ("standoff_cost", self.standoff_cost, 0.0),
+            ("unknown_cost", self.unknown_cost, 1.0),
+        ):
+            if not (math.isfinite(v) and lo <= v <= MAX_UNKNOWN_COST):
+                raise ValueError(f"{name}: must be in [{lo:g}, {MAX_UNKNOWN_COST}], got {v}")
 
     def _pick(self, value: float | None, outdoor: float, indoor: float) -> float:
         if value is not None:

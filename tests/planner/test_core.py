@@ -200,7 +200,7 @@ def test_a_drone_on_a_blocked_cell_escapes_to_the_nearest_free_cell() -> None:
     assert_valid_path(core.weights, result.cells[2:], (8, 10), (38, 48))
     expected = 2 * RES + oracle_cost(core.weights, (8, 10), (38, 48)) / STRAIGHT * RES
     assert result.cost == pytest.approx(expected, rel=1e-12)
-    assert core.counters.extra["escapes"] == 1 and result.escaped and not result.near_goal
+    assert result.escaped and not result.near_goal
     # the drone moves one cell: it escapes again from there, on the same search
     core.set_pose(*centre(9, 10))
     again = core.plan()
@@ -225,7 +225,7 @@ def test_a_blocked_goal_is_approached_until_the_map_frees_it() -> None:
     np.testing.assert_array_equal(result.cells[-1], [18, 20])
     assert_valid_path(core.weights, result.cells, (1, 1), (18, 20))
     assert result.cost == pytest.approx(oracle_cost(core.weights, (1, 1), (18, 20)) / STRAIGHT * RES)
-    assert core.counters.extra["near_goal"] == 1 and result.near_goal and not result.escaped
+    assert result.near_goal and not result.escaped
     # a wall across the map cuts the drone off from every free cell near the goal, then goes again
     core.apply_tile(Tile(np.full((1, 50), 50.0, dtype=np.float32), 17, 0, 40, 50))
     assert core.plan().reason == "goal in an obstacle"  # type: ignore[union-attr]
