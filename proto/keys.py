@@ -24,6 +24,7 @@ STREAMS: dict[str, str] = {
     "prior": "map/prior",
     "update": "map/update",
     "height": "map/height",
+    "info": "map/info",
     "goal": "plan/goal",
     "path": "plan/path",
     "pose": "pose",
@@ -110,6 +111,10 @@ def update_key(drone_id: str) -> str:
 
 def height_key(drone_id: str) -> str:
     return drone_key(drone_id, "height")
+
+
+def info_key(drone_id: str) -> str:
+    return drone_key(drone_id, "info")
 
 
 def goal_key(drone_id: str) -> str:

@@ -36,8 +36,9 @@ from proto.schema import (
 )
 
 IMAGE_ENCODINGS = ("jpeg", "png", "rgb8")
-PATH_STATUSES = ("ok", "no-path", "replanning")
+PATH_STATUSES = ("ok", "no-path", "replanning", "unchanged")
 SERVICE_STATES = ("ok", "degraded", "error")
+MAP_STATES = ("mapping", "no-map")
 
 _JPEG_MAGIC = b"\xff\xd8\xff"
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -46,6 +47,23 @@ _DRONE = DroneId()
 _STAMP = Float(lo=0.0)
 _SEQ = Int(0)
 _XY = Float()
+
+
+MIN_RES_M = 0.01
+"""Smallest map cell, metres: finer grids than 1 cm are no height map a drone plans on (and a res of
+1e-3 once made the planner stall for seconds on every tile)."""
+MAX_RES_M = 1000.0
+"""Largest map cell, metres."""
+MAX_ABS_COORD_M = 1.0e8
+"""Largest |x0|, |y0| of a map corner, metres (projected coordinates such as UTM stay below 1e7)."""
+MIN_HEIGHT_M = -1000.0
+"""Lowest height a map cell may hold, metres above ground (a DSM minus terrain can dip below 0)."""
+MAX_HEIGHT_M = 10000.0
+"""Highest height a map cell may hold, metres above ground."""
+
+_SESSION = Opt(Int(0))
+"""A drone session id: any int the client picks once per start (e.g. its start time in ms). A new
+value starts a new epoch at every receiver (``services.runtime.epochs``)."""
 
 
 def _stamp() -> float:
@@ -165,11 +183,14 @@ class Frame(Message):
     """Intrinsics of ``slam_image``."""
     drone_pose: np.ndarray | None = None
     """Optional float64 (4,): drone body x, y, z (metres), yaw (radians, CCW from east)."""
+    session: int | None = None
+    """Optional drone session id, chosen once per drone start; a new value is a new epoch."""
 
     SCHEMA: ClassVar[dict[str, Spec]] = {
         "drone_id": _DRONE,
         "seq": _SEQ,
         "stamp": _STAMP,
+        "session": _SESSION,
         "image": Nested(Image),
         "intrinsics": Nested(Intrinsics),
         "world_T_camera": Arr("float64", (4, 4)),
@@ -209,11 +230,14 @@ class Pose(Message):
     """Radians, counter-clockwise from east."""
     stamp: float = field(default_factory=_stamp)
     """Time, seconds since the Unix epoch."""
+    session: int | None = None
+    """Optional drone session id (as in Frame)."""
 
     SCHEMA: ClassVar[dict[str, Spec]] = {
         "drone_id": _DRONE,
         "seq": _SEQ,
         "stamp": _STAMP,
+        "session": _SESSION,
         "x": _XY,
         "y": _XY,
         "z": _XY,
@@ -238,12 +262,15 @@ class Keypoints(Message):
     sigma: np.ndarray
     """float32 (N,) >= 0: position uncertainty (1 sigma), metres."""
     stamp: float = field(default_factory=_stamp)
-    """Time, seconds since the Unix epoch."""
+    """The ``stamp`` of the Frame they were computed from (pairing checks seq and stamp)."""
+    session: int | None = None
+    """The ``session`` of that Frame."""
 
     SCHEMA: ClassVar[dict[str, Spec]] = {
         "drone_id": _DRONE,
         "frame_seq": _SEQ,
         "stamp": _STAMP,
+        "session": _SESSION,
         "points": Arr("float32", (None, 3)),
         "track_ids": Arr("int64", (None,)),
         "obs_counts": Arr("int32", (None,), lo=1),
@@ -260,7 +287,17 @@ class Keypoints(Message):
         return int(self.points.shape[0])
 
 
-_HEIGHTS = Arr("float32", (None, None), nan=True)
+_HEIGHTS = Arr("float32", (None, None), nan=True, lo=MIN_HEIGHT_M, hi=MAX_HEIGHT_M)
+_RES = Float(MIN_RES_M, MAX_RES_M)
+_CORNER = Float(-MAX_ABS_COORD_M, MAX_ABS_COORD_M)
+_EPOCH = Int(0)
+
+
+def _check_grid(heights: np.ndarray, confidence: np.ndarray) -> None:
+    if min(heights.shape) < 1:
+        raise Bad("heights", f"shape {list(heights.shape)}: a map has at least one row and one column")
+    if confidence.shape != heights.shape:
+        raise Bad("confidence", f"shape {list(confidence.shape)} != heights {list(heights.shape)}")
 _CONF = Arr("float32", (None, None), lo=0.0, hi=1.0)
 
 
@@ -287,23 +324,28 @@ class HeightMap(Message):
     """float32 (H, W) in [0, 1]; 0 where unknown."""
     stamp: float = field(default_factory=_stamp)
     """Time, seconds since the Unix epoch."""
+    prior_id: int | None = None
+    """As a prior: the client's id of this prior (same id again is ignored, a new id replaces the map);
+    absent = the content decides. In a mapper reply: the id of the prior the map started from."""
+    epoch: int = 0
+    """In a mapper reply: the mapper's epoch (grows at every mapper start); with ``version`` it orders
+    maps across mapper restarts. Clients leave it 0 in a prior."""
 
     SCHEMA: ClassVar[dict[str, Spec]] = {
         "drone_id": _DRONE,
         "version": _SEQ,
         "stamp": _STAMP,
-        "x0": _XY,
-        "y0": _XY,
-        "res": Float(0.0, lo_open=True),
+        "x0": _CORNER,
+        "y0": _CORNER,
+        "res": _RES,
         "heights": _HEIGHTS,
         "confidence": _CONF,
+        "prior_id": Opt(Int(0)),
+        "epoch": _EPOCH,
     }
 
     def _check(self) -> None:
-        if self.confidence.shape != self.heights.shape:
-            raise Bad(
-                "confidence", f"shape {list(self.confidence.shape)} != heights {list(self.heights.shape)}"
-            )
+        _check_grid(self.heights, self.confidence)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -346,20 +388,32 @@ class HeightMapTile(Message):
     """float32 (h, w) in [0, 1]."""
     stamp: float = field(default_factory=_stamp)
     """Time, seconds since the Unix epoch."""
+    epoch: int = 0
+    """The mapper's epoch (grows at every mapper start); ``(epoch, version)`` never goes back."""
+    frame_seq: int | None = None
+    """``seq`` of the Frame whose mapping moment made this tile (absent: a prior or a restored map)."""
+    frame_stamp: float | None = None
+    """``stamp`` of that Frame."""
+    prior_id: int | None = None
+    """``prior_id`` of the prior the map started from (when the client gave one)."""
 
     SCHEMA: ClassVar[dict[str, Spec]] = {
         "drone_id": _DRONE,
         "version": _SEQ,
         "stamp": _STAMP,
-        "x0": _XY,
-        "y0": _XY,
-        "res": Float(0.0, lo_open=True),
+        "x0": _CORNER,
+        "y0": _CORNER,
+        "res": _RES,
         "grid_rows": Int(1),
         "grid_cols": Int(1),
         "row0": Int(0),
         "col0": Int(0),
         "heights": _HEIGHTS,
         "confidence": _CONF,
+        "epoch": _EPOCH,
+        "frame_seq": Opt(_SEQ),
+        "frame_stamp": Opt(_STAMP),
+        "prior_id": Opt(Int(0)),
     }
 
     def _check(self) -> None:
@@ -367,6 +421,8 @@ class HeightMapTile(Message):
             raise Bad(
                 "confidence", f"shape {list(self.confidence.shape)} != heights {list(self.heights.shape)}"
             )
+        if self.grid_rows * self.grid_cols > 1 << 26:
+            raise Bad("grid_rows", f"grid {self.grid_rows}x{self.grid_cols} has more than 2**26 cells")
         h, w = self.heights.shape
         if self.row0 + h > self.grid_rows:
             raise Bad("row0", f"tile rows {self.row0}+{h} exceed grid_rows {self.grid_rows}")
@@ -407,6 +463,8 @@ class Path(Message):
 
     ``status == "ok"``: at least one waypoint, finite cost. ``"no-path"``: cost is +inf, waypoints may be
     empty. ``"replanning"``: the last known path (may be empty) while a new plan is computed.
+    ``"unchanged"``: the plan ``plan_seq`` published last still holds after a new tile (no waypoints);
+    it carries the tile's ``frame_seq`` / ``frame_stamp`` so that every planned-on frame is answered.
     """
 
     drone_id: str
@@ -427,6 +485,14 @@ class Path(Message):
     """Version of the map the plan was computed on."""
     stamp: float = field(default_factory=_stamp)
     """Time, seconds since the Unix epoch."""
+    map_epoch: int = 0
+    """Mapper epoch of that map (``HeightMapTile.epoch``)."""
+    frame_seq: int | None = None
+    """``seq`` of the Frame behind the newest tile this plan took in (absent: not from a tile)."""
+    frame_stamp: float | None = None
+    """``stamp`` of that Frame: ``now - frame_stamp`` is the frame-to-path latency."""
+    reason: str = ""
+    """Why there is no path (``"no map yet"``, ``"goal in an obstacle"``), or a note on the plan."""
 
     SCHEMA: ClassVar[dict[str, Spec]] = {
         "drone_id": _DRONE,
@@ -438,6 +504,10 @@ class Path(Message):
         "cost": Float(0.0, allow_inf=True),
         "replan_ms": Float(0.0),
         "map_version": _SEQ,
+        "map_epoch": _EPOCH,
+        "frame_seq": Opt(_SEQ),
+        "frame_stamp": Opt(_STAMP),
+        "reason": Str(nonempty=False),
     }
 
     def _check(self) -> None:
@@ -446,6 +516,54 @@ class Path(Message):
                 raise Bad("waypoints", 'status "ok" needs at least one waypoint')
             if not np.isfinite(self.cost):
                 raise Bad("cost", 'status "ok" needs a finite cost')
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class MapInfo(Message):
+    """What the mapper holds for one drone. Key: ``vgf/<drone>/map/info`` (put on every prior taken,
+    every restore and every change of state; also answered by ``get``).
+
+    A client that put a prior re-sends it until a MapInfo with its ``prior_id`` arrives."""
+
+    drone_id: str
+    """Drone id; equals the ``<drone>`` of the key."""
+    state: str
+    """``"mapping"`` (a map is held), ``"no-map"`` (frames arrive, no prior yet: send one)."""
+    epoch: int
+    """The mapper's epoch (grows at every mapper start)."""
+    version: int
+    """Version of the map held (0 with no map)."""
+    prior_id: int | None = None
+    """``prior_id`` of the prior the map started from (None: no id was given, or no map)."""
+    grid_rows: int = 0
+    """Map rows (0 with no map)."""
+    grid_cols: int = 0
+    """Map columns (0 with no map)."""
+    res: float = 1.0
+    """Cell size, metres."""
+    x0: float = 0.0
+    """World x of the map corner, metres."""
+    y0: float = 0.0
+    """World y of the map corner, metres."""
+    last_frame_seq: int | None = None
+    """``seq`` of the newest frame a mapping moment used."""
+    stamp: float = field(default_factory=_stamp)
+    """Time, seconds since the Unix epoch."""
+
+    SCHEMA: ClassVar[dict[str, Spec]] = {
+        "drone_id": _DRONE,
+        "stamp": _STAMP,
+        "state": Enum(*MAP_STATES),
+        "epoch": _EPOCH,
+        "version": _SEQ,
+        "prior_id": Opt(Int(0)),
+        "grid_rows": Int(0),
+        "grid_cols": Int(0),
+        "res": _RES,
+        "x0": _CORNER,
+        "y0": _CORNER,
+        "last_frame_seq": Opt(_SEQ),
+    }
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)
@@ -489,6 +607,7 @@ class Status(Message):
 
 __all__ = [
     "IMAGE_ENCODINGS",
+    "MAP_STATES",
     "PATH_STATUSES",
     "SERVICE_STATES",
     "Frame",
@@ -498,6 +617,7 @@ __all__ = [
     "Image",
     "Intrinsics",
     "Keypoints",
+    "MapInfo",
     "Path",
     "Pose",
     "Prior",

@@ -27,7 +27,7 @@ import numpy as np
 from proto.errors import ProtoError
 from proto.limits import DEFAULT_LIMITS, Limits
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 """Value of ``"v"`` in every message this code writes; the only version it reads."""
 
 _ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")

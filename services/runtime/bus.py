@@ -43,6 +43,8 @@ class SubSpec:
     latest_only: bool
     queue: int
     with_key: bool
+    per_key: bool = False
+    """One buffer per concrete key (drone), drained round robin."""
 
 
 def _has_wildcard(key: str) -> bool:
@@ -87,13 +89,15 @@ class BaseBus:
         latest_only: bool = False,
         queue: int | None = None,
         with_key: bool = False,
+        per_key: bool | None = None,
     ) -> Any:
         """Run ``handler`` for every valid message on ``key`` (a key expression, wildcards allowed).
 
         ``msg_type=None`` hands the raw payload bytes to the handler; ``msg_type=Message`` accepts any
         type. ``latest_only`` keeps only the newest ``queue`` (default 1) samples, dropping older ones
-        (counted as ``dropped``); otherwise a FIFO of ``queue`` (default 256) samples, dropping new ones
-        while full.
+        (counted as ``dropped`` and ``superseded``); otherwise a FIFO of ``queue`` (default 256) samples, dropping new
+        ones while full (counted as ``dropped`` and logged). ``per_key`` (default: when ``key`` has a
+        wildcard) gives every concrete key (drone) its own queue.
         """
         raise NotImplementedError
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import signal
 import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from types import FrameType
 from typing import Any
@@ -27,21 +27,38 @@ import zenoh
 
 from proto import Message, ProtoError, decode
 from proto.keys import alive_key, status_key
-from services.runtime.bus import DEFAULT_FIFO, BaseBus, Handler, QueryHandler, SubSpec, _params
+from services.runtime.bus import (
+    DEFAULT_FIFO,
+    BaseBus,
+    Handler,
+    QueryHandler,
+    SubSpec,
+    _has_wildcard,
+    _params,
+)
 from services.runtime.config import RuntimeConfig, open_session
+from services.runtime.delivery import declare_publisher
 from services.runtime.log import setup_logging
 
+MAX_KEYS_PER_SUBSCRIPTION = 1024
+"""Most concrete keys (drones) one wildcard subscription buffers at once; beyond, samples are dropped."""
 JOIN_BUDGET_S = 1.0
 """Total time ``close`` waits for worker threads; they are daemons, so a stuck handler cannot block exit."""
 
 
 class Subscription:
-    """A Zenoh subscriber feeding a bounded buffer drained by one worker thread."""
+    """A Zenoh subscriber feeding bounded buffers drained by one worker thread.
+
+    With ``per_key`` (the default for wildcard keys such as ``vgf/*/map/prior``) every concrete key has
+    its own buffer of ``queue`` samples, drained round robin: one drone's burst cannot push another
+    drone's messages out (a single latest-only slot shared by all drones lost 1 prior of 3 in a burst).
+    """
 
     def __init__(self, bus: Service, spec: SubSpec) -> None:
         self.spec = spec
         self._bus = bus
-        self._buf: deque[tuple[str, bytes]] = deque()
+        self._bufs: OrderedDict[str, deque[bytes]] = OrderedDict()
+        self._n = 0
         self._cond = threading.Condition()
         self._closed = False
         self.received = 0
@@ -53,34 +70,59 @@ class Subscription:
     def _on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh callback thread: keep it short
         if sample.kind != zenoh.SampleKind.PUT:
             return
-        item = (str(sample.key_expr), sample.payload.to_bytes())
+        key = str(sample.key_expr)
+        payload = sample.payload.to_bytes()
         self._bus.counters.inc("received")
+        slot = key if self.spec.per_key else ""
         with self._cond:
             if self._closed:
                 return
             self.received += 1
-            if len(self._buf) >= self.spec.queue:
+            buf = self._bufs.get(slot)
+            if buf is None:
+                if len(self._bufs) >= MAX_KEYS_PER_SUBSCRIPTION:
+                    self.dropped += 1
+                    self._bus.counters.inc("dropped_too_many_keys")
+                    self._bus._ratelog.warning(
+                        f"keys:{self.spec.key}", "dropped a sample on %s: more than %d keys pending on %s",
+                        key, MAX_KEYS_PER_SUBSCRIPTION, self.spec.key,
+                    )
+                    return
+                buf = self._bufs[slot] = deque()
+            if len(buf) >= self.spec.queue:
                 self.dropped += 1
                 self._bus.counters.inc("dropped")
                 if not self.spec.latest_only:
+                    self._bus._ratelog.warning(
+                        f"full:{slot}", "queue of %s full (%d): dropped a sample on %s",
+                        self.spec.key, self.spec.queue, key,
+                    )
                     return  # FIFO full: drop the newest, never block Zenoh
-                self._buf.popleft()  # latest-only: drop the oldest
-            self._buf.append(item)
+                self._bus.counters.inc("superseded")
+                buf.popleft()  # latest-only: drop the oldest
+                self._n -= 1
+            buf.append((key, payload))  # type: ignore[arg-type]
+            self._n += 1
             self._cond.notify()
 
     def _loop(self) -> None:
         while True:
             with self._cond:
-                while not self._buf and not self._closed:
+                while not self._n and not self._closed:
                     self._cond.wait()
                 if self._closed:
                     return
-                key, payload = self._buf.popleft()
+                slot, buf = next(iter(self._bufs.items()))
+                key, payload = buf.popleft()  # type: ignore[misc]
+                self._n -= 1
+                del self._bufs[slot]
+                if buf:
+                    self._bufs[slot] = buf  # round robin: this key goes to the back
             self._bus._deliver(self.spec, key, payload)
 
     def pending(self) -> int:
         with self._cond:
-            return len(self._buf)
+            return self._n
 
     def close(self) -> None:
         try:
@@ -89,7 +131,8 @@ class Subscription:
             pass
         with self._cond:
             self._closed = True
-            self._buf.clear()
+            self._bufs.clear()
+            self._n = 0
             self._cond.notify_all()
 
     def join(self, timeout: float) -> None:
@@ -151,12 +194,14 @@ class Service(BaseBus):
         latest_only: bool = False,
         queue: int | None = None,
         with_key: bool = False,
+        per_key: bool | None = None,
     ) -> Subscription:
         depth = queue if queue is not None else (1 if latest_only else DEFAULT_FIFO)
         if depth < 1:
             raise ValueError(f"queue must be >= 1, got {depth}")
         self._ensure_open()
-        sub = Subscription(self, SubSpec(key, msg_type, handler, latest_only, depth, with_key))
+        per = _has_wildcard(key) if per_key is None else per_key
+        sub = Subscription(self, SubSpec(key, msg_type, handler, latest_only, depth, with_key, per))
         with self._lock:
             self._subs.append(sub)
         return sub
@@ -166,11 +211,13 @@ class Service(BaseBus):
         self._publisher(key).put(data)
 
     def _publisher(self, key: str) -> zenoh.Publisher:
+        """The publisher of ``key``: BLOCK congestion control for state, DROP for frames and poses
+        (:mod:`services.runtime.delivery`)."""
         with self._lock:
             pub = self._publishers.get(key)
             if pub is None:
                 self._ensure_open()
-                pub = self.session.declare_publisher(key)
+                pub = declare_publisher(self.session, key)
                 self._publishers[key] = pub
             return pub
 

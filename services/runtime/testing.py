@@ -46,9 +46,10 @@ class FakeBus(BaseBus):
         latest_only: bool = False,
         queue: int | None = None,
         with_key: bool = False,
+        per_key: bool | None = None,
     ) -> SubSpec:
         depth = queue if queue is not None else (1 if latest_only else DEFAULT_FIFO)
-        spec = SubSpec(key, msg_type, handler, latest_only, depth, with_key)
+        spec = SubSpec(key, msg_type, handler, latest_only, depth, with_key, bool(per_key))
         self.subscriptions.append(spec)
         return spec
 

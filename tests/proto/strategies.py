@@ -6,7 +6,19 @@ import numpy as np
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from proto import Frame, Goal, HeightMap, HeightMapTile, Image, Intrinsics, Keypoints, Path, Pose, Status
+from proto import (
+    Frame,
+    Goal,
+    HeightMap,
+    HeightMapTile,
+    Image,
+    Intrinsics,
+    Keypoints,
+    MapInfo,
+    Path,
+    Pose,
+    Status,
+)
 from proto.image import encode_image
 
 ID_ALPHABET = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.-"
@@ -20,6 +32,8 @@ seqs = st.integers(0, 2**63 - 1)
 stamps = st.floats(0, 4e9, allow_nan=False)
 coords = st.floats(-1e6, 1e6, allow_nan=False)
 pos = st.floats(1e-3, 1e4, allow_nan=False)
+resolutions = st.floats(0.01, 1000.0, allow_nan=False)
+sessions = st.none() | st.integers(0, 2**63 - 1)
 
 
 def f32(shape, nan: bool = False, lo: float = -1e4, hi: float = 1e4):
@@ -77,10 +91,13 @@ def frames(draw) -> Frame:
         slam_image=draw(images()) if with_slam else None,
         slam_intrinsics=draw(intrinsics) if with_slam else None,
         drone_pose=draw(st.none() | hnp.arrays(np.float64, (4,), elements=coords)),
+        session=draw(sessions),
     )
 
 
-poses = st.builds(Pose, drone_id=ids, seq=seqs, stamp=stamps, x=coords, y=coords, z=coords, yaw=coords)
+poses = st.builds(
+    Pose, drone_id=ids, seq=seqs, stamp=stamps, x=coords, y=coords, z=coords, yaw=coords, session=sessions
+)
 
 
 @st.composite
@@ -99,16 +116,18 @@ def keypoints(draw) -> Keypoints:
 
 @st.composite
 def height_maps(draw) -> HeightMap:
-    h, w = draw(st.integers(0, 12)), draw(st.integers(0, 12))
+    h, w = draw(st.integers(1, 12)), draw(st.integers(1, 12))
     return HeightMap(
         drone_id=draw(ids),
         version=draw(seqs),
         stamp=draw(stamps),
         x0=draw(coords),
         y0=draw(coords),
-        res=draw(pos),
-        heights=draw(f32((h, w), nan=True)),
+        res=draw(resolutions),
+        heights=draw(f32((h, w), nan=True, lo=-1000.0)),
         confidence=draw(f32((h, w), lo=0.0, hi=1.0)),
+        prior_id=draw(sessions),
+        epoch=draw(seqs),
     )
 
 
@@ -122,13 +141,17 @@ def tiles(draw) -> HeightMapTile:
         stamp=draw(stamps),
         x0=draw(coords),
         y0=draw(coords),
-        res=draw(pos),
+        res=draw(resolutions),
         grid_rows=rows,
         grid_cols=cols,
         row0=draw(st.integers(0, rows - h)),
         col0=draw(st.integers(0, cols - w)),
-        heights=draw(f32((h, w), nan=True)),
+        heights=draw(f32((h, w), nan=True, lo=-1000.0)),
         confidence=draw(f32((h, w), lo=0.0, hi=1.0)),
+        epoch=draw(seqs),
+        frame_seq=draw(st.none() | seqs),
+        frame_stamp=draw(st.none() | stamps),
+        prior_id=draw(sessions),
     )
 
 
@@ -137,7 +160,7 @@ goals = st.builds(Goal, drone_id=ids, goal_id=seqs, stamp=stamps, x=coords, y=co
 
 @st.composite
 def paths(draw) -> Path:
-    status = draw(st.sampled_from(["ok", "no-path", "replanning"]))
+    status = draw(st.sampled_from(["ok", "no-path", "replanning", "unchanged"]))
     m = draw(st.integers(1 if status == "ok" else 0, 20))
     cost = draw(st.floats(0, 1e7)) if status == "ok" else draw(st.floats(0, 1e7) | st.just(float("inf")))
     return Path(
@@ -150,7 +173,28 @@ def paths(draw) -> Path:
         cost=cost,
         replan_ms=draw(st.floats(0, 1e5)),
         map_version=draw(seqs),
+        map_epoch=draw(seqs),
+        frame_seq=draw(st.none() | seqs),
+        frame_stamp=draw(st.none() | stamps),
+        reason=draw(st.text(max_size=40)),
     )
+
+
+map_infos = st.builds(
+    MapInfo,
+    drone_id=ids,
+    stamp=stamps,
+    state=st.sampled_from(["mapping", "no-map"]),
+    epoch=seqs,
+    version=seqs,
+    prior_id=sessions,
+    grid_rows=st.integers(0, 5000),
+    grid_cols=st.integers(0, 5000),
+    res=resolutions,
+    x0=coords,
+    y0=coords,
+    last_frame_seq=st.none() | seqs,
+)
 
 
 statuses = st.builds(
@@ -176,4 +220,5 @@ ALL = {
     "Goal": goals,
     "Path": paths(),
     "Status": statuses,
+    "MapInfo": map_infos,
 }

@@ -18,6 +18,7 @@ from proto import (
     Intrinsics,
     Keypoints,
     Limits,
+    MapInfo,
     Path,
     Pose,
     ProtoError,
@@ -112,6 +113,7 @@ def examples() -> dict[str, object]:
             stamp=1.0,
         ),
         "Status": Status(service="mapper", instance="m1", counters={"received": 3}, stamp=1.0),
+        "MapInfo": MapInfo(drone_id="d1", state="mapping", epoch=3, version=7, prior_id=11, stamp=1.0),
     }
 
 
@@ -204,7 +206,7 @@ def test_wrong_and_unknown_type():
     reject(pack({k: v for k, v in w.items() if k != "type"}), field="type")
 
 
-@pytest.mark.parametrize("version", [0, 2, 99, "1", None, True, 1.0])
+@pytest.mark.parametrize("version", [0, 1, 3, 99, "2", None, True, 2.0])
 def test_unknown_version_is_rejected(version):
     w = examples()["Goal"].to_wire()
     reject(pack({**w, "v": version}), Goal, field="v")
