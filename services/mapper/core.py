@@ -4,8 +4,11 @@ The node (``services/mapper/node.py``) feeds decoded messages in and publishes w
 everything here takes and returns plain data, so it is unit-tested without Zenoh.
 
 Pairing: frames and keypoints of one drone arrive on different keys, in either order, and are
-paired by ``seq`` in a bounded cache (:class:`PairCache`). The worker always takes the *newest*
-complete pair; older complete pairs are dropped then and counted (``dropped_superseded``), so a
+paired by ``seq`` in a bounded cache (:class:`PairCache`); a pair is made only when the keypoints'
+``stamp`` (and ``session``) equal the frame's, so keypoints "from another time" that happen to carry
+a matching seq are dropped (``keypoints_mismatched``). Restarts and seq jumps are the runtime's one
+epoch rule (:mod:`services.runtime.epochs`), applied by the node: a new epoch clears the cache. The
+worker always takes the *newest* complete pair; older complete pairs are dropped then and counted (``dropped_superseded``), so a
 mapper slower than the camera keeps up with the present instead of falling behind.
 """
 
@@ -39,7 +42,11 @@ COUNTER_NAMES: tuple[str, ...] = (
     "queries",
     "bad_queries",
     "saves",
-    "seq_restarts",
+    "epochs",
+    "keypoints_mismatched",
+    "priors_replaced",
+    "priors_rejected",
+    "moments_unchanged",
 )
 """Per-drone counters (the node adds the service-wide ones: rejected drone ids, bad messages)."""
 
@@ -49,15 +56,16 @@ class PairCache:
 
     Args:
         capacity: most frames and most keypoint messages held unpaired (each); the oldest go first.
-        restart_gap: a frame whose seq is this much below the newest processed one means the drone
-            restarted its sequence numbers; the cache then starts over instead of dropping as stale.
+        match: ``(frame, keypoints) -> bool``: whether the two belong together beyond their seq (the
+            node checks stamp and session); a mismatching keypoints message is dropped
+            (``keypoints_mismatched``) and the frame waits on. None: the seq alone decides.
     """
 
-    def __init__(self, capacity: int = 16, restart_gap: int = 64) -> None:
+    def __init__(self, capacity: int = 16, match: Callable[[Any, Any], bool] | None = None) -> None:
         if capacity < 1:
             raise ValueError(f"PairCache capacity must be >= 1, got {capacity}")
         self.capacity = int(capacity)
-        self.restart_gap = int(restart_gap)
+        self.match = match
         self._frames: OrderedDict[int, tuple[float, Any]] = OrderedDict()
         self._kps: OrderedDict[int, Any] = OrderedDict()
         self._ready: dict[int, tuple[Any, Any]] = {}
@@ -69,10 +77,6 @@ class PairCache:
 
     def _stale(self, seq: int, counters: dict[str, int]) -> bool:
         if self.last_seq is None or seq > self.last_seq:
-            return False
-        if self.last_seq - seq >= self.restart_gap:
-            counters["seq_restarts"] = counters.get("seq_restarts", 0) + 1
-            self.clear()
             return False
         counters["dropped_stale"] = counters.get("dropped_stale", 0) + 1
         return True
@@ -92,6 +96,8 @@ class PairCache:
         """Hold a frame; True when it completed a pair."""
         if self._stale(seq, counters):
             return False
+        if seq in self._kps and not self._matches(frame, self._kps[seq], counters):
+            del self._kps[seq]
         if seq in self._kps:
             self._ready[seq] = (frame, self._kps.pop(seq))
             counters["pairs"] = counters.get("pairs", 0) + 1
@@ -105,6 +111,8 @@ class PairCache:
         """Hold keypoints; True when they completed a pair."""
         if self._stale(seq, counters):
             return False
+        if seq in self._frames and not self._matches(self._frames[seq][1], kp, counters):
+            return False
         if seq in self._frames:
             self._ready[seq] = (self._frames.pop(seq)[1], kp)
             counters["pairs"] = counters.get("pairs", 0) + 1
@@ -112,6 +120,12 @@ class PairCache:
         self._kps[seq] = kp
         self._kps.move_to_end(seq)
         self._trim(self._kps, counters)
+        return False
+
+    def _matches(self, frame: Any, kp: Any, counters: dict[str, int]) -> bool:
+        if self.match is None or self.match(frame, kp):
+            return True
+        counters["keypoints_mismatched"] = counters.get("keypoints_mismatched", 0) + 1
         return False
 
     def has_ready(self, now: float | None = None, unpaired_after_s: float | None = None) -> bool:
@@ -241,6 +255,7 @@ class MapperCore:
         max_drones: most drones served at once (ids beyond are rejected).
         map_factory: ``(drone_id, (x, y)) -> map or None``, asked first for a drone that has no map
             when its first moment comes (e.g. a prior file for every drone); then ``empty_map``.
+        pair_match: ``(frame, keypoints) -> bool`` for :class:`PairCache` (None: seq alone).
     """
 
     def __init__(
@@ -254,6 +269,7 @@ class MapperCore:
         unpaired_after_s: float | None = None,
         max_drones: int = 64,
         map_factory: Callable[[str, tuple[float, float]], GridMap | None] | None = None,
+        pair_match: Callable[[Any, Any], bool] | None = None,
     ) -> None:
         self.params = params
         self.n_keypoints = int(n_keypoints)
@@ -264,6 +280,7 @@ class MapperCore:
         self.unpaired_after_s = unpaired_after_s
         self.max_drones = max_drones
         self.map_factory = map_factory
+        self.pair_match = pair_match
         self.drones: dict[str, DroneState] = {}
         self.service_counters: dict[str, int] = {
             "rejected_drone_id": 0,
@@ -293,7 +310,7 @@ class MapperCore:
                 if len(self.drones) >= self.max_drones:
                     self.service_counters["rejected_drone_id"] += 1
                     return None
-                st = DroneState(drone_id, None, PairCache(self.cache_capacity))
+                st = DroneState(drone_id, None, PairCache(self.cache_capacity, self.pair_match))
                 self.drones[drone_id] = st
         return st
 
@@ -303,9 +320,10 @@ class MapperCore:
     def set_map(self, drone_id: str, gmap: GridMap, is_prior: bool = True) -> bool:
         """Install a map for a drone (a received prior, a prior file or a saved map).
 
-        A prior identical to the one the current map started from (same digest: a client that sends
-        its prior again after a mapper restart) is ignored, so the fused map survives. Any other
-        prior replaces the map, with a version above the old one, and resets the carried state.
+        A prior identical to the one the current map started from (same digest: the same ``prior_id``
+        when the client gives one, else the same content; a client that sends its prior again after a
+        mapper restart) is ignored, so the fused map survives. Any other prior replaces the map
+        (``priors_replaced``), with a version above the old one, and resets the carried state.
 
         Returns:
             True when the map was installed.
@@ -322,6 +340,8 @@ class MapperCore:
                     return False
             if old is not None:
                 gmap.version = max(gmap.version, old.version + 1)
+                if is_prior:
+                    st.counters["priors_replaced"] += 1
             if st.fuser is None:
                 st.fuser = self._make_fuser(gmap)
             else:
@@ -330,6 +350,15 @@ class MapperCore:
         return True
 
     # --- messages -------------------------------------------------------------------------------
+
+    def new_epoch(self, drone_id: str) -> None:
+        """The drone's frames opened a new epoch (:mod:`services.runtime.epochs`): forget the pairing."""
+        st = self.drone(drone_id)
+        if st is None:
+            return
+        with st.cache_lock:
+            st.counters["epochs"] += 1
+            st.cache.clear()
 
     def on_frame(self, drone_id: str, seq: int, frame: Any, now: float) -> bool:
         """A camera frame arrived; True when it completed a pair."""

@@ -4,12 +4,21 @@ Subscriptions (every drone at once, the drone id taken from the key and validate
 
 * ``vgf/*/camera/frame`` (Frame) and ``vgf/*/slam/keypoints`` (Keypoints): paired by seq in the core;
 * ``vgf/*/map/prior`` (HeightMap): replaces the drone's map (unless it is the prior the map already
-  started from), then the whole new map is published as one tile.
+  started from: the same ``prior_id``, or the same content when the client gives no id), then the whole
+  new map is published as one tile. A prior without one finite height is refused (``priors_rejected``).
+  Every prior taken (installed or ignored as the same) is confirmed with a ``MapInfo``.
+
+Frames go through the runtime's epoch rule (:mod:`services.runtime.epochs`): a restarted drone or a seq
+jump opens a new epoch and clears the drone's pairing cache; stale frames are dropped (``dropped_stale``).
 
 Outputs:
 
 * ``vgf/<drone>/map/update`` (HeightMapTile): after every mapping moment, the bounding box of the cells
-  it changed, with the map version;
+  it changed (an empty 0 x 0 tile when it changed none, so that every frame used is answered), with the
+  map ``(epoch, version)`` and the ``frame_seq`` / ``frame_stamp`` of the frame;
+* ``vgf/<drone>/map/info`` (MapInfo, put and queryable): what the mapper holds for the drone (state,
+  prior id, epoch, version); put when a prior is taken, and (at most every ``NO_MAP_INFO_S``) while
+  frames arrive for a drone with no map, so the client knows to send its prior;
 * ``vgf/<drone>/map/height`` (queryable, HeightMap): the whole map, or a region given by the selector
   parameters ``r0;c0;h;w`` (cells) or ``x0;y0;x1;y1`` (world metres), separated by ``;`` or ``&``.
   A region answer is itself a HeightMap whose ``x0, y0`` is the region's corner. A wildcard query
@@ -30,26 +39,86 @@ from pathlib import Path
 
 import numpy as np
 
-from proto import Frame, HeightMap, HeightMapTile, Keypoints, ProtoError, decode_image, keys
+from proto import Frame, HeightMap, HeightMapTile, Keypoints, MapInfo, Message, ProtoError, decode_image, keys
 from services.mapper.backends import Backend
 from services.mapper.core import DroneState, MapperCore, Moment, parse_query_params, parse_region
 from services.mapper.fusion import GridMap, Tile, pose_from_camera
 from services.mapper.persist import MapStore
 from services.mapper.raycast import CameraView
 from services.runtime.bus import BaseBus, Outputs
+from services.runtime.epochs import NEW_EPOCH, STALE, EpochTracker
 from services.runtime.log import RateLimitedLog
 
 log = logging.getLogger("vgf.mapper")
 
-FRAME_QUEUE = 64
-"""Newest frames held by the frame subscription (all drones share it) before the pairing cache."""
+FRAME_QUEUE = 8
+"""Newest frames held per drone by the frame subscription before the pairing cache."""
+PRIOR_QUEUE = 4
+"""Priors held per drone by the prior subscription (FIFO; each drone its own queue)."""
+NO_MAP_INFO_S = 2.0
+"""How often a ``MapInfo`` with state ``no-map`` is put while frames arrive for a drone without map."""
 
 
-def tile_message(drone_id: str, tile: Tile) -> HeightMapTile:
-    """A fusion tile as the wire message."""
+def next_epoch(folder: Path | None, clock: Callable[[], float] = time.time) -> int:
+    """The mapper's epoch for this start: milliseconds since the Unix epoch, and above the last one
+    recorded in ``folder/epoch`` (written back), so ``(epoch, version)`` never goes back across restarts
+    even when the clock does."""
+    now = int(clock() * 1000)
+    if folder is None:
+        return now
+    f = Path(folder) / "epoch"
+    try:
+        last = int(f.read_text().strip() or 0)
+    except (OSError, ValueError):
+        last = 0
+    epoch = max(now, last + 1)
+    try:
+        tmp = f.with_suffix(".tmp")
+        tmp.write_text(f"{epoch}\n")
+        tmp.replace(f)
+    except OSError as e:
+        log.warning("could not record the mapper epoch in %s: %r", f, e)
+    return epoch
+
+
+def frame_keypoints_match(frame: Frame, kp: Keypoints) -> bool:
+    """Keypoints belong to a frame of the same seq only when they carry its stamp and session."""
+    if kp.stamp != frame.stamp:
+        return False
+    return kp.session is None or frame.session is None or kp.session == frame.session
+
+
+def prior_id_of(gmap: GridMap | None) -> int | None:
+    """The client's ``prior_id`` a map started from (kept as its prior digest ``id:<n>``)."""
+    if gmap is None or not gmap.prior_digest.startswith("id:"):
+        return None
+    try:
+        return int(gmap.prior_digest[3:])
+    except ValueError:
+        return None
+
+
+def _is_service_key(key: str) -> bool:
+    """``vgf/status/**`` and ``vgf/alive/**`` also match ``vgf/*/map/...``: not a query for maps."""
+    parts = key.split("/")
+    return len(parts) > 1 and parts[1] in keys.RESERVED_DRONE_IDS
+
+
+def tile_message(
+    drone_id: str,
+    tile: Tile,
+    epoch: int = 0,
+    frame: tuple[int, float] | None = None,
+    prior_id: int | None = None,
+) -> HeightMapTile:
+    """A fusion tile as the wire message (``frame``: the seq and stamp of the frame behind it)."""
     return HeightMapTile(
         drone_id=drone_id,
         version=tile.version,
+        epoch=epoch,
+        frame_seq=frame[0] if frame is not None else None,
+        frame_stamp=frame[1] if frame is not None else None,
+        prior_id=prior_id,
         x0=tile.origin[0],
         y0=tile.origin[1],
         res=tile.res,
@@ -76,10 +145,27 @@ def full_tile(gmap: GridMap, weight_cap: float) -> Tile:
     )
 
 
-def map_message(drone_id: str, gmap: GridMap, weight_cap: float) -> HeightMap:
+def empty_tile(gmap: GridMap) -> Tile:
+    """A 0 x 0 tile at the map's version: a moment that changed no cell."""
+    z = np.zeros((0, 0), np.float32)
+    return Tile(
+        r0=0,
+        c0=0,
+        heights=z,
+        confidence=z,
+        version=gmap.version,
+        origin=gmap.origin,
+        res=gmap.res,
+        map_shape=gmap.shape,
+    )
+
+
+def map_message(drone_id: str, gmap: GridMap, weight_cap: float, epoch: int = 0) -> HeightMap:
     return HeightMap(
         drone_id=drone_id,
         version=gmap.version,
+        epoch=epoch,
+        prior_id=prior_id_of(gmap),
         x0=gmap.origin[0],
         y0=gmap.origin[1],
         res=gmap.res,
@@ -123,6 +209,7 @@ class MapperNode:
         save_interval_s: seconds between saves of changed maps.
         allowed: serve only these drone ids (None: every valid id).
         clock: wall-clock source (``time.time``), for pairing timeouts and latency figures.
+        epoch: the mapper epoch (default :func:`next_epoch` of the store's folder).
     """
 
     def __init__(
@@ -134,9 +221,17 @@ class MapperNode:
         save_interval_s: float = 5.0,
         allowed: set[str] | None = None,
         clock: Callable[[], float] = time.time,
+        epoch: int | None = None,
     ) -> None:
         self.bus = bus
         self.core = core
+        if core.pair_match is None:
+            core.pair_match = frame_keypoints_match
+        self.epoch = epoch if epoch is not None else next_epoch(store.folder if store is not None else None)
+        """This start's mapper epoch (``next_epoch``): tiles, replies and MapInfo carry it."""
+        self._epochs = EpochTracker()
+        self._no_map_warned: dict[str, float] = {}
+        self._last_frame: dict[str, int] = {}
         self.backend = backend
         self.store = store
         self.save_interval_s = save_interval_s
@@ -180,8 +275,10 @@ class MapperNode:
             keys.any_drone("frame"), Frame, self.on_frame, latest_only=True, queue=FRAME_QUEUE, with_key=True
         )
         b.subscribe(keys.any_drone("keypoints"), Keypoints, self.on_keypoints, with_key=True)
-        b.subscribe(keys.any_drone("prior"), HeightMap, self.on_prior, queue=8, with_key=True)
+        b.subscribe(keys.any_drone("prior"), HeightMap, self.on_prior, queue=PRIOR_QUEUE, with_key=True)
         b.declare_queryable(keys.any_drone("height"), self.on_height_query)
+        b.declare_queryable(keys.any_drone("info"), self.on_info_query)
+        b.set_metric("epoch", float(self.epoch))
         b.set_metric("window", float(self.core.params.window.size))
         b.set_metric("n_keypoints", float(self.core.n_keypoints))
         self._declared = True
@@ -219,9 +316,25 @@ class MapperNode:
 
     def on_frame(self, msg: Frame, key: str) -> Outputs:
         drone = self._drone_of(key)
-        if drone is not None and self.core.on_frame(drone, msg.seq, msg, self.clock()):
+        if drone is None:
+            return None
+        verdict = self._epochs.observe(drone, msg.seq, msg.session)
+        st = self.core.drone(drone)
+        if st is None:
+            self._sync_counters()
+            return None
+        if verdict.action == STALE:
+            with st.cache_lock:
+                st.counters["dropped_stale"] += 1
+            self._ratelog.info(f"stale:{drone}", "frame of %s dropped: %s", drone, verdict.reason)
+            self._sync_counters()
+            return None
+        if verdict.action == NEW_EPOCH and verdict.epoch > 1:
+            self.core.new_epoch(drone)
+            log.warning("drone %s epoch %d: %s; pairing starts over", drone, verdict.epoch, verdict.reason)
+        if self.core.on_frame(drone, msg.seq, msg, self.clock()):
             self._notify()
-        elif drone is not None and self.core.unpaired_after_s is not None:
+        elif self.core.unpaired_after_s is not None:
             self._notify()
         self._sync_counters()
         return None
@@ -237,28 +350,85 @@ class MapperNode:
         drone = self._drone_of(key)
         if drone is None:
             return None
+        st = self.core.drone(drone)
+        if st is None:
+            self._sync_counters()
+            return None
+        if not np.isfinite(msg.heights).any():
+            with st.lock:
+                st.counters["priors_rejected"] += 1
+            log.warning("prior for %s refused: no cell has a finite height (the map is kept)", drone)
+            self._sync_counters()
+            return None
         p = self.core.params
         gmap = GridMap.from_prior(msg.heights, (msg.x0, msg.y0), msg.res, p.prior_weight, msg.confidence)
         gmap.version = msg.version
+        if msg.prior_id is not None:
+            gmap.prior_digest = f"id:{msg.prior_id}"
         installed = self.core.set_map(drone, gmap)
+        self._no_map_warned.pop(drone, None)
         self._sync_counters()
+        out: list[tuple[str, Message]] = []
         if not installed:
             log.info("prior for %s ignored (the current map already started from it)", drone)
+        else:
+            with st.lock:
+                tile = full_tile(st.map, p.weight_cap)
+                pid = prior_id_of(st.map)
+            log.info(
+                "prior %s for %s installed: %dx%d at res %.2f, version %d",
+                msg.prior_id if msg.prior_id is not None else "(no id)",
+                drone,
+                *gmap.shape,
+                gmap.res,
+                tile.version,
+            )
+            out.append((keys.update_key(drone), tile_message(drone, tile, self.epoch, prior_id=pid)))
+        out.append((keys.info_key(drone), self.map_info(drone)))
+        return out
+
+    def map_info(self, drone: str) -> MapInfo:
+        """What the mapper holds for ``drone`` (the ``map/info`` message)."""
+        st = self.core.drones.get(drone)
+        gmap = st.map if st is not None else None
+        if gmap is None:
+            return MapInfo(
+                drone_id=drone,
+                state="no-map",
+                epoch=self.epoch,
+                version=0,
+                last_frame_seq=self._last_frame.get(drone),
+            )
+        with st.lock:  # type: ignore[union-attr]
+            return MapInfo(
+                drone_id=drone,
+                state="mapping",
+                epoch=self.epoch,
+                version=gmap.version,
+                prior_id=prior_id_of(gmap),
+                grid_rows=gmap.shape[0],
+                grid_cols=gmap.shape[1],
+                res=gmap.res,
+                x0=gmap.origin[0],
+                y0=gmap.origin[1],
+                last_frame_seq=self._last_frame.get(drone),
+            )
+
+    def on_info_query(self, key: str, params: dict[str, str]):
+        """``map/info``: one MapInfo per drone the key names (a wildcard: every drone with state)."""
+        if _is_service_key(key):
             return None
-        st = self.core.drones[drone]
-        with st.lock:
-            tile = full_tile(st.map, p.weight_cap)
-        log.info(
-            "prior for %s installed: %dx%d at res %.2f, version %d",
-            drone,
-            *gmap.shape,
-            gmap.res,
-            tile.version,
-        )
-        return [(keys.update_key(drone), tile_message(drone, tile))]
+        if "*" in key:
+            return [(keys.info_key(d), self.map_info(d)) for d in list(self.core.drones)]
+        drone = self._drone_of(key)
+        if drone is None:
+            raise ValueError(f"{key!r}: not a valid drone key")
+        return self.map_info(drone)
 
     def on_height_query(self, key: str, params: dict[str, str]):
         """``map/height``: the whole map or a region (module docstring)."""
+        if _is_service_key(key):  # a status query (vgf/status/**) is no map query: answer nothing
+            return None
         if any("&" in v for v in params.values()):  # "r0=1&c0=2" as well as Zenoh's "r0=1;c0=2"
             params = parse_query_params(";".join(f"{k}={v}" for k, v in params.items()))
         if "*" in key:
@@ -291,7 +461,7 @@ class MapperNode:
                     raise
                 return None
             part = gmap.copy() if region is None else gmap.crop(*region)
-        return map_message(st.drone_id, part, cap)
+        return map_message(st.drone_id, part, cap, self.epoch)
 
     # ------------------------------------------------------------------------------ worker
     def _notify(self) -> None:
@@ -321,21 +491,51 @@ class MapperNode:
         res = self.core.run(st, moment, self.backend)
         step_ms = (time.perf_counter() - t0) * 1e3
         if res is None:
-            if self.core.last_error:
+            if st.map is None:
+                self._no_map(st.drone_id)
+            elif self.core.last_error:
                 self._ratelog.warning("step", "mapping moment failed: %s", self.core.last_error)
             return
+        self._last_frame[st.drone_id] = seq
         self._step_ms.append(step_ms)
         self._model_ms.append(res.model_ms)
-        if res.tile is not None:
-            try:
-                self.bus.publish(keys.update_key(st.drone_id), tile_message(st.drone_id, res.tile))
-            except Exception as e:  # closed session at shutdown, or an encode limit
-                if not self._stop.is_set():
-                    log.error("publishing the tile of %s failed: %r", st.drone_id, e)
-                return
-            if moment.stamp > 0:
-                self._f2t_ms.append((self.clock() - moment.stamp) * 1e3)
+        with st.lock:
+            tile = res.tile
+            if tile is None:
+                st.counters["moments_unchanged"] += 1
+                tile = empty_tile(st.map)
+            pid = prior_id_of(st.map)
+        try:
+            self.bus.publish(
+                keys.update_key(st.drone_id),
+                tile_message(st.drone_id, tile, self.epoch, (seq, moment.stamp), pid),
+            )
+        except Exception as e:  # closed session at shutdown, or an encode limit
+            if not self._stop.is_set():
+                log.error("publishing the tile of %s failed: %r", st.drone_id, e)
+            return
+        if moment.stamp > 0:
+            self._f2t_ms.append((self.clock() - moment.stamp) * 1e3)
         self._update_metrics()
+
+    def _no_map(self, drone: str) -> None:
+        """Frames of a drone without map: say so once at WARNING, and put a ``no-map`` MapInfo (at most
+        every ``NO_MAP_INFO_S``) so that the client sends its prior."""
+        now = time.monotonic()
+        last = self._no_map_warned.get(drone)
+        if last is None:
+            log.warning(
+                "frames of %s arrive but it has no map: waiting for a prior on %s",
+                drone,
+                keys.prior_key(drone),
+            )
+        if last is None or now - last >= NO_MAP_INFO_S:
+            self._no_map_warned[drone] = now
+            try:
+                self.bus.publish(keys.info_key(drone), self.map_info(drone))
+            except Exception as e:
+                if not self._stop.is_set():
+                    log.error("publishing the map info of %s failed: %r", drone, e)
 
     def _update_metrics(self) -> None:
         b = self.bus

@@ -7,9 +7,11 @@ dropped by the runtime and counted as ``dropped``.
 
 Per frame (:meth:`SlamNode.handle`):
 
-* a ``seq`` not above the last one handled (stale or repeated) is dropped (counter ``stale_frames``);
-* a jump of more than ``max_seq_gap_reset`` frames restarts tracking (``tracking_resets``); smaller
-  gaps are simply tracked across (the poses gate the matches);
+* the drone's epoch rule (:mod:`services.runtime.epochs`, the same in every service): a ``seq`` at or
+  just below the last one handled is dropped (``stale_frames``); a new session, a restarted seq or a
+  jump beyond the rule's gap opens a new epoch and restarts tracking (``epochs``, ``tracking_resets``);
+* within an epoch, a gap of more than ``max_seq_gap_reset`` frames restarts tracking
+  (``tracking_resets``); smaller gaps are simply tracked across (the poses gate the matches);
 * the image (``slam_image`` with ``slam_intrinsics`` when present, else ``image``) is decoded; a frame
   that does not decode, or whose intrinsics or pose the core rejects, is dropped with its reason
   logged (``rejected_frames``);
@@ -26,6 +28,7 @@ import numpy as np
 from proto import ProtoError, keys
 from proto.image import decode_image
 from proto.messages import Frame, Keypoints
+from services.runtime.epochs import NEW_EPOCH, STALE, EpochTracker
 from services.runtime.log import RateLimitedLog
 from services.slam.config import SlamNodeConfig
 from services.slam.core import FrameRejected, SlamCore
@@ -42,7 +45,7 @@ class SlamNode:
         self.drone = config.runtime.drone_id
         self.core = core or SlamCore(config.tracker)
         self.out_key = keys.keypoints_key(self.drone)
-        self.last_seq: int | None = None
+        self.epochs = EpochTracker()
         self._warn = RateLimitedLog(log, 1.0)
         bus.subscribe(keys.frame_key(self.drone), Frame, self.handle, latest_only=True)
 
@@ -53,12 +56,6 @@ class SlamNode:
 
     def handle(self, frame: Frame) -> list[tuple[str, Keypoints]] | None:
         """Process one frame; returns what to publish (nothing for a dropped frame)."""
-        if self.last_seq is not None and frame.seq <= self.last_seq:
-            self.bus.count("stale_frames")
-            self._warn.warning(
-                "stale", "frame seq %d after %d dropped (stale or repeated)", frame.seq, self.last_seq
-            )
-            return None
         use_slam = self.config.use_slam_image and frame.slam_image is not None
         if use_slam and frame.slam_intrinsics is None:
             self._reject(frame, "image", "slam_image without slam_intrinsics")
@@ -75,22 +72,37 @@ class SlamNode:
         if frame.drone_pose is not None:
             dp = np.asarray(frame.drone_pose, dtype=np.float64)
             drone_pose = (float(dp[0]), float(dp[1]), float(dp[3]))
-        gap = None if self.last_seq is None else frame.seq - self.last_seq
-        if gap is not None and gap > self.config.max_seq_gap_reset:
+        verdict = self.epochs.observe(self.drone, frame.seq, frame.session)
+        if verdict.action == STALE:
+            self.bus.count("stale_frames")
+            self._warn.warning(
+                "stale", "frame of %s dropped: %s (stale or repeated)", self.drone, verdict.reason
+            )
+            return None
+        if verdict.action == NEW_EPOCH:
+            self.bus.count("epochs")
+            if verdict.epoch > 1:
+                self.bus.count("tracking_resets")
+                log.warning(
+                    "drone %s epoch %d: %s; restarting tracking", self.drone, verdict.epoch, verdict.reason
+                )
+                self.core.reset()
+        elif verdict.gap + 1 > self.config.max_seq_gap_reset:
             self.bus.count("tracking_resets")
             log.info(
-                "seq jumped by %d frames (> %d): restarting tracking", gap, self.config.max_seq_gap_reset
+                "seq jumped by %d frames (> %d): restarting tracking",
+                verdict.gap + 1,
+                self.config.max_seq_gap_reset,
             )
             self.core.reset()
-        elif gap is not None and gap > 1:
-            self.bus.count("missed_frames", gap - 1)
+        elif verdict.gap:
+            self.bus.count("missed_frames", verdict.gap)
         t0 = time.perf_counter()
         try:
             out = self.core.process(rgb, intr, np.asarray(frame.world_T_camera, dtype=np.float64), drone_pose)
         except FrameRejected as e:
             self._reject(frame, "core", str(e))
             return None
-        self.last_seq = frame.seq
         self.bus.set_metric("core_ms", 1000.0 * (time.perf_counter() - t0))
         self.bus.set_metric("map_points", float(self.core.n_points))
         v = out.valid
@@ -102,6 +114,7 @@ class SlamNode:
             obs_counts=np.maximum(out.n_obs[v], 1).astype(np.int32),
             sigma=out.sigma[v].astype(np.float32),
             stamp=frame.stamp,
+            session=frame.session,
         )
         self.bus.count("keypoints_published", int(v.sum()))
         return [(self.out_key, msg)]

@@ -67,14 +67,25 @@ def test_cache_is_bounded():
     assert c.add_keypoints(9, "k9", k)
 
 
-def test_sequence_restart_is_not_stale():
-    c, k = PairCache(restart_gap=10), _counters()
+def test_after_a_pair_older_seqs_are_stale_until_the_cache_is_cleared():
+    """Restarts are the runtime's epoch rule: the node clears the cache on a new epoch."""
+    c, k = PairCache(), _counters()
     c.add_frame(100, "f", 0.0, k)
     c.add_keypoints(100, "k", k)
     c.pop_newest(k)
+    assert c.add_frame(0, "f0", 0.0, k) is False and k["dropped_stale"] == 1
+    c.clear()
     assert c.add_frame(0, "f0", 0.0, k) is False
-    assert k.get("seq_restarts") == 1 and k.get("dropped_stale", 0) == 0
     assert c.add_keypoints(0, "k0", k)
+
+
+def test_keypoints_from_another_time_are_not_paired():
+    c, k = PairCache(match=lambda f, kp: f[1] == kp[1]), _counters()
+    c.add_frame(5, ("f5", 1.0), 0.0, k)
+    assert not c.add_keypoints(5, ("k5", 9.0), k)  # same seq, other stamp: dropped
+    assert k["keypoints_mismatched"] == 1
+    assert c.add_keypoints(5, ("k5", 1.0), k)
+    assert c.pop_newest(k) == (5, ("f5", 1.0), ("k5", 1.0))
 
 
 def test_frame_without_keypoints_after_timeout():

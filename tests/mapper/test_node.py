@@ -5,7 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from proto import Frame, HeightMap, HeightMapTile, Intrinsics, Keypoints, encode, encode_image, keys
+from proto import (
+    Frame,
+    HeightMap,
+    HeightMapTile,
+    Intrinsics,
+    Keypoints,
+    MapInfo,
+    encode,
+    encode_image,
+    keys,
+)
 from services.mapper.core import MapperCore
 from services.mapper.fusion import FusionParams
 from services.mapper.node import MapperNode, frame_pose
@@ -33,8 +43,13 @@ def camera_pose(x: float, y: float, yaw: float, z: float = 30.0) -> np.ndarray:
     return T
 
 
+def stamp_of(seq: int) -> float:
+    """The capture time the test frames and their keypoints share (pairing checks it)."""
+    return 1000.0 + 0.1 * seq
+
+
 def frame(
-    drone: str, seq: int, x: float = 40.0, y: float = 40.0, yaw: float = 0.0, stamp: float = 0.0
+    drone: str, seq: int, x: float = 40.0, y: float = 40.0, yaw: float = 0.0, stamp: float | None = None
 ) -> Frame:
     img = np.full((64, 64, 3), seq % 255, np.uint8)
     return Frame(
@@ -44,11 +59,11 @@ def frame(
         intrinsics=INTR,
         world_T_camera=camera_pose(x, y, yaw),
         drone_pose=np.array([x, y, 30.0, yaw]),
-        stamp=stamp,
+        stamp=stamp_of(seq) if stamp is None else stamp,
     )
 
 
-def kps(drone: str, seq: int, pts=None) -> Keypoints:
+def kps(drone: str, seq: int, pts=None, stamp: float | None = None) -> Keypoints:
     pts = np.array([[44.0, 40.0, 6.0], [46.0, 38.0, 3.0]], np.float32) if pts is None else pts
     n = len(pts)
     return Keypoints(
@@ -58,10 +73,11 @@ def kps(drone: str, seq: int, pts=None) -> Keypoints:
         track_ids=np.arange(n),
         obs_counts=np.ones(n, np.int32),
         sigma=np.full(n, 0.1, np.float32),
+        stamp=stamp_of(seq) if stamp is None else stamp,
     )
 
 
-def prior_msg(drone: str, value: float = 5.0, shape=(40, 40)) -> HeightMap:
+def prior_msg(drone: str, value: float = 5.0, shape=(40, 40), prior_id: int | None = None) -> HeightMap:
     h = np.full(shape, value, np.float32)
     h[:2] = np.nan
     return HeightMap(
@@ -72,6 +88,7 @@ def prior_msg(drone: str, value: float = 5.0, shape=(40, 40)) -> HeightMap:
         res=2.0,
         heights=h,
         confidence=np.where(np.isfinite(h), 1.0, 0.0).astype(np.float32),
+        prior_id=prior_id,
     )
 
 
@@ -101,7 +118,7 @@ def test_two_drones_get_their_own_tiles_and_maps():
     bus.clear()
 
     bus.inject(keys.frame_key("d1"), frame("d1", 1, stamp=99.99))
-    bus.inject(keys.keypoints_key("d1"), kps("d1", 1))
+    bus.inject(keys.keypoints_key("d1"), kps("d1", 1, stamp=99.99))
     assert node.process_pending() == 1
 
     tiles = bus.messages(keys.update_key("d1"), HeightMapTile)
@@ -219,9 +236,11 @@ def test_save_and_restore(tmp_path):
     node.process_pending()
     assert node.save_all() == 2
     assert node.save_all() == 0  # nothing changed since
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["d1.npz", "d2.npz"]
+    assert sorted(p.name for p in tmp_path.glob("*.npz")) == ["d1.npz", "d2.npz"]
 
     bus2, core2, node2, _ = make(store=store)
+    assert node2.epoch > node.epoch  # (epoch, version) never goes back across restarts
+    assert int((tmp_path / "epoch").read_text()) == node2.epoch
     assert node2.restore() == 2
     for d in ("d1", "d2"):
         a, b = core.drones[d].map, core2.drones[d].map
@@ -229,9 +248,96 @@ def test_save_and_restore(tmp_path):
         np.testing.assert_array_equal(a.weight, b.weight)
         np.testing.assert_array_equal(a.count, b.count)
         assert a.version == b.version and a.prior_digest == b.prior_digest
-    # the client sends the same prior after the restart: the restored map is kept
+    # the client sends the same prior after the restart: the restored map is kept, and confirmed
     bus2.inject(keys.prior_key("d1"), prior_msg("d1"))
     assert core2.drones["d1"].map.version == core.drones["d1"].map.version
+    (info,) = bus2.messages(keys.info_key("d1"), MapInfo)
+    assert (info.state, info.epoch, info.version) == ("mapping", node2.epoch, core.drones["d1"].map.version)
+
+
+def test_prior_ids_same_ignored_new_replaces_and_every_prior_is_confirmed():
+    bus, core, node, _ = make()
+    bus.inject(keys.prior_key("d1"), prior_msg("d1", 5.0, prior_id=7))
+    bus.inject(keys.frame_key("d1"), frame("d1", 1))
+    bus.inject(keys.keypoints_key("d1"), kps("d1", 1))
+    node.process_pending()
+    refined = core.drones["d1"].map.heights.copy()
+    # the same id again (a client re-sending until confirmed), even with other content: ignored
+    bus.inject(keys.prior_key("d1"), prior_msg("d1", 9.0, prior_id=7))
+    np.testing.assert_array_equal(core.drones["d1"].map.heights, refined)
+    infos = bus.messages(keys.info_key("d1"), MapInfo)
+    assert [i.prior_id for i in infos] == [7, 7] and all(i.state == "mapping" for i in infos)
+    st = core.drones["d1"].counters
+    assert (st["priors"], st["priors_ignored_same"], st["priors_replaced"]) == (2, 1, 0)
+    # a new id replaces the map, counted
+    bus.inject(keys.prior_key("d1"), prior_msg("d1", 9.0, prior_id=8))
+    assert np.nanmax(core.drones["d1"].map.heights) == 9.0 and st["priors_replaced"] == 1
+    assert bus.messages(keys.info_key("d1"), MapInfo)[-1].prior_id == 8
+    tile = bus.messages(keys.update_key("d1"), HeightMapTile)[-1]
+    assert (tile.prior_id, tile.epoch, tile.frame_seq) == (8, node.epoch, None)
+
+
+def test_an_all_nan_prior_is_refused_and_the_map_kept(caplog):
+    bus, core, node, _ = make()
+    bus.inject(keys.prior_key("d1"), prior_msg("d1", 5.0))
+    before = core.drones["d1"].map.heights.copy()
+    bus.inject(keys.prior_key("d1"), prior_msg("d1", float("nan")))
+    np.testing.assert_array_equal(core.drones["d1"].map.heights, before)
+    assert bus.status().counters["priors_rejected"] == 1
+    assert "no cell has a finite height" in caplog.text
+
+
+def test_every_moment_answers_with_a_tile_carrying_its_frame():
+    bus, core, node, _ = make(value=5.0)  # the model returns the prior's height: nothing changes
+    bus.inject(keys.prior_key("d1"), prior_msg("d1", 5.0))
+    bus.clear()
+    for seq in (1, 2):
+        bus.inject(keys.frame_key("d1"), frame("d1", seq))
+        bus.inject(keys.keypoints_key("d1"), kps("d1", seq, pts=np.zeros((0, 3), np.float32)))
+        node.process_pending()
+    tiles = bus.messages(keys.update_key("d1"), HeightMapTile)
+    assert [(t.frame_seq, t.frame_stamp) for t in tiles] == [(1, stamp_of(1)), (2, stamp_of(2))]
+    assert all(t.epoch == node.epoch for t in tiles)
+
+
+def test_frames_without_map_are_said_once_and_ask_for_a_prior(caplog):
+    bus, core, node, _ = make()
+    for seq in (1, 2, 3):
+        bus.inject(keys.frame_key("d1"), frame("d1", seq))
+        bus.inject(keys.keypoints_key("d1"), kps("d1", seq))
+        node.process_pending()
+    assert caplog.text.count("has no map") == 1
+    infos = bus.messages(keys.info_key("d1"), MapInfo)
+    assert len(infos) == 1 and infos[0].state == "no-map"
+    assert bus.status().counters["no_map"] == 3
+
+
+def test_a_restarted_drone_opens_a_new_epoch_and_keeps_mapping():
+    bus, core, node, _ = make()
+    bus.inject(keys.prior_key("d1"), prior_msg("d1", 5.0))
+    for seq in (1, 2, 1_000_000, 3, 4):
+        bus.inject(keys.frame_key("d1"), frame("d1", seq))
+        bus.inject(keys.keypoints_key("d1"), kps("d1", seq))
+        node.process_pending()
+    c = bus.status().counters
+    assert c["processed"] == 5 and c["epochs"] == 2 and c.get("dropped_stale", 0) == 0
+
+
+def test_keypoints_from_another_time_are_not_used():
+    bus, core, node, _ = make()
+    bus.inject(keys.prior_key("d1"), prior_msg("d1", 5.0))
+    bus.inject(keys.frame_key("d1"), frame("d1", 1))
+    bus.inject(keys.keypoints_key("d1"), kps("d1", 1, stamp=stamp_of(1) - 60.0))
+    assert node.process_pending() == 0
+    assert bus.status().counters["keypoints_mismatched"] == 1
+
+
+def test_status_queries_do_not_reach_the_map_queryable():
+    bus, core, node, _ = make()
+    bus.inject(keys.prior_key("d1"), prior_msg("d1", 5.0))
+    assert node.on_height_query("vgf/status/**", {}) is None
+    assert node.on_info_query("vgf/status/**", {}) is None
+    assert [k for k, _ in node.on_height_query("vgf/*/map/height", {})] == ["vgf/d1/map/height"]
 
 
 def test_worker_thread_processes_and_stop_saves(tmp_path):

@@ -76,7 +76,27 @@ def test_drops_stale_and_tracks_across_gaps(frames):
     assert len(msgs[-1]) > 20
     bus.inject(key, _frame(500, *fr[8], intr))  # a long jump restarts tracking
     assert bus.status().counters["tracking_resets"] == 1
-    assert node.last_seq == 500
+    assert node.epochs.last_seq(DRONE) == 500
+
+
+def test_one_absurd_seq_or_a_restarted_drone_does_not_stop_the_drone(frames):
+    """One Frame with seq 1,000,000 used to make SLAM drop every later frame of the drone (stale)."""
+    intr, fr = frames
+    bus, node = _node()
+    key = keys.frame_key(DRONE)
+    for seq in (1, 2, 3):
+        bus.inject(key, _frame(seq, *fr[seq], intr))
+    bus.inject(key, _frame(1_000_000, *fr[4], intr))  # a bogus seq: a new epoch, not a wall
+    for seq in (4, 5, 6):  # the drone goes on with its own numbering: another epoch, then frames again
+        bus.inject(key, _frame(seq, *fr[seq], intr))
+    seqs = [m.frame_seq for m in bus.messages(keys.keypoints_key(DRONE), Keypoints)]
+    assert seqs == [1, 2, 3, 1_000_000, 4, 5, 6]
+    c = bus.status().counters
+    assert c.get("stale_frames", 0) == 0 and c["epochs"] == 3 and c["tracking_resets"] == 2
+    for seq in (0, 1, 2):  # a restarted drone counts from 0 again: a new epoch at once
+        bus.inject(key, _frame(seq, *fr[seq], intr))
+    assert [m.frame_seq for m in bus.messages(keys.keypoints_key(DRONE), Keypoints)][-3:] == [0, 1, 2]
+    assert bus.status().counters["epochs"] == 4
 
 
 def test_rejects_bad_frames_with_reason(frames, caplog):
