@@ -34,3 +34,19 @@ class Limits:
 
 
 DEFAULT_LIMITS = Limits()
+
+
+TRANSPORT_MAX_MESSAGE_BYTES = DEFAULT_LIMITS.max_message_bytes + 64 * 1024
+"""Largest message Zenoh itself reassembles and delivers, bytes (8 MiB + 64 KiB = 8454144).
+
+The codec checks ``Limits.max_message_bytes`` only after Zenoh has delivered the whole payload, so
+without a transport limit a 200 MB put is first buffered in full by the router and by every
+subscriber (Zenoh's own default is 1 GiB). Every Zenoh config of this project therefore sets
+``transport/link/rx/max_message_size`` to this value (``services.runtime.config.zenoh_config`` and
+``deploy/zenoh/*.json5``): a larger fragmented message is dropped by the receiving transport while
+its fragments arrive, and the link stays up. The 64 KiB above the codec limit leave room for Zenoh's
+own headers (key expression, encoding, timestamp), so every message the codec accepts passes.
+
+Not covered: a message sent through Zenoh shared memory (same host, sender's SHM pool, 16 MiB by
+default) is not reassembled, so this limit does not apply to it; the codec limit still does.
+"""

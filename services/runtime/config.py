@@ -10,10 +10,13 @@ from dataclasses import dataclass, field
 import zenoh
 
 from proto.keys import validate_drone_id, validate_name
+from proto.limits import TRANSPORT_MAX_MESSAGE_BYTES
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 """Where ``vgf router`` listens by default and where services connect by default."""
 ZENOH_CONFIG_ENV = "ZENOH_CONFIG"
+RX_MAX_MESSAGE_KEY = "transport/link/rx/max_message_size"
+"""Zenoh's receive-side limit on a reassembled (fragmented) message, bytes; Zenoh's default is 1 GiB."""
 MODES = ("peer", "client", "router")
 
 
@@ -71,12 +74,13 @@ def zenoh_config(cfg: RuntimeConfig) -> zenoh.Config:
     set in ``cfg`` (mode, connect, listen) override it. Without one the safe default applies: peer mode,
     multicast scouting off, listen on a free loopback port and, unless ``connect`` or ``listen`` is given,
     connect to the local router at ``tcp/127.0.0.1:7447``. Nothing leaves the machine unless configured to.
+    Both ways the transport limit of :func:`apply_transport_limits` applies unless the file sets its own.
     """
     path = cfg.zenoh_config or os.environ.get(ZENOH_CONFIG_ENV) or None
     if path:
-        conf = zenoh.Config.from_file(path)
+        conf = apply_transport_limits(zenoh.Config.from_file(path))
     else:
-        conf = zenoh.Config()
+        conf = apply_transport_limits(zenoh.Config())
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("mode", json.dumps(cfg.mode or "peer"))
         mode = cfg.mode or "peer"
@@ -90,6 +94,27 @@ def zenoh_config(cfg: RuntimeConfig) -> zenoh.Config:
         conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
     if cfg.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+    return conf
+
+
+_ZENOH_DEFAULT_RX_MAX: int | None = None
+
+
+def apply_transport_limits(conf: zenoh.Config) -> zenoh.Config:
+    """Limit the messages Zenoh reassembles to :data:`proto.limits.TRANSPORT_MAX_MESSAGE_BYTES`.
+
+    Sets ``transport/link/rx/max_message_size`` (Zenoh drops a larger fragmented message while it
+    arrives, before it is held in memory, and keeps the link), unless ``conf`` already holds a value
+    other than Zenoh's built-in default (1 GiB): a config file that sets its own limit keeps it. A
+    file that wants exactly 1 GiB cannot be told from one that says nothing; it gets this limit.
+    Returns ``conf``, changed in place.
+    """
+    global _ZENOH_DEFAULT_RX_MAX
+    if _ZENOH_DEFAULT_RX_MAX is None:
+        _ZENOH_DEFAULT_RX_MAX = int(json.loads(zenoh.Config().get_json(RX_MAX_MESSAGE_KEY)))
+    current = int(json.loads(conf.get_json(RX_MAX_MESSAGE_KEY)))
+    if current == _ZENOH_DEFAULT_RX_MAX:
+        conf.insert_json5(RX_MAX_MESSAGE_KEY, str(TRANSPORT_MAX_MESSAGE_BYTES))
     return conf
 
 

@@ -142,3 +142,34 @@ def test_deploy_configs_load_with_multicast_off():
     for f in files:
         conf = zenoh.Config.from_file(f)
         assert json.loads(conf.get_json("scouting/multicast/enabled")) is False, f
+
+
+def test_transport_limit_in_the_safe_default(monkeypatch):
+    from proto.limits import DEFAULT_LIMITS, TRANSPORT_MAX_MESSAGE_BYTES
+    from services.runtime.config import RX_MAX_MESSAGE_KEY
+
+    monkeypatch.delenv("ZENOH_CONFIG", raising=False)
+    assert (
+        conf_json(RuntimeConfig(service="s", instance="i"), RX_MAX_MESSAGE_KEY) == TRANSPORT_MAX_MESSAGE_BYTES
+    )
+    # just above the codec's limit: every message the codec accepts passes the transport
+    assert (
+        DEFAULT_LIMITS.max_message_bytes
+        < TRANSPORT_MAX_MESSAGE_BYTES
+        <= DEFAULT_LIMITS.max_message_bytes + (1 << 20)
+    )
+
+
+def test_transport_limit_applies_to_a_config_file_unless_it_sets_one(tmp_path, monkeypatch):
+    from proto.limits import TRANSPORT_MAX_MESSAGE_BYTES
+    from services.runtime.config import RX_MAX_MESSAGE_KEY
+
+    monkeypatch.delenv("ZENOH_CONFIG", raising=False)
+    silent = tmp_path / "silent.json5"
+    silent.write_text('{ mode: "client", scouting: { multicast: { enabled: false } } }')
+    cfg = RuntimeConfig(service="s", instance="i", zenoh_config=str(silent))
+    assert conf_json(cfg, RX_MAX_MESSAGE_KEY) == TRANSPORT_MAX_MESSAGE_BYTES
+    own = tmp_path / "own.json5"
+    own.write_text('{ mode: "client", transport: { link: { rx: { max_message_size: 20000000 } } } }')
+    monkeypatch.setenv("ZENOH_CONFIG", str(own))
+    assert conf_json(RuntimeConfig(service="s", instance="i"), RX_MAX_MESSAGE_KEY) == 20_000_000
