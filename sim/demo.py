@@ -27,6 +27,7 @@ import logging
 import socket
 import sys
 import time
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -169,8 +170,128 @@ def rerun_log(ep: E.Episode, refined: np.ndarray, traj: np.ndarray, plans: list)
     return True
 
 
+EXIT_SUCCESS = 0
+"""The drone reached the goal and the refined map was queried from the mapper."""
+EXIT_FAILED = 1
+"""The run failed: the drone did not reach the goal (collision, timeout, no path, an error in the
+flight), or it did but the refined map could not be queried from the mapper at the end."""
+EXIT_SETUP = 2
+"""The services did not start, or the demo could not be set up (no model, no episode, no subscribers)."""
+
+SETUP_OUTCOMES = frozenset({"not_started", "no_services"})
+"""Outcomes that mean the loop never ran: ``not_started`` (the demo could not start the services or
+set itself up) and ``no_services`` (:meth:`sim.drone.LiveDrone.fly`: no subscriber for its frames,
+priors or goals)."""
+
+
+def exit_code(outcome: str, map_ok: bool = True) -> int:
+    """The exit status of ``python -m sim.demo`` for a flight ``outcome`` and whether the map was queried.
+
+    ``success`` with the map queried is :data:`EXIT_SUCCESS`; an outcome in :data:`SETUP_OUTCOMES` is
+    :data:`EXIT_SETUP`; everything else (``collision``, ``timeout``, ``no_path``, ``stopped``, ``error``,
+    an unknown outcome, or ``success`` without the refined map) is :data:`EXIT_FAILED`.
+    """
+    if outcome in SETUP_OUTCOMES:
+        return EXIT_SETUP
+    if outcome == "success" and map_ok:
+        return EXIT_SUCCESS
+    return EXIT_FAILED
+
+
+def verdict(outcome: str, reason: str, map_error: str | None) -> str:
+    """The last line of the demo: the outcome, why, and whether the run counts as a failure."""
+    rc = exit_code(outcome, map_error is None)
+    if rc == EXIT_SUCCESS:
+        return "demo: SUCCESS, the drone reached the goal (exit 0)"
+    why = []
+    if outcome != "success":
+        why.append(f"the drone did not reach the goal: {outcome}" + (f" ({reason})" if reason else ""))
+    if map_error is not None:
+        why.append(f"the refined map could not be queried: {map_error}")
+    kind = "setup failed" if rc == EXIT_SETUP else "FAILED"
+    return f"demo: {kind}, {'; '.join(why)} (exit {rc})"
+
+
+def _no_flight(outcome: str, reason: str) -> dict:
+    """A ``LiveDrone.fly``-shaped result for a run that did not fly."""
+    return {"outcome": outcome, "reason": reason, "frames": 0, "flown_m": 0.0, "counters": {}}
+
+
+def fly_live(args, city, ep: E.Episode, model: Path, out: Path, t0: float):
+    """Start the services, fly the episode, query the refined map.
+
+    Returns ``(result, trajectory, plans, refined or None, map_error or None, status table)``; never
+    raises for a failure of the services or of the flight (that is in ``result``), only for Ctrl-C.
+    """
+    from services.launcher import Launcher, LauncherConfig, LaunchError
+    from services.maptools import query_map
+    from sim.drone import LiveDrone, LiveDroneConfig
+
+    endpoint = free_endpoint()
+    cfg = LauncherConfig(
+        endpoint=endpoint,
+        log_dir=str(out / "logs"),
+        drone="d1",
+        mapper=["--model", str(model)],
+        planner=["--costmap.flight-altitude", f"{ep.altitude:g}"],
+    )
+    traj: list = []
+    plans: list = []
+    refined = None
+    map_error: str | None = "the flight did not get that far"
+    status = ""
+    with Launcher(cfg) as launcher:
+        try:
+            launcher.start()
+        except LaunchError as e:
+            print(f"demo: the services did not start: {e}", file=sys.stderr)
+            return _no_flight("not_started", f"the services did not start: {e}"), traj, plans, None, None, ""
+        print(
+            f"services up on {endpoint} ({time.perf_counter() - t0:.0f} s); logs in {out / 'logs'}/",
+            flush=True,
+        )
+        dcfg = LiveDroneConfig(
+            drone="d1", connect=endpoint, altitude=ep.altitude, rate_hz=args.rate_hz, send_depth=False
+        )
+        try:
+            with LiveDrone(dcfg, city=city, episode=ep) as drone:
+                try:
+                    result = drone.fly()
+                finally:
+                    traj = list(drone.trajectory)
+                    plans = list(drone.paths)
+                if result["outcome"] not in SETUP_OUTCOMES:
+                    try:
+                        hm = query_map(launcher.session, "d1")
+                        if hm.heights.shape != ep.prior.shape:
+                            map_error = f"the mapper's map is {hm.heights.shape}, the prior {ep.prior.shape}"
+                        else:
+                            refined, map_error = hm.heights, None
+                    except LookupError as e:
+                        map_error = str(e)
+                else:
+                    map_error = None  # the loop never ran: the setup failure says it all
+        except Exception as e:  # noqa: BLE001 - a crash of the flight is an outcome, with its traceback
+            traceback.print_exc()
+            result = _no_flight("error", f"{type(e).__name__}: {e}") | {"frames": len(traj)}
+        try:
+            status = launcher.status_table()
+        except Exception as e:  # noqa: BLE001 - the status is for the reader, not the verdict
+            status = f"(no status table: {type(e).__name__}: {e})"
+    return result, traj, plans, refined, map_error, status
+
+
+def write_summary(out: Path, summary: dict) -> None:
+    (out / "demo.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m sim.demo", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m sim.demo",
+        description=__doc__.split("\n\n")[0],
+        epilog="exit status: 0 the drone reached the goal; 1 it did not, or the refined map could not be "
+        "queried; 2 the services did not start or the demo could not be set up",
+    )
     p.add_argument("--style", default="sprawl_blocks", choices=simcity.OUTDOOR_STYLES)
     p.add_argument("--city-seed", type=int, default=9003)
     p.add_argument("--altitude", type=float, default=20.0)
@@ -182,14 +303,33 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--log-level", default="WARNING")
     args = p.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from services.launcher import Launcher, LauncherConfig, LaunchError
-    from services.maptools import query_map
-    from sim.drone import LiveDrone, LiveDroneConfig
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    base = {"style": args.style, "city_seed": args.city_seed, "altitude": args.altitude}
+    city = simcity.generate(args.style, args.city_seed)
+    try:
+        ep, prior_crashes = pick_episode(city, args.altitude, args.disturb)
+    except E.EpisodeError as e:
+        reason = f"no episode in {args.style} seed {args.city_seed} at {args.altitude:g} m: {e}"
+        write_summary(out, {"outcome": "not_started", "reason": reason, **base})
+        print(verdict("not_started", reason, None), file=sys.stderr)
+        return EXIT_SETUP
+    print(
+        f"city: {args.style} (test style, seed {args.city_seed}), {ep.true_map.shape[1] * ep.res:.0f} m; "
+        f"flight altitude {ep.altitude:.0f} m; prior with {ep.prior_share:.0%} wrong cells"
+    )
+    print(
+        f"episode: ({ep.start[0]:.0f}, {ep.start[1]:.0f}) -> goal ({ep.goal[0]:.0f}, {ep.goal[1]:.0f}); "
+        f"shortest safe path {ep.shortest_m:.0f} m"
+        + ("; flying on the prior alone would crash" if prior_crashes else ""),
+        flush=True,
+    )
+
     model = Path(args.model)
     stand_in = False
+    result = None
     if not model.is_file():
         print(
             f"NOTE: the shipped model {model} is not there (see models/MODEL_CARD.md for how it is made).\n"
@@ -199,98 +339,83 @@ def main(argv: list[str] | None = None) -> int:
         )
         try:
             model = stand_in_model(out / "stand_in.onnx")
+            stand_in = True
         except ImportError:
             print(
                 "demo: the stand-in needs the onnx package (pip install onnx), or put the model in models/",
                 file=sys.stderr,
             )
-            return 2
-        stand_in = True
-    t0 = time.perf_counter()
-    city = simcity.generate(args.style, args.city_seed)
-    ep, prior_crashes = pick_episode(city, args.altitude, args.disturb)
-    print(
-        f"city: {args.style} (test style, seed {args.city_seed}), {ep.true_map.shape[1] * ep.res:.0f} m; "
-        f"flight altitude {ep.altitude:.0f} m; prior with {ep.prior_share:.0%} wrong cells"
-    )
-    print(
-        f"episode: ({ep.start[0]:.0f}, {ep.start[1]:.0f}) -> goal ({ep.goal[0]:.0f}, {ep.goal[1]:.0f}); "
-        f"shortest safe path {ep.shortest_m:.0f} m"
-        + ("; flying on the prior alone would crash" if prior_crashes else "")
-    )
-    endpoint = free_endpoint()
-    cfg = LauncherConfig(
-        endpoint=endpoint,
-        log_dir=str(out / "logs"),
-        drone="d1",
-        mapper=["--model", str(model)],
-        planner=["--costmap.flight-altitude", f"{ep.altitude:g}"],
-    )
-    with Launcher(cfg) as launcher:
-        try:
-            launcher.start()
-        except LaunchError as e:
-            print(f"demo: the services did not start: {e}", file=sys.stderr)
-            return 1
-        print(
-            f"services up on {endpoint} ({time.perf_counter() - t0:.0f} s); logs in {out / 'logs'}/",
-            flush=True,
-        )
-        dcfg = LiveDroneConfig(
-            drone="d1", connect=endpoint, altitude=ep.altitude, rate_hz=args.rate_hz, send_depth=False
-        )
-        with LiveDrone(dcfg, city=city, episode=ep) as drone:
-            result = drone.fly()
-            traj = np.asarray(drone.trajectory)
-            plans = list(drone.paths)
-            try:
-                hm = query_map(launcher.session, "d1")
-                refined = hm.heights
-            except LookupError as e:
-                print(f"demo: could not query the refined map: {e}", file=sys.stderr)
-                refined = ep.prior.copy()
-        status = launcher.status_table()
+            result = _no_flight("not_started", f"no model at {model} and no onnx package for the stand-in")
+    traj: list = []
+    plans: list = []
+    refined = None
+    map_error = None
+    status = ""
+    if result is None:
+        result, traj, plans, refined, map_error, status = fly_live(args, city, ep, model, out, t0)
+
+    outcome, reason = result["outcome"], result["reason"]
+    counters = result.get("counters", {})
+    rc = exit_code(outcome, map_error is None)
+    traj_a = np.asarray(traj, dtype=np.float64)
+    if traj_a.ndim != 2 or len(traj_a) == 0:  # nothing flown: the map error and the picture use the start
+        traj_a = np.array([[ep.start[0], ep.start[1], 0.0]])
     radius = 40.0
-    l1_prior = track_l1(ep.prior, ep.true_map, traj[:, :2], ep.origin, ep.res, radius)
-    l1_refined = track_l1(refined, ep.true_map, traj[:, :2], ep.origin, ep.res, radius)
-    ok = result["outcome"] == "success"
-    print(status)
-    print(f"\nresult: {'SUCCESS' if ok else result['outcome'].upper()} {result['reason']}".rstrip())
+    l1_prior = track_l1(ep.prior, ep.true_map, traj_a[:, :2], ep.origin, ep.res, radius)
+    l1_refined = (
+        None if refined is None else track_l1(refined, ep.true_map, traj_a[:, :2], ep.origin, ep.res, radius)
+    )
+    if status:
+        print(status)
+    print(f"\nresult: {'SUCCESS' if outcome == 'success' else outcome.upper()} {reason}".rstrip())
     print(
         f"flown {result['flown_m']:.0f} m (shortest {ep.shortest_m:.0f} m) in {result['frames']} frames, "
-        f"{result['counters']['paths']} paths and {result['counters']['tiles']} map tiles received"
+        f"{counters.get('paths', 0)} paths and {counters.get('tiles', 0)} map tiles received"
     )
-    print(
-        f"map error near the track (cells within {radius:.0f} m): prior {l1_prior:.2f} m -> refined "
-        f"{l1_refined:.2f} m (mean |height - truth|)" + ("  [stand-in model]" if stand_in else "")
-    )
+    if l1_refined is not None:
+        print(
+            f"map error near the track (cells within {radius:.0f} m): prior {l1_prior:.2f} m -> refined "
+            f"{l1_refined:.2f} m (mean |height - truth|)" + ("  [stand-in model]" if stand_in else "")
+        )
+    else:
+        print(
+            f"map error near the track (cells within {radius:.0f} m): prior {l1_prior:.2f} m -> refined: "
+            f"none ({map_error or 'the loop did not run'}); the picture shows the prior in its place"
+        )
     title = (
-        f"{args.style}, {ep.altitude:.0f} m: {'success' if ok else result['outcome']}, map L1 near the track "
-        f"{l1_prior:.1f} m (prior) -> {l1_refined:.1f} m (refined)"
+        f"{args.style}, {ep.altitude:.0f} m: {'success' if outcome == 'success' else outcome}, "
+        + (
+            f"map L1 near the track {l1_prior:.1f} m (prior) -> {l1_refined:.1f} m (refined)"
+            if l1_refined is not None
+            else "NO REFINED MAP (prior shown)"
+        )
         + (" - STAND-IN MODEL" if stand_in else "")
     )
-    draw(out / "demo.png", ep, refined, traj, plans, result, title)
+    draw(out / "demo.png", ep, ep.prior.copy() if refined is None else refined, traj_a, plans, result, title)
     summary = {
-        "outcome": result["outcome"],
-        "reason": result["reason"],
+        "outcome": outcome,
+        "reason": reason,
+        "exit_code": rc,
+        "map_queried": refined is not None,
+        "map_error": map_error,
         "flown_m": result["flown_m"],
         "shortest_m": ep.shortest_m,
         "map_l1_prior_m": l1_prior,
         "map_l1_refined_m": l1_refined,
-        "style": args.style,
-        "city_seed": args.city_seed,
+        **base,
         "episode_seed": ep.seed,
         "altitude": ep.altitude,
         "model": str(model),
         "stand_in_model": stand_in,
-        "counters": result["counters"],
+        "counters": counters,
         "wall_s": round(time.perf_counter() - t0, 1),
     }
-    (out / "demo.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_summary(out, summary)
     print(f"wrote {out / 'demo.png'} and {out / 'demo.json'}")
-    if args.rerun:
-        rerun_log(ep, refined, traj, plans)
-    return 0  # the demo ran; its outcome is in the output (a failed start returns 1 above)
+    if args.rerun and refined is not None:
+        rerun_log(ep, refined, traj_a, plans)
+    print(verdict(outcome, reason, map_error), file=sys.stdout if rc == EXIT_SUCCESS else sys.stderr)
+    return rc
 
 
 if __name__ == "__main__":
