@@ -8,13 +8,16 @@ paired by ``seq`` in a bounded cache (:class:`PairCache`); a pair is made only w
 ``stamp`` (and ``session``) equal the frame's, so keypoints "from another time" that happen to carry
 a matching seq are dropped (``keypoints_mismatched``). Restarts and seq jumps are the runtime's one
 epoch rule (:mod:`services.runtime.epochs`), applied by the node: a new epoch clears the cache. The
-worker always takes the *newest* complete pair; older complete pairs are dropped then and counted (``dropped_superseded``), so a
-mapper slower than the camera keeps up with the present instead of falling behind.
+worker always takes the *newest* complete pair; older complete pairs are dropped then and counted
+(``dropped_superseded``), so a mapper slower than the camera keeps up with the present instead of
+falling behind.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -25,6 +28,8 @@ import numpy as np
 from services.mapper.backends import Backend
 from services.mapper.fusion import Fuser, FusionParams, GridMap, StepResult
 from services.mapper.raycast import CameraView
+
+log = logging.getLogger("vgf.mapper")
 
 COUNTER_NAMES: tuple[str, ...] = (
     "frames",
@@ -207,6 +212,8 @@ class DroneState:
     """Held while the pairing cache is used, so filing frames never waits for a running model."""
     dirty: bool = False
     """Changed since it was last saved."""
+    last_active: float = 0.0
+    """``time.monotonic()`` of the drone's last message (:meth:`MapperCore.drone`), for eviction."""
 
     @property
     def map(self) -> GridMap | None:
@@ -252,7 +259,7 @@ class MapperCore:
         empty_map: the map a drone without prior starts with (None: frames wait for a prior and
             are counted as ``no_map``).
         unpaired_after_s: hand out a frame without keypoints after waiting this long (None: never).
-        max_drones: most drones served at once (ids beyond are rejected).
+        max_drones: most drones served at once (a new one beyond evicts the least recently active idle one).
         map_factory: ``(drone_id, (x, y)) -> map or None``, asked first for a drone that has no map
             when its first moment comes (e.g. a prior file for every drone); then ``empty_map``.
         pair_match: ``(frame, keypoints) -> bool`` for :class:`PairCache` (None: seq alone).
@@ -284,6 +291,7 @@ class MapperCore:
         self.drones: dict[str, DroneState] = {}
         self.service_counters: dict[str, int] = {
             "rejected_drone_id": 0,
+            "drones_evicted": 0,
             "drone_mismatch": 0,
             "bad_messages": 0,
         }
@@ -294,9 +302,16 @@ class MapperCore:
     # --- drones ---------------------------------------------------------------------------------
 
     def drone(self, drone_id: str) -> DroneState | None:
-        """The state of a valid drone id (created on first use), or None (counted) for a bad id."""
+        """The state of a valid drone id (created on first use), or None (counted) for a bad id.
+
+        When ``max_drones`` drones are served, a new one takes the place of the least recently active
+        drone that has no pending work (no complete pair waiting, its map not in use), preferring
+        one whose map is saved (not dirty): counted as ``drones_evicted`` and logged. Only when every
+        drone is busy is the new one refused (``rejected_drone_id``), until one is idle.
+        """
         st = self.drones.get(drone_id)
         if st is not None:
+            st.last_active = time.monotonic()
             return st
         try:
             self.validate_id(drone_id)
@@ -308,10 +323,35 @@ class MapperCore:
             st = self.drones.get(drone_id)
             if st is None:
                 if len(self.drones) >= self.max_drones:
-                    self.service_counters["rejected_drone_id"] += 1
-                    return None
+                    idle = []
+                    for other in self.drones.values():
+                        if not other.cache_lock.acquire(blocking=False):
+                            continue
+                        try:
+                            if other.cache.has_ready() or not other.lock.acquire(blocking=False):
+                                continue
+                            other.lock.release()
+                        finally:
+                            other.cache_lock.release()
+                        idle.append(other)
+                    if not idle:
+                        self.service_counters["rejected_drone_id"] += 1
+                        return None
+                    gone = min(idle, key=lambda o: (o.dirty, o.last_active))
+                    del self.drones[gone.drone_id]
+                    self.service_counters["drones_evicted"] += 1
+                    log.warning(
+                        "drone %s evicted (least recently active, idle %.1f s%s) to serve new drone %s: "
+                        "%d drones at most",
+                        gone.drone_id,
+                        time.monotonic() - gone.last_active,
+                        ", its unsaved changes lost" if gone.dirty else "",
+                        drone_id,
+                        self.max_drones,
+                    )
                 st = DroneState(drone_id, None, PairCache(self.cache_capacity, self.pair_match))
                 self.drones[drone_id] = st
+        st.last_active = time.monotonic()
         return st
 
     def _make_fuser(self, gmap: GridMap) -> Fuser:

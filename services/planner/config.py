@@ -24,9 +24,15 @@ class PlannerConfig:
     ask the mapper's ``map/height`` for the whole current map at most this often (seconds); 0 = never."""
     map_query_timeout_s: float = 1.0
     """How long one such query waits for the mapper's reply (seconds)."""
+    state_dir: str = ""
+    """Folder where each drone's goal is saved (goals.json) and reloaded at start, so a restarted planner
+    plans again without the client's help; empty = goals live in memory only."""
+    goal_min_interval_s: float = 0.2
+    """A new goal (another goal_id or place) for a drone sooner than this after the last one is refused
+    (``goals_rate_limited``; the client re-sends it until a Path names it); 0 = no limit."""
 
     def __post_init__(self) -> None:
-        for name in ("map_query_s", "map_query_timeout_s"):
+        for name in ("map_query_s", "map_query_timeout_s", "goal_min_interval_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")

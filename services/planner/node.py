@@ -1,53 +1,129 @@
 """The planner node: wires :class:`services.planner.core.PlannerCore` to a bus (Zenoh or the FakeBus).
 
-Subscriptions, per drone (``vgf/<drone>/...`` with ``--runtime.drone-id``, else ``vgf/*/...``):
+Subscriptions, per drone (``vgf/<drone>/...`` with ``--runtime.drone-id``, else ``vgf/*/...``; every
+drone has its own queues):
 
-* ``plan/goal`` (Goal): a new goal, a fresh D* Lite search;
+* ``plan/goal`` (Goal): a new goal, a fresh D* Lite search. The same goal again (a client re-sending
+  until it sees a Path with its ``goal_id``) changes nothing and is answered with the current plan; a
+  new goal sooner than ``goal_min_interval_s`` after the last is refused (``goals_rate_limited``).
+  Goals are saved in ``state_dir`` and reloaded at start.
 * ``pose`` (Pose, newest only): the drone's cell, ``move_start`` (km update) and a repair;
-* ``map/prior`` (HeightMap, newest only): the whole map (same geometry: an incremental update);
-* ``map/update`` (HeightMapTile, FIFO: every tile counts): the changed window; a tile whose grid shape,
-  origin, resolution or bounds do not match the map is rejected (``tiles_rejected``) and the map kept.
+* ``map/prior`` (HeightMap, newest only): the whole map, taken only while the planner has no map from
+  the mapper (the mapper answers a prior with the whole new map as a tile);
+* ``map/update`` (HeightMapTile, FIFO: every tile counts): the changed window. A tile older than the
+  map in ``(epoch, version)`` is dropped (``tiles_stale``); one that covers the whole grid replaces the
+  map (a new prior's geometry); one whose grid shape, origin, resolution or bounds do not match the map
+  is rejected (``tiles_rejected``) and the map kept; an empty (0 x 0) tile changes nothing.
 
-A planner that starts after the mapper (or restarts) has no map for a drone until the next prior: while
-a drone has a goal or a pose but no map, the node asks ``vgf/<drone>/map/height`` (the mapper's whole
-current map, refined cells included) at most every ``map_query_s`` seconds (``maps_queried``,
-``maps_recovered``), and plans on the reply.
+A planner that starts after the mapper (or restarts) has no map for a drone: while a drone has a goal, a
+pose or a tile but no map, the node asks ``vgf/<drone>/map/height`` (the mapper's whole current map) at
+most every ``map_query_s`` seconds (``maps_queried``, ``maps_recovered``), and plans on the reply.
 
-Output: ``vgf/<drone>/plan/path`` (Path: waypoints at cell centres and the flight altitude, cost in
-metres, status ``ok`` / ``no-path``, ``replan_ms``, ``map_version``) whenever the plan changes. The
-runtime's status queryable ``vgf/status/planner/<instance>`` shows the counters (``plans_published``,
-``tiles_applied``, ``tiles_rejected``, ``no_path``, ``escapes``, ``near_goal``, ...) and the last
-replan time per drone.
+Output: ``vgf/<drone>/plan/path`` (Path). A new plan (``ok`` / ``no-path``, with ``reason``) whenever the
+plan changes, and for every tile planned on a Path: the new plan, or ``"unchanged"`` (no waypoints)
+when it still holds; either carries the tile's ``frame_seq`` / ``frame_stamp``. A goal is always
+answered (``no-path``, ``"no map yet"`` while there is no map). Data it cannot use (tiles for a drone
+with no goal) is said once per drone at WARNING and counted (``tiles_without_goal``).
 
 Subscriptions run on their own threads; one lock serialises every core.
 """
 
 from __future__ import annotations
 
+import json
+import math
+import os
 import threading
 import time
+from dataclasses import dataclass
+from pathlib import Path as FsPath
+
+import numpy as np
 
 from proto import Goal, HeightMap, HeightMapTile, Path, Pose, keys
 from services.planner.config import PlannerConfig
-from services.planner.core import PlannerCore, TileRejected
+from services.planner.core import PlannerCore, PlanResult, TileRejected
 from services.runtime.bus import BaseBus, Outputs
+
+GOALS_FILE = "goals.json"
+
+
+@dataclass
+class DroneTrack:
+    """What the node keeps per drone beside its core."""
+
+    goal: Goal | None = None
+    goal_at: float = -math.inf
+    """monotonic time the goal was taken."""
+    map_epoch: int = -1
+    """Mapper epoch of the map held (-1: none; 0: a client's prior)."""
+    map_version: int = -1
+    frame: tuple[int, float] | None = None
+    """(seq, stamp) of the frame behind the newest tile taken."""
+    warned_no_goal: bool = False
+    last_query: float = -math.inf
+
+
+class GoalStore:
+    """Each drone's goal in ``<folder>/goals.json`` (written atomically on every new goal)."""
+
+    def __init__(self, folder: str) -> None:
+        self.path = FsPath(folder) / GOALS_FILE
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+
+    def load(self) -> dict[str, Goal]:
+        try:
+            raw = json.loads(self.path.read_text())
+        except FileNotFoundError:
+            return {}
+        out = {}
+        for drone, g in raw.items():
+            out[drone] = Goal(
+                drone_id=drone, goal_id=g["goal_id"], x=g["x"], y=g["y"], z=g["z"], stamp=g["stamp"]
+            )
+        return out
+
+    def save(self, goals: dict[str, Goal]) -> None:
+        data = {
+            d: {"goal_id": g.goal_id, "x": g.x, "y": g.y, "z": g.z, "stamp": g.stamp}
+            for d, g in goals.items()
+        }
+        tmp = self.path.with_suffix(".tmp")
+        with open(tmp, "w") as f:
+            json.dump(data, f)
+            f.flush()
+            os.fsync(f.fileno())
+        tmp.replace(self.path)
 
 
 class PlannerNode:
-    """One ``PlannerCore`` per drone, fed from the bus; publishes a Path whenever a plan changes."""
+    """One ``PlannerCore`` per drone, fed from the bus; publishes a Path whenever a plan changes and an
+    answer for every tile."""
 
     def __init__(self, bus: BaseBus, cfg: PlannerConfig) -> None:
         self.bus = bus
         self.cfg = cfg
         self.cores: dict[str, PlannerCore] = {}
-        self._goal_ids: dict[str, int] = {}
+        self.tracks: dict[str, DroneTrack] = {}
         self._plan_seq = 0
         self._lock = threading.Lock()
-        self._last_query: dict[str, float] = {}
-        drone = cfg.runtime.drone_id
+        self._goal_store = GoalStore(cfg.state_dir) if cfg.state_dir else None
+        if self._goal_store is not None:
+            try:
+                goals = self._goal_store.load()
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                bus.log.warning("could not read the saved goals in %s: %r", self._goal_store.path, exc)
+                goals = {}
+            for drone, goal in goals.items():
+                self.core(drone).set_goal(goal.x, goal.y)
+                self.track(drone).goal = goal
+            if goals:
+                bus.count("goals_restored", len(goals))
+                bus.log.info("restored the goals of %s from %s", sorted(goals), self._goal_store.path)
+        only = cfg.runtime.drone_id
 
         def key(stream: str) -> str:
-            return keys.drone_key(drone, stream) if drone else keys.any_drone(stream)
+            return keys.drone_key(only, stream) if only else keys.any_drone(stream)
 
         bus.subscribe(key("goal"), Goal, self.on_goal)
         bus.subscribe(key("pose"), Pose, self.on_pose, latest_only=True)
@@ -59,14 +135,38 @@ class PlannerNode:
             self.cores[drone_id] = PlannerCore(self.cfg.costmap)
         return self.cores[drone_id]
 
+    def track(self, drone_id: str) -> DroneTrack:
+        return self.tracks.setdefault(drone_id, DroneTrack())
+
     # ------------------------------------------------------------------ handlers
     def on_goal(self, msg: Goal) -> Outputs:
         with self._lock:
-            self.core(msg.drone_id).set_goal(msg.x, msg.y)
-            self._goal_ids[msg.drone_id] = msg.goal_id
+            d = msg.drone_id
+            tr = self.track(d)
+            core = self.core(d)
+            g = tr.goal
+            if g is not None and (g.goal_id, g.x, g.y, g.z) == (msg.goal_id, msg.x, msg.y, msg.z):
+                self.bus.count("goals_repeated")  # a re-send: confirm with the current plan
+                return self._answer(d, core.last_plan, force=True)
+            now = time.monotonic()
+            if self.cfg.goal_min_interval_s > 0 and now - tr.goal_at < self.cfg.goal_min_interval_s:
+                self.bus.count("goals_rate_limited")
+                self.bus._ratelog.warning(
+                    f"goal-rate:{d}",
+                    "goal %d for %s refused: less than %.2f s after the last one",
+                    msg.goal_id,
+                    d,
+                    self.cfg.goal_min_interval_s,
+                )
+                return None
+            core.set_goal(msg.x, msg.y)
+            tr.goal, tr.goal_at, tr.warned_no_goal = msg, now, False
             self.bus.count("goals")
-            self._recover_map(msg.drone_id)
-            return self._replan(msg.drone_id)
+            self._save_goals()
+            self._recover_map(d)
+            if not core.has_map:
+                return self._publish(d, self._waiting(d, "no map yet"))
+            return self._replan(d, force=True)
 
     def on_pose(self, msg: Pose) -> Outputs:
         with self._lock:
@@ -81,35 +181,86 @@ class PlannerNode:
 
     def on_prior(self, msg: HeightMap) -> Outputs:
         with self._lock:
-            self.core(msg.drone_id).set_map(msg)
+            d = msg.drone_id
+            tr = self.track(d)
+            if tr.map_epoch > 0:  # a map from the mapper: its tile of the new prior follows
+                self.bus.count("priors_ignored")
+                return None
+            if not np.isfinite(msg.heights).any():
+                self.bus.count("priors_rejected")
+                self.bus.log.warning("prior for %s refused: no cell has a finite height", d)
+                return None
+            self.core(d).set_map(msg)
+            tr.map_epoch, tr.map_version = 0, msg.version
             self.bus.count("maps")
-            return self._replan(msg.drone_id)
+            return self._replan(d)
 
     def on_tile(self, msg: HeightMapTile) -> Outputs:
         with self._lock:
-            core = self.core(msg.drone_id)
-            try:
-                changed = core.apply_tile(msg)
-            except TileRejected as exc:
-                self.bus.count("tiles_rejected")
-                self.bus.log.warning("rejected tile on %s: %s", keys.update_key(msg.drone_id), exc)
+            d = msg.drone_id
+            core = self.core(d)
+            tr = self.track(d)
+            if (msg.epoch, msg.version) < (tr.map_epoch, tr.map_version) and msg.epoch < tr.map_epoch:
+                self.bus.count("tiles_stale")
+                self.bus._ratelog.warning(
+                    f"stale:{d}",
+                    "tile of %s from mapper epoch %d dropped: the map is from epoch %d",
+                    d,
+                    msg.epoch,
+                    tr.map_epoch,
+                )
                 return None
-            self.bus.count("tiles_applied")
-            self.bus.count("cells_changed", changed)
-            self.bus.set_metric(f"{msg.drone_id}.update_ms", core.last_update_ms)
-            return self._replan(msg.drone_id)
+            h, w = msg.heights.shape
+            whole = (msg.row0, msg.col0, h, w) == (0, 0, msg.grid_rows, msg.grid_cols)
+            if whole:
+                core.set_map(msg)
+                self.bus.count("maps")
+                changed = -1
+            elif h == 0 or w == 0:
+                if not core.has_map:
+                    self._recover_map(d)
+                changed = 0
+            else:
+                try:
+                    changed = core.apply_tile(msg)
+                except TileRejected as exc:
+                    self.bus.count("tiles_rejected")
+                    self.bus._ratelog.warning(f"tile:{d}", "rejected tile on %s: %s", keys.update_key(d), exc)
+                    if not core.has_map:
+                        self._recover_map(d)
+                    return None
+                self.bus.count("tiles_applied")
+                self.bus.count("cells_changed", changed)
+                self.bus.set_metric(f"{d}.update_ms", core.last_update_ms)
+            if core.has_map:
+                tr.map_epoch, tr.map_version = msg.epoch, msg.version
+            if msg.frame_seq is not None and msg.frame_stamp is not None:
+                tr.frame = (msg.frame_seq, msg.frame_stamp)
+            if tr.goal is None:
+                self.bus.count("tiles_without_goal")
+                if not tr.warned_no_goal:
+                    tr.warned_no_goal = True
+                    self.bus.log.warning(
+                        "map tiles for %s arrive but it has no goal: send one on %s", d, keys.goal_key(d)
+                    )
+                return None
+            out = self._replan(d, force=False)
+            if out is None and core.last_plan is not None and msg.frame_seq is not None:
+                return self._publish(d, core.last_plan, unchanged=True)
+            return out
 
     def _recover_map(self, drone_id: str) -> bool:
         """Ask the mapper for the drone's current map when the core has none (rate-limited); True when
         a map arrived."""
         core = self.core(drone_id)
+        tr = self.track(drone_id)
         period = self.cfg.map_query_s
         if core.has_map or period <= 0:
             return False
         now = time.monotonic()
-        if now - self._last_query.get(drone_id, -float("inf")) < period:
+        if now - tr.last_query < period:
             return False
-        self._last_query[drone_id] = now
+        tr.last_query = now
         self.bus.count("maps_queried")
         try:
             replies = self.bus.query(
@@ -121,41 +272,75 @@ class PlannerNode:
         for reply in replies:
             if isinstance(reply, HeightMap) and reply.drone_id == drone_id:
                 core.set_map(reply)
+                tr.map_epoch, tr.map_version = reply.epoch, reply.version
                 self.bus.count("maps_recovered")
-                self.bus.log.info("map of %s (version %d) from map/height", drone_id, reply.version)
+                self.bus.log.info(
+                    "map of %s (epoch %d, version %d) from map/height", drone_id, reply.epoch, reply.version
+                )
                 return True
         return False
 
+    def _save_goals(self) -> None:
+        if self._goal_store is None:
+            return
+        goals = {d: t.goal for d, t in self.tracks.items() if t.goal is not None}
+        try:
+            self._goal_store.save(goals)  # type: ignore[arg-type]
+        except OSError as exc:
+            self.bus.count("goal_save_errors")
+            self.bus.log.error("saving the goals to %s failed: %r", self._goal_store.path, exc)
+
     # ------------------------------------------------------------------ planning
-    def _replan(self, drone_id: str) -> Outputs:
+    def _waiting(self, drone_id: str, reason: str) -> PlanResult:
+        return self.core(drone_id)._no_path(reason)
+
+    def _replan(self, drone_id: str, force: bool = False) -> Outputs:
         core = self.cores[drone_id]
         result = core.plan()
         if result is None:
             return None
         self.bus.set_metric(f"{drone_id}.replan_ms", result.replan_ms)
         self.bus.set_metric(f"{drone_id}.expansions", float(result.expansions))
-        if not result.changed:
+        if not result.changed and not force:
             return None
-        if result.status != "ok":
-            self.bus.count("no_path")
-            self.bus.log.info("no path for %s: %s", drone_id, result.reason)
-        else:
-            if result.escaped:
-                self.bus.count("escapes")
-            if result.near_goal:
-                self.bus.count("near_goal")
-            if result.reason:
-                self.bus.log.info("plan for %s: %s", drone_id, result.reason)
+        if result.changed:
+            if result.status != "ok":
+                self.bus.count("no_path")
+                self.bus.log.info("no path for %s: %s", drone_id, result.reason)
+            else:
+                if result.escaped:
+                    self.bus.count("escapes")
+                if result.near_goal:
+                    self.bus.count("near_goal")
+                if result.reason:
+                    self.bus.log.info("plan for %s: %s", drone_id, result.reason)
+        return self._publish(drone_id, result)
+
+    def _answer(self, drone_id: str, result: PlanResult | None, force: bool) -> Outputs:
+        core = self.core(drone_id)
+        if result is None:
+            return self._publish(
+                drone_id, self._waiting(drone_id, "no map yet" if not core.has_map else "no pose yet")
+            )
+        return self._publish(drone_id, result)
+
+    def _publish(self, drone_id: str, result: PlanResult, unchanged: bool = False) -> Outputs:
+        tr = self.track(drone_id)
         self._plan_seq += 1
+        frame = tr.frame
         path = Path(
             drone_id=drone_id,
-            goal_id=self._goal_ids.get(drone_id, 0),
+            goal_id=tr.goal.goal_id if tr.goal is not None else 0,
             plan_seq=self._plan_seq,
-            status=result.status,
-            waypoints=result.waypoints,
+            status="unchanged" if unchanged else result.status,
+            waypoints=np.zeros((0, 3)) if unchanged else result.waypoints,
             cost=result.cost,
             replan_ms=result.replan_ms,
-            map_version=result.map_version,
+            map_version=max(tr.map_version, 0),
+            map_epoch=max(tr.map_epoch, 0),
+            frame_seq=frame[0] if frame is not None else None,
+            frame_stamp=frame[1] if frame is not None else None,
+            reason=result.reason[:256],
         )
-        self.bus.count("plans_published")
+        self.bus.count("unchanged_published" if unchanged else "plans_published")
         return [(keys.path_key(drone_id), path)]

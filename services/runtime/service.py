@@ -57,7 +57,7 @@ class Subscription:
     def __init__(self, bus: Service, spec: SubSpec) -> None:
         self.spec = spec
         self._bus = bus
-        self._bufs: OrderedDict[str, deque[bytes]] = OrderedDict()
+        self._bufs: OrderedDict[str, deque[tuple[str, bytes]]] = OrderedDict()
         self._n = 0
         self._cond = threading.Condition()
         self._closed = False
@@ -84,8 +84,11 @@ class Subscription:
                     self.dropped += 1
                     self._bus.counters.inc("dropped_too_many_keys")
                     self._bus._ratelog.warning(
-                        f"keys:{self.spec.key}", "dropped a sample on %s: more than %d keys pending on %s",
-                        key, MAX_KEYS_PER_SUBSCRIPTION, self.spec.key,
+                        f"keys:{self.spec.key}",
+                        "dropped a sample on %s: more than %d keys pending on %s",
+                        key,
+                        MAX_KEYS_PER_SUBSCRIPTION,
+                        self.spec.key,
                     )
                     return
                 buf = self._bufs[slot] = deque()
@@ -94,14 +97,17 @@ class Subscription:
                 self._bus.counters.inc("dropped")
                 if not self.spec.latest_only:
                     self._bus._ratelog.warning(
-                        f"full:{slot}", "queue of %s full (%d): dropped a sample on %s",
-                        self.spec.key, self.spec.queue, key,
+                        f"full:{slot}",
+                        "queue of %s full (%d): dropped a sample on %s",
+                        self.spec.key,
+                        self.spec.queue,
+                        key,
                     )
                     return  # FIFO full: drop the newest, never block Zenoh
                 self._bus.counters.inc("superseded")
                 buf.popleft()  # latest-only: drop the oldest
                 self._n -= 1
-            buf.append((key, payload))  # type: ignore[arg-type]
+            buf.append((key, payload))
             self._n += 1
             self._cond.notify()
 
@@ -113,7 +119,7 @@ class Subscription:
                 if self._closed:
                     return
                 slot, buf = next(iter(self._bufs.items()))
-                key, payload = buf.popleft()  # type: ignore[misc]
+                key, payload = buf.popleft()
                 self._n -= 1
                 del self._bufs[slot]
                 if buf:

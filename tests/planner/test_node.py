@@ -145,11 +145,14 @@ def test_a_planner_without_a_map_recovers_it_from_map_height() -> None:
         return refined
 
     bus.inject(keys.goal_key(D), Goal(drone_id=D, goal_id=7, x=79.0, y=1.0, z=20.0))
-    assert bus.counters.get("maps_queried") == 1 and not paths(bus)  # no mapper yet: nothing to plan on
+    [waiting] = paths(bus)  # no mapper yet: nothing to plan on, but the goal is confirmed
+    assert (waiting.status, waiting.goal_id, waiting.reason) == ("no-path", 7, "no map yet")
+    assert bus.counters.get("maps_queried") == 1
+    bus.clear()
     bus.declare_queryable(keys.height_key(D), answer)
     bus.inject(keys.pose_key(D), Pose(drone_id=D, seq=1, x=1.0, y=1.0, z=20.0, yaw=0.0))
     assert bus.counters.get("maps_queried") == 1  # rate-limited: the next try waits map_query_s
-    node._last_query.clear()
+    node.track(D).last_query = -float("inf")
     bus.inject(keys.pose_key(D), Pose(drone_id=D, seq=2, x=1.0, y=1.0, z=20.0, yaw=0.0))
     assert asked == [keys.height_key(D)] and bus.counters.get("maps_recovered") == 1
     [path] = paths(bus)
@@ -157,3 +160,84 @@ def test_a_planner_without_a_map_recovers_it_from_map_height() -> None:
     assert (path.waypoints[:, 1] >= 25 * RES).any()
     bus.inject(keys.pose_key(D), Pose(drone_id=D, seq=3, x=3.0, y=1.0, z=20.0, yaw=0.0))
     assert bus.counters.get("maps_queried") == 2 and asked == [keys.height_key(D)]  # has a map: no more
+
+
+def make_cfg(**kw) -> tuple[FakeBus, PlannerNode]:  # type: ignore[no-untyped-def]
+    bus = FakeBus("planner", "t0", D)
+    cfg = PlannerConfig(runtime=RuntimeConfig(service="planner", instance="t0", drone_id=D), **kw)
+    return bus, PlannerNode(bus, cfg)
+
+
+def test_a_re_sent_goal_is_confirmed_without_a_fresh_search() -> None:
+    bus, node = make()
+    start_planning(bus)
+    searches = node.core(D).counters.goals
+    bus.clear()
+    bus.inject(keys.goal_key(D), Goal(drone_id=D, goal_id=7, x=79.0, y=1.0, z=20.0))  # the client re-sends
+    [again] = paths(bus)
+    assert again.goal_id == 7 and again.status == "ok" and again.cost == 39 * RES
+    assert node.core(D).counters.goals == searches and bus.counters.get("goals_repeated") == 1
+
+
+def test_goals_faster_than_the_limit_are_refused_and_counted(caplog) -> None:  # type: ignore[no-untyped-def]
+    bus, node = make_cfg(goal_min_interval_s=60.0)
+    start_planning(bus)
+    bus.inject(keys.goal_key(D), Goal(drone_id=D, goal_id=8, x=41.0, y=41.0, z=20.0))
+    assert bus.counters.get("goals_rate_limited") == 1 and node.track(D).goal.goal_id == 7
+    assert "refused" in caplog.text
+
+
+def test_every_tile_is_answered_with_its_frame() -> None:
+    bus, _ = make()
+    start_planning(bus)
+    bus.clear()
+    far = np.full((2, 2), 0.0)
+    bus.inject(keys.update_key(D), tile(far, 20, 30, frame_seq=11, frame_stamp=5.5, epoch=3))
+    empty = np.zeros((0, 0))
+    bus.inject(keys.update_key(D), tile(empty, 0, 0, frame_seq=12, frame_stamp=5.6, epoch=3))
+    wall = np.full((30, 1), 99.0)
+    wall[25:] = 0.0  # a wall across the straight way, a gap at the top
+    bus.inject(keys.update_key(D), tile(wall, 0, 20, version=3, frame_seq=13, frame_stamp=5.7, epoch=3))
+    got = [(p.status, p.frame_seq, p.frame_stamp, p.map_epoch) for p in paths(bus)]
+    assert got == [("unchanged", 11, 5.5, 3), ("unchanged", 12, 5.6, 3), ("ok", 13, 5.7, 3)]
+    assert paths(bus)[-1].cost > 39 * RES and paths(bus)[-1].map_version == 3
+
+
+def test_tiles_of_an_older_mapper_epoch_are_dropped() -> None:
+    bus, node = make()
+    start_planning(bus)
+    bus.inject(keys.update_key(D), tile(np.zeros((2, 2)), 0, 0, epoch=5, version=10))
+    before = node.core(D).weights.copy()
+    bus.inject(keys.update_key(D), tile(np.full((30, 1), 99.0), 0, 20, epoch=4, version=50))
+    assert bus.counters.get("tiles_stale") == 1
+    np.testing.assert_array_equal(node.core(D).weights, before)
+    bus.inject(keys.update_key(D), tile(np.zeros((2, 2)), 0, 0, epoch=6, version=2))  # a restarted mapper
+    assert node.track(D).map_epoch == 6 and bus.counters.get("tiles_stale") == 1
+
+
+def test_a_whole_grid_tile_of_another_geometry_replaces_the_map() -> None:
+    bus, node = make()
+    start_planning(bus)
+    big = np.zeros((60, 80))
+    bus.inject(keys.update_key(D), tile(big, 0, 0, grid_rows=60, grid_cols=80, epoch=2, version=1))
+    assert node.core(D).shape == (60, 80) and "tiles_rejected" not in bus.status().counters
+
+
+def test_tiles_without_a_goal_are_said_once(caplog) -> None:  # type: ignore[no-untyped-def]
+    bus, _ = make()
+    bus.inject(keys.prior_key(D), prior())
+    for _ in range(3):
+        bus.inject(keys.update_key(D), tile(np.zeros((2, 2)), 0, 0))
+    assert bus.counters.get("tiles_without_goal") == 3
+    assert caplog.text.count("has no goal") == 1 and not paths(bus)
+
+
+def test_the_goal_survives_a_planner_restart(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    bus, _ = make_cfg(state_dir=str(tmp_path))
+    start_planning(bus)
+    bus2, node2 = make_cfg(state_dir=str(tmp_path))  # a new process: no goal from the client
+    assert node2.track(D).goal.goal_id == 7 and bus2.counters.get("goals_restored") == 1
+    bus2.inject(keys.prior_key(D), prior())
+    bus2.inject(keys.pose_key(D), Pose(drone_id=D, seq=1, x=1.0, y=1.0, z=20.0, yaw=0.0))
+    [path] = paths(bus2)
+    assert path.status == "ok" and path.goal_id == 7 and path.cost == 39 * RES
