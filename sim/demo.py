@@ -217,6 +217,19 @@ def _no_flight(outcome: str, reason: str) -> dict:
     return {"outcome": outcome, "reason": reason, "frames": 0, "flown_m": 0.0, "counters": {}}
 
 
+def query_refined(session, ep: E.Episode) -> tuple[np.ndarray | None, str | None]:
+    """The mapper's map of ``d1`` (``vgf/d1/map/height``) as ``(heights, None)``, or ``(None, why not)``."""
+    from services.maptools import query_map
+
+    try:
+        hm = query_map(session, "d1")
+    except Exception as e:  # noqa: BLE001 - LookupError (no reply) or anything else: the map is not there
+        return None, str(e) if isinstance(e, LookupError) else f"{type(e).__name__}: {e}"
+    if hm.heights.shape != ep.prior.shape:
+        return None, f"the mapper's map is {hm.heights.shape}, the prior {ep.prior.shape}"
+    return hm.heights, None
+
+
 def fly_live(args, city, ep: E.Episode, model: Path, out: Path, t0: float):
     """Start the services, fly the episode, query the refined map.
 
@@ -224,7 +237,6 @@ def fly_live(args, city, ep: E.Episode, model: Path, out: Path, t0: float):
     raises for a failure of the services or of the flight (that is in ``result``), only for Ctrl-C.
     """
     from services.launcher import Launcher, LauncherConfig, LaunchError
-    from services.maptools import query_map
     from sim.drone import LiveDrone, LiveDroneConfig
 
     endpoint = free_endpoint()
@@ -238,7 +250,7 @@ def fly_live(args, city, ep: E.Episode, model: Path, out: Path, t0: float):
     traj: list = []
     plans: list = []
     refined = None
-    map_error: str | None = "the flight did not get that far"
+    map_error: str | None = None
     status = ""
     with Launcher(cfg) as launcher:
         try:
@@ -253,6 +265,7 @@ def fly_live(args, city, ep: E.Episode, model: Path, out: Path, t0: float):
         dcfg = LiveDroneConfig(
             drone="d1", connect=endpoint, altitude=ep.altitude, rate_hz=args.rate_hz, send_depth=False
         )
+        drone = None
         try:
             with LiveDrone(dcfg, city=city, episode=ep) as drone:
                 try:
@@ -260,20 +273,15 @@ def fly_live(args, city, ep: E.Episode, model: Path, out: Path, t0: float):
                 finally:
                     traj = list(drone.trajectory)
                     plans = list(drone.paths)
-                if result["outcome"] not in SETUP_OUTCOMES:
-                    try:
-                        hm = query_map(launcher.session, "d1")
-                        if hm.heights.shape != ep.prior.shape:
-                            map_error = f"the mapper's map is {hm.heights.shape}, the prior {ep.prior.shape}"
-                        else:
-                            refined, map_error = hm.heights, None
-                    except LookupError as e:
-                        map_error = str(e)
-                else:
-                    map_error = None  # the loop never ran: the setup failure says it all
         except Exception as e:  # noqa: BLE001 - a crash of the flight is an outcome, with its traceback
             traceback.print_exc()
-            result = _no_flight("error", f"{type(e).__name__}: {e}") | {"frames": len(traj)}
+            counters = dict(drone.counters) if drone is not None else {}
+            result = _no_flight("error", f"{type(e).__name__}: {e}")
+            result |= {"frames": counters.get("frames", 0), "counters": counters}
+        if result["outcome"] in SETUP_OUTCOMES:
+            map_error = None  # the loop never ran: the setup failure says it all
+        else:
+            refined, map_error = query_refined(launcher.session, ep)
         try:
             status = launcher.status_table()
         except Exception as e:  # noqa: BLE001 - the status is for the reader, not the verdict

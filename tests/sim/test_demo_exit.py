@@ -127,3 +127,64 @@ def test_main_no_episode_is_2(monkeypatch, tmp_path):
     assert demo.main(["--out", str(tmp_path)]) == 2
     summary = json.loads((tmp_path / "demo.json").read_text())
     assert summary["outcome"] == "not_started" and "no episode found" in summary["reason"]
+
+
+def test_query_refined_failures(monkeypatch, small_demo):
+    import services.maptools as maptools
+
+    ep = small_demo
+
+    def no_map(session, drone, *a, **k):
+        raise LookupError("no map for 'd1' (no mapper answered)")
+
+    monkeypatch.setattr(maptools, "query_map", no_map)
+    assert demo.query_refined(None, ep) == (None, "no map for 'd1' (no mapper answered)")
+
+    class Small:
+        heights = np.zeros((4, 4), np.float32)
+
+    monkeypatch.setattr(maptools, "query_map", lambda *a, **k: Small())
+    refined, why = demo.query_refined(None, ep)
+    assert refined is None and "(4, 4)" in why
+
+    class Right:
+        heights = ep.prior.copy()
+
+    monkeypatch.setattr(maptools, "query_map", lambda *a, **k: Right())
+    refined, why = demo.query_refined(None, ep)
+    assert why is None and refined.shape == ep.prior.shape
+
+
+def test_main_flight_crash_is_1(small_demo, monkeypatch, tmp_path, capsys):
+    """The real ``fly_live`` with a launcher that 'starts' and a drone whose flight raises: exit 1."""
+    import services.maptools as maptools
+    import sim.drone
+    from services.launcher import Launcher
+
+    ep = small_demo
+
+    class CrashingDrone:
+        def __init__(self, cfg, city=None, episode=None):
+            self.counters = {"frames": 7, "paths": 1, "tiles": 2}
+            self.trajectory = [(ep.start[0], ep.start[1], 0.0)]
+            self.paths = []
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def fly(self):
+            raise RuntimeError("boom in the flight")
+
+    monkeypatch.setattr(Launcher, "start", lambda self: None)
+    monkeypatch.setattr(sim.drone, "LiveDrone", CrashingDrone)
+    monkeypatch.setattr(maptools, "query_map", lambda *a, **k: type("M", (), {"heights": ep.prior.copy()})())
+    rc = demo.main(["--out", str(tmp_path), "--model", str(demo.DEFAULT_MODEL)])
+    assert rc == 1
+    summary = json.loads((tmp_path / "demo.json").read_text())
+    assert summary["outcome"] == "error" and "boom in the flight" in summary["reason"]
+    assert summary["counters"]["frames"] == 7 and summary["map_queried"] is True
+    assert (tmp_path / "demo.png").is_file()
+    assert "RuntimeError: boom in the flight" in capsys.readouterr().err
