@@ -17,6 +17,20 @@ prior, start and goal). Output, in ``--out``:
   altitude, episodes, success, collisions, timeouts, no_path`` (plus ``success_rate``, the mean map
   error near the track ``map_l1_m`` and the prior's ``prior_l1_m`` there).
 
+With ``--live`` the methods fly through the real services instead (:mod:`sim.live`: a Zenoh router,
+the SLAM service, the mapper with the method's ONNX model and the planner as processes, and the
+simulated drone :class:`sim.drone.LiveDrone` at ``--live-rate-hz`` in real time), on the same
+episodes; their rows are named ``vgf_rgb (live)`` and use the SLAM service's keypoints. Only
+:data:`sim.live.LIVE_METHODS` fly live. ``--with-inprocess`` also flies the methods in-process first
+(use ``--keypoints slam`` for the same keypoint source), and ``table3.md`` then compares the two per
+altitude. A live run writes each episode to ``episodes.live.jsonl`` as soon as it is flown, and
+SIGTERM ends it after the current episode with every output written for the episodes flown.
+
+::
+
+    python -m sim.navigate --styles sprawl_blocks --altitudes 20 --episodes 2 --cities 1 \
+        --methods vgf_rgb --keypoints slam --live --with-inprocess --out runs/live_small
+
 The learned methods need the shipped ONNX models (``models/*.onnx``; ``--model-rgb`` / ``--model-rgbd``
 pick files); a method whose model is missing is skipped with a warning and listed in
 ``config.skipped``.
@@ -30,7 +44,9 @@ import dataclasses
 import json
 import logging
 import os
+import signal
 import sys
+import threading
 import time
 from collections import defaultdict
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -41,6 +57,7 @@ from services.mapper.fusion import BLENDS, FusionParams
 from services.planner.costmap import CostmapConfig
 from sim import city as simcity
 from sim import episodes as E
+from sim import live as L
 
 DEFAULT_FUSION = FusionParams()
 
@@ -101,6 +118,7 @@ def run_task(task: tuple[str, int, float, int], methods: list[str], opts: dict) 
             seed,
             alt,
             disturb_share=opts["disturb"],
+            dist_m=opts.get("dist_m"),
             standoff_m=opts["standoff"],
             costmap=opts["costmap"],
         )
@@ -170,8 +188,11 @@ def aggregate(ep_rows: list[dict], methods: list[str]) -> list[dict]:
     return out
 
 
-def markdown(rows: list[dict], methods: list[str], styles: list[str]) -> str:
-    """Table 3: success rate (%) and episodes per method, per style, outdoor pooled and indoor."""
+def markdown(
+    rows: list[dict], methods: list[str], styles: list[str], keypoints: dict[str, str] | None = None
+) -> str:
+    """Table 3: success rate (%) and episodes per method, per style, outdoor pooled and indoor; with
+    ``keypoints`` (method -> where its keypoints come from) a column that says so."""
     by = {(r["method"], r["style"], str(r["altitude"])): r for r in rows}
     outdoor = [s for s in styles if s not in simcity.INDOOR_STYLES]
     alts = sorted({r["altitude"] for r in rows if r["style"] == "outdoor" and r["altitude"] != "10-30"})
@@ -186,8 +207,9 @@ def markdown(rows: list[dict], methods: list[str], styles: list[str]) -> str:
             p = pooled.setdefault(k, [0, 0])
             p[0] += r["success"]
             p[1] += r["episodes"]
-    head = "| method | " + " | ".join(c[2] for c in cols) + " |"
-    lines = [head, "|" + "---|" * (len(cols) + 1)]
+    kcol = ["keypoints"] if keypoints else []
+    head = "| method | " + " | ".join(kcol + [c[2] for c in cols]) + " |"
+    lines = [head, "|" + "---|" * (len(cols) + 1 + len(kcol))]
     for m in methods:
         cells = []
         for style, alt, _ in cols:
@@ -197,6 +219,8 @@ def markdown(rows: list[dict], methods: list[str], styles: list[str]) -> str:
                 r = by.get((m, style, alt))
                 s, n = (r["success"], r["episodes"]) if r else (0, 0)
             cells.append(f"{100.0 * s / n:.0f}% (n={n})" if n else "-")
+        if keypoints:
+            cells.insert(0, keypoints.get(m, ""))
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -211,6 +235,100 @@ def write_csv(path: Path, rows: list[dict]) -> None:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
         w.writerows(rows)
+
+
+# --- live ------------------------------------------------------------------------------------------------
+
+
+def run_live(args, tasks, methods: list[str], opts: dict, out: Path) -> tuple[list[dict], dict]:
+    """Fly ``tasks`` live with every method (:func:`sim.live.fly_live`); returns the rows and a summary
+    for the JSON config. Rows are appended to ``<out>/episodes.live.jsonl`` as they come; SIGTERM or
+    Ctrl-C ends the run after the current episode."""
+    episodes, rows = [], []
+    for style, city_seed, alt, seed in tasks:
+        city = _get_city(style, city_seed, opts["size_m"])
+        try:
+            episodes.append(
+                E.make_episode(
+                    city,
+                    seed,
+                    alt,
+                    disturb_share=opts["disturb"],
+                    dist_m=opts.get("dist_m"),
+                    standoff_m=opts["standoff"],
+                    costmap=opts["costmap"],
+                )
+            )
+        except E.EpisodeError as e:
+            log.warning("skipping %s: %s", (style, city_seed, alt, seed), e)
+            rows += [
+                {
+                    "method": L.live_name(m),
+                    "style": style,
+                    "altitude": alt,
+                    "seed": seed,
+                    "city_seed": city_seed,
+                    "outcome": "skipped",
+                    "reason": str(e),
+                }
+                for m in methods
+            ]
+    stop = threading.Event()
+
+    def on_signal(signum, frame) -> None:
+        if stop.is_set() and signum == signal.SIGINT:
+            raise KeyboardInterrupt  # a second Ctrl-C: now
+        log.warning("signal %d: the live run ends after the current episode", signum)
+        stop.set()
+
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    jsonl = out / "episodes.live.jsonl"
+    info: dict = {"methods": [L.live_name(m) for m in methods], "rate_hz": args.live_rate_hz}
+    try:
+        with open(jsonl, "a") as f:
+
+            def on_row(row: dict) -> None:
+                f.write(json.dumps(row, default=float) + "\n")
+                f.flush()
+
+            for m in methods:
+                if stop.is_set():
+                    break
+                cfg = L.LiveConfig(
+                    method=m,
+                    model=(opts.get("model_rgbd") if m == "vgf_rgbd" else opts.get("model_rgb")) or "",
+                    models_dir=opts["models_dir"],
+                    out_dir=str(out / "live"),
+                    rate_hz=args.live_rate_hz,
+                    costmap=opts["costmap"],
+                    standoff_m=opts["standoff"],
+                    fusion=opts["fusion"],
+                    wait_s=args.live_wait_s,
+                    no_path_frames=args.live_no_path_frames,
+                )
+                got = L.fly_live(
+                    episodes,
+                    lambda ep: _get_city(ep.style, ep.city_seed, opts["size_m"]),
+                    cfg,
+                    on_row=on_row,
+                    stop=stop,
+                )
+                rows += got
+                info.setdefault("flown", {})[L.live_name(m)] = len(got)
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+    info.update(
+        episodes=len(episodes),
+        stopped_early=stop.is_set(),
+        logs=str(out / "live" / "logs"),
+        keypoints=L.KEYPOINTS,
+    )
+    if stop.is_set():
+        log.warning("live run stopped early: %s", info.get("flown"))
+    return rows, info
 
 
 # --- CLI -------------------------------------------------------------------------------------------------
@@ -264,6 +382,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", nargs="+", default=list(E.METHODS), choices=E.METHODS)
     p.add_argument("--disturb", type=float, default=0.3, help="target share of wrong prior cells")
     p.add_argument("--size-m", type=float, default=None, help="side of the outdoor cities (default 1024 m)")
+    p.add_argument(
+        "--dist-m",
+        nargs=2,
+        type=float,
+        default=None,
+        metavar=("LO", "HI"),
+        help="start-goal distance of the episodes, metres (default 120-240 outdoors, 8-20 indoors)",
+    )
     p.add_argument(
         "--keypoints",
         choices=("sim", "slam"),
@@ -329,7 +455,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--models-dir", default="models")
     p.add_argument("--model-rgb", default=None, help="ONNX file for vgf_rgb (default: found in --models-dir)")
     p.add_argument("--model-rgbd", default=None, help="ONNX file for vgf_rgbd")
-    p.add_argument("--workers", type=int, default=1, help="worker processes")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (in-process episodes)")
+    p.add_argument(
+        "--live",
+        action="store_true",
+        help="fly the methods through the real services over Zenoh with the simulated drone (sim.live; "
+        f"methods {', '.join(L.LIVE_METHODS)}; SLAM service keypoints; real time)",
+    )
+    p.add_argument(
+        "--with-inprocess",
+        action="store_true",
+        help="with --live: also fly the same methods in-process first (same episodes), and compare",
+    )
+    p.add_argument("--live-rate-hz", type=float, default=10.0, help="frames per second of the live drone")
+    p.add_argument(
+        "--live-wait-s", type=float, default=60.0, help="how long the live drone waits for services, path"
+    )
+    p.add_argument(
+        "--live-no-path-frames",
+        type=int,
+        default=L.LiveConfig.no_path_frames,
+        help="stop a live flight as no_path after this many frames on a no-path plan (0 = never)",
+    )
     p.add_argument("--out", default="runs/table3", help="folder for table3.md, table3.csv, episodes.csv")
     p.add_argument("--json", default=None, metavar="PATH", help="also write {rows, config} JSON here")
     p.add_argument(
@@ -390,6 +537,20 @@ def main(argv: list[str] | None = None) -> int:
                 skipped[m] = str(e)
                 continue
         methods.append(m)
+    if args.live:
+        bad = [m for m in methods if m not in L.LIVE_METHODS]
+        if bad:
+            print(f"--live: {bad} do not fly live; choose from {list(L.LIVE_METHODS)}", file=sys.stderr)
+            return 2
+        if args.with_inprocess and args.keypoints != "slam":
+            log.warning("--live flies with the SLAM service's keypoints; --keypoints slam would match them")
+    if args.dist_m is not None:
+        opts["dist_m"] = tuple(args.dist_m)
+    inproc = methods if (not args.live or args.with_inprocess) else []
+    lives = list(methods) if args.live else []
+    all_methods = inproc + [L.live_name(m) for m in lives]
+    keypoints_of = {m: f"{args.keypoints} (in-process)" for m in inproc}
+    keypoints_of.update({L.live_name(m): L.KEYPOINTS for m in lives})
     tasks = plan_tasks(
         args.styles,
         args.altitudes,
@@ -398,33 +559,48 @@ def main(argv: list[str] | None = None) -> int:
         indoor=False,
         city_seed_base=args.city_seed_base,
     )
-    log.info("%d episodes x %d methods (%s)", len(tasks), len(methods), ", ".join(methods))
+    log.info("%d episodes x %d methods (%s)", len(tasks), len(all_methods), ", ".join(all_methods) or "none")
     t0 = time.perf_counter()
     ep_rows: list[dict] = []
     done = 0
-    if args.workers > 1:
+    if inproc and args.workers > 1:
         with ProcessPoolExecutor(args.workers) as ex:
-            futs = [ex.submit(run_task, t, methods, opts) for t in tasks]
+            futs = [ex.submit(run_task, t, inproc, opts) for t in tasks]
             for f in as_completed(futs):
                 ep_rows.extend(f.result())
                 done += 1
                 log.info("%d/%d episodes (%.0f s)", done, len(tasks), time.perf_counter() - t0)
-    else:
+    elif inproc:
         for t in tasks:
-            ep_rows.extend(run_task(t, methods, opts))
+            ep_rows.extend(run_task(t, inproc, opts))
             done += 1
             log.info(
                 "%d/%d episodes (%.0f s) %s",
                 done,
                 len(tasks),
                 time.perf_counter() - t0,
-                " ".join(f"{r['method']}={r['outcome']}" for r in ep_rows[-len(methods) :]),
+                " ".join(f"{r['method']}={r['outcome']}" for r in ep_rows[-len(inproc) :]),
             )
-    ep_rows.sort(key=lambda r: (r["style"], r["altitude"], r["seed"], methods.index(r["method"])))
-    rows = aggregate(ep_rows, methods)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    md = markdown(rows, methods, args.styles)
+    live_info: dict = {}
+    if lives:
+        t_live = time.perf_counter()
+        live_rows, live_info = run_live(args, tasks, lives, opts, out)
+        ep_rows.extend(live_rows)
+        live_info["wall_s"] = round(time.perf_counter() - t_live, 1)
+    ep_rows.sort(key=lambda r: (r["style"], r["altitude"], r["seed"], all_methods.index(r["method"])))
+    rows = aggregate(ep_rows, all_methods)
+    md = markdown(rows, all_methods, args.styles, keypoints=keypoints_of if lives else None)
+    if lives and inproc:
+        md += (
+            "\nThe same episodes in-process and live (successes; a live row pairs with the in-process row "
+            "of its method):\n\n"
+            + L.compare_markdown(
+                [r for r in ep_rows if r["method"] in inproc],
+                [r for r in ep_rows if r["method"] not in inproc],
+            )
+        )
     config = {
         "styles": args.styles,
         "altitudes": args.altitudes,
@@ -452,10 +628,12 @@ def main(argv: list[str] | None = None) -> int:
             )
         },
         "costmap": costmap,
-        "methods": methods,
+        "methods": all_methods,
         "skipped": skipped,
+        "dist_m": list(args.dist_m) if args.dist_m else None,
+        "live": live_info or None,
         "models": {m: str(getattr(_METHODS.get(m), "path", "")) for m in methods if m in E.LEARNED},
-        "run": asdict(E.RunConfig(keypoints=args.keypoints, sub=args.sub)),
+        "run": asdict(E.RunConfig(keypoints=args.keypoints, sub=args.sub)) if inproc else None,
         "quick": bool(args.quick),
         "wall_s": round(time.perf_counter() - t0, 1),
         "command": " ".join(["python -m sim.navigate", *(argv or sys.argv[1:])]),
@@ -463,7 +641,9 @@ def main(argv: list[str] | None = None) -> int:
     }
     (out / "table3.md").write_text(
         f"Navigation success (Table 3), disturbed share {args.disturb:.0%}, {args.episodes} episodes "
-        f"per style and altitude.\n\n{md}"
+        f"per style and altitude"
+        + ("; `(live)` rows flew through the services over Zenoh (SLAM service keypoints)" if lives else "")
+        + f".\n\n{md}"
     )
     write_csv(out / "table3.csv", rows)
     write_csv(out / "episodes.csv", ep_rows)
