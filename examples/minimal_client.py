@@ -1,8 +1,9 @@
 """A minimal VGF client written from proto/README.md alone: eclipse-zenoh, msgpack and numpy (cv2 optional).
 
-It joins a router, publishes a flat prior map and a stream of camera Frames for one drone, and prints
-every height-map tile the mapper sends back on ``vgf/<drone>/map/update``. Nothing from this project
-is imported: this is what a client in any language has to do.
+It joins a router, publishes a flat prior map (reliably, re-sent until the mapper's ``MapInfo`` names its
+``prior_id``) and a stream of camera Frames for one drone, and prints every height-map tile the mapper
+sends back on ``vgf/<drone>/map/update``. Nothing from this project is imported: this is what a client
+in any language has to do.
 
     python examples/minimal_client.py --connect tcp/127.0.0.1:7447 --drone d1 --frames 20
 
@@ -21,7 +22,8 @@ import msgpack
 import numpy as np
 import zenoh
 
-VERSION = 1  # proto/README.md: schema version
+VERSION = 2  # proto/README.md: schema version
+PRIOR_ID = 4242  # any int the client picks for this prior (section Delivery)
 
 
 def array(a: np.ndarray) -> dict:
@@ -102,9 +104,26 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
 
+    confirmed = [False]
+
+    def on_info(sample: zenoh.Sample) -> None:
+        try:
+            m = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+        except Exception:  # noqa: BLE001
+            bad[0] += 1
+            return
+        if m.get("type") == "MapInfo" and m.get("state") == "mapping" and m.get("prior_id") == PRIOR_ID:
+            confirmed[0] = True
+
     sub = session.declare_subscriber(f"vgf/{d}/map/update", on_tile)
-    pub_frame = session.declare_publisher(f"vgf/{d}/camera/frame")
-    pub_prior = session.declare_publisher(f"vgf/{d}/map/prior")
+    sub_info = session.declare_subscriber(f"vgf/{d}/map/info", on_info)
+    # frames may be dropped under congestion; state (the prior) is put with BLOCK (proto/README.md)
+    pub_frame = session.declare_publisher(
+        f"vgf/{d}/camera/frame", congestion_control=zenoh.CongestionControl.DROP
+    )
+    pub_prior = session.declare_publisher(
+        f"vgf/{d}/map/prior", congestion_control=zenoh.CongestionControl.BLOCK
+    )
     # samples put before a subscriber matches are lost (proto/README.md section 1): wait for the services
     deadline = time.monotonic() + args.wait_s
     while not (pub_frame.matching_status.matching and pub_prior.matching_status.matching):
@@ -117,19 +136,31 @@ def main(argv: list[str] | None = None) -> int:
     # a flat 128 m x 128 m prior at 2 m per cell, one 12 m block in it
     heights = np.zeros((64, 64), np.float32)
     heights[30:36, 40:46] = 12.0
-    pub_prior.put(
-        message(
-            "HeightMap",
-            drone_id=d,
-            version=0,
-            x0=0.0,
-            y0=0.0,
-            res=2.0,
-            stamp=time.time(),
-            heights=array(heights),
-            confidence=array(np.ones_like(heights)),
-        )
+    prior = message(
+        "HeightMap",
+        drone_id=d,
+        version=0,
+        x0=0.0,
+        y0=0.0,
+        res=2.0,
+        stamp=time.time(),
+        heights=array(heights),
+        confidence=array(np.ones_like(heights)),
+        prior_id=PRIOR_ID,
     )
+    deadline = time.monotonic() + args.wait_s
+    priors_sent = 0
+    while not confirmed[0]:  # re-send until the mapper says it holds this prior
+        if time.monotonic() > deadline:
+            print("the mapper never confirmed the prior", file=sys.stderr)
+            session.close()
+            return 1
+        pub_prior.put(prior)
+        priors_sent += 1
+        for _ in range(10):
+            if confirmed[0]:
+                break
+            time.sleep(0.1)
 
     rng = np.random.default_rng(0)
     texture = (rng.uniform(0, 255, (28, 28, 3))).astype(np.uint8)
@@ -153,11 +184,13 @@ def main(argv: list[str] | None = None) -> int:
     while len(tiles) < args.min_tiles and time.monotonic() < deadline:
         time.sleep(0.1)
     sub.undeclare()
+    sub_info.undeclare()
     session.close()
     print(
         json.dumps(
             {
                 "frames": args.frames,
+                "priors_sent": priors_sent,
                 "tiles": len(tiles),
                 "bad": bad[0],
                 "versions": [t["version"] for t in tiles],

@@ -327,9 +327,9 @@ class HeightMap(Message):
     prior_id: int | None = None
     """As a prior: the client's id of this prior (same id again is ignored, a new id replaces the map);
     absent = the content decides. In a mapper reply: the id of the prior the map started from."""
-    epoch: int = 0
+    epoch: int | None = None
     """In a mapper reply: the mapper's epoch (grows at every mapper start); with ``version`` it orders
-    maps across mapper restarts. Clients leave it 0 in a prior."""
+    maps across mapper restarts. Absent in a client's prior."""
 
     SCHEMA: ClassVar[dict[str, Spec]] = {
         "drone_id": _DRONE,
@@ -341,7 +341,7 @@ class HeightMap(Message):
         "heights": _HEIGHTS,
         "confidence": _CONF,
         "prior_id": Opt(Int(0)),
-        "epoch": _EPOCH,
+        "epoch": Opt(_EPOCH),
     }
 
     def _check(self) -> None:

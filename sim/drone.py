@@ -26,7 +26,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from services.runtime.delivery import Unconfirmed
 from sim.render import camera_pose
+
+
+def prior_id_of(prior: np.ndarray) -> int:
+    """A stable ``prior_id`` for a prior raster: the same content always gets the same id (a restarted
+    drone sending the same prior keeps the mapper's refined map), other content another one."""
+    import hashlib
+
+    h = hashlib.blake2b(np.ascontiguousarray(prior, dtype=np.float32).tobytes(), digest_size=8).digest()
+    return int.from_bytes(h, "little") >> 1
 
 
 def wrap_angle(a: float) -> float:
@@ -214,9 +224,10 @@ class LiveDroneConfig:
     """Stop after this many frames; 0 = the episode's step budget."""
     wait_s: float = 30.0
     """How long to wait for the services (subscribers) and for the first path."""
-    resend_s: float = 5.0
-    """Re-send the goal (and the prior, which the mapper ignores when unchanged) this often while no path
-    arrives, and whenever a planner or mapper instance (re)appears."""
+    resend_s: float = 1.0
+    """Re-send the prior until the mapper confirms it (a MapInfo naming its prior_id) and the goal until
+    the planner does (a Path naming its goal_id), this often; both again whenever a planner or mapper
+    instance (re)appears, and the prior whenever the mapper says it has no map for the drone."""
 
 
 class LiveDrone:
@@ -247,20 +258,30 @@ class LiveDrone:
             "frames": 0,
             "paths": 0,
             "paths_no_path": 0,
+            "paths_unchanged": 0,
             "tiles": 0,
+            "map_infos": 0,
             "bad_messages": 0,
             "goals_sent": 0,
             "priors_sent": 0,
             "overruns": 0,
         }
+        self.session_id = int(time.time() * 1000)
+        """This flight's drone session id (Frame.session): a restarted drone is a new epoch at once."""
+        self.prior_id = prior_id_of(self.episode.prior)
+        self.goal_id = 1
+        self.pending = Unconfirmed(cfg.resend_s)
+        """The prior and the goal until the mapper and the planner confirm them."""
+        self.confirmed: dict[str, float] = {}
+        """name -> time.monotonic() of the first confirmation (prior, goal)."""
         self.paths: list[np.ndarray] = []
         self.trajectory: list[tuple[float, float, float]] = [self.body.pose()]
         self.frame_log: list[tuple[int, float, tuple[float, float, float]]] = []
         """(seq, stamp, pose) of every published frame."""
-        self.path_log: list[tuple[float, int, int, str]] = []
-        """(arrival time, plan_seq, map_version, status) of every Path."""
-        self.tile_log: list[tuple[float, int, float, tuple[int, int, int, int]]] = []
-        """(arrival time, version, stamp, (row0, col0, h, w)) of every map tile."""
+        self.path_log: list[tuple[float, int, int, str, int | None, float | None]] = []
+        """(arrival time, plan_seq, map_version, status, frame_seq, frame_stamp) of every Path."""
+        self.tile_log: list[tuple[float, int, float, tuple[int, int, int, int], int | None]] = []
+        """(arrival time, version, stamp, (row0, col0, h, w), frame_seq) of every map tile."""
         import threading
 
         self._lock = threading.Lock()
@@ -273,8 +294,9 @@ class LiveDrone:
     def open(self) -> None:
         import zenoh
 
-        from proto import HeightMapTile, Path, keys
+        from proto import HeightMapTile, MapInfo, Path, keys
         from services.runtime.config import RuntimeConfig, open_session
+        from services.runtime.delivery import declare_publisher
 
         d = self.cfg.drone
         rc = RuntimeConfig(
@@ -286,10 +308,10 @@ class LiveDrone:
         )
         self.session = open_session(rc)
         s = self.session
-        self.pub_frame = s.declare_publisher(keys.frame_key(d))
-        self.pub_pose = s.declare_publisher(keys.pose_key(d))
-        self.pub_prior = s.declare_publisher(keys.prior_key(d))
-        self.pub_goal = s.declare_publisher(keys.goal_key(d))
+        self.pub_frame = declare_publisher(s, keys.frame_key(d))  # droppable: the newest frame counts
+        self.pub_pose = declare_publisher(s, keys.pose_key(d))
+        self.pub_prior = declare_publisher(s, keys.prior_key(d))  # state: reliable, BLOCK
+        self.pub_goal = declare_publisher(s, keys.goal_key(d))
 
         def on_path(sample: zenoh.Sample) -> None:
             from proto import ProtoError, decode
@@ -302,11 +324,19 @@ class LiveDrone:
             if msg.drone_id != d:
                 self.counters["bad_messages"] += 1
                 return
+            now = time.time()
+            if msg.goal_id == self.goal_id and self.pending.confirm("goal"):
+                self.confirmed.setdefault("goal", time.monotonic())
             with self._lock:
                 self.counters["paths"] += 1
+                self.path_log.append(
+                    (now, msg.plan_seq, msg.map_version, msg.status, msg.frame_seq, msg.frame_stamp)
+                )
+                if msg.status == "unchanged":  # the plan being flown still holds
+                    self.counters["paths_unchanged"] += 1
+                    return
                 if msg.status != "ok":
                     self.counters["paths_no_path"] += 1
-                self.path_log.append((time.time(), msg.plan_seq, msg.map_version, msg.status))
                 self._latest_path = msg
 
         def on_tile(sample: zenoh.Sample) -> None:
@@ -320,7 +350,24 @@ class LiveDrone:
             with self._lock:
                 self.counters["tiles"] += 1
                 h, w = msg.heights.shape
-                self.tile_log.append((time.time(), msg.version, msg.stamp, (msg.row0, msg.col0, h, w)))
+                self.tile_log.append(
+                    (time.time(), msg.version, msg.stamp, (msg.row0, msg.col0, h, w), msg.frame_seq)
+                )
+
+        def on_info(sample: zenoh.Sample) -> None:
+            from proto import ProtoError, decode
+
+            try:
+                msg = decode(sample.payload.to_bytes(), MapInfo)
+            except ProtoError:
+                self.counters["bad_messages"] += 1
+                return
+            self.counters["map_infos"] += 1
+            if msg.state == "mapping" and msg.prior_id == self.prior_id:
+                if self.pending.confirm("prior"):
+                    self.confirmed.setdefault("prior", time.monotonic())
+            elif "prior" not in self.pending.pending():
+                self.send_prior()  # the mapper holds another map, or none: send ours (again)
 
         def on_alive(sample: zenoh.Sample) -> None:
             if sample.kind == zenoh.SampleKind.PUT:
@@ -329,6 +376,7 @@ class LiveDrone:
         self._subs = [
             s.declare_subscriber(keys.path_key(d), on_path),
             s.declare_subscriber(keys.update_key(d), on_tile),
+            s.declare_subscriber(keys.info_key(d), on_info),
             s.liveliness().declare_subscriber("vgf/alive/planner/**", on_alive, history=False),
             s.liveliness().declare_subscriber("vgf/alive/mapper/**", on_alive, history=False),
         ]
@@ -371,25 +419,47 @@ class LiveDrone:
             res=ep.res,
             heights=ep.prior.astype(np.float32),
             confidence=np.ones_like(ep.prior, np.float32),
+            prior_id=self.prior_id,
         )
 
-    def send_prior_and_goal(self) -> None:
+    def send_prior(self) -> None:
+        """Put the prior, and keep re-sending it until the mapper confirms it."""
+        from proto import encode
+
+        data = encode(self.prior_message())
+
+        def put() -> None:
+            self.pub_prior.put(data)
+            self.counters["priors_sent"] += 1
+
+        self.pending.send("prior", put)
+
+    def send_goal(self) -> None:
+        """Put the goal, and keep re-sending it until a Path names it."""
         from proto import Goal, encode
 
         ep = self.episode
-        self.pub_prior.put(encode(self.prior_message()))
-        self.counters["priors_sent"] += 1
-        self.publish_pose(0)
-        self.pub_goal.put(
-            encode(Goal(drone_id=self.cfg.drone, goal_id=1, x=ep.goal[0], y=ep.goal[1], z=ep.altitude))
+        data = encode(
+            Goal(drone_id=self.cfg.drone, goal_id=self.goal_id, x=ep.goal[0], y=ep.goal[1], z=ep.altitude)
         )
-        self.counters["goals_sent"] += 1
+
+        def put() -> None:
+            self.pub_goal.put(data)
+            self.counters["goals_sent"] += 1
+
+        self.pending.send("goal", put)
+
+    def send_prior_and_goal(self) -> None:
+        self.send_prior()
+        self.publish_pose(0)
+        self.send_goal()
 
     def publish_pose(self, seq: int) -> None:
         from proto import Pose, encode
 
         b = self.body
-        self.pub_pose.put(encode(Pose(drone_id=self.cfg.drone, seq=seq, x=b.x, y=b.y, z=b.z, yaw=b.yaw)))
+        msg = Pose(drone_id=self.cfg.drone, seq=seq, x=b.x, y=b.y, z=b.z, yaw=b.yaw, session=self.session_id)
+        self.pub_pose.put(encode(msg))
 
     def publish_frame(self, seq: int) -> float:
         """Render and publish one frame at the body's camera pose; returns its stamp."""
@@ -410,6 +480,7 @@ class LiveDrone:
             world_T_camera=T.astype(np.float64),
             depth=depth.astype(np.float32) if self.cfg.send_depth else None,
             drone_pose=np.array([self.body.x, self.body.y, self.body.z, self.body.yaw], np.float64),
+            session=self.session_id,
         )
         self.pub_frame.put(encode(msg))
         self.counters["frames"] += 1
@@ -432,7 +503,6 @@ class LiveDrone:
         if not self.wait_services():
             return self._result("no_services", "no subscriber for frames / priors / goals", 0.0)
         self.send_prior_and_goal()
-        last_send = time.monotonic()
         budget = self.cfg.max_frames or int(2.5 * ep.shortest_m / self.kin.step_m) + 200
         period = 1.0 / self.cfg.rate_hz
         flown = 0.0
@@ -440,23 +510,17 @@ class LiveDrone:
         have_path = False
         t_first = time.monotonic()
         next_t = time.monotonic()
-        resend_at: list[float] = []
         seq = 0
         while seq < budget:
             if stop is not None and stop.is_set():
                 outcome, reason = "stopped", "asked to stop"
                 break
-            now = time.monotonic()
             if self._reappeared.is_set():
-                # a service instance (re)appeared: its token comes before its subscriptions, so send
-                # now and a few times more while its routes come up
+                # a service instance (re)appeared: send the prior and the goal again, until confirmed
+                # (its token comes before its subscriptions: the re-sends cover the gap)
                 self._reappeared.clear()
-                resend_at = [now, now + 0.5, now + 1.5, now + 3.0]
-            if (resend_at and now >= resend_at[0]) or (not have_path and now - last_send > self.cfg.resend_s):
-                while resend_at and now >= resend_at[0]:
-                    resend_at.pop(0)
                 self.send_prior_and_goal()
-                last_send = now
+            self.pending.tick()
             with self._lock:
                 msg = self._latest_path
                 self._latest_path = None
@@ -518,6 +582,8 @@ class LiveDrone:
             "flown_m": flown,
             "shortest_m": self.episode.shortest_m,
             "counters": dict(self.counters),
+            "unconfirmed": self.pending.pending(),
+            "resends": self.pending.resends,
         }
 
 

@@ -272,7 +272,7 @@ class PlannerNode:
         for reply in replies:
             if isinstance(reply, HeightMap) and reply.drone_id == drone_id:
                 core.set_map(reply)
-                tr.map_epoch, tr.map_version = reply.epoch, reply.version
+                tr.map_epoch, tr.map_version = reply.epoch or 0, reply.version
                 self.bus.count("maps_recovered")
                 self.bus.log.info(
                     "map of %s (epoch %d, version %d) from map/height", drone_id, reply.epoch, reply.version

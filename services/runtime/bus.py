@@ -95,9 +95,9 @@ class BaseBus:
 
         ``msg_type=None`` hands the raw payload bytes to the handler; ``msg_type=Message`` accepts any
         type. ``latest_only`` keeps only the newest ``queue`` (default 1) samples, dropping older ones
-        (counted as ``dropped`` and ``superseded``); otherwise a FIFO of ``queue`` (default 256) samples, dropping new
-        ones while full (counted as ``dropped`` and logged). ``per_key`` (default: when ``key`` has a
-        wildcard) gives every concrete key (drone) its own queue.
+        (counted as ``dropped`` and ``superseded``); otherwise a FIFO of ``queue`` (default 256)
+        samples, dropping new ones while full (counted as ``dropped`` and logged). ``per_key``
+        (default: when ``key`` has a wildcard) gives every concrete key (drone) its own queue.
         """
         raise NotImplementedError
 

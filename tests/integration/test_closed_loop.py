@@ -70,7 +70,12 @@ def test_end_to_end_episode_and_the_map_tools(stack, short_episode, tmp_path, ca
     svc = counters(stack)
     assert svc["slam"]["keypoints_published"] > 0
     assert svc["mapper"]["processed"] >= c["tiles"] // 2
-    assert svc["planner"]["tiles_applied"] >= 1 and svc["planner"]["plans_published"] == c["paths"]
+    p = svc["planner"]
+    sent = p["plans_published"] + p.get("unchanged_published", 0)
+    assert p["tiles_applied"] >= 1 and c["paths"] <= sent <= c["paths"] + 3  # the last may be in flight
+    # nothing lost: the prior and the goal were confirmed, and every tile got an answer from the planner
+    assert result["unconfirmed"] == [] and c["paths_unchanged"] >= 1
+    assert svc["mapper"]["priors"] >= 1 and svc["mapper"].get("priors_replaced", 0) == 0
     # vgf map get: the whole map, as a picture, numbers and GeoTIFF
     png, npz, tif = tmp_path / "m.png", tmp_path / "m.npz", tmp_path / "m.tif"
     rc = maptools.main_map(

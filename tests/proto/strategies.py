@@ -127,7 +127,7 @@ def height_maps(draw) -> HeightMap:
         heights=draw(f32((h, w), nan=True, lo=-1000.0)),
         confidence=draw(f32((h, w), lo=0.0, hi=1.0)),
         prior_id=draw(sessions),
-        epoch=draw(seqs),
+        epoch=draw(st.none() | seqs),
     )
 
 
