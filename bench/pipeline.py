@@ -1,23 +1,29 @@
-"""Pipeline benchmark: frame-to-path latency with every service as its own process, frames at 10 Hz.
+"""Pipeline benchmark: every frame measured, with every service as its own process, frames at 10 Hz.
 
     python bench/pipeline.py [--quick] [--json PATH] [--frames N (240)] [--rate-hz 10] [--model PATH]
 
 The launcher starts a Zenoh router, SLAM, the mapper (``models/vgfnet_lite.onnx``, or a pass-through
 stand-in model when it is missing: then the model's own time is left out) and the planner on a free
 localhost port. A simulated drone flies a straight line through a test-style city and publishes one
-rendered JPEG frame and one pose every ``1 / rate`` seconds, moving exactly one map cell (2 m) per
-frame, so that the window footprint of every frame, and so the tile the mapper makes from it, is
-unique. The drone has a goal; the planner replans on every tile and pose.
+rendered JPEG frame and one pose every ``1 / rate`` seconds, one map cell (2 m) per frame. The drone
+has a goal, so the planner answers every tile.
 
-For each frame ``f`` that became a tile of version ``v`` (matched by the tile's cells), the latency is
-the arrival of the first Path with ``map_version >= v`` minus the frame's capture stamp: camera ->
-SLAM keypoints -> mapper pairing and model -> tile -> planner repair -> path, all over Zenoh.
-``frames_dropped`` counts the frames that never became a tile (the mapper and SLAM keep only the
-newest work when they fall behind).
+Provenance ties every output to its frame: SLAM's Keypoints carry the frame's ``seq`` and ``stamp``, the
+mapper's tile carries the ``frame_seq`` / ``frame_stamp`` of the moment that made it (an empty tile
+when the moment changed no cell), and the planner answers every tile with a Path (a new plan, or
+``"unchanged"``) carrying the same. For each frame the bench records the arrival of its keypoints, its
+tile and its path, so ``frame -> keypoints``, ``frame -> tile`` and ``frame -> path`` latencies are
+measured for every frame that made it through; every other frame is accounted for with a reason:
 
-JSON keys: ``frame_to_path_p50_ms``, ``frame_to_path_p95_ms``, ``frames_dropped``, plus
-``frames``, ``frames_matched``, ``rate_hz``, ``achieved_rate_hz``, ``model``, and the services' own
-figures (``mapper_frame_to_tile_p50_ms``, ``planner_replan_ms``) from their status queries.
+* ``no_keypoints``: SLAM never answered it (superseded in SLAM's latest-only queue, or rejected);
+* ``superseded``: keypoints arrived but the mapper used a newer pair instead (it keeps up with the
+  present when it falls behind);
+* ``no_path``: a tile came but no Path named the frame.
+
+JSON keys: ``frames``, ``frames_measured``, ``frames_measured_share``, ``accounting`` (reason -> count),
+``frame_to_keypoints_{p50,p95,max}_ms``, ``frame_to_tile_{p50,p95,max}_ms``,
+``frame_to_path_{p50,p95,max}_ms``, ``stages_p50_ms`` (SLAM, mapper, planner shares from the
+differences), ``rate_hz``, ``achieved_rate_hz``, ``model``, the services' own figures and the load.
 """
 
 from __future__ import annotations
@@ -38,7 +44,6 @@ if str(ROOT) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(ROOT))
 
 from services.launcher import Launcher, LauncherConfig  # noqa: E402
-from services.mapper.window import WindowSpec, window_footprint  # noqa: E402
 from sim import city as simcity  # noqa: E402
 from sim import episodes as E  # noqa: E402
 from sim.drone import LiveDrone, LiveDroneConfig  # noqa: E402
@@ -48,18 +53,6 @@ def free_endpoint() -> str:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
-def footprint_box(shape, origin, res, pose, spec) -> tuple[int, int, int, int] | None:
-    rows, cols, _, _ = window_footprint(shape, origin, res, pose[:2], pose[2], spec)
-    if rows.size == 0:
-        return None
-    return (
-        int(rows.min()),
-        int(cols.min()),
-        int(rows.max() - rows.min() + 1),
-        int(cols.max() - cols.min() + 1),
-    )
 
 
 def straight_line(ep: E.Episode, n: int) -> np.ndarray:
@@ -81,7 +74,67 @@ WARMUP = 20
 """Frames published before the measured ones (numba and onnxruntime warm-up, routes, the first plan)."""
 
 
-def run(frames: int, rate_hz: float, model: Path | None, log_dir: Path) -> dict:
+def _pct(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def summarize(flog, kp_arrivals: dict[int, float], tiles, paths, first_seq: int) -> dict:
+    """Per-frame accounting and latencies (milliseconds) from what the drone saw.
+
+    ``flog``: (seq, stamp, pose) of every frame sent; ``kp_arrivals``: frame seq -> first keypoints
+    arrival; ``tiles``: the drone's tile log (arrival, version, stamp, box, frame_seq); ``paths``: its
+    path log (arrival, plan_seq, map_version, status, frame_seq, frame_stamp). Frames below
+    ``first_seq`` (warm-up) are left out.
+    """
+    tile_at: dict[int, float] = {}
+    for t_arr, _v, _st, _box, fseq in tiles:
+        if fseq is not None:
+            tile_at.setdefault(fseq, t_arr)
+    path_at: dict[int, float] = {}
+    for t_arr, _ps, _mv, _status, fseq, _fst in paths:
+        if fseq is not None:
+            path_at.setdefault(fseq, t_arr)
+    lat: dict[str, list[float]] = {"keypoints": [], "tile": [], "path": []}
+    accounting = {"measured": 0, "no_keypoints": 0, "superseded": 0, "no_path": 0}
+    per_frame = []
+    for seq, stamp, _pose in flog:
+        if seq < first_seq:
+            continue
+        row = {"seq": seq}
+        for name, table in (("keypoints", kp_arrivals), ("tile", tile_at), ("path", path_at)):
+            if seq in table:
+                ms = (table[seq] - stamp) * 1e3
+                row[f"{name}_ms"] = round(ms, 2)
+                lat[name].append(ms)
+        if seq in path_at:
+            reason = "measured"
+        elif seq not in kp_arrivals:
+            reason = "no_keypoints"
+        elif seq not in tile_at:
+            reason = "superseded"
+        else:
+            reason = "no_path"
+        row["outcome"] = reason
+        accounting[reason] += 1
+        per_frame.append(row)
+    n = len(per_frame)
+    out: dict = {"frames": n, "frames_measured": accounting["measured"], "accounting": accounting}
+    out["frames_measured_share"] = accounting["measured"] / n if n else 0.0
+    for name, values in lat.items():
+        for q, tag in ((50, "p50"), (95, "p95"), (100, "max")):
+            out[f"frame_to_{name}_{tag}_ms"] = _pct(values, q)
+    both = [r for r in per_frame if "path_ms" in r and "tile_ms" in r and "keypoints_ms" in r]
+    out["stages_p50_ms"] = {
+        "frame_to_keypoints (SLAM)": _pct([r["keypoints_ms"] for r in both], 50),
+        "keypoints_to_tile (mapper)": _pct([r["tile_ms"] - r["keypoints_ms"] for r in both], 50),
+        "tile_to_path (planner)": _pct([r["path_ms"] - r["tile_ms"] for r in both], 50),
+    }
+    out["per_frame"] = per_frame
+    return out
+
+
+def run(frames: int, rate_hz: float, model: Path | None, log_dir: Path, slam_args: list[str]) -> dict:
+    from proto import Keypoints, decode, keys
     from sim.demo import stand_in_model
 
     stand_in = model is None or not model.is_file()
@@ -96,23 +149,32 @@ def run(frames: int, rate_hz: float, model: Path | None, log_dir: Path) -> dict:
         log_dir=str(log_dir),
         mapper=["--model", str(model)],
         planner=["--costmap.flight-altitude", "20"],
+        slam=list(slam_args),
     )
-    spec = WindowSpec(20, ep.res)
     with Launcher(cfg) as launcher:
         launcher.start()
         dcfg = LiveDroneConfig(drone="d1", connect=endpoint, altitude=20.0, rate_hz=rate_hz)
         with LiveDrone(dcfg, city=city, episode=ep) as drone:
+            kp_arrivals: dict[int, float] = {}
+
+            def on_kp(sample) -> None:  # type: ignore[no-untyped-def]
+                t = time.time()
+                try:
+                    kp = decode(sample.payload.to_bytes(), Keypoints)
+                except Exception:  # noqa: BLE001 - counted by the services, not the bench
+                    return
+                kp_arrivals.setdefault(kp.frame_seq, t)
+
+            kp_sub = drone.session.declare_subscriber(keys.keypoints_key("d1"), on_kp)
             if not drone.wait_services():
                 raise RuntimeError("services did not subscribe")
-            # the first plan: re-send the prior and the goal until a path comes back (a put right after the
-            # first subscriber matched can miss a second subscriber whose route is not up yet)
+            drone.send_prior_and_goal()  # re-sent below until the mapper and the planner confirm them
             deadline = time.monotonic() + 60
-            while not drone.path_log:
+            while drone.pending.pending():
                 if time.monotonic() > deadline:
-                    raise RuntimeError("no path from the planner")
-                drone.send_prior_and_goal()
-                time.sleep(2.0)
-            n_tiles0 = len(drone.tile_log)
+                    raise RuntimeError(f"not confirmed after 60 s: {drone.pending.pending()}")
+                drone.pending.tick()
+                time.sleep(0.05)
             period = 1.0 / rate_hz
             t_start = time.monotonic()
             next_t = t_start
@@ -126,52 +188,39 @@ def run(frames: int, rate_hz: float, model: Path | None, log_dir: Path) -> dict:
                     time.sleep(delay)
             achieved = (frames + WARMUP) / (time.monotonic() - t_start)
             time.sleep(3.0)  # let the last frames through
+            kp_sub.undeclare()
             svc = {st.service: st for st in launcher.status(timeout=3.0)}
-            tiles = drone.tile_log[n_tiles0:]
-            paths = list(drone.path_log)
-            flog = list(drone.frame_log)
-    # match tiles to frames by footprint
-    by_box: dict[tuple, tuple[int, float]] = {}
-    for seq, stamp, pose in flog:
-        if seq <= WARMUP:
-            continue
-        box = footprint_box(ep.true_map.shape, ep.origin, ep.res, pose, spec)
-        if box is not None:
-            by_box.setdefault(box, (seq, stamp))
-    lat, matched = [], set()
-    for t_arr, version, _stamp, box in tiles:
-        hit = by_box.get(tuple(box))
-        if hit is None:
-            continue
-        seq, f_stamp = hit
-        matched.add(seq)
-        after = [p[0] for p in paths if p[2] >= version and p[0] >= t_arr - 1e-3]
-        if after:
-            lat.append((min(after) - f_stamp) * 1e3)
-    m = svc.get("mapper")
-    p = svc.get("planner")
-    out = {
-        "frame_to_path_p50_ms": float(np.percentile(lat, 50)) if lat else float("nan"),
-        "frame_to_path_p95_ms": float(np.percentile(lat, 95)) if lat else float("nan"),
-        "frame_to_path_p90_ms": float(np.percentile(lat, 90)) if lat else float("nan"),
-        "frame_to_path_max_ms": float(np.max(lat)) if lat else float("nan"),
-        "frames_dropped": int(frames - len(matched)),
-        "frames": frames,
-        "warmup_frames": WARMUP,
-        "frames_matched": len(matched),
-        "latencies": len(lat),
-        "rate_hz": rate_hz,
-        "achieved_rate_hz": round(achieved, 2),
-        "model": "stand-in (pass-through)" if stand_in else str(model),
-        "mapper_frame_to_tile_p50_ms": (m.metrics.get("frame_to_tile_ms_p50") if m else None),
-        "mapper_step_p50_ms": (m.metrics.get("step_ms_p50") if m else None),
-        "mapper_counters": dict(m.counters) if m else {},
-        "planner_replan_ms": (p.metrics.get("d1.replan_ms") if p else None),
-        "slam_p50_ms": (svc["slam"].latency_p50_ms if "slam" in svc else None),
-        "load_avg_1min": os.getloadavg()[0],
-        "cpu_count": os.cpu_count(),
-    }
+            out = summarize(
+                list(drone.frame_log),
+                dict(kp_arrivals),
+                list(drone.tile_log),
+                list(drone.path_log),
+                WARMUP + 1,
+            )
+    m, p, sl = svc.get("mapper"), svc.get("planner"), svc.get("slam")
+    out.update(
+        {
+            "warmup_frames": WARMUP,
+            "rate_hz": rate_hz,
+            "achieved_rate_hz": round(achieved, 2),
+            "model": "stand-in (pass-through)" if stand_in else str(model),
+            "slam_args": list(slam_args),
+            "mapper_step_p50_ms": (m.metrics.get("step_ms_p50") if m else None),
+            "mapper_model_p50_ms": (m.metrics.get("model_ms_p50") if m else None),
+            "mapper_counters": dict(m.counters) if m else {},
+            "planner_counters": dict(p.counters) if p else {},
+            "slam_counters": dict(sl.counters) if sl else {},
+            "slam_core_ms_last": (sl.metrics.get("core_ms") if sl else None),
+            "slam_handler_p50_ms": (sl.latency_p50_ms if sl else None),
+            "load_avg_1min": os.getloadavg()[0],
+            "cpu_count": os.cpu_count(),
+        }
+    )
     return out
+
+
+def _ms(v: float | None) -> str:
+    return "n/a" if v is None else f"{v:.1f}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -182,24 +231,34 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", default=str(ROOT / "models" / "vgfnet_lite.onnx"))
     ap.add_argument("--log-dir", default="runs/bench_pipeline")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--slam", nargs="*", default=[], help="extra options for vgf slam")
     args = ap.parse_args(argv)
     frames = args.frames or (100 if args.quick else 240)
-    res = run(frames, args.rate_hz, Path(args.model), Path(args.log_dir))
+    res = run(frames, args.rate_hz, Path(args.model), Path(args.log_dir), args.slam)
     print(
         f"frames {res['frames']} at {res['rate_hz']} Hz (achieved {res['achieved_rate_hz']} Hz), "
-        f"after {res['warmup_frames']} warm-up frames; model {res['model']}"
+        f"after {res['warmup_frames']} warm-up frames; model {res['model']}; "
+        f"load average {res['load_avg_1min']:.1f} on {res['cpu_count']} CPUs"
+    )
+    print(f"{'latency from the frame':<24} {'p50 ms':>8} {'p95 ms':>8} {'max ms':>8} {'frames':>7}")
+    for name in ("keypoints", "tile", "path"):
+        n = sum(1 for r in res["per_frame"] if f"{name}_ms" in r)
+        print(
+            f"{'frame -> ' + name:<24} {_ms(res[f'frame_to_{name}_p50_ms']):>8} "
+            f"{_ms(res[f'frame_to_{name}_p95_ms']):>8} {_ms(res[f'frame_to_{name}_max_ms']):>8} {n:>7}"
+        )
+    acc = res["accounting"]
+    print(
+        f"frames measured end to end: {res['frames_measured']} of {res['frames']} "
+        f"({100 * res['frames_measured_share']:.1f}%); the rest: "
+        + ", ".join(f"{k} {v}" for k, v in acc.items() if k != "measured")
     )
     print(
-        f"frame -> path latency: p50 {res['frame_to_path_p50_ms']:.1f} ms, "
-        f"p90 {res['frame_to_path_p90_ms']:.1f} ms, p95 {res['frame_to_path_p95_ms']:.1f} ms, "
-        f"max {res['frame_to_path_max_ms']:.0f} ms ({res['latencies']} frames measured; "
-        f"load average {res['load_avg_1min']:.1f} on {res['cpu_count']} CPUs)"
+        "where the time goes (p50): " + ", ".join(f"{k} {_ms(v)} ms" for k, v in res["stages_p50_ms"].items())
     )
-    print(f"frames dropped (never became a tile): {res['frames_dropped']} of {res['frames']}")
     print(
-        f"mapper frame->tile p50 {res['mapper_frame_to_tile_p50_ms']} ms, "
-        f"step p50 {res['mapper_step_p50_ms']} ms; planner last replan {res['planner_replan_ms']} ms; "
-        f"SLAM handler p50 {res['slam_p50_ms']} ms"
+        f"mapper step p50 {_ms(res['mapper_step_p50_ms'])} ms (model {_ms(res['mapper_model_p50_ms'])} ms); "
+        f"SLAM handler p50 {_ms(res['slam_handler_p50_ms'])} ms"
     )
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
