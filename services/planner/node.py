@@ -183,12 +183,12 @@ class PlannerNode:
         with self._lock:
             d = msg.drone_id
             tr = self.track(d)
-            if tr.map_epoch > 0:  # a map from the mapper: its tile of the new prior follows
-                self.bus.count("priors_ignored")
-                return None
             if not np.isfinite(msg.heights).any():
                 self.bus.count("priors_rejected")
                 self.bus.log.warning("prior for %s refused: no cell has a finite height", d)
+                return None
+            if tr.map_epoch > 0:  # a map from the mapper: its tile of the new prior follows
+                self.bus.count("priors_ignored")
                 return None
             self.core(d).set_map(msg)
             tr.map_epoch, tr.map_version = 0, msg.version
