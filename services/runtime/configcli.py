@@ -160,6 +160,11 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
 
 
+def help_escape(text: str) -> str:
+    """``text`` as an argparse help string: argparse %-formats help (``%(default)s``), so ``%`` -> ``%%``."""
+    return text.replace("%", "%%")
+
+
 def _add_options(parser: argparse.ArgumentParser, cls: type, prefix: str, defaults: Any) -> None:
     hints = typing.get_type_hints(cls)
     docs = field_docs(cls)
@@ -176,7 +181,8 @@ def _add_options(parser: argparse.ArgumentParser, cls: type, prefix: str, defaul
             continue
         flag = "--" + dest.replace("_", "-")
         shown = "required" if default is dataclasses.MISSING else f"default: {default!r}"
-        help_text = f"{docs.get(f.name, '')} ({shown})".strip()
+        # argparse %-formats help texts: a literal % (a "95%" in a docstring, a default of "50%") is doubled
+        help_text = help_escape(f"{docs.get(f.name, '')} ({shown})".strip())
         kwargs: dict[str, Any] = {"dest": dest, "help": help_text, "default": argparse.SUPPRESS}
         origin = typing.get_origin(inner)
         if inner is bool:

@@ -30,6 +30,20 @@ def router_config(
     return conf
 
 
+def config_endpoints(conf, key: str, mode: str = "router") -> list[str]:
+    """The endpoints ``conf`` holds under ``key`` (``listen/endpoints``, ``connect/endpoints``) for ``mode``.
+
+    Zenoh accepts a list or a per-mode object (``{router: [...], peer: [...]}``) there.
+    """
+    try:
+        value = json.loads(conf.get_json(key))
+    except Exception:  # noqa: BLE001 - absent or unreadable: nothing to report
+        return []
+    if isinstance(value, dict):
+        value = value.get(mode) or []
+    return [str(e) for e in value] if isinstance(value, list) else []
+
+
 def run_router(
     listen: list[str] | None = None,
     connect: list[str] | None = None,
@@ -42,9 +56,18 @@ def run_router(
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, lambda signum, frame: stop.set())
-    session = zenoh.open(router_config(listen, connect, config_file))
+    conf = router_config(listen, connect, config_file)
+    listening = config_endpoints(conf, "listen/endpoints")
+    connecting = config_endpoints(conf, "connect/endpoints")
+    session = zenoh.open(conf)
     try:
-        log.info("zenoh router %s listening on %s", session.zid(), listen or [DEFAULT_ROUTER])
+        log.info(
+            "zenoh router %s listening on %s%s%s",
+            session.zid(),
+            ", ".join(listening) or "nothing",
+            f", connecting to {', '.join(connecting)}" if connecting else "",
+            f" (config {config_file})" if config_file else "",
+        )
         print(f"router ready {session.zid()}", flush=True)
         while not stop.wait(0.2):
             pass

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -91,3 +92,86 @@ def test_vgf_up_starts_reports_and_stops_cleanly(tmp_path):
     for name in ("router", "slam", "planner"):
         text = (logs / f"{name}.log").read_text()
         assert f"start: vgf {name}" in text
+
+
+def _vgf_up(endpoint: str, logs, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "services.launcher",
+            "--endpoint",
+            endpoint,
+            "--services",
+            "planner",
+            "--log-dir",
+            str(logs),
+            "--stop-timeout-s",
+            "5",
+            "--restart-backoff-s",
+            "0.2",
+            *extra,
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+def _read_until(proc: subprocess.Popen, lines: list[str], needle: str, timeout: float = 60.0) -> bool:
+    """Read ``proc``'s output into ``lines`` until a line contains ``needle`` (False at EOF / timeout)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            return False
+        lines.append(line.rstrip())
+        if needle in line:
+            return True
+    return False
+
+
+def _router_pid(lines: list[str]) -> int:
+    return int(next(x for x in lines if x.startswith("router ")).split()[1])
+
+
+def test_vgf_up_restarts_a_killed_router_and_keeps_running(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{get_free_port()}"
+    proc = _vgf_up(endpoint, tmp_path / "logs")
+    lines: list[str] = []
+    try:
+        assert _read_until(proc, lines, "vgf up: 1 services alive"), "\n".join(lines)
+        assert "restart on" in lines[-1]
+        os.kill(_router_pid(lines), signal.SIGKILL)
+        assert _read_until(proc, lines, "all 1 services alive again"), "\n".join(lines)
+        assert any("router back on " + endpoint in x for x in lines), "\n".join(lines)
+        assert proc.poll() is None  # still supervising
+        proc.send_signal(signal.SIGTERM)
+        rest, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    assert proc.returncode == 0, rest
+    assert "stopped: planner=0, router=0" in rest, rest
+    table = [x for x in (lines + rest.splitlines()) if x.startswith("router ")]
+    assert table[-1].split()[2:5] == ["running", "-", "1"], table  # one restart, counted
+
+
+def test_vgf_up_no_restart_stops_when_the_router_dies(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{get_free_port()}"
+    proc = _vgf_up(endpoint, tmp_path / "logs", "--no-restart")
+    lines: list[str] = []
+    try:
+        assert _read_until(proc, lines, "vgf up: 1 services alive"), "\n".join(lines)
+        assert "restart off" in lines[-1]
+        os.kill(_router_pid(lines), signal.SIGKILL)
+        rest, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    assert proc.returncode == 1, rest
+    assert "vgf up: gave up: the router exited with -9 and restart is off" in rest, rest
+    assert "stopped: planner=0, router=-9" in rest, rest

@@ -7,7 +7,7 @@ import time
 import pytest
 
 from services import cli
-from tests.conftest import get_free_port
+from tests.conftest import get_free_port, wait_until
 
 
 def test_help_and_unknown_command(capsys):
@@ -31,3 +31,85 @@ def test_router_runs_and_stops_on_sigterm_within_2_s(spawn):
     t0 = time.monotonic()
     rc = proc.terminate(timeout=10.0)
     assert rc == 0 and time.monotonic() - t0 < 2.0
+
+
+# Every verb's --help, in-process (a "95%" in a docstring once crashed `vgf slam --help`: argparse
+# %-formats help texts).
+VGF_HELP = [
+    ["slam"],
+    ["slam", "run"],
+    ["slam", "annotate"],
+    ["mapper"],
+    ["planner"],
+    ["up"],
+    ["router"],
+    ["status"],
+    ["echo"],
+    ["map", "get"],
+    ["map", "watch"],
+]
+
+
+@pytest.mark.parametrize("verb", VGF_HELP, ids=" ".join)
+def test_every_vgf_verb_has_a_help(verb, capsys):
+    with pytest.raises(SystemExit) as info:
+        cli.main([*verb, "--help"])
+    assert info.value.code == 0
+    out = capsys.readouterr().out
+    assert "usage:" in out and "--help" in out
+
+
+@pytest.mark.parametrize("verb", [[], ["city"], ["preview"], ["dataset"]], ids=lambda v: " ".join(v) or "-")
+def test_every_vgf_sim_subcommand_has_a_help(verb, capsys):
+    from sim import cli as sim_cli
+
+    with pytest.raises(SystemExit) as info:
+        sim_cli.main([*verb, "--help"])
+    assert info.value.code == 0
+    assert "usage: vgf-sim" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "module", ["services.mapper.train", "services.mapper.export", "services.mapper.evaluate"]
+)
+def test_the_model_tools_have_a_help(module, capsys):
+    pytest.importorskip("torch")
+    import importlib
+
+    with pytest.raises(SystemExit) as info:
+        importlib.import_module(module).main(["--help"])
+    assert info.value.code == 0
+    assert "usage:" in capsys.readouterr().out
+
+
+def test_a_percent_sign_in_a_field_doc_or_default_is_shown_as_it_is():
+    from dataclasses import dataclass
+
+    from services.runtime.configcli import build_parser, parse_config
+
+    @dataclass
+    class WithPercent:
+        share: float = 0.95
+        """Quantile (95%, 2 dof)."""
+        label: str = "50%"
+        """A default with a percent sign."""
+
+    text = build_parser(WithPercent, prog="p").format_help()
+    assert "(95%, 2 dof)" in text and "'50%'" in text
+    assert parse_config(WithPercent, ["--label", "10%"]).label == "10%"
+
+
+@pytest.mark.integration
+def test_router_logs_the_endpoints_of_its_config_file(spawn, tmp_path):
+    port = get_free_port()
+    conf = tmp_path / "router.json5"
+    conf.write_text(
+        '{mode: "router", scouting: {multicast: {enabled: false}}, '
+        f'listen: {{endpoints: ["tcp/127.0.0.1:{port}"]}}}}'
+    )
+    proc = spawn(["-m", "services.cli", "router", "--zenoh-config", str(conf)], ready="router ready")
+    assert wait_until(lambda: "listening on" in proc.log_text(), timeout=5)
+    text = proc.log_text()
+    assert f"listening on tcp/127.0.0.1:{port} (config {conf})" in text, text
+    assert ":7447" not in text, text  # not the default endpoint
+    assert proc.terminate() == 0
