@@ -67,7 +67,11 @@ class MapperConfig:
     drones: list[str] = field(default_factory=list)
     """Serve only these drone ids; empty = every valid id."""
     max_drones: int = 64
-    """Most drones served at once."""
+    """Most drones served at once; a new drone beyond it takes the place of the least recently active
+    drone without pending work (counted as drones_evicted)."""
+    max_saved_maps: int = 64
+    """Most maps kept in state_dir; saving one more deletes the oldest file, and only the newest this
+    many are reloaded at start."""
 
     def __post_init__(self) -> None:
         if self.threads < 1:
@@ -84,6 +88,8 @@ class MapperConfig:
             raise ValueError(f"MapperConfig.empty_origin must be [x0, y0], got {self.empty_origin}")
         if self.max_drones < 1:
             raise ValueError(f"MapperConfig.max_drones must be >= 1, got {self.max_drones}")
+        if self.max_saved_maps < 1:
+            raise ValueError(f"MapperConfig.max_saved_maps must be >= 1, got {self.max_saved_maps}")
         for p in self.prior:
             drone, sep, path = p.partition("=")
             if (sep and (not drone or not path)) or not p:

@@ -305,9 +305,10 @@ class MapperCore:
         """The state of a valid drone id (created on first use), or None (counted) for a bad id.
 
         When ``max_drones`` drones are served, a new one takes the place of the least recently active
-        drone that has no pending work (no complete pair waiting, its map not in use), preferring
-        one whose map is saved (not dirty): counted as ``drones_evicted`` and logged. Only when every
-        drone is busy is the new one refused (``rejected_drone_id``), until one is idle.
+        drone that has no pending work (no complete pair waiting, its map not in use), preferring one
+        that loses nothing: without a map first, then one whose map is saved (not dirty). Counted as
+        ``drones_evicted`` and logged. Only when every drone is busy is the new one refused
+        (``rejected_drone_id``), until one is idle.
         """
         st = self.drones.get(drone_id)
         if st is not None:
@@ -337,7 +338,7 @@ class MapperCore:
                     if not idle:
                         self.service_counters["rejected_drone_id"] += 1
                         return None
-                    gone = min(idle, key=lambda o: (o.dirty, o.last_active))
+                    gone = min(idle, key=lambda o: (o.fuser is not None, o.dirty, o.last_active))
                     del self.drones[gone.drone_id]
                     self.service_counters["drones_evicted"] += 1
                     log.warning(

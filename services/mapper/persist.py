@@ -17,6 +17,10 @@ key             dtype, shape      meaning
 ``prior_digest`` str ()           digest of the prior the map started from
 =============== ================= ===========================================================
 
+The folder holds at most :attr:`MapStore.max_maps` maps: saving one more deletes the oldest (by file
+modification time, i.e. the drone whose map changed longest ago), and :meth:`MapStore.load_all` reads
+only the newest ``max_maps``, so saved maps never fill the disk and never crowd out new drones.
+
 Writes are atomic: the file is written beside its target under a temporary name, flushed to disk
 (``fsync``) and moved over the target with ``os.replace``, so a crash (even SIGKILL) at any moment
 leaves either the previous save or the new one, never a torn file.
@@ -41,6 +45,8 @@ log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
 SUFFIX = ".npz"
+DEFAULT_MAX_MAPS = 64
+"""Most saved maps a :class:`MapStore` keeps by default (the mapper's ``max_drones`` default)."""
 
 
 def save_map(path: str | Path, gmap: GridMap, drone_id: str = "", weight_cap: float = 1.0) -> None:
@@ -124,35 +130,92 @@ def load_map(path: str | Path) -> tuple[str, GridMap]:
 
 
 class MapStore:
-    """A folder of saved maps, one ``<drone>.npz`` per drone.
+    """A folder of saved maps, one ``<drone>.npz`` per drone, at most ``max_maps`` of them.
 
     Args:
         folder: created when missing.
         weight_cap: the fusion cap (to store ``confidence``).
+        max_maps: most maps kept; saving beyond it deletes the oldest files (by modification time),
+            counted in :attr:`evicted` and logged. :meth:`load_all` reads only the newest ``max_maps``.
     """
 
-    def __init__(self, folder: str | Path, weight_cap: float = 1.0) -> None:
+    def __init__(self, folder: str | Path, weight_cap: float = 1.0, max_maps: int = DEFAULT_MAX_MAPS) -> None:
+        if int(max_maps) < 1:
+            raise ValueError(f"MapStore max_maps must be >= 1, got {max_maps}")
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.weight_cap = weight_cap
+        self.max_maps = int(max_maps)
+        self.evicted = 0
+        """Saved maps deleted because the store was full (oldest first)."""
 
     def path_for(self, drone_id: str) -> Path:
         if "/" in drone_id or drone_id.startswith("."):
             raise ValueError(f"drone id {drone_id!r} cannot name a file")
         return self.folder / f"{drone_id}{SUFFIX}"
 
-    def save(self, drone_id: str, gmap: GridMap) -> Path:
-        p = self.path_for(drone_id)
-        save_map(p, gmap, drone_id, self.weight_cap)
-        return p
-
-    def load_all(self) -> tuple[dict[str, GridMap], list[str]]:
-        """Every saved map: ``({drone_id: map}, [problems])``; unreadable files are reported and skipped."""
-        maps: dict[str, GridMap] = {}
-        problems: list[str] = []
-        for p in sorted(self.folder.glob(f"*{SUFFIX}")):
+    def saved_files(self) -> list[Path]:
+        """The saved-map files, oldest first (modification time, then name); temporary files excluded."""
+        stamped: list[tuple[int, str, Path]] = []
+        for p in self.folder.glob(f"*{SUFFIX}"):
             if p.name.startswith("."):
                 continue
+            try:
+                stamped.append((p.stat().st_mtime_ns, p.name, p))
+            except FileNotFoundError:  # removed meanwhile
+                continue
+        return [p for _, _, p in sorted(stamped)]
+
+    def save(self, drone_id: str, gmap: GridMap) -> Path:
+        """Save a drone's map (atomically), then delete the oldest maps beyond ``max_maps``."""
+        p = self.path_for(drone_id)
+        save_map(p, gmap, drone_id, self.weight_cap)
+        self.evict(keep=p)
+        return p
+
+    def evict(self, keep: Path | None = None) -> list[str]:
+        """Delete the oldest saved maps until at most ``max_maps`` remain (never ``keep``); their drones."""
+        files = [p for p in self.saved_files() if p != keep]
+        excess = len(files) + (keep is not None) - self.max_maps
+        gone: list[str] = []
+        for p in files[: max(excess, 0)]:
+            try:
+                p.unlink()
+            except FileNotFoundError:
+                continue
+            except OSError as e:
+                log.error("could not delete the old saved map %s: %r", p, e)
+                continue
+            self.evicted += 1
+            gone.append(p.stem)
+        if gone:
+            log.warning(
+                "deleted %d oldest saved map(s) (at most %d kept): %s",
+                len(gone),
+                self.max_maps,
+                ", ".join(gone),
+            )
+        return gone
+
+    def load_all(self) -> tuple[dict[str, GridMap], list[str]]:
+        """The newest ``max_maps`` saved maps: ``({drone_id: map}, [problems])``.
+
+        The dict is ordered oldest first (by file modification time), so a caller that installs the maps
+        in order leaves the newest as the most recent. Unreadable files are reported and skipped;
+        older files beyond ``max_maps`` are not read (logged) and go at the next :meth:`save`.
+        """
+        maps: dict[str, GridMap] = {}
+        problems: list[str] = []
+        files = self.saved_files()
+        older, files = files[: max(len(files) - self.max_maps, 0)], files[-self.max_maps :]
+        if older:
+            log.warning(
+                "%d saved map(s) older than the newest %d not loaded: %s",
+                len(older),
+                self.max_maps,
+                ", ".join(p.stem for p in older),
+            )
+        for p in files:
             try:
                 drone, gmap = load_map(p)
             except ValueError as e:

@@ -87,3 +87,109 @@ def test_unpack_raster_accepts_the_common_shapes():
     assert persist._unpack_raster({"heights": h, "x0": 1.0, "y0": 2.0, "res": 0.5})[1:] == ((1.0, 2.0), 0.5)
     with pytest.raises(ValueError, match="heights"):
         persist._unpack_raster({"res": 1.0})
+
+
+# --- a bounded store, and a full mapper that still takes new drones -------------------------------
+
+
+def _fill(store: MapStore, n: int, prefix: str = "d") -> list[str]:
+    """Save ``n`` maps with strictly increasing modification times; returns the drone ids, oldest first."""
+    ids = [f"{prefix}{i:03d}" for i in range(n)]
+    t0 = 1_700_000_000
+    for i, d in enumerate(ids):
+        p = store.save(d, _map())
+        os.utime(p, (t0 + i, t0 + i))
+    return ids
+
+
+def test_store_keeps_at_most_max_maps_deleting_the_oldest(tmp_path, caplog):
+    store = MapStore(tmp_path, max_maps=3)
+    ids = _fill(store, 3)
+    assert store.evicted == 0
+    with caplog.at_level("WARNING", logger=persist.log.name):
+        store.save("new", _map())
+    assert sorted(p.stem for p in store.saved_files()) == ["d001", "d002", "new"]
+    assert store.evicted == 1 and ids[0] in caplog.text and "oldest" in caplog.text
+    store.save("d001", _map())  # saving an existing drone replaces its file: nothing to delete
+    assert store.evicted == 1 and len(store.saved_files()) == 3
+    assert store.saved_files()[-1].stem == "d001"  # now the newest
+    with pytest.raises(ValueError, match="max_maps"):
+        MapStore(tmp_path, max_maps=0)
+
+
+def test_load_all_reads_only_the_newest_max_maps_oldest_first(tmp_path):
+    ids = _fill(MapStore(tmp_path, max_maps=100), 70)
+    store = MapStore(tmp_path, max_maps=64)
+    maps, problems = store.load_all()
+    assert problems == [] and list(maps) == ids[6:]  # the 64 newest, oldest first
+    assert len(list(tmp_path.glob("*.npz"))) == 70  # loading deletes nothing
+    store.save("another", _map())
+    assert len(store.saved_files()) == 64 and store.evicted == 7  # the 6 not loaded + the oldest loaded
+
+
+def test_a_mapper_full_of_restored_maps_still_takes_a_new_drone(tmp_path, caplog):
+    """65 saved maps, max_drones 64: restored like the node does, then a new drone gets a map."""
+    from services.mapper.core import EmptyMapSpec, MapperCore
+    from services.mapper.fusion import FusionParams
+    from services.mapper.window import WindowSpec
+
+    ids = _fill(MapStore(tmp_path, max_maps=100), 65)
+    store = MapStore(tmp_path, max_maps=64)
+    core = MapperCore(
+        FusionParams(window=WindowSpec(size=8, cell=2.0)),
+        n_keypoints=6,
+        max_drones=64,
+        empty_map=EmptyMapSpec((16, 16), 2.0),
+    )
+    maps, _ = store.load_all()
+    for drone, gmap in maps.items():
+        assert core.set_map(drone, gmap, is_prior=False)
+        core.drones[drone].dirty = False
+    assert len(core.drones) == 64 and core.service_counters["drones_evicted"] == 0
+    before = {d: st.map.copy() for d, st in core.drones.items()}
+    with caplog.at_level("WARNING", logger="vgf.mapper"):
+        st = core.drone("newcomer")
+    assert st is not None and core.ensure_map(st, (10.0, 10.0, 0.0)) and st.map is not None
+    assert core.service_counters["drones_evicted"] == 1 and core.service_counters["rejected_drone_id"] == 0
+    assert ids[1] not in core.drones  # the least recently active: the oldest restored
+    assert f"drone {ids[1]} evicted" in caplog.text and "newcomer" in caplog.text
+    for d, st in core.drones.items():  # every other drone's map is untouched
+        if d != "newcomer":
+            np.testing.assert_array_equal(st.map.heights, before[d].heights)
+            assert st.map.version == before[d].version
+
+
+def test_eviction_spares_busy_and_dirty_drones(tmp_path):
+    import threading
+
+    from services.mapper.core import MapperCore
+    from services.mapper.fusion import FusionParams
+    from services.mapper.window import WindowSpec
+
+    core = MapperCore(FusionParams(window=WindowSpec(size=8, cell=2.0)), n_keypoints=6, max_drones=3)
+    for d in ("a", "b", "c"):  # a is the least recently active
+        core.set_map(d, _map())
+    core.drones["c"].dirty = False  # saved: preferred over the dirty a and b
+    assert core.drone("x") is not None and set(core.drones) == {"a", "b", "x"}
+    assert core.drone("y") is not None and set(core.drones) == {"a", "b", "y"}  # x had no map: lost nothing
+    core.set_map("y", _map())
+    core.on_frame("a", 1, "fa", 0.0)
+    core.on_keypoints("a", 1, "ka")  # a has a complete pair waiting: busy
+    assert core.drone("z") is not None and set(core.drones) == {"a", "y", "z"}  # b: dirty, idle, oldest
+    held, release = threading.Event(), threading.Event()
+
+    def hold() -> None:  # another thread runs a moment on y and z (holds their map locks)
+        with core.drones["y"].lock, core.drones["z"].lock:
+            held.set()
+            release.wait(5)
+
+    t = threading.Thread(target=hold)
+    t.start()
+    try:
+        assert held.wait(5)
+        assert core.drone("w") is None  # every drone busy: refused, counted
+        assert core.service_counters["rejected_drone_id"] == 1
+    finally:
+        release.set()
+        t.join(5)
+    assert core.drone("w") is not None and core.service_counters["drones_evicted"] == 4
