@@ -214,7 +214,15 @@ class Service(BaseBus):
 
     # ------------------------------------------------------------------------------ publishing
     def _put(self, key: str, data: bytes) -> None:
-        self._publisher(key).put(data)
+        if self._closed:  # a handler that finished while the service closes: nothing to publish on
+            self.counters.inc("unpublished_at_close")
+            return
+        try:
+            self._publisher(key).put(data)
+        except (zenoh.ZError, RuntimeError):
+            if not self._closed:
+                raise
+            self.counters.inc("unpublished_at_close")  # close() ran in between and undeclared it
 
     def _publisher(self, key: str) -> zenoh.Publisher:
         """The publisher of ``key``: BLOCK congestion control for state, DROP for frames and poses
@@ -368,6 +376,9 @@ class Service(BaseBus):
         self._stop.set()
         for sub in subs:
             sub.close()
+        deadline = time.monotonic() + JOIN_BUDGET_S
+        for sub in subs:  # a handler in flight finishes (its outputs are counted, not put) before they go
+            sub.join(max(0.0, deadline - time.monotonic()))
         for entity in [*queryables, *pubs, getattr(self, "_token", None)]:
             if entity is None:
                 continue
@@ -380,9 +391,6 @@ class Service(BaseBus):
                 self.session.close()
             except Exception as e:
                 self.log.warning("closing the zenoh session failed: %r", e)
-        deadline = time.monotonic() + JOIN_BUDGET_S
-        for sub in subs:
-            sub.join(max(0.0, deadline - time.monotonic()))
         for th in threads:
             if th is not threading.current_thread():
                 th.join(max(0.0, deadline - time.monotonic()))
