@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     except (BackendError, ValueError) as e:
         print(f"vgf-mapper: {e}", file=sys.stderr)
         return 2
-    store = MapStore(cfg.state_dir, cfg.weight_cap) if cfg.state_dir else None
+    store = MapStore(cfg.state_dir, cfg.weight_cap, max_maps=cfg.max_saved_maps) if cfg.state_dir else None
     allowed = set(cfg.drones) if cfg.drones else None
     with Service(cfg.runtime, configure_logging=True, handle_signals=True) as svc:
         node = MapperNode(svc, core, backend, store, cfg.save_interval_s, allowed)

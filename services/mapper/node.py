@@ -43,7 +43,7 @@ from proto import Frame, HeightMap, HeightMapTile, Keypoints, MapInfo, Message, 
 from services.mapper.backends import Backend
 from services.mapper.core import DroneState, MapperCore, Moment, parse_query_params, parse_region
 from services.mapper.fusion import GridMap, Tile, pose_from_camera
-from services.mapper.persist import MapStore
+from services.mapper.persist import MapStore, load_map
 from services.mapper.raycast import CameraView
 from services.runtime.bus import BaseBus, Outputs
 from services.runtime.epochs import NEW_EPOCH, STALE, EpochTracker
@@ -227,6 +227,16 @@ class MapperNode:
         self.core = core
         if core.pair_match is None:
             core.pair_match = frame_keypoints_match
+        if store is not None:  # a drone evicted from memory (max_drones) gets its saved map back first
+            fallback = core.map_factory
+
+            def factory(drone_id: str, near: tuple[float, float]) -> GridMap | None:
+                saved = self._saved_map(drone_id)
+                if saved is not None:
+                    return saved
+                return fallback(drone_id, near) if fallback is not None else None
+
+            core.map_factory = factory
         self.epoch = epoch if epoch is not None else next_epoch(store.folder if store is not None else None)
         """This start's mapper epoch (``next_epoch``): tiles, replies and MapInfo carry it."""
         self._epochs = EpochTracker()
@@ -267,6 +277,21 @@ class MapperNode:
                 n += 1
                 log.info("restored map of %s: %dx%d, version %d", drone, *gmap.shape, gmap.version)
         return n
+
+    def _saved_map(self, drone: str) -> GridMap | None:
+        """The drone's map saved in the store, or None."""
+        if self.store is None:
+            return None
+        try:
+            path = self.store.path_for(drone)
+            if not path.is_file():
+                return None
+            _, gmap = load_map(path)
+        except (OSError, ValueError, KeyError) as e:
+            log.warning("could not read the saved map of %s: %r", drone, e)
+            return None
+        log.info("map of %s (version %d) reloaded from %s", drone, gmap.version, path)
+        return gmap
 
     def declare(self) -> None:
         """Subscribe and declare the queryable on the bus."""
@@ -365,6 +390,10 @@ class MapperNode:
         gmap.version = msg.version
         if msg.prior_id is not None:
             gmap.prior_digest = f"id:{msg.prior_id}"
+        if st.map is None:  # a drone evicted from memory: its saved map, when it started from this prior
+            saved = self._saved_map(drone)
+            if saved is not None and saved.prior_digest == gmap.prior_digest:
+                self.core.set_map(drone, saved, is_prior=False)
         installed = self.core.set_map(drone, gmap)
         self._no_map_warned.pop(drone, None)
         self._sync_counters()

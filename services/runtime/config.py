@@ -75,6 +75,8 @@ def zenoh_config(cfg: RuntimeConfig) -> zenoh.Config:
     multicast scouting off, listen on a free loopback port and, unless ``connect`` or ``listen`` is given,
     connect to the local router at ``tcp/127.0.0.1:7447``. Nothing leaves the machine unless configured to.
     Both ways the transport limit of :func:`apply_transport_limits` applies unless the file sets its own.
+    The safe default also turns Zenoh's shared memory off: a message passed through it is not
+    reassembled by the transport, so the limit would not hold for a sender on the same host.
     """
     path = cfg.zenoh_config or os.environ.get(ZENOH_CONFIG_ENV) or None
     if path:
@@ -82,6 +84,7 @@ def zenoh_config(cfg: RuntimeConfig) -> zenoh.Config:
     else:
         conf = apply_transport_limits(zenoh.Config())
         conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("transport/shared_memory/enabled", "false")
         conf.insert_json5("mode", json.dumps(cfg.mode or "peer"))
         mode = cfg.mode or "peer"
         if not cfg.connect and not cfg.listen and mode != "router":

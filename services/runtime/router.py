@@ -10,7 +10,7 @@ from typing import Any
 
 import zenoh
 
-from services.runtime.config import DEFAULT_ROUTER
+from services.runtime.config import DEFAULT_ROUTER, apply_transport_limits
 
 log = logging.getLogger("vgf.router")
 
@@ -18,11 +18,13 @@ log = logging.getLogger("vgf.router")
 def router_config(
     listen: list[str] | None = None, connect: list[str] | None = None, config_file: str | None = None
 ):
-    """Router-mode ``zenoh.Config``: multicast scouting off, listening on ``listen`` (default local)."""
-    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    """Router-mode ``zenoh.Config``: multicast scouting off, listening on ``listen`` (default local), with
+    the runtime's transport limit (:func:`services.runtime.config.apply_transport_limits`)."""
+    conf = apply_transport_limits(zenoh.Config.from_file(config_file) if config_file else zenoh.Config())
     conf.insert_json5("mode", '"router"')
     if not config_file:
         conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("transport/shared_memory/enabled", "false")
     if listen or not config_file:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen or [DEFAULT_ROUTER])))
     if connect:

@@ -118,11 +118,13 @@ def test_invalid_drone_ids_are_rejected_and_counted():
     assert core.drone("drone-1.a") is not None
 
 
-def test_max_drones():
+def test_a_full_mapper_evicts_the_least_recently_active_idle_drone():
     core = _core(max_drones=2)
     assert core.drone("a") and core.drone("b")
-    assert core.drone("c") is None
-    assert core.counters()["rejected_drone_id"] == 1
+    core.drone("b")  # b was active since a
+    assert core.drone("c") is not None  # a new drone is never locked out
+    assert sorted(core.drones) == ["b", "c"]
+    assert core.counters()["drones_evicted"] == 1 and core.counters()["rejected_drone_id"] == 0
 
 
 def test_drone_a_never_changes_drone_b():

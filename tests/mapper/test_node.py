@@ -428,3 +428,21 @@ def test_the_frames_camera_reaches_the_carving():
         )
     lowered = maps[True] < maps[False]
     assert lowered.sum() >= 5 and np.all(maps[True][lowered] < 20.0)
+
+
+def test_an_evicted_drone_gets_its_saved_map_back(tmp_path):
+    store = MapStore(tmp_path, PARAMS.weight_cap)
+    bus = FakeBus("mapper", "t")
+    core = MapperCore(PARAMS, n_keypoints=6, max_drones=1)
+    node = MapperNode(bus, core, ConstBackend(10.0), store)
+    node.declare()
+    bus.inject(keys.prior_key("a"), prior_msg("a", 5.0, prior_id=3))
+    bus.inject(keys.frame_key("a"), frame("a", 1))
+    bus.inject(keys.keypoints_key("a"), kps("a", 1))
+    node.process_pending()
+    refined = core.drones["a"].map.heights.copy()
+    node.save_all()
+    bus.inject(keys.prior_key("b"), prior_msg("b", 5.0))  # "a" is evicted to serve "b"
+    assert "a" not in core.drones and bus.status().counters["drones_evicted"] == 1
+    bus.inject(keys.prior_key("a"), prior_msg("a", 5.0, prior_id=3))  # "a" comes back, same prior
+    np.testing.assert_array_equal(core.drones["a"].map.heights, refined)
