@@ -23,15 +23,16 @@ services:
     image: vgfnav:latest
     profiles: ["ground"]
     depends_on: ["ground"]
-    command: ["vgf", "mapper", "--runtime.mode", "client", "--runtime.connect", "tcp/ground:7447", "--runtime.instance", "mapper", "--model", "models/vgfnet_lite.onnx", "--state-dir", "runs/maps"]
-    volumes: ["maps:/opt/vgf/runs/maps"]
+    command: ["vgf", "mapper", "--runtime.mode", "client", "--runtime.connect", "tcp/ground:7447", "--runtime.instance", "mapper", "--state-dir", "runs/state/mapper", "--model", "models/vgfnet_lite.onnx"]
+    volumes: ["state:/opt/vgf/runs/state"]
     restart: unless-stopped
 
   planner:
     image: vgfnav:latest
     profiles: ["ground"]
     depends_on: ["ground"]
-    command: ["vgf", "planner", "--runtime.mode", "client", "--runtime.connect", "tcp/ground:7447", "--runtime.instance", "planner"]
+    command: ["vgf", "planner", "--runtime.mode", "client", "--runtime.connect", "tcp/ground:7447", "--runtime.instance", "planner", "--state-dir", "runs/state/planner"]
+    volumes: ["state:/opt/vgf/runs/state"]
     restart: unless-stopped
 
   drone:
@@ -48,4 +49,4 @@ services:
     restart: unless-stopped
 
 volumes:
-  maps: {}
+  state: {}

@@ -80,6 +80,9 @@ class LauncherConfig:
     """Extra options for ``vgf mapper`` (e.g. ["--model", "models/vgfnet_lite.onnx", "--state-dir", "x"])."""
     planner: list[str] = field(default_factory=list)
     """Extra options for ``vgf planner`` (e.g. ["--costmap.flight-altitude", "20"])."""
+    state_dir: str = ""
+    """Folder for what the services keep across restarts: the mapper's maps (<state_dir>/mapper) and the
+    planner's goals (<state_dir>/planner), unless their own options set --state-dir; empty = none."""
     log_dir: str = "runs/logs"
     """Folder for one log file per process (<name>.log, appended)."""
     ready_timeout_s: float = 120.0
@@ -141,7 +144,10 @@ def service_argv(cfg: LauncherConfig, service: str) -> list[str]:
         argv += ["--runtime.drone-id", cfg.drone]
     if cfg.zenoh_config:
         argv += ["--runtime.zenoh-config", cfg.zenoh_config]
-    argv += list(getattr(cfg, service))
+    extra = list(getattr(cfg, service))
+    if cfg.state_dir and service in ("mapper", "planner") and "--state-dir" not in extra:
+        argv += ["--state-dir", f"{cfg.state_dir.rstrip('/')}/{service}"]
+    argv += extra
     return argv
 
 

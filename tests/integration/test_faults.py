@@ -231,3 +231,79 @@ def test_a_service_that_keeps_dying_is_given_up_loudly(tmp_path, launcher_factor
     assert wait_until(lambda: launcher.failure is not None, timeout=10), logs(launcher)
     assert "planner" in launcher.failure and "2 restarts" in launcher.failure
     assert planner.restarts == 2 and not planner.running and not launcher.supervising
+
+
+def test_killed_planner_and_mapper_recover_goal_and_map_from_their_state_dirs(
+    tmp_path, stand_in_model, launcher_factory
+):
+    """The planner SIGKILLed: its goal comes back from its state dir and its map from the mapper's
+    ``map/height``, with no help from the client (which only keeps sending poses). The mapper
+    SIGKILLed: its map comes back from its state dir under a higher epoch, the version not below
+    the saved one."""
+    from proto import MapInfo
+
+    cfg = fault_config(
+        tmp_path, ["mapper", "planner"], str(stand_in_model), state_dir=str(tmp_path / "state")
+    )
+    cfg.mapper.extend(["--save-interval-s", "0.5"])
+    launcher = launcher_factory(cfg)
+    client = Client(launcher.cfg.endpoint)
+    try:
+        path_key, info_key = keys.path_key(DRONE), keys.info_key(DRONE)
+        client.collect(path_key, Path)
+        client.collect(info_key, MapInfo)
+        prior = flat_prior(40)
+        prior.heights[:, 20] = 30.0  # a wall with a gap: the plan is no straight line
+        prior.heights[30:, 20] = 0.0
+        pose = Pose(drone_id=DRONE, seq=1, x=5.0, y=5.0, z=ALTITUDE, yaw=0.0)
+        goal = Goal(drone_id=DRONE, goal_id=3, x=75.0, y=5.0, z=ALTITUDE)
+
+        def confirmed() -> bool:  # re-sent until the mapper and the planner confirm them
+            client.put(keys.prior_key(DRONE), prior)
+            client.put(keys.pose_key(DRONE), pose)
+            client.put(keys.goal_key(DRONE), goal)
+            ok_info = any(i.prior_id == 1 for i in client.received(info_key))
+            return ok_info and any(p.goal_id == 3 and p.status == "ok" for p in client.received(path_key))
+
+        assert wait_until(confirmed, timeout=30, poll=0.5), "prior and goal confirmed"
+        first = [p for p in client.received(path_key) if p.status == "ok"][-1]
+        time.sleep(1.5)  # a save interval: the map (and the goal) are on disk
+        os.kill(launcher.children["planner"].pid, signal.SIGKILL)
+        n = len(client.received(path_key))
+        seq = 2
+
+        def replanned() -> bool:  # only poses from the client, as a flying drone sends them
+            nonlocal seq
+            seq += 1
+            client.put(keys.pose_key(DRONE), Pose(drone_id=DRONE, seq=seq, x=5.0, y=5.0, z=ALTITUDE, yaw=0.0))
+            return any(p.status == "ok" and p.plan_seq == 1 for p in client.received(path_key)[n:])
+
+        assert wait_until(replanned, timeout=60, poll=0.2), "a plan from the restarted planner"
+        again = [p for p in client.received(path_key)[n:] if p.status == "ok"][0]
+        assert again.goal_id == 3 and again.cost == pytest.approx(first.cost)  # same goal, same map
+
+        info_before = max(client.received(info_key), key=lambda i: (i.epoch, i.version))
+        os.kill(launcher.children["mapper"].pid, signal.SIGKILL)
+        time.sleep(0.5)
+        mapper_back = lambda: launcher.children["mapper"].running and launcher.is_alive("mapper")  # noqa: E731
+        assert wait_until(mapper_back, timeout=60), "the mapper back"
+        replies: list = []
+
+        def answered() -> bool:
+            replies[:] = [
+                decode(r.ok.payload.to_bytes(), MapInfo)
+                for r in client.session.get(info_key, timeout=2.0)
+                if r.ok is not None
+            ]
+            return bool(replies) and replies[0].state == "mapping"
+
+        assert wait_until(answered, timeout=30, poll=0.2), "map/info from the restarted mapper"
+        info = replies[0]
+        assert info.prior_id == 1 and info.epoch > info_before.epoch
+        assert (info.epoch, info.version) > (info_before.epoch, info_before.version)
+        assert info.version >= info_before.version
+    except AssertionError:
+        print(logs(launcher))
+        raise
+    finally:
+        client.close()
