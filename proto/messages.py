@@ -298,6 +298,8 @@ def _check_grid(heights: np.ndarray, confidence: np.ndarray) -> None:
         raise Bad("heights", f"shape {list(heights.shape)}: a map has at least one row and one column")
     if confidence.shape != heights.shape:
         raise Bad("confidence", f"shape {list(confidence.shape)} != heights {list(heights.shape)}")
+
+
 _CONF = Arr("float32", (None, None), lo=0.0, hi=1.0)
 
 
