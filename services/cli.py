@@ -3,7 +3,7 @@
 vgf router [--listen tcp/127.0.0.1:7447] [--connect ...] [--zenoh-config FILE]
 vgf status [SERVICE [INSTANCE]] [--connect tcp/127.0.0.1:7447] [--json]
 vgf up [--config deploy/vgf.toml] [--no-restart]   (router + SLAM + mapper + planner, supervised)
-vgf map get|watch DRONE ...          (query or follow a drone's height map; services.maptools)
+vgf map get|watch|prior|goal DRONE ... (query or follow a map, send a prior or goal; services.maptools)
 vgf echo ...                         (services.runtime.echo)
 vgf slam|mapper|planner ...          (services.<name>.__main__:main(argv))
 """

@@ -4,11 +4,15 @@
 
     vgf map get d1 --png map.png              # query the whole map (vgf/d1/map/height), save a picture
     vgf map get d1 --npz map.npz --tif map.tif  # ... or the numbers (npz: heights, confidence, origin, res)
-    vgf map get d1 --region "r0=10;r1=60;c0=0;c1=40" --png part.png
+    vgf map get d1 --region "r0=10;c0=0;h=50;w=40" --png part.png   # cells; or "x0=..;y0=..;x1=..;y1=.."
     vgf map watch d1                          # live summary of the tiles on vgf/d1/map/update
+    vgf map prior d1 prior.npz [--prior-id 7] # send a prior (.npz or GeoTIFF), re-sent until confirmed
+    vgf map goal d1 120 -40 20 [--goal-id 2]  # send a goal (x y z metres), re-sent until a Path names it
 
-Both join the router at ``--connect`` (default ``tcp/127.0.0.1:7447``) in client mode; ``--zenoh-config``
-gives a file with credentials / TLS instead.
+``prior`` and ``goal`` put reliably and re-send every ``--resend-s`` until the mapper's ``map/info``
+names the prior's id (the planner's Path the goal's id), then print the confirmation; exit 1 when none
+comes within ``--timeout``. All join the router at ``--connect`` (default ``tcp/127.0.0.1:7447``) in
+client mode; ``--zenoh-config`` gives a file with credentials / TLS instead.
 """
 
 from __future__ import annotations
@@ -183,8 +187,100 @@ def _watch(args) -> int:
     return 0
 
 
+def _send_until_confirmed(args, key: str, data: bytes, confirm_key: str, confirmed) -> int:
+    """Put ``data`` on ``key`` until a sample on ``confirm_key`` satisfies ``confirmed(bytes)``."""
+    from services.runtime.delivery import Unconfirmed, declare_publisher
+
+    session = _session(args.connect, args.zenoh_config)
+    done = threading.Event()
+    answer: list[str] = []
+
+    def on_reply(sample) -> None:  # type: ignore[no-untyped-def]
+        text = confirmed(sample.payload.to_bytes())
+        if text:
+            answer.append(text)
+            done.set()
+
+    sub = session.declare_subscriber(confirm_key, on_reply)
+    pub = declare_publisher(session, key)
+    pending = Unconfirmed(args.resend_s)
+    try:
+        pending.send("state", lambda: pub.put(data))
+        deadline = time.monotonic() + args.timeout
+        while not done.wait(0.05):
+            if time.monotonic() > deadline:
+                print(f"vgf map: no confirmation on {confirm_key} after {args.timeout:.0f} s "
+                      f"({pending.sends('state')} puts on {key})", file=sys.stderr)  # fmt: skip
+                return 1
+            pending.tick()
+        print(f"{answer[0]} (after {pending.sends('state')} put(s) on {key})", flush=True)
+        return 0
+    finally:
+        sub.undeclare()
+        session.close()
+
+
+def _prior(args) -> int:
+    from proto import HeightMap, MapInfo, ProtoError, decode, encode, keys
+    from services.mapper.persist import load_prior_file
+
+    try:
+        gmap = load_prior_file(args.file)
+        heights = gmap.heights.astype(np.float32)
+        msg = HeightMap(
+            drone_id=args.drone,
+            version=0,
+            x0=gmap.origin[0],
+            y0=gmap.origin[1],
+            res=gmap.res,
+            heights=heights,
+            confidence=np.isfinite(heights).astype(np.float32),
+            prior_id=args.prior_id if args.prior_id is not None else int(time.time() * 1000),
+        )
+        data = encode(msg)
+    except (OSError, ValueError) as e:  # ProtoError is a ValueError: say which field
+        print(f"vgf map prior: {e}", file=sys.stderr)
+        return 2
+
+    def confirmed(raw: bytes) -> str:
+        try:
+            info = decode(raw, MapInfo)
+        except ProtoError:
+            return ""
+        if info.state == "mapping" and info.prior_id == msg.prior_id:
+            return (f"prior {msg.prior_id} held by the mapper: {info.grid_rows}x{info.grid_cols} at "
+                    f"{info.res:g} m, epoch {info.epoch}, version {info.version}")  # fmt: skip
+        return ""
+
+    return _send_until_confirmed(args, keys.prior_key(args.drone), data, keys.info_key(args.drone), confirmed)
+
+
+def _goal(args) -> int:
+    from proto import Goal, Path, ProtoError, decode, encode, keys
+
+    try:
+        msg = Goal(drone_id=args.drone, goal_id=args.goal_id, x=args.x, y=args.y, z=args.z)
+    except ProtoError as e:
+        print(f"vgf map goal: {e}", file=sys.stderr)
+        return 2
+
+    def confirmed(raw: bytes) -> str:
+        try:
+            path = decode(raw, Path)
+        except ProtoError:
+            return ""
+        if path.goal_id != msg.goal_id:
+            return ""
+        detail = f"{len(path.waypoints)} waypoints, {path.cost:.1f} m" if path.status == "ok" else path.reason
+        return f"goal {msg.goal_id} taken by the planner: {path.status} ({detail})"
+
+    return _send_until_confirmed(
+        args, keys.goal_key(args.drone), encode(msg), keys.path_key(args.drone), confirmed
+    )
+
+
 def main_map(argv: list[str] | None = None) -> int:
-    """``vgf map get|watch ...``."""
+    """``vgf map get|watch|prior|goal ...``."""
     p = argparse.ArgumentParser(prog="vgf map", description="Query or watch a drone's height map.")
     sub = p.add_subparsers(dest="cmd", required=True)
     g = sub.add_parser("get", help="query the whole map (or a region) and save it")
@@ -192,13 +288,26 @@ def main_map(argv: list[str] | None = None) -> int:
     g.add_argument("--png", help="picture of heights and confidence")
     g.add_argument("--npz", help="numbers: heights, confidence, origin, res, version")
     g.add_argument("--tif", help="float32 GeoTIFF (north-up, NaN nodata)")
-    g.add_argument("--region", default="", help='query parameters, e.g. "r0=0;r1=50;c0=0;c1=50"')
+    g.add_argument("--region", default="", help='query parameters, e.g. "r0=0;c0=0;h=50;w=50"')
     g.add_argument("--timeout", type=float, default=5.0)
     w = sub.add_parser("watch", help="live summary of the map tiles")
     w.add_argument("drone")
     w.add_argument("--interval", type=float, default=1.0, help="seconds between summary lines")
     w.add_argument("--count", type=int, default=0, help="stop after this many tiles (0 = never)")
-    for sp in (g, w):
+    pr = sub.add_parser("prior", help="send a prior map (.npz or GeoTIFF) until the mapper confirms it")
+    pr.add_argument("drone")
+    pr.add_argument("file")
+    pr.add_argument("--prior-id", type=int, default=None, help="the prior's id (default: now in ms)")
+    go = sub.add_parser("goal", help="send a goal until the planner confirms it")
+    go.add_argument("drone")
+    go.add_argument("x", type=float)
+    go.add_argument("y", type=float)
+    go.add_argument("z", type=float, help="flight height, metres above ground")
+    go.add_argument("--goal-id", type=int, default=1)
+    for sp in (pr, go):
+        sp.add_argument("--resend-s", type=float, default=1.0, help="seconds between re-sends")
+        sp.add_argument("--timeout", type=float, default=30.0, help="give up after this many seconds")
+    for sp in (g, w, pr, go):
         sp.add_argument("--connect", default=DEFAULT_CONNECT, help="router endpoint")
         sp.add_argument("--zenoh-config", default="", help="zenoh json5 file (credentials, TLS)")
     args = p.parse_args(argv)
@@ -209,7 +318,7 @@ def main_map(argv: list[str] | None = None) -> int:
     except Exception as e:  # noqa: BLE001 - print the reason, not a traceback
         print(f"vgf map: {e}", file=sys.stderr)
         return 2
-    return _get(args) if args.cmd == "get" else _watch(args)
+    return {"get": _get, "watch": _watch, "prior": _prior, "goal": _goal}[args.cmd](args)
 
 
 if __name__ == "__main__":

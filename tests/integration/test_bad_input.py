@@ -191,3 +191,26 @@ def test_goal_floods_are_rate_limited_and_the_planner_keeps_planning(stack):
     p = counters(stack)["planner"]
     assert p["goals"] + p["goals_rate_limited"] + p.get("goals_repeated", 0) == 200
     assert p.get("handler_errors", 0) == 0
+
+
+def test_vgf_map_prior_and_goal_are_re_sent_until_confirmed(stack, tmp_path):
+    import subprocess
+    import sys
+
+    f = tmp_path / "prior.npz"
+    heights = np.zeros((50, 50), np.float32)
+    heights[10:20, 10:20] = 25.0
+    np.savez(f, heights=heights, origin=np.array([0.0, 0.0]), res=2.0)
+    base = [sys.executable, "-m", "services.cli", "map"]
+    ep = ["--connect", stack.cfg.endpoint]
+    out = subprocess.run([*base, "prior", D, str(f), "--prior-id", "77", *ep], capture_output=True, text=True,
+                         timeout=60)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert "prior 77 held by the mapper: 50x50 at 2 m" in out.stdout
+    pose = declare_publisher(stack.session, keys.pose_key(D))
+    pose.put(encode(Pose(drone_id=D, seq=1, x=3.0, y=3.0, z=20.0, yaw=0.0)))
+    out = subprocess.run([*base, "goal", D, "90", "90", "20", "--goal-id", "5", *ep], capture_output=True,
+                         text=True, timeout=60)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert "goal 5 taken by the planner" in out.stdout
+    assert maptools.query_map(stack.session, D).shape == (50, 50)
