@@ -187,8 +187,10 @@ def _watch(args) -> int:
     return 0
 
 
-def _send_until_confirmed(args, key: str, data: bytes, confirm_key: str, confirmed) -> int:
-    """Put ``data`` on ``key`` until a sample on ``confirm_key`` satisfies ``confirmed(bytes)``."""
+def _send_until_confirmed(args, key: str, data: bytes, confirm_key: str, msg_type, confirmed) -> int:
+    """Put ``data`` on ``key`` until a ``msg_type`` message on ``confirm_key`` makes ``confirmed(msg)``
+    return a text (printed)."""
+    from proto import ProtoError, decode
     from services.runtime.delivery import Unconfirmed, declare_publisher
 
     session = _session(args.connect, args.zenoh_config)
@@ -196,7 +198,10 @@ def _send_until_confirmed(args, key: str, data: bytes, confirm_key: str, confirm
     answer: list[str] = []
 
     def on_reply(sample) -> None:  # type: ignore[no-untyped-def]
-        text = confirmed(sample.payload.to_bytes())
+        try:
+            text = confirmed(decode(sample.payload.to_bytes(), msg_type))
+        except ProtoError:
+            return
         if text:
             answer.append(text)
             done.set()
@@ -221,7 +226,7 @@ def _send_until_confirmed(args, key: str, data: bytes, confirm_key: str, confirm
 
 
 def _prior(args) -> int:
-    from proto import HeightMap, MapInfo, ProtoError, decode, encode, keys
+    from proto import HeightMap, MapInfo, encode, keys
     from services.mapper.persist import load_prior_file
 
     try:
@@ -242,21 +247,19 @@ def _prior(args) -> int:
         print(f"vgf map prior: {e}", file=sys.stderr)
         return 2
 
-    def confirmed(raw: bytes) -> str:
-        try:
-            info = decode(raw, MapInfo)
-        except ProtoError:
-            return ""
+    def confirmed(info: MapInfo) -> str:
         if info.state == "mapping" and info.prior_id == msg.prior_id:
             return (f"prior {msg.prior_id} held by the mapper: {info.grid_rows}x{info.grid_cols} at "
                     f"{info.res:g} m, epoch {info.epoch}, version {info.version}")  # fmt: skip
         return ""
 
-    return _send_until_confirmed(args, keys.prior_key(args.drone), data, keys.info_key(args.drone), confirmed)
+    return _send_until_confirmed(
+        args, keys.prior_key(args.drone), data, keys.info_key(args.drone), MapInfo, confirmed
+    )
 
 
 def _goal(args) -> int:
-    from proto import Goal, Path, ProtoError, decode, encode, keys
+    from proto import Goal, Path, ProtoError, encode, keys
 
     try:
         msg = Goal(drone_id=args.drone, goal_id=args.goal_id, x=args.x, y=args.y, z=args.z)
@@ -264,18 +267,14 @@ def _goal(args) -> int:
         print(f"vgf map goal: {e}", file=sys.stderr)
         return 2
 
-    def confirmed(raw: bytes) -> str:
-        try:
-            path = decode(raw, Path)
-        except ProtoError:
-            return ""
+    def confirmed(path: Path) -> str:
         if path.goal_id != msg.goal_id:
             return ""
         detail = f"{len(path.waypoints)} waypoints, {path.cost:.1f} m" if path.status == "ok" else path.reason
         return f"goal {msg.goal_id} taken by the planner: {path.status} ({detail})"
 
     return _send_until_confirmed(
-        args, keys.goal_key(args.drone), encode(msg), keys.path_key(args.drone), confirmed
+        args, keys.goal_key(args.drone), encode(msg), keys.path_key(args.drone), Path, confirmed
     )
 
 
