@@ -185,8 +185,8 @@ def frame_to_tile(onnx: Path, n_frames: int, threads: int) -> dict[str, float]:
     def on_tile(sample) -> None:
         t = time.perf_counter()
         msg = decode(sample.payload.to_bytes(), HeightMapTile)
-        with cond:
-            got[msg.version] = t
+        with cond:  # the prior's whole-map tile is frame 0; a moment's tile names its frame
+            got[msg.frame_seq if msg.frame_seq is not None else 0] = t
             cond.notify_all()
 
     sub = session.declare_subscriber(keys.update_key("bench"), on_tile)
@@ -227,30 +227,29 @@ def frame_to_tile(onnx: Path, n_frames: int, threads: int) -> dict[str, float]:
             cond.wait_for(lambda: 0 in got, timeout=30)
         img = encode_image(image)
         intr = Intrinsics(fx=112.0, fy=112.0, cx=112.0, cy=112.0)
-        version = 0
         for s, (pose, pts, sig) in enumerate(flight(rng, n_frames + 3), start=1):
+            stamp = time.time()  # the frame's capture time, carried by its keypoints (pairing checks it)
             x, y, yaw = pose
             T = np.eye(4)
             T[:3, :3] = [[np.sin(yaw), 0, np.cos(yaw)], [-np.cos(yaw), 0, np.sin(yaw)], [0, -1, 0]]
             T[:3, 3] = [x, y, 30.0]
             kp = Keypoints(
                 drone_id="bench", frame_seq=s, points=pts.astype(np.float32), track_ids=np.arange(len(pts)),
-                obs_counts=np.ones(len(pts), np.int32), sigma=sig.astype(np.float32),
+                obs_counts=np.ones(len(pts), np.int32), sigma=sig.astype(np.float32), stamp=stamp,
             )  # fmt: skip
             fr = Frame(
                 drone_id="bench", seq=s, image=img, intrinsics=intr, world_T_camera=T,
-                drone_pose=np.array([x, y, 30.0, yaw]),
+                drone_pose=np.array([x, y, 30.0, yaw]), stamp=stamp,
             )  # fmt: skip
             session.put(keys.keypoints_key("bench"), encode(kp))
             time.sleep(0.005)  # the keypoints are there before the frame
             data = encode(fr)
             t0 = time.perf_counter()
             session.put(keys.frame_key("bench"), data)
-            version += 1
             with cond:
-                if not cond.wait_for(lambda v=version: v in got, timeout=30):
+                if not cond.wait_for(lambda s=s: s in got, timeout=30):
                     raise RuntimeError(f"no tile for frame {s}")
-                t1 = got[version]
+                t1 = got[s]
             if s > 3:
                 lat.append((t1 - t0) * 1e3)
     finally:
