@@ -307,8 +307,9 @@ class SlamCore:
         Ccur = pose[:3, 3]
         alive = np.flatnonzero(T.alive)
         if pairs is None:
-            qi, fi, dist = self._knn(T.desc[alive], feats.desc)
-            ti = alive[qi]
+            cand = self._matchable(alive, P, w, h, sw)
+            qi, fi, dist = self._knn(T.desc[cand], feats.desc)
+            ti = cand[qi]
         else:
             ti, fi, dist = pairs
         keep = self._gate(ti, fi, feats, P, Ccur, sw, w)
@@ -341,6 +342,22 @@ class SlamCore:
         self._cull(frame)
         stats["tracks"] = int(T.alive.sum())
         stats["points"] = self.n_points
+
+    def _matchable(self, alive: np.ndarray, P, w: int, h: int, sw: float) -> np.ndarray:
+        """The tracks a descriptor match could pass :meth:`_gate` for: every untriangulated one, and
+        the points in front of the camera that project within the largest gate radius of the image.
+        Leaving the others out of the brute-force kNN changes no match (the ratio test is per track):
+        the same keypoints on 150 rendered frames, about 5% less time per frame."""
+        T, c = self._t, self.config
+        hx = T.has_X[alive]
+        if not hx.any():
+            return alive
+        uvp, z = geo.project(P, T.X[alive[hx]])
+        m = c.map_gate_px * sw * c.scale_factor ** (c.n_levels - 1)
+        inside = (z > 0) & (uvp[:, 0] > -m) & (uvp[:, 0] < w + m) & (uvp[:, 1] > -m) & (uvp[:, 1] < h + m)
+        keep = np.ones(len(alive), bool)
+        keep[np.flatnonzero(hx)[~inside]] = False
+        return alive[keep]
 
     def _gate(self, ti, fi, feats: _Features, P, Ccur, sw: float, w: int) -> np.ndarray:
         """Geometric check of descriptor matches with the frame's pose: bool per pair."""
