@@ -263,6 +263,8 @@ class MapperCore:
         map_factory: ``(drone_id, (x, y)) -> map or None``, asked first for a drone that has no map
             when its first moment comes (e.g. a prior file for every drone); then ``empty_map``.
         pair_match: ``(frame, keypoints) -> bool`` for :class:`PairCache` (None: seq alone).
+        on_evict: called with a drone's state before a drone with unsaved changes is evicted (the node
+            saves its map there; it clears ``dirty`` when it did).
     """
 
     def __init__(
@@ -277,6 +279,7 @@ class MapperCore:
         max_drones: int = 64,
         map_factory: Callable[[str, tuple[float, float]], GridMap | None] | None = None,
         pair_match: Callable[[Any, Any], bool] | None = None,
+        on_evict: Callable[[DroneState], None] | None = None,
     ) -> None:
         self.params = params
         self.n_keypoints = int(n_keypoints)
@@ -288,6 +291,7 @@ class MapperCore:
         self.max_drones = max_drones
         self.map_factory = map_factory
         self.pair_match = pair_match
+        self.on_evict = on_evict
         self.drones: dict[str, DroneState] = {}
         self.service_counters: dict[str, int] = {
             "rejected_drone_id": 0,
@@ -339,6 +343,11 @@ class MapperCore:
                         self.service_counters["rejected_drone_id"] += 1
                         return None
                     gone = min(idle, key=lambda o: (o.fuser is not None, o.dirty, o.last_active))
+                    if gone.dirty and self.on_evict is not None:
+                        try:
+                            self.on_evict(gone)  # the node saves its map
+                        except Exception as e:  # noqa: BLE001 - evict anyway, but say so
+                            log.error("saving the map of evicted drone %s failed: %r", gone.drone_id, e)
                     del self.drones[gone.drone_id]
                     self.service_counters["drones_evicted"] += 1
                     log.warning(

@@ -237,6 +237,8 @@ class MapperNode:
                 return fallback(drone_id, near) if fallback is not None else None
 
             core.map_factory = factory
+            if core.on_evict is None:
+                core.on_evict = self._save_one
         self.epoch = epoch if epoch is not None else next_epoch(store.folder if store is not None else None)
         """This start's mapper epoch (``next_epoch``): tiles, replies and MapInfo carry it."""
         self._epochs = EpochTracker()
@@ -592,6 +594,17 @@ class MapperNode:
                 time.sleep(0.05)
 
     # ------------------------------------------------------------------------------ persistence
+    def _save_one(self, st: DroneState) -> None:
+        """Save one drone's map now (a drone about to be evicted with unsaved changes)."""
+        assert self.store is not None
+        with st.lock:
+            if st.map is None:
+                return
+            snapshot = st.map.copy()
+        self.store.save(st.drone_id, snapshot)
+        st.dirty = False
+        st.counters["saves"] += 1
+
     def save_all(self) -> int:
         """Save every changed map (atomically); returns how many were written."""
         self._last_save = time.monotonic()

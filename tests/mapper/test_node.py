@@ -441,7 +441,7 @@ def test_an_evicted_drone_gets_its_saved_map_back(tmp_path):
     bus.inject(keys.keypoints_key("a"), kps("a", 1))
     node.process_pending()
     refined = core.drones["a"].map.heights.copy()
-    node.save_all()
+    assert core.drones["a"].dirty  # not saved yet: the eviction saves it
     bus.inject(keys.prior_key("b"), prior_msg("b", 5.0))  # "a" is evicted to serve "b"
     assert "a" not in core.drones and bus.status().counters["drones_evicted"] == 1
     bus.inject(keys.prior_key("a"), prior_msg("a", 5.0, prior_id=3))  # "a" comes back, same prior
