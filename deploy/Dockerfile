@@ -23,7 +23,7 @@ COPY models models
 COPY deploy deploy
 # Zenoh configs where the compose files expect them; credentials and certificates are mounted over
 # /etc/vgf/zenoh/secure at run time (never bake real secrets into an image).
-RUN mkdir -p /etc/vgf && cp -r deploy/zenoh /etc/vgf/zenoh && mkdir -p /opt/vgf/runs/maps
+RUN mkdir -p /etc/vgf && cp -r deploy/zenoh /etc/vgf/zenoh && mkdir -p /opt/vgf/runs/state
 
 # Non-root at run time.
 RUN useradd --system --home /opt/vgf vgf && chown -R vgf /opt/vgf/runs
