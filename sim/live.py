@@ -331,6 +331,10 @@ def fly_one(launcher, endpoint: str, drone_id: str, city, ep: E.Episode, cfg: Li
         row.update(outcome="error", reason=f"{type(e).__name__}: {e}")
         row["wall_s"] = round(time.perf_counter() - t0, 2)
     finally:
+        # a service the launcher restarted (``vgf up`` supervises) shows here, not as a hidden retry
+        row["restarts"] = sum(
+            int(getattr(ch, "restarts", 0) or 0) for la in (launcher, slam) for ch in la.children.values()
+        )
         slam.stop()
     return row
 
@@ -356,7 +360,8 @@ def fly_live(
 
     Returns:
         Rows in navigate's format (``method`` is ``live_name(cfg.method)``; ``keypoints`` is
-        ``"slam service"``), plus ``drone``, ``setup_s`` and the drone's counters.
+        ``"slam service"``), plus ``drone``, ``setup_s``, the drone's counters and ``restarts`` (service
+        restarts by the launcher's supervisor so far in the episode's stack).
     """
     from services.launcher import Launcher, LauncherConfig, LaunchError
 
