@@ -53,8 +53,9 @@ log = logging.getLogger("vgf.mapper")
 
 FRAME_QUEUE = 8
 """Newest frames held per drone by the frame subscription before the pairing cache."""
-PRIOR_QUEUE = 4
-"""Priors held per drone by the prior subscription (FIFO; each drone its own queue)."""
+PRIOR_QUEUE = 2
+"""Newest priors held per drone by the prior subscription (each drone its own queue): a burst keeps the
+newest, which supersedes the older ones (counted ``dropped``); a client re-sends until confirmed."""
 NO_MAP_INFO_S = 2.0
 """How often a ``MapInfo`` with state ``no-map`` is put while frames arrive for a drone without map."""
 
@@ -302,7 +303,14 @@ class MapperNode:
             keys.any_drone("frame"), Frame, self.on_frame, latest_only=True, queue=FRAME_QUEUE, with_key=True
         )
         b.subscribe(keys.any_drone("keypoints"), Keypoints, self.on_keypoints, with_key=True)
-        b.subscribe(keys.any_drone("prior"), HeightMap, self.on_prior, queue=PRIOR_QUEUE, with_key=True)
+        b.subscribe(
+            keys.any_drone("prior"),
+            HeightMap,
+            self.on_prior,
+            latest_only=True,
+            queue=PRIOR_QUEUE,
+            with_key=True,
+        )
         b.declare_queryable(keys.any_drone("height"), self.on_height_query)
         b.declare_queryable(keys.any_drone("info"), self.on_info_query)
         b.set_metric("epoch", float(self.epoch))

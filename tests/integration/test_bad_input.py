@@ -84,25 +84,23 @@ def test_bad_priors_are_refused_and_the_map_kept(stack):
             "all NaN": wire(good, heights=array(np.full((64, 64), np.nan, np.float32)), prior_id=6),
             "-1e30": wire(good, heights=array(np.full((64, 64), -1e30, np.float32)), prior_id=7),
         }
-        for blob in bad.values():
+
+        def refused(now: dict, then: dict) -> int:
+            return sum(now.get(k, 0) - then.get(k, 0) for k in ("decode_errors", "priors_rejected"))
+
+        for n, (name, blob) in enumerate(bad.items(), start=1):  # one at a time: each refused, counted
             pub.put(blob)
-        # a good message after the bad ones proves they were all handled; the same id again: ignored
-        pub.put(encode(good))
-        wait_for(
-            lambda: (
-                counters(stack)["mapper"].get("priors_ignored_same", 0)
-                > base["mapper"].get("priors_ignored_same", 0)
-            ),
-            what="the mapper to take the good prior",
-        )
+            try:
+                wait_for(
+                    lambda n=n: all(
+                        refused(counters(stack)[svc], base[svc]) >= n for svc in ("mapper", "planner")
+                    ),
+                    what=f"the {name} prior refused",
+                )
+            except AssertionError as e:
+                raise AssertionError(f"{e}: {base} -> {counters(stack)}") from None
         after = counters(stack)
         m, p = after["mapper"], after["planner"]
-
-        def refused(now: dict, then: dict) -> int:  # refused, or dropped by a full per-drone queue
-            return sum(
-                now.get(k, 0) - then.get(k, 0) for k in ("decode_errors", "priors_rejected", "dropped")
-            )
-
         assert refused(m, base["mapper"]) == len(bad), m
         assert refused(p, base["planner"]) == len(bad), p
         assert m.get("priors_replaced", 0) == 0 and m.get("handler_errors", 0) == 0
