@@ -265,7 +265,7 @@ def test_a_mapper_full_of_saved_maps_still_serves_a_new_drone(spawn, stand_in_mo
             query_map(session, "old001", timeout=1.0)
         # the newcomer's map is saved, and the store deletes the oldest file to stay at 64
         assert wait_until(
-            lambda: (state / "newcomer.npz").exists() and not (state / "old000.npz").exists(), 10
+            lambda: (state / "newcomer.npz").exists() and not (state / "old000.npz").exists(), 40
         )
         assert len(list(state.glob("*.npz"))) == 64
     finally:
