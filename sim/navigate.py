@@ -108,34 +108,46 @@ def _get_method(name: str, opts: dict) -> E.MappingMethod:
     return _METHODS[name]
 
 
+def _episode(city, task: tuple[str, int, float, int], opts: dict) -> E.Episode:
+    """The episode of ``task`` (style, city seed, altitude, seed) in ``city`` with the run's options."""
+    _style, _city_seed, alt, seed = task
+    return E.make_episode(
+        city,
+        seed,
+        alt,
+        disturb_share=opts["disturb"],
+        dist_m=opts.get("dist_m"),
+        standoff_m=opts["standoff"],
+        costmap=opts["costmap"],
+    )
+
+
+def _skipped(task: tuple[str, int, float, int], names: list[str], reason: str) -> list[dict]:
+    """One ``skipped`` row per method name for an episode that could not be made."""
+    style, city_seed, alt, seed = task
+    return [
+        {
+            "method": m,
+            "style": style,
+            "altitude": alt,
+            "seed": seed,
+            "city_seed": city_seed,
+            "outcome": "skipped",
+            "reason": reason,
+        }
+        for m in names
+    ]
+
+
 def run_task(task: tuple[str, int, float, int], methods: list[str], opts: dict) -> list[dict]:
     """Fly one episode with every method; returns one row per method (or one ``error`` row)."""
     style, city_seed, alt, seed = task
     city = _get_city(style, city_seed, opts["size_m"])
     try:
-        ep = E.make_episode(
-            city,
-            seed,
-            alt,
-            disturb_share=opts["disturb"],
-            dist_m=opts.get("dist_m"),
-            standoff_m=opts["standoff"],
-            costmap=opts["costmap"],
-        )
+        ep = _episode(city, task, opts)
     except E.EpisodeError as e:
         log.warning("skipping %s: %s", task, e)
-        return [
-            {
-                "method": m,
-                "style": style,
-                "altitude": alt,
-                "seed": seed,
-                "city_seed": city_seed,
-                "outcome": "skipped",
-                "reason": str(e),
-            }
-            for m in methods
-        ]
+        return _skipped(task, methods, str(e))
     cfg = E.RunConfig(keypoints=opts["keypoints"], sub=opts["sub"])
     rows = []
     for m in methods:
@@ -245,34 +257,13 @@ def run_live(args, tasks, methods: list[str], opts: dict, out: Path) -> tuple[li
     for the JSON config. Rows are appended to ``<out>/episodes.live.jsonl`` as they come; SIGTERM or
     Ctrl-C ends the run after the current episode."""
     episodes, rows = [], []
-    for style, city_seed, alt, seed in tasks:
-        city = _get_city(style, city_seed, opts["size_m"])
+    for task in tasks:
+        city = _get_city(task[0], task[1], opts["size_m"])
         try:
-            episodes.append(
-                E.make_episode(
-                    city,
-                    seed,
-                    alt,
-                    disturb_share=opts["disturb"],
-                    dist_m=opts.get("dist_m"),
-                    standoff_m=opts["standoff"],
-                    costmap=opts["costmap"],
-                )
-            )
+            episodes.append(_episode(city, task, opts))
         except E.EpisodeError as e:
-            log.warning("skipping %s: %s", (style, city_seed, alt, seed), e)
-            rows += [
-                {
-                    "method": L.live_name(m),
-                    "style": style,
-                    "altitude": alt,
-                    "seed": seed,
-                    "city_seed": city_seed,
-                    "outcome": "skipped",
-                    "reason": str(e),
-                }
-                for m in methods
-            ]
+            log.warning("skipping %s: %s", task, e)
+            rows += _skipped(task, [L.live_name(m) for m in methods], str(e))
     stop = threading.Event()
 
     def on_signal(signum, frame) -> None:
