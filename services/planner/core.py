@@ -288,7 +288,9 @@ class PlannerCore:
         return self._heights is not None and self._pose is not None and self._goal is not None
 
     # ------------------------------------------------------------------ planning
-    def _no_path(self, reason: str, ms: float = 0.0, expansions: int = 0) -> PlanResult:
+    def no_path(self, reason: str, ms: float = 0.0, expansions: int = 0) -> PlanResult:
+        """A ``no-path`` result at the current map version (also what the node answers a goal with
+        while there is no map or no pose yet)."""
         return PlanResult(
             status=STATUS_NO_PATH,
             waypoints=np.zeros((0, 3), dtype=np.float64),
@@ -310,9 +312,9 @@ class PlannerCore:
         t0 = time.perf_counter()
         escape = None
         if not self._inside(start):
-            result = self._no_path("start outside the map")
+            result = self.no_path("start outside the map")
         elif not self._inside(goal):
-            result = self._no_path("goal outside the map")
+            result = self.no_path("goal outside the map")
         else:
             if self._weights[start] == BLOCKED:
                 out = self._nearest_unblocked(start, self.cfg.escape)
@@ -357,11 +359,11 @@ class PlannerCore:
                     near_goal=target != goal,
                 )
             elif self._weights[start] == BLOCKED:
-                result = self._no_path("start in an obstacle", ms)
+                result = self.no_path("start in an obstacle", ms)
             elif self._weights[target] == BLOCKED:
-                result = self._no_path("goal in an obstacle", ms)
+                result = self.no_path("goal in an obstacle", ms)
             else:
-                result = self._no_path("goal unreachable", ms, dstar.last_expansions)
+                result = self.no_path("goal unreachable", ms, dstar.last_expansions)
         changed = self._last is None or not (
             self._last.status == result.status
             and self._last.cost == result.cost

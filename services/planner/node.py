@@ -147,7 +147,7 @@ class PlannerNode:
             g = tr.goal
             if g is not None and (g.goal_id, g.x, g.y, g.z) == (msg.goal_id, msg.x, msg.y, msg.z):
                 self.bus.count("goals_repeated")  # a re-send: confirm with the current plan
-                return self._answer(d, core.last_plan, force=True)
+                return self._answer(d, core.last_plan)
             now = time.monotonic()
             if self.cfg.goal_min_interval_s > 0 and now - tr.goal_at < self.cfg.goal_min_interval_s:
                 self.bus.count("goals_rate_limited")
@@ -244,7 +244,7 @@ class PlannerNode:
                         "map tiles for %s arrive but it has no goal: send one on %s", d, keys.goal_key(d)
                     )
                 return None
-            out = self._replan(d, force=False)
+            out = self._replan(d)
             if out is None and core.last_plan is not None and msg.frame_seq is not None:
                 return self._publish(d, core.last_plan, unchanged=True)
             return out
@@ -292,7 +292,7 @@ class PlannerNode:
 
     # ------------------------------------------------------------------ planning
     def _waiting(self, drone_id: str, reason: str) -> PlanResult:
-        return self.core(drone_id)._no_path(reason)
+        return self.core(drone_id).no_path(reason)
 
     def _replan(self, drone_id: str, force: bool = False) -> Outputs:
         core = self.cores[drone_id]
@@ -316,7 +316,8 @@ class PlannerNode:
                     self.bus.log.info("plan for %s: %s", drone_id, result.reason)
         return self._publish(drone_id, result)
 
-    def _answer(self, drone_id: str, result: PlanResult | None, force: bool) -> Outputs:
+    def _answer(self, drone_id: str, result: PlanResult | None) -> Outputs:
+        """Publish ``result`` again (a confirmation), or say why there is no plan yet."""
         core = self.core(drone_id)
         if result is None:
             return self._publish(
