@@ -307,3 +307,31 @@ def test_killed_planner_and_mapper_recover_goal_and_map_from_their_state_dirs(
         raise
     finally:
         client.close()
+
+
+def test_router_killed_mid_flight_the_drone_still_reaches_the_goal(
+    tmp_path, stand_in_model, launcher_factory, short_episode
+):
+    """A flying drone (the simulated one, with its own client session) loses the router for the time
+    the launcher takes to restart it: the drone flies on, its session and the services' reconnect, and
+    tiles and paths flow again; it reaches the goal."""
+    from sim.drone import LiveDrone, LiveDroneConfig
+
+    city, ep = short_episode
+    launcher = launcher_factory(fault_config(tmp_path, ["slam", "mapper", "planner"], str(stand_in_model)))
+    router = launcher.children["router"]
+    cfg = LiveDroneConfig(drone=DRONE, connect=launcher.cfg.endpoint, altitude=ep.altitude, wait_s=60.0)
+    box: dict = {}
+    with LiveDrone(cfg, city=city, episode=ep) as drone:
+        t = threading.Thread(target=lambda: box.update(drone.fly()), daemon=True)
+        t.start()
+        assert wait_until(lambda: drone.counters["frames"] >= 30 or not t.is_alive(), timeout=90, poll=0.05)
+        assert t.is_alive(), box  # still flying when the router goes
+        os.kill(router.pid, signal.SIGKILL)
+        killed_at = time.time()
+        t.join(240)
+        assert not t.is_alive(), drone.counters
+    assert router.restarts == 1, logs(launcher)
+    assert box["outcome"] == "success", f"{box}\n{logs(launcher)}"
+    assert [p for p in drone.path_log if p[0] > killed_at + 0.5], "no path after the router restart"
+    assert [tl for tl in drone.tile_log if tl[0] > killed_at + 0.5], "no tile after the router restart"
