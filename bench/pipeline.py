@@ -1,6 +1,7 @@
 """Pipeline benchmark: every frame measured, with every service as its own process, frames at 10 Hz.
 
-    python bench/pipeline.py [--quick] [--json PATH] [--frames N (240)] [--rate-hz 10] [--model PATH]
+    python bench/pipeline.py [--quick] [--json PATH] [--plot PNG] [--frames N (240)] [--rate-hz 10]
+        [--model PATH] [--slam OPTION ...]
 
 The launcher starts a Zenoh router, SLAM, the mapper (``models/vgfnet_lite.onnx``, or a pass-through
 stand-in model when it is missing: then the model's own time is left out) and the planner on a free
@@ -223,6 +224,41 @@ def _ms(v: float | None) -> str:
     return "n/a" if v is None else f"{v:.1f}"
 
 
+def plot(res: dict, path: Path) -> None:
+    """Per-frame latencies from the camera: keypoints, tile and path, one point per frame."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = res["per_frame"]
+    fig, (ax, ah) = plt.subplots(1, 2, figsize=(13, 4.2), gridspec_kw={"width_ratios": [3, 1]})
+    for name, color in (("keypoints", "tab:blue"), ("tile", "tab:orange"), ("path", "tab:green")):
+        pts = [(r["seq"], r[f"{name}_ms"]) for r in rows if f"{name}_ms" in r]
+        if pts:
+            seq, ms = zip(*pts)
+            ax.plot(seq, ms, ".", ms=3, color=color, label=f"frame -> {name}")
+            ah.hist(ms, bins=40, histtype="step", color=color, orientation="horizontal")
+    lost = [r["seq"] for r in rows if r["outcome"] != "measured"]
+    if lost:
+        ax.plot(lost, [0] * len(lost), "rx", label=f"not measured ({len(lost)})")
+    ax.set_xlabel("frame seq")
+    ax.set_ylabel("latency from the frame's capture (ms)")
+    ax.legend(loc="upper right", fontsize=8)
+    ah.set_xlabel("frames")
+    ah.set_ylim(ax.get_ylim())
+    fig.suptitle(
+        f"{res['frames_measured']} of {res['frames']} frames measured at {res['rate_hz']:g} Hz; "
+        f"frame -> path p50 {_ms(res['frame_to_path_p50_ms'])} ms, p95 {_ms(res['frame_to_path_p95_ms'])} ms "
+        f"(load average {res['load_avg_1min']:.1f} on {res['cpu_count']} CPUs)",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="100 frames instead of 240")
@@ -232,6 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--log-dir", default="runs/bench_pipeline")
     ap.add_argument("--json", default=None)
     ap.add_argument("--slam", nargs="*", default=[], help="extra options for vgf slam")
+    ap.add_argument("--plot", default=None, help="write a PNG of every frame's latencies here")
     args = ap.parse_args(argv)
     frames = args.frames or (100 if args.quick else 240)
     res = run(frames, args.rate_hz, Path(args.model), Path(args.log_dir), args.slam)
@@ -260,6 +297,8 @@ def main(argv: list[str] | None = None) -> int:
         f"mapper step p50 {_ms(res['mapper_step_p50_ms'])} ms (model {_ms(res['mapper_model_p50_ms'])} ms); "
         f"SLAM handler p50 {_ms(res['slam_handler_p50_ms'])} ms"
     )
+    if args.plot:
+        plot(res, Path(args.plot))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
