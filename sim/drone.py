@@ -288,6 +288,8 @@ class LiveDrone:
         self._latest_path = None
         self._path_seen = 0
         self._reappeared = threading.Event()
+        self._prior_wanted = threading.Event()
+        """Set from a Zenoh callback (no blocking put there): the flight loop sends the prior again."""
         self.session = None
 
     # ------------------------------------------------------------------ zenoh
@@ -367,7 +369,7 @@ class LiveDrone:
                 if self.pending.confirm("prior"):
                     self.confirmed.setdefault("prior", time.monotonic())
             elif "prior" not in self.pending.pending():
-                self.send_prior()  # the mapper holds another map, or none: send ours (again)
+                self._prior_wanted.set()  # the mapper holds another map, or none: the loop sends ours
 
         def on_alive(sample: zenoh.Sample) -> None:
             if sample.kind == zenoh.SampleKind.PUT:
@@ -520,6 +522,9 @@ class LiveDrone:
                 # (its token comes before its subscriptions: the re-sends cover the gap)
                 self._reappeared.clear()
                 self.send_prior_and_goal()
+            if self._prior_wanted.is_set():
+                self._prior_wanted.clear()
+                self.send_prior()
             self.pending.tick()
             with self._lock:
                 msg = self._latest_path
