@@ -316,15 +316,8 @@ class LiveDrone:
         self.pub_goal = declare_publisher(s, keys.goal_key(d))
 
         def on_path(sample: zenoh.Sample) -> None:
-            from proto import ProtoError, decode
-
-            try:
-                msg = decode(sample.payload.to_bytes(), Path)
-            except ProtoError:
-                self.counters["bad_messages"] += 1
-                return
-            if msg.drone_id != d:
-                self.counters["bad_messages"] += 1
+            msg = self._decoded(sample, Path)
+            if msg is None:
                 return
             now = time.time()
             if msg.goal_id == self.goal_id and self.pending.confirm("goal"):
@@ -342,12 +335,8 @@ class LiveDrone:
                 self._latest_path = msg
 
         def on_tile(sample: zenoh.Sample) -> None:
-            from proto import ProtoError, decode
-
-            try:
-                msg = decode(sample.payload.to_bytes(), HeightMapTile)
-            except ProtoError:
-                self.counters["bad_messages"] += 1
+            msg = self._decoded(sample, HeightMapTile)
+            if msg is None:
                 return
             with self._lock:
                 self.counters["tiles"] += 1
@@ -357,12 +346,8 @@ class LiveDrone:
                 )
 
         def on_info(sample: zenoh.Sample) -> None:
-            from proto import ProtoError, decode
-
-            try:
-                msg = decode(sample.payload.to_bytes(), MapInfo)
-            except ProtoError:
-                self.counters["bad_messages"] += 1
+            msg = self._decoded(sample, MapInfo)
+            if msg is None:
                 return
             self.counters["map_infos"] += 1
             if msg.state == "mapping" and msg.prior_id == self.prior_id:
@@ -382,6 +367,20 @@ class LiveDrone:
             s.liveliness().declare_subscriber("vgf/alive/planner/**", on_alive, history=False),
             s.liveliness().declare_subscriber("vgf/alive/mapper/**", on_alive, history=False),
         ]
+
+    def _decoded(self, sample, msg_type):
+        """The sample as ``msg_type`` for this drone, or None (counted as ``bad_messages``)."""
+        from proto import ProtoError, decode
+
+        try:
+            msg = decode(sample.payload.to_bytes(), msg_type)
+        except ProtoError:
+            self.counters["bad_messages"] += 1
+            return None
+        if msg.drone_id != self.cfg.drone:
+            self.counters["bad_messages"] += 1
+            return None
+        return msg
 
     def close(self) -> None:
         if self.session is not None:

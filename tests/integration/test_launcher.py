@@ -44,26 +44,7 @@ def test_print_commands_are_the_launchers_argv():
 def test_vgf_up_starts_reports_and_stops_cleanly(tmp_path):
     endpoint = f"tcp/127.0.0.1:{get_free_port()}"
     logs = tmp_path / "logs"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "services.launcher",
-            "--endpoint",
-            endpoint,
-            "--services",
-            "slam",
-            "planner",
-            "--log-dir",
-            str(logs),
-            "--stop-timeout-s",
-            "5",
-        ],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    proc = _vgf_up(endpoint, logs, services=("slam", "planner"))
     lines: list[str] = []
     try:
         deadline = time.monotonic() + 120
@@ -94,7 +75,8 @@ def test_vgf_up_starts_reports_and_stops_cleanly(tmp_path):
         assert f"start: vgf {name}" in text
 
 
-def _vgf_up(endpoint: str, logs, *extra: str) -> subprocess.Popen:
+def _vgf_up(endpoint: str, logs, *extra: str, services: tuple[str, ...] = ("planner",)) -> subprocess.Popen:
+    """``vgf up`` as a process on ``endpoint`` with ``services``, logs in ``logs``."""
     return subprocess.Popen(
         [
             sys.executable,
@@ -103,7 +85,7 @@ def _vgf_up(endpoint: str, logs, *extra: str) -> subprocess.Popen:
             "--endpoint",
             endpoint,
             "--services",
-            "planner",
+            *services,
             "--log-dir",
             str(logs),
             "--stop-timeout-s",
