@@ -8,7 +8,7 @@ from services.launcher import Launcher, LauncherConfig
 from sim import city as simcity
 from sim import episodes as E
 from tests.conftest import get_free_port
-from tests.integration.models import identity_vgf_onnx
+from tests.integration.models import LOOP_MAPPER_ARGS, identity_vgf_onnx
 
 ALTITUDE = 20.0
 
@@ -25,7 +25,7 @@ def stack(tmp_path, stand_in_model):
     cfg = LauncherConfig(
         endpoint=f"tcp/127.0.0.1:{get_free_port()}",
         log_dir=str(tmp_path / "logs"),
-        mapper=["--model", str(stand_in_model)],
+        mapper=["--model", str(stand_in_model), *LOOP_MAPPER_ARGS],
         planner=["--costmap.flight-altitude", f"{ALTITUDE:g}"],
         ready_timeout_s=90.0,
     )

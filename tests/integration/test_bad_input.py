@@ -160,8 +160,13 @@ def test_a_bad_jpeg_and_absurd_seqs_cost_nothing_and_the_drone_keeps_mapping(sta
         put(seq)
     for seq in range(1, 6):  # the drone restarts (new session): counted from 1 again
         put(seq, session=42)
-    wait_for(lambda: counters(stack)["mapper"].get("processed", 0) >= 12, what="mapping moments")
-    c = counters(stack)
+    # the restarted drone flies on until 12 moments are mapped in all (frames are droppable: a loaded
+    # machine's SLAM may skip some, so the count is reached by flying on, not by waiting)
+    seq, deadline = 5, time.monotonic() + 60.0
+    while (c := counters(stack))["mapper"].get("processed", 0) < 12:
+        assert time.monotonic() < deadline, f"the mapper stopped mapping: {c}"
+        seq += 1
+        put(seq, session=42)
     sl, m = c["slam"], c["mapper"]
     assert sl.get("rejected_frames", 0) + sl.get("decode_errors", 0) >= 1  # the bad JPEG
     # (the mapper decodes a frame's image only when it pairs; SLAM refused this one, so it never does)

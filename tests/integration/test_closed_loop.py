@@ -96,6 +96,8 @@ def test_end_to_end_episode_and_the_map_tools(stack, short_episode, tmp_path, ca
     saved = np.load(npz)
     ep = short_episode[1]
     assert saved["heights"].shape == ep.prior.shape and float(saved["res"]) == ep.res
+    # the oracle: the identity model and no keypoint floor (models.LOOP_MAPPER_ARGS) keep the prior exactly
+    np.testing.assert_allclose(saved["heights"], ep.prior, atol=1e-4)
     import tifffile
 
     np.testing.assert_array_equal(tifffile.imread(tif)[::-1], saved["heights"])

@@ -38,6 +38,7 @@ from proto import (
 from services.launcher import Launcher, LauncherConfig
 from services.runtime.config import open_session
 from tests.conftest import client_config, get_free_port, wait_until
+from tests.integration.models import LOOP_MAPPER_ARGS
 
 pytestmark = pytest.mark.integration
 
@@ -51,7 +52,7 @@ def fault_config(tmp_path, services: list[str], model: str | None = None, **kw) 
         drone=DRONE,
         services=services,
         log_dir=str(tmp_path / "logs"),
-        mapper=["--model", model] if model else [],
+        mapper=["--model", model, *LOOP_MAPPER_ARGS] if model else [],
         planner=["--costmap.flight-altitude", f"{ALTITUDE:g}"],
         ready_timeout_s=60.0,
         stop_timeout_s=3.0,
