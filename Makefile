@@ -16,12 +16,13 @@ $(VENV)/.stamp-full: pyproject.toml $(VENV)/.stamp-base
 	touch $@
 
 demo: $(VENV)/.stamp-base
-	$(PY) -m sim.demo
+	$(PY) -m pipeline.demo
 
 lint: $(VENV)/.stamp-full
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy
+	$(VENV)/bin/lint-imports
 
 test: lint
 	$(VENV)/bin/pytest -q

@@ -1,9 +1,9 @@
-"""Demo under load: ``python -m sim.demo`` N times with two CPU-bound processes running beside it.
+"""Demo under load: ``python -m pipeline.demo`` N times with two CPU-bound processes running beside it.
 
     python bench/demo_load.py [--quick] [--json PATH] [--runs N (10)] [--hogs 2] [--out DIR]
                               [--timeout-s 600] [--fresh-clone [--keep-clone]]
 
-Each run is its own ``python -m sim.demo --out <out>/run<i>`` (this interpreter, this checkout), one
+Each run is its own ``python -m pipeline.demo --out <out>/run<i>`` (this interpreter, this checkout), one
 after the other, while ``--hogs`` plain Python busy loops (one process each) compete for the CPUs; the
 hogs start before the first run and are stopped at the end whatever happens (they also stop by
 themselves when this script's process goes away). ``--quick`` is 2 runs. The table gives, per run, the
@@ -241,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         command = "make demo"
     else:
-        command = f"{sys.executable} -m sim.demo --out {out}/run<i>"
+        command = f"{sys.executable} -m pipeline.demo --out {out}/run<i>"
         print(f"checkout {ROOT} at {commit}" + (" + uncommitted changes" if dirty else ""), flush=True)
     print(
         f"{n} runs of `{command}` beside {args.hogs} CPU hogs on {os.cpu_count()} CPUs; runs in {out}/",
@@ -274,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
                             shutil.move(str(item), run_dir / item.name)
                         shutil.rmtree(src)
                 else:
-                    argv_i = [sys.executable, "-m", "sim.demo", "--out", str(run_dir)]
+                    argv_i = [sys.executable, "-m", "pipeline.demo", "--out", str(run_dir)]
                     rc, wall = run_once(argv_i, ROOT, run_dir / "demo.out", args.timeout_s)
                 row = read_run(i, rc, wall, run_dir)
                 row["load_1min"] = round(os.getloadavg()[0], 2)

@@ -42,10 +42,10 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as a script from anywhere: python bench/mapper.py
     sys.path.insert(0, str(REPO))
 
+from common.window import WindowSpec  # noqa: E402
 from services.mapper.backends import Backend, OrtBackend, TorchBackend  # noqa: E402
 from services.mapper.fusion import Fuser, FusionParams, GridMap  # noqa: E402
 from services.mapper.raycast import CameraView  # noqa: E402
-from services.mapper.window import WindowSpec  # noqa: E402
 from sim.render import camera_intrinsics, camera_pose  # noqa: E402
 
 SHIPPED_LITE = REPO / "models" / "vgfnet_lite.onnx"
@@ -70,7 +70,7 @@ def model_for(size: str, tmp: Path):
     """(torch module, onnx path, where the onnx came from) for a size config."""
     import torch
 
-    from services.mapper.export import export_onnx
+    from pipeline.export import export_onnx
     from services.mapper.model import build_model
     from services.mapper.model_config import ModelConfig, make_config
 

@@ -44,10 +44,10 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(ROOT))
 
+from pipeline import episodes as E  # noqa: E402
+from pipeline.drone import LiveDrone, LiveDroneConfig  # noqa: E402
 from services.launcher import Launcher, LauncherConfig  # noqa: E402
 from sim import city as simcity  # noqa: E402
-from sim import episodes as E  # noqa: E402
-from sim.drone import LiveDrone, LiveDroneConfig  # noqa: E402
 
 
 def free_endpoint() -> str:
@@ -135,8 +135,8 @@ def summarize(flog, kp_arrivals: dict[int, float], tiles, paths, first_seq: int)
 
 
 def run(frames: int, rate_hz: float, model: Path | None, log_dir: Path, slam_args: list[str]) -> dict:
+    from pipeline.demo import stand_in_model
     from proto import Keypoints, decode, keys
-    from sim.demo import stand_in_model
 
     stand_in = model is None or not model.is_file()
     if stand_in:

@@ -5,7 +5,7 @@ Run: ``python bench/slam.py [--quick] [--json PATH]``.
 * ``fps_224``, ``fps_640x480``: frames per second of :meth:`SlamCore.process` (mapping mode, poses given),
   one core (``cv2.setNumThreads(1)``), on rendered city flights; rendering is not timed.
 * ``kp_err_median_m``, ``kp_err_p90_m``: 3D error of the published keypoints at the default SLAM size
-  (``services.slam.annotate.DEFAULT_SLAM_SIZE``) on flights at 10, 20 and 30 m altitude: distance to
+  (``pipeline.annotate.DEFAULT_SLAM_SIZE``) on flights at 10, 20 and 30 m altitude: distance to
   the surface point of the exact 224x224 depth map at the pixel each keypoint reprojects to. The
   same figures at the other size are reported as ``kp_err_*_224`` / ``kp_err_*_640x480``.
 * ``vo_ate_rmse_m_sim``: VO mode on a rendered flight, ATE after Umeyama Sim(3) alignment (metres).
@@ -29,11 +29,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
+from pipeline.annotate import DEFAULT_SLAM_SIZE  # noqa: E402
+from pipeline.slam_eval import keypoint_errors, load_kitti, run_vo, summarize  # noqa: E402
 from services.slam import geometry as geo  # noqa: E402
-from services.slam.annotate import DEFAULT_SLAM_SIZE  # noqa: E402
 from services.slam.config import TrackerConfig  # noqa: E402
 from services.slam.core import SlamCore  # noqa: E402
-from services.slam.evaluate import keypoint_errors, load_kitti, run_vo, summarize  # noqa: E402
 
 KITTI = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "kitti_06_frames_000_050"
 SIZES = ((224, 224), (640, 480))

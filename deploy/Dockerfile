@@ -1,5 +1,5 @@
 # One image for every part of the stack: the router (`vgf router`), the three services
-# (`vgf slam|mapper|planner`) and the tools (`vgf up`, `vgf map ...`, `python -m sim.drone`).
+# (`vgf slam|mapper|planner`) and the tools (`vgf up`, `vgf map ...`, `python -m pipeline.drone`).
 #
 #   docker build -f deploy/Dockerfile -t vgfnav:latest .
 #

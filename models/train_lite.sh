@@ -7,7 +7,7 @@
 # (stream 1: full; stream 2: fusion_memory_exchange, fusion_memory, fusion, visual_only). Every command resumes from
 # its run folder's last.pt, so the script can be re-run after an interruption.
 #
-#   DATA=data/ds_v1 RUNS=runs/lite bash models/train_lite.sh    (needs SLAM sidecars: vgf-slam annotate data/ds_v1)
+#   DATA=data/ds_v1 RUNS=runs/lite bash models/train_lite.sh    (needs SLAM sidecars: vgf-annotate data/ds_v1)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -22,7 +22,7 @@ COMMON=(--data "$DATA" --keypoints slam --size lite --optim adam --lr 1e-3 --lr-
 mkdir -p "$RUNS"
 train() {  # variant epochs
   echo "$(date -u +%FT%TZ) train $1 ($2 epochs)"
-  "$PY" -m services.mapper.train "${COMMON[@]}" --variant "$1" --epochs "$2" --out "$RUNS/$1" \
+  "$PY" -m pipeline.train "${COMMON[@]}" --variant "$1" --epochs "$2" --out "$RUNS/$1" \
     > "$RUNS/$1.log" 2>&1
 }
 
@@ -37,11 +37,11 @@ train() {  # variant epochs
 ) &
 wait
 
-"$PY" -m services.mapper.export --checkpoint "$RUNS/full/final.pt" --out models/vgfnet_lite.onnx --data "$DATA"
+"$PY" -m pipeline.export --checkpoint "$RUNS/full/final.pt" --out models/vgfnet_lite.onnx --data "$DATA"
 cp "$RUNS/full/config.json" models/vgfnet_lite.config.json
 cp "$RUNS/full/args.json" models/vgfnet_lite.train_args.json
 
-"$PY" -m services.mapper.evaluate --data "$DATA" --keypoints slam --threads 2 \
+"$PY" -m pipeline.evaluate --data "$DATA" --keypoints slam --threads 2 \
   --model visual_only="$RUNS/visual_only/final.pt" \
   --model fusion="$RUNS/fusion/final.pt" \
   --model fusion_memory="$RUNS/fusion_memory/final.pt" \

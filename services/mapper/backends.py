@@ -114,7 +114,7 @@ class OrtBackend(Backend):
     """onnxruntime on the CPU.
 
     Args:
-        onnx_path: the exported model (``services.mapper.export``): fixed N and K, dynamic batch.
+        onnx_path: the exported model (``pipeline.export``): fixed N and K, dynamic batch.
         threads: intra-op threads (1 keeps one mapper from starving the other services on 2 cores).
         providers: onnxruntime execution providers; default ``["CPUExecutionProvider"]``.
         spin: let idle pool threads spin-wait for work (onnxruntime's default). Off here: on a machine
@@ -261,9 +261,9 @@ class TorchBackend(Backend):
 
 
 def load_torch_checkpoint(path: str | Path) -> Any:
-    """A VGF-Net ``torch.nn.Module`` from a checkpoint written by ``services.mapper.train``.
+    """A VGF-Net ``torch.nn.Module`` from a checkpoint written by ``pipeline.train``.
 
-    Uses the model package's own loader (``services.mapper.train.load_model``, or a ``load_checkpoint`` /
+    Uses the model package's own loader (``pipeline.train.load_model``, or a ``load_checkpoint`` /
     ``load_model`` in ``services.mapper.model``) so the config travels with the weights.
     """
     import importlib
@@ -272,7 +272,7 @@ def load_torch_checkpoint(path: str | Path) -> Any:
     if not path.is_file():
         raise BackendError(f"checkpoint not found: {path}")
     problems = []
-    for mod_name in ("services.mapper.model", "services.mapper.train"):
+    for mod_name in ("services.mapper.model", "pipeline.train"):
         try:
             mod = importlib.import_module(mod_name)
         except ImportError as e:

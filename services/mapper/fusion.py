@@ -3,15 +3,15 @@
 One mapping moment (:meth:`Fuser.step`):
 
 1. cut the rotated ``W x W`` window ahead of the drone out of the global map
-   (:func:`services.mapper.window.cut_window`); unknown cells become ``height_map = 0, known = 0``;
+   (:func:`common.window.cut_window`); unknown cells become ``height_map = 0, known = 0``;
 2. project the SLAM keypoints (world ``x, y, z``) into the window
-   (:func:`services.mapper.window.world_to_window`), keep those inside it, most precise first,
+   (:func:`common.window.world_to_window`), keep those inside it, most precise first,
    pad / truncate to the model's ``N`` with ``kp_valid``;
 3. resize the camera image to 224 x 224 RGB float in [0, 1];
 4. run the backend with ``offset_in`` = the ``offset_out`` of this drone's previous moment (the
    state the paper carries; the map memory ``M^r_t`` is the global map itself, read back in 1.);
 5. write each window cell of ``height_out`` that the camera saw (``view_mask``, :func:`visible_only`)
-   back into the global cell it was cut from (:func:`services.mapper.window.window_sampled_cells`,
+   back into the global cell it was cut from (:func:`common.window.window_sampled_cells`,
    the exact inverse of step 1, so a rotated window does not move building edges) with the blending
    rule below, bump the map version;
 6. carve free space (below);
@@ -70,15 +70,15 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from services.mapper.backends import IMAGE_SIZE, Backend
-from services.mapper.raycast import CameraView, FreeSpace
-from services.mapper.window import (
+from common.window import (
     WindowSpec,
     cut_window,
     window_cell_centers,
     window_sampled_cells,
     world_to_window,
 )
+from services.mapper.backends import IMAGE_SIZE, Backend
+from services.mapper.raycast import CameraView, FreeSpace
 
 BLENDS = ("mean", "raise", "replace")
 """The blending rules of :class:`FusionParams` (module docstring)."""

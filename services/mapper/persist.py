@@ -27,7 +27,7 @@ leaves either the previous save or the new one, never a torn file.
 
 Prior files (:func:`load_prior_file`): an ``.npz`` with ``heights`` (float (H, W), NaN unknown),
 ``origin`` (x0, y0) or ``x0``/``y0``, ``res`` and optionally ``confidence``; or a GeoTIFF read
-through ``sim.geotiff`` when that module is importable.
+with :func:`common.geotiff.read_geotiff`.
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.geotiff import read_geotiff
 from services.mapper.fusion import GridMap
 
 log = logging.getLogger(__name__)
@@ -229,7 +230,7 @@ class MapStore:
 
 
 def load_prior_file(path: str | Path, prior_weight: float = 1.0) -> GridMap:
-    """A prior map from an ``.npz`` (module docstring) or a GeoTIFF (``sim.geotiff``)."""
+    """A prior map from an ``.npz`` (module docstring) or a GeoTIFF (``common.geotiff``)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"prior file not found: {path}")
@@ -252,32 +253,5 @@ def load_prior_file(path: str | Path, prior_weight: float = 1.0) -> GridMap:
 
 
 def _load_geotiff(path: Path, prior_weight: float) -> GridMap:
-    try:
-        from sim import geotiff  # type: ignore[attr-defined]
-    except ImportError as e:
-        raise ValueError(f"{path}: GeoTIFF priors need sim.geotiff, which does not import ({e})") from e
-    for name in ("read_height_map", "load_height_map", "read_geotiff", "load_geotiff", "load"):
-        fn = getattr(geotiff, name, None)
-        if callable(fn):
-            out = fn(path)
-            break
-    else:
-        raise ValueError("sim.geotiff has no reader (read_height_map / load_geotiff / load)")
-    heights, origin, res = _unpack_raster(out)
-    return GridMap.from_prior(heights, origin, res, prior_weight)
-
-
-def _unpack_raster(out: object) -> tuple[np.ndarray, tuple[float, float], float]:
-    """Heights, origin and res from whatever ``sim.geotiff``'s reader returns."""
-    if isinstance(out, tuple) and len(out) == 3:
-        h, o, r = out
-        return np.asarray(h, np.float32), (float(o[0]), float(o[1])), float(r)
-    get = out.get if isinstance(out, dict) else lambda k, d=None: getattr(out, k, d)
-    h = get("heights")
-    res = get("res")
-    origin = get("origin")
-    if origin is None and get("x0") is not None:
-        origin = (get("x0"), get("y0"))
-    if h is None or res is None or origin is None:
-        raise ValueError(f"cannot read heights / origin / res from {type(out).__name__}")
-    return np.asarray(h, np.float32), (float(origin[0]), float(origin[1])), float(res)
+    g = read_geotiff(str(path))
+    return GridMap.from_prior(g.heights, g.origin, g.res, prior_weight)

@@ -5,6 +5,4 @@
   ``mapping`` and ``vo`` modes) and :class:`~services.slam.core.KeypointSet`.
 * :mod:`services.slam.config`: ``TrackerConfig`` (core) and ``SlamNodeConfig`` (node).
 * :mod:`services.slam.node`: ``SlamNode``, frames in, ``Keypoints`` out, on any runtime bus.
-* :mod:`services.slam.annotate`: the dataset annotator (``vgf-slam annotate``), same core.
-* :mod:`services.slam.evaluate`: accuracy against exact depth, VO ATE, KITTI loader.
 """

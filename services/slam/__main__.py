@@ -1,7 +1,8 @@
-"""``vgf-slam``: the SLAM node and its offline jobs.
+"""``vgf-slam``: the SLAM node.
 
     vgf-slam run [--runtime.drone-id d1] [--runtime.connect tcp/127.0.0.1:7447] [--config FILE]
-    vgf-slam annotate DATASET_DIR [--size 640x480] [--workers 1]
+
+(The offline annotation of datasets with the same core is ``vgf-annotate``, :mod:`pipeline.annotate`.)
 
 ``run`` is the default verb: ``vgf-slam --runtime.drone-id d1`` starts the node.
 """
@@ -29,10 +30,6 @@ def run(argv: list[str] | None = None) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] == "annotate":
-        from services.slam.annotate import main as annotate_main
-
-        return annotate_main(argv[1:])
     if argv and argv[0] == "run":
         argv = argv[1:]
     if argv and argv[0] in ("-h", "--help") and len(argv) == 1:

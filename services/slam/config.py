@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from services.mapper.window import WindowSpec
+from common.window import WindowSpec
 from services.runtime.config import RuntimeConfig
 
 MODES = ("mapping", "vo")
@@ -132,7 +132,7 @@ class SlamNodeConfig:
     use_slam_image: bool = False
     """Track on the frame's ``slam_image`` when it carries one, else on the mapper image. Off by default so
     that live keypoints match the dataset annotation (224x224); turn on together with
-    ``vgf-slam annotate --size WxH`` of the same size."""
+    ``vgf-annotate --size WxH`` of the same size."""
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     """The core's parameters."""
 

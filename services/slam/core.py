@@ -2,7 +2,7 @@
 
 Pure logic, no transport: :class:`SlamCore` takes one frame at a time (image, intrinsics, and in the
 default ``mapping`` mode the camera pose that comes with it) and returns a :class:`KeypointSet`. The
-live node (``services/slam/node.py``) and the offline annotator (``services/slam/annotate.py``) both
+live node (``services/slam/node.py``) and the offline annotator (``pipeline/annotate.py``) both
 call :meth:`SlamCore.process`, so training sees the keypoints that inference sees.
 
 Per frame:
@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from services.mapper.window import world_to_window
+from common.window import world_to_window
 from services.slam import geometry as geo
 from services.slam.config import REFERENCE_WIDTH, TrackerConfig
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
+from pipeline import episodes as E
 from services.launcher import Launcher, LauncherConfig
 from sim import city as simcity
-from sim import episodes as E
 from tests.conftest import get_free_port
 from tests.integration.models import LOOP_MAPPER_ARGS, identity_vgf_onnx
 

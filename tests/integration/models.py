@@ -14,7 +14,7 @@ LOOP_MAPPER_ARGS = ("--kp-floor", "0")
 (an oracle the tests check). With it on, SLAM keypoints triangulated at roof edges (a T-junction
 against the street behind it) raise street cells by up to ~19 m; where one lands on the goal cell the
 planner plans to the nearest free cell and the drone hovers short of the goal. That is the mapper's
-and SLAM's quality, measured by Table 3 and ``sim.live compare``, not the loop under test here;
+and SLAM's quality, measured by Table 3 and ``pipeline.live compare``, not the loop under test here;
 ``test_demo`` flies the fusion as shipped."""
 
 

@@ -137,7 +137,7 @@ def test_a_bad_jpeg_and_absurd_seqs_cost_nothing_and_the_drone_keeps_mapping(sta
         pub_prior.put(encode(hm))
         time.sleep(0.3)
     intr = render.camera_intrinsics(224, 224)
-    from sim.drone import Body, Kinematics
+    from sim.kinematics import Body, Kinematics
 
     kin = Kinematics()
     body = Body(ep.start[0], ep.start[1], ep.altitude, 0.0)

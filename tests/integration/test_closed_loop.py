@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 import zenoh
 
+from pipeline.drone import LiveDrone, LiveDroneConfig
 from proto import keys
 from services import maptools
-from sim.drone import LiveDrone, LiveDroneConfig
 from tests.conftest import ROOT
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]

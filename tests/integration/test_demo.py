@@ -1,4 +1,4 @@
-"""``make demo`` (``python -m sim.demo``) runs the closed loop end to end and writes its picture."""
+"""``make demo`` (``python -m pipeline.demo``) runs the closed loop end to end and writes its picture."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from sim import demo
+from pipeline import demo
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 

@@ -316,7 +316,7 @@ def test_router_killed_mid_flight_the_drone_still_reaches_the_goal(
     """A flying drone (the simulated one, with its own client session) loses the router for the time
     the launcher takes to restart it: the drone flies on, its session and the services' reconnect, and
     tiles and paths flow again; it reaches the goal."""
-    from sim.drone import LiveDrone, LiveDroneConfig
+    from pipeline.drone import LiveDrone, LiveDroneConfig
 
     city, ep = short_episode
     launcher = launcher_factory(fault_config(tmp_path, ["slam", "mapper", "planner"], str(stand_in_model)))

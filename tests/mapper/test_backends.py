@@ -171,7 +171,7 @@ def test_backend_is_a_context_manager(tiny):
 @pytest.fixture(scope="module")
 def real_lite(tmp_path_factory):
     model_mod = pytest.importorskip("services.mapper.model")
-    export_mod = pytest.importorskip("services.mapper.export")
+    export_mod = pytest.importorskip("pipeline.export")
     from services.mapper.model_config import make_config
 
     torch.manual_seed(0)
@@ -196,8 +196,8 @@ def test_real_lite_model_ort_matches_torch(real_lite):
 
 def test_real_lite_model_through_a_mapping_moment(real_lite):
     """The whole moment (cut, model, write-back) gives the same map with either engine."""
+    from common.window import WindowSpec
     from services.mapper.fusion import Fuser, FusionParams, GridMap
-    from services.mapper.window import WindowSpec
 
     m, path = real_lite
     rng = np.random.default_rng(3)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from common.window import WindowSpec, window_sampled_cells
 from services.mapper.core import (
     EmptyMapSpec,
     MapperCore,
@@ -14,7 +15,6 @@ from services.mapper.core import (
     parse_region,
 )
 from services.mapper.fusion import FusionParams, GridMap
-from services.mapper.window import WindowSpec, window_sampled_cells
 from tests.mapper.test_fusion import ConstBackend
 
 SPEC = WindowSpec(size=8, cell=2.0)

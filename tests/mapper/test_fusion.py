@@ -5,6 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from common.window import (
+    WindowSpec,
+    cut_window,
+    window_cell_centers,
+    window_footprint,
+    window_sampled_cells,
+    world_to_window,
+)
 from services.mapper.backends import Backend
 from services.mapper.fusion import (
     Fuser,
@@ -18,14 +26,6 @@ from services.mapper.fusion import (
     visible_only,
 )
 from services.mapper.raycast import CameraView
-from services.mapper.window import (
-    WindowSpec,
-    cut_window,
-    window_cell_centers,
-    window_footprint,
-    window_sampled_cells,
-    world_to_window,
-)
 
 SPEC = WindowSpec(size=8, cell=2.0)
 N = 6

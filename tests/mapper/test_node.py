@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from common.window import WindowSpec, window_sampled_cells
 from proto import (
     Frame,
     HeightMap,
@@ -20,7 +21,6 @@ from services.mapper.core import MapperCore
 from services.mapper.fusion import FusionParams
 from services.mapper.node import MapperNode, frame_pose
 from services.mapper.persist import MapStore
-from services.mapper.window import WindowSpec, window_sampled_cells
 from services.runtime.testing import FakeBus
 from tests.mapper.test_fusion import ConstBackend
 

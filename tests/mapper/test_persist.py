@@ -81,12 +81,16 @@ def test_load_prior_file_npz(tmp_path):
         load_prior_file(tmp_path / "none.npz")
 
 
-def test_unpack_raster_accepts_the_common_shapes():
-    h = np.zeros((2, 3))
-    assert persist._unpack_raster((h, (1.0, 2.0), 0.5))[1:] == ((1.0, 2.0), 0.5)
-    assert persist._unpack_raster({"heights": h, "x0": 1.0, "y0": 2.0, "res": 0.5})[1:] == ((1.0, 2.0), 0.5)
-    with pytest.raises(ValueError, match="heights"):
-        persist._unpack_raster({"res": 1.0})
+def test_a_geotiff_prior_is_read_with_its_georeference(tmp_path):
+    import tifffile
+
+    h = np.arange(12, dtype=np.float32).reshape(3, 4)
+    path = tmp_path / "prior.tif"
+    tags = [(33550, "d", 3, (2.0, 2.0, 0.0), False), (33922, "d", 6, (0.0, 0.0, 0.0, 100.0, 200.0, 0.0), False)]
+    tifffile.imwrite(path, h, extratags=tags)
+    g = load_prior_file(path)
+    assert g.res == 2.0 and g.origin == (100.0, 200.0 - 6.0)
+    np.testing.assert_array_equal(g.heights, h[::-1])  # rows grow north
 
 
 # --- a bounded store, and a full mapper that still takes new drones -------------------------------
@@ -129,9 +133,9 @@ def test_load_all_reads_only_the_newest_max_maps_oldest_first(tmp_path):
 
 def test_a_mapper_full_of_restored_maps_still_takes_a_new_drone(tmp_path, caplog):
     """65 saved maps, max_drones 64: restored like the node does, then a new drone gets a map."""
+    from common.window import WindowSpec
     from services.mapper.core import EmptyMapSpec, MapperCore
     from services.mapper.fusion import FusionParams
-    from services.mapper.window import WindowSpec
 
     ids = _fill(MapStore(tmp_path, max_maps=100), 65)
     store = MapStore(tmp_path, max_maps=64)
@@ -162,9 +166,9 @@ def test_a_mapper_full_of_restored_maps_still_takes_a_new_drone(tmp_path, caplog
 def test_eviction_spares_busy_and_dirty_drones(tmp_path):
     import threading
 
+    from common.window import WindowSpec
     from services.mapper.core import MapperCore
     from services.mapper.fusion import FusionParams
-    from services.mapper.window import WindowSpec
 
     core = MapperCore(FusionParams(window=WindowSpec(size=8, cell=2.0)), n_keypoints=6, max_drones=3)
     for d in ("a", "b", "c"):  # a is the least recently active

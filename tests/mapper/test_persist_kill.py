@@ -22,12 +22,12 @@ import numpy as np
 import pytest
 import zenoh
 
+from common.window import WindowSpec
 from proto import HeightMap, HeightMapTile, decode, encode, keys
 from services.mapper.backends import OrtBackend
 from services.mapper.fusion import Fuser, FusionParams, GridMap
 from services.mapper.node import moment_of
 from services.mapper.persist import load_map
-from services.mapper.window import WindowSpec
 from tests.mapper.test_node import frame, kps, prior_msg
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
@@ -40,7 +40,7 @@ WAIT_S = 30.0  # generous: the machine is shared; nothing here asserts a duratio
 def lite_onnx(tmp_path_factory) -> Path:
     torch = pytest.importorskip("torch")
     model_mod = pytest.importorskip("services.mapper.model")
-    export_mod = pytest.importorskip("services.mapper.export")
+    export_mod = pytest.importorskip("pipeline.export")
     from services.mapper.model_config import make_config
 
     torch.set_num_threads(1)

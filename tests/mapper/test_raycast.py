@@ -132,9 +132,9 @@ def test_free_space_never_cuts_a_true_building_where_single_rays_do(sub):
     """Exact keypoints on a rendered scene whose buildings do not line up with the 2 m cells: the raw
     per-ray bounds cut partly built cells (a ray along the street half), the FreeSpace bounds never do
     (the 3 x 3 rule of whole cells, and the rule of 0.5 m sub-cells, the scene's own resolution)."""
-    from sim import episodes as E
+    from pipeline import episodes as E
     from sim import render
-    from sim.drone import Body, Kinematics
+    from sim.kinematics import Body, Kinematics
     from tests.sim.scenes import box_city
 
     boxes = [(31.3, 43.1, 9.5, 30.7, 12.0), (55.5, 61.1, 40.3, 70.9, 9.0), (75.1, 93.7, 13.3, 37.9, 30.0)]

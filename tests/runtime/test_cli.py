@@ -61,7 +61,7 @@ def test_every_vgf_verb_has_a_help(verb, capsys):
 
 @pytest.mark.parametrize("verb", [[], ["city"], ["preview"], ["dataset"]], ids=lambda v: " ".join(v) or "-")
 def test_every_vgf_sim_subcommand_has_a_help(verb, capsys):
-    from sim import cli as sim_cli
+    from pipeline import cli as sim_cli
 
     with pytest.raises(SystemExit) as info:
         sim_cli.main([*verb, "--help"])
@@ -69,9 +69,7 @@ def test_every_vgf_sim_subcommand_has_a_help(verb, capsys):
     assert "usage: vgf-sim" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize(
-    "module", ["services.mapper.train", "services.mapper.export", "services.mapper.evaluate"]
-)
+@pytest.mark.parametrize("module", ["pipeline.train", "pipeline.export", "pipeline.evaluate"])
 def test_the_model_tools_have_a_help(module, capsys):
     pytest.importorskip("torch")
     import importlib

@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.mapper.window import WindowSpec, cut_window
+from common.window import WindowSpec, cut_window
+from pipeline import dataset as D
+from pipeline.cli import main
 from sim import city as C
-from sim import dataset as D
-from sim.cli import main
 
 HAG = os.path.join(os.path.dirname(__file__), "../../../shared/data/real/alexandria_ndsm/hag.tif")
 HAG = os.path.abspath(HAG) if os.path.exists(HAG) else "/work/shared/data/real/alexandria_ndsm/hag.tif"
@@ -65,7 +65,7 @@ def test_regenerated_city_matches_the_stored_windows(real, monkeypatch):
 
 
 def test_evaluation_redisturbs_the_external_city(real, monkeypatch):
-    from services.mapper import evaluate as E
+    from pipeline import evaluate as E
 
     monkeypatch.setattr(C, "EXTERNAL_STYLES", {})
     monkeypatch.setattr(E, "_CITY", {})
@@ -77,7 +77,7 @@ def test_evaluation_redisturbs_the_external_city(real, monkeypatch):
 
 
 def test_annotator_regenerates_the_external_city(real, monkeypatch):
-    from services.slam.annotate import annotate_shard, sidecar_path
+    from pipeline.annotate import annotate_shard, sidecar_path
     from services.slam.config import TrackerConfig
 
     monkeypatch.setattr(C, "EXTERNAL_STYLES", {})

@@ -4,9 +4,9 @@ import cv2
 import numpy as np
 import pytest
 
+from pipeline.slam_eval import keypoint_errors, summarize
 from services.slam.config import TrackerConfig
 from services.slam.core import FrameRejected, SlamCore
-from services.slam.evaluate import keypoint_errors, summarize
 from tests.slam.scenes import PlaneScene, intrinsics_for, look_pose, straight_flight
 
 cv2.setNumThreads(1)

@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
+from pipeline.slam_eval import load_kitti, run_vo
 from services.slam import geometry as geo
 from services.slam.config import TrackerConfig
-from services.slam.evaluate import load_kitti, run_vo
 
 cv2.setNumThreads(1)
 KITTI = Path(__file__).resolve().parents[3] / "shared" / "data" / "real" / "kitti_06_frames_000_050"

@@ -46,7 +46,7 @@ def _cmd_preview(a) -> int:
 
 
 def _cmd_dataset(a) -> int:
-    from sim.dataset import DatasetConfig, build
+    from pipeline.dataset import DatasetConfig, build
 
     kw = {}
     if a.disturb is not None:
@@ -148,7 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--mission-share",
         type=float,
         default=0.0,
-        help="share of training sequences flown as missions (sim.missions: the prior's planned path,\n"
+        help="share of training sequences flown as missions (pipeline.missions: the prior's planned path,\n"
         "up to an obstacle the prior lacks) instead of street flights",
     )
     d.add_argument("--no-progress", action="store_true")

@@ -111,8 +111,8 @@ def compare(model: VGFNet, sess, inputs: dict) -> dict:
 def real_inputs(model: VGFNet, data_root: str | Path, n_seq: int = 2, keypoints: str = "auto") -> list[dict]:
     """Contract inputs of real moments (first test shard): every moment of ``n_seq`` sequences,
     with memory carried and offsets fed back like inference."""
-    from services.mapper import data as D
-    from services.mapper.train import carry_memory
+    from pipeline import data as D
+    from pipeline.train import carry_memory
 
     cfg = model.cfg
     paths = D.list_shards(data_root, "test") or D.list_shards(data_root, "val")
@@ -200,8 +200,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    from pipeline.train import load_model
     from services.mapper.model import build_model
-    from services.mapper.train import load_model
 
     if not args.config and not args.checkpoint:
         p.error("give --checkpoint or --config")

@@ -26,11 +26,11 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from services.mapper.window import WindowSpec, carry_index, cut_window
+from common.window import WindowSpec, carry_index, cut_window
+from pipeline.missions import mission_flight
 from sim import city as C
 from sim.disturb import WRONG_TOL_M, disturb_city
 from sim.flight import SUB, sequence
-from sim.missions import mission_flight
 from sim.render import camera_intrinsics, render
 
 SPLITS = ("train", "val", "test")
@@ -67,7 +67,7 @@ class DatasetConfig:
     val_styles: tuple[str, ...] = C.VAL_STYLES
     test_styles: tuple[str, ...] = C.TEST_STYLES
     mission_share: float = 0.0
-    """Share of training sequences flown as missions (:mod:`sim.missions`: the path planned on the
+    """Share of training sequences flown as missions (:mod:`pipeline.missions`: the path planned on the
     sequence's prior, up to an obstacle the prior lacks) instead of street flights; val and test
     sequences are always street flights."""
     workers: int = 2
@@ -183,7 +183,7 @@ def make_sequence(
     kind: str = "street",
 ) -> dict:
     """One sequence's arrays (no leading S axis), see docs/CONTRACTS.md. ``kind``: ``street`` or
-    ``mission`` (:func:`sim.missions.mission_flight` on this sequence's prior)."""
+    ``mission`` (:func:`pipeline.missions.mission_flight` on this sequence's prior)."""
     spec = cfg.window
     true = city.height_map()
     dist = disturb_city(city, target, disturb_seed)

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from services.mapper.window import WindowSpec, carry_index, cut_window, world_to_window
+from common.window import WindowSpec, carry_index, cut_window, world_to_window
 
 KP_SOURCES = ("auto", "slam", "depth-sim")
 DEPTH_MAX = 150.0

@@ -4,10 +4,10 @@ import os
 import numpy as np
 import pytest
 
-from services.mapper.window import WindowSpec, carry_index, cut_window
+from common.window import WindowSpec, carry_index, cut_window
+from pipeline import dataset as D
+from pipeline.cli import _share, main
 from sim import city as C
-from sim import dataset as D
-from sim.cli import _share, main
 
 
 @pytest.fixture(scope="module")
@@ -152,8 +152,8 @@ def test_mission_share_writes_mission_flights(tmp_path):
     z = D.load_shard(D.shard_paths(cfg.out, "train")[0])
     assert list(z["flight_kind"]) == ["mission", "mission"]
     assert "flight_kind" not in D.load_shard(D.shard_paths(cfg.out, "val")[0])  # val: street flights
+    from pipeline.missions import mission_flight
     from sim.disturb import disturb_city
-    from sim.missions import mission_flight
 
     city = C.generate(str(z["style"][0]), int(z["city_seed"][0]), size_m=256)
     prior = disturb_city(city, float(z["disturb_target"][1]), int(z["disturb_seed"][1])).prior

@@ -2,12 +2,12 @@
 
 ::
 
-    python -m sim.demo                     # what `make demo` runs
-    python -m sim.demo --style midrise_trees --altitude 15 --out runs/demo2 [--rerun]
+    python -m pipeline.demo                     # what `make demo` runs
+    python -m pipeline.demo --style midrise_trees --altitude 15 --out runs/demo2 [--rerun]
 
 Everything runs on this machine, nothing else is needed: the launcher (:mod:`services.launcher`) starts
 a Zenoh router and the SLAM, mapper (with ``models/vgfnet_lite.onnx``) and planner services as separate
-processes; the simulated drone (:mod:`sim.drone`) flies through a city of a held-out test style that the
+processes; the simulated drone (:mod:`pipeline.drone`) flies through a city of a held-out test style that the
 model never saw, from a start to a goal, on a prior map with a share of wrong buildings. The episode is
 chosen so that the prior alone would crash (flying on it blindly hits a building the prior lacks).
 
@@ -32,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline import episodes as E
 from sim import city as simcity
-from sim import episodes as E
 
 log = logging.getLogger("vgf.demo")
 ROOT = Path(__file__).resolve().parents[1]
@@ -180,12 +180,12 @@ EXIT_SETUP = 2
 
 SETUP_OUTCOMES = frozenset({"not_started", "no_services"})
 """Outcomes that mean the loop never ran: ``not_started`` (the demo could not start the services or
-set itself up) and ``no_services`` (:meth:`sim.drone.LiveDrone.fly`: no subscriber for its frames,
+set itself up) and ``no_services`` (:meth:`pipeline.drone.LiveDrone.fly`: no subscriber for its frames,
 priors or goals)."""
 
 
 def exit_code(outcome: str, map_ok: bool = True) -> int:
-    """The exit status of ``python -m sim.demo`` for a flight ``outcome`` and whether the map was queried.
+    """The exit status of ``python -m pipeline.demo`` for a flight ``outcome`` and the map query.
 
     ``success`` with the map queried is :data:`EXIT_SUCCESS`; an outcome in :data:`SETUP_OUTCOMES` is
     :data:`EXIT_SETUP`; everything else (``collision``, ``timeout``, ``no_path``, ``stopped``, ``error``,
@@ -236,8 +236,8 @@ def fly_live(args, city, ep: E.Episode, model: Path, out: Path, t0: float):
     Returns ``(result, trajectory, plans, refined or None, map_error or None, status table)``; never
     raises for a failure of the services or of the flight (that is in ``result``), only for Ctrl-C.
     """
+    from pipeline.drone import LiveDrone, LiveDroneConfig
     from services.launcher import Launcher, LauncherConfig, LaunchError
-    from sim.drone import LiveDrone, LiveDroneConfig
 
     endpoint = free_endpoint()
     cfg = LauncherConfig(
@@ -295,7 +295,7 @@ def write_summary(out: Path, summary: dict) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        prog="python -m sim.demo",
+        prog="python -m pipeline.demo",
         description=__doc__.split("\n\n")[0],
         epilog="exit status: 0 the drone reached the goal; 1 it did not, or the refined map could not be "
         "queried; 2 the services did not start or the demo could not be set up",

@@ -4,14 +4,13 @@ import numpy as np
 import pytest
 import tifffile
 
-from sim import flight as F
-from sim import geotiff as G
-from sim import render as R
+from common import geotiff as G
 
 HAG = os.path.join(
     os.path.dirname(__file__), "..", "..", "..", "shared", "data", "real", "alexandria_ndsm", "hag.tif"
 )
 HAG = os.path.normpath(HAG)
+"""The shared Alexandria height-above-ground raster (absent: those tests skip and say so)."""
 
 
 @pytest.mark.skipif(not os.path.exists(HAG), reason="shared Alexandria data not present")
@@ -24,18 +23,6 @@ def test_alexandria_hag():
     assert "UTM zone 18N" in g.crs
     np.testing.assert_array_equal(g.heights[::-1][raw != -9999], raw[raw != -9999])  # rows flipped
     assert 30 < np.nanmax(g.heights) < 80 and np.nanmin(g.heights) >= 0
-
-
-@pytest.mark.skipif(not os.path.exists(HAG), reason="shared Alexandria data not present")
-def test_alexandria_can_be_flown_and_rendered():
-    c = G.city_from_geotiff(HAG)
-    assert c.height_map().shape == (259, 283)
-    np.testing.assert_allclose(c.height_map(), np.nan_to_num(G.read_geotiff(HAG).heights), atol=1e-6)
-    assert c.instance.max() > 20
-    fl = F.sequence(c, 0, T=2, sub=4, margin_m=40.0)
-    assert F.is_free(c, fl)
-    rgb, depth = R.render(c, fl.frame_poses[-1], width=64, height=64)
-    assert np.isfinite(depth).mean() > 0.3 and rgb.std() > 10
 
 
 def test_synthetic_geotiff_nodata_and_origin(tmp_path):

@@ -1,4 +1,4 @@
-"""Mission flights (sim.missions): the prior's planned path, flown like an episode, up to an obstacle."""
+"""Mission flights (pipeline.missions): the prior's planned path, flown like an episode, up to an obstacle."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from sim import episodes as E
+from pipeline import episodes as E
+from pipeline.missions import mission_flight
 from sim.disturb import disturb_city
-from sim.drone import Kinematics
 from sim.flight import FlightError
-from sim.missions import mission_flight
+from sim.kinematics import Kinematics
 
 
 def _blocked(city, alt):

@@ -33,10 +33,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from services.mapper import data as D
+from common.window import WindowSpec, cut_window, window_cell_centers, window_footprint
+from pipeline import data as D
+from pipeline.train import carry_memory
 from services.mapper.model_config import PAPER_ROW, ModelConfig
-from services.mapper.train import carry_memory
-from services.mapper.window import WindowSpec, cut_window, window_cell_centers, window_footprint
 
 THRESHOLDS = (3.0, 5.0, 10.0)
 WRONG_CELL_M = 1.0
@@ -49,7 +49,7 @@ WRONG_CELL_M = 1.0
 
 class TorchStep:
     def __init__(self, path: str | Path) -> None:
-        from services.mapper.train import load_model
+        from pipeline.train import load_model
 
         self.model = load_model(path)
         self.cfg: ModelConfig = self.model.cfg
@@ -72,7 +72,7 @@ class OnnxStep:
     def __init__(self, path: str | Path) -> None:
         import onnx
 
-        from services.mapper.export import onnx_session
+        from pipeline.export import onnx_session
         from services.mapper.model import input_names
 
         meta = {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
@@ -220,7 +220,7 @@ def _register_external_styles(data) -> None:
     rebuilds them; without the simulator, or when the raster is missing or changed, the sensitivity
     falls back to the mapper's own disturber (with a warning)."""
     try:
-        from sim.dataset import register_from_manifest
+        from pipeline.dataset import register_from_manifest
     except Exception:
         return
     try:

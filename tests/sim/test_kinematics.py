@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from sim.drone import Body, Kinematics, PathFollower, wrap_angle
+from sim.kinematics import Body, Kinematics, PathFollower, wrap_angle
 
 
 def test_flies_a_straight_path_at_its_speed():

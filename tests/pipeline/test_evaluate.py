@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from services.mapper import data as D
-from services.mapper.evaluate import disturb_grid, keypoint_raster, main, redisturb_sequence
-from services.mapper.export import export_onnx
+from common.window import WindowSpec
+from pipeline import data as D
+from pipeline.evaluate import disturb_grid, keypoint_raster, main, redisturb_sequence
+from pipeline.export import export_onnx
 from services.mapper.model import build_model
 from services.mapper.model_config import make_config
-from services.mapper.window import WindowSpec
 
 torch.set_num_threads(1)
 
@@ -117,11 +117,11 @@ SHIPPED = Path(__file__).resolve().parents[2] / "models" / "vgfnet_lite.onnx"
 def held_out_set(tmp_path_factory) -> Path:
     """A small fixed test set made on the spot: one sequence of each held-out style, SLAM keypoints added.
 
-    Built with the same commands a user runs (``vgf-sim dataset`` then ``vgf-slam annotate``), on
+    Built with the same commands a user runs (``vgf-sim dataset`` then ``vgf-annotate``), on
     smaller cities so that it takes seconds.
     """
-    from services.slam.annotate import main as annotate_main
-    from sim.cli import main as sim_main
+    from pipeline.annotate import main as annotate_main
+    from pipeline.cli import main as sim_main
 
     root = tmp_path_factory.mktemp("heldout") / "ds"
     rc = sim_main(
@@ -156,7 +156,7 @@ def held_out_set(tmp_path_factory) -> Path:
 
 @pytest.mark.skipif(not SHIPPED.exists(), reason="needs the shipped model models/vgfnet_lite.onnx")
 def test_shipped_model_beats_the_prior_on_a_small_test_set(held_out_set: Path) -> None:
-    from services.mapper.evaluate import evaluate
+    from pipeline.evaluate import evaluate
 
     rows, cfg = evaluate(
         str(held_out_set), [("shipped", str(SHIPPED), "onnx")], keypoints="slam", batch_size=4

@@ -7,7 +7,7 @@ picks them on the map they have), connected in the true map, and (by default) co
 too: a mission starts only when the map the drone has shows a way. The drone starts with the prior as
 its belief. At every moment (every ``sub`` frames) a *mapping method* updates the belief from what the
 drone observes, the planner (:class:`services.planner.core.PlannerCore`, D* Lite) repairs its plan
-on the changed cells, and the drone (:mod:`sim.drone`) follows the new path one frame at a time.
+on the changed cells, and the drone (:mod:`pipeline.drone`) follows the new path one frame at a time.
 
 Outcomes, counted apart:
 
@@ -20,7 +20,7 @@ Outcomes, counted apart:
 
 Moments come every ``sub`` frames (4 m at 5 m/s and 10 Hz, as in the training data) and also whenever
 the heading turned by more than ``turn_moment_deg`` since the last one; the drone turns on the spot
-before it flies off at a sharp corner (:class:`sim.drone.Kinematics`), so it never flies into a
+before it flies off at a sharp corner (:class:`pipeline.drone.Kinematics`), so it never flies into a
 direction its camera has not looked at.
 
 Mapping methods (:data:`METHODS`): ``true_map`` (the upper bound), ``prior`` (no mapping),
@@ -31,7 +31,7 @@ keypoint rays) and ``vgf_rgb`` / ``vgf_rgbd`` (the mapper's fusion core,
 :class:`services.mapper.fusion.Fuser`, with an ONNX model). A method is any object with the
 :class:`MappingMethod` interface; the runner gives it only the inputs it declares in ``needs``.
 
-No Zenoh here: the live closed loop over Zenoh is :mod:`sim.demo` and the integration tests.
+No Zenoh here: the live closed loop over Zenoh is :mod:`pipeline.demo` and the integration tests.
 """
 
 from __future__ import annotations
@@ -47,15 +47,15 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
+from common.window import WindowSpec, world_to_window
 from proto import HeightMap, HeightMapTile
 from services.mapper.raycast import CameraView, FreeSpace, ray_bounds
-from services.mapper.window import WindowSpec, world_to_window
 from services.planner.core import PlannerCore
 from services.planner.costmap import CostmapConfig, build_weights
 from sim import city as simcity
 from sim import disturb as simdisturb
 from sim import render
-from sim.drone import Body, Kinematics, PathFollower, wrap_angle
+from sim.kinematics import Body, Kinematics, PathFollower, wrap_angle
 
 log = logging.getLogger("vgf.sim.episodes")
 
@@ -502,7 +502,7 @@ class DepthProjection(MappingMethod):
 class KeypointFusion(MappingMethod):
     """The non-learned fusion: each cell holding SLAM keypoints takes their median height (>= 0).
 
-    The same rule as the Table 2 baseline (``services.mapper.evaluate.keypoint_raster``), written on the
+    The same rule as the Table 2 baseline (``pipeline.evaluate.keypoint_raster``), written on the
     global grid. With ``carve_sigma`` (the ``kp_carve`` row) the map is first carved with the rays from
     the camera to the keypoints (:func:`services.mapper.raycast.keypoint_carve`), as the mapper does.
     """

@@ -4,7 +4,7 @@ Examples::
 
     vgf-train --data data/ds_v1 --size lite --variant full --out runs/lite_full --optim adam --epochs 6
     vgf-train --data data/ds_v1 --out runs/lite_full --resume          # continue from runs/lite_full/last.pt
-    torchrun --nproc_per_node 2 -m services.mapper.train --data ... --out ...  # DDP: gloo (CPU), nccl (GPU)
+    torchrun --nproc_per_node 2 -m pipeline.train --data ... --out ...  # DDP: gloo (CPU), nccl (GPU)
 
 Defaults follow the paper (Sec. "Training Details"): SGD, momentum 0.9, lr 1e-3 for the first half of
 the epochs then 1e-4, 30 epochs, L1 loss summed over the ``T = 8`` moments of a sequence, the refined
@@ -31,7 +31,7 @@ import torch
 import torch.distributed as dist
 import torch.nn as nn
 
-from services.mapper import data as D
+from pipeline import data as D
 from services.mapper.model import VGFNet, build_model, count_parameters
 from services.mapper.model_config import SIZES, VARIANTS, ModelConfig, make_config
 

@@ -2,11 +2,11 @@
 
 ::
 
-    python -m sim.navigate --out runs/table3 --json runs/table3/table3.json        # the full table
-    python -m sim.navigate --quick --out runs/table3_quick                          # under a minute
+    python -m pipeline.navigate --out runs/table3 --json runs/table3/table3.json        # the full table
+    python -m pipeline.navigate --quick --out runs/table3_quick                          # under a minute
 
 For every test style (:data:`sim.city.TEST_STYLES`) at each outdoor flight altitude (10-30 m), and
-for the indoor style at 0.5 m, ``--episodes`` episodes (:mod:`sim.episodes`) are drawn over
+for the indoor style at 0.5 m, ``--episodes`` episodes (:mod:`pipeline.episodes`) are drawn over
 ``--cities`` generated cities per style; every mapping method flies the *same* episodes (same city,
 prior, start and goal). Output, in ``--out``:
 
@@ -17,18 +17,18 @@ prior, start and goal). Output, in ``--out``:
   altitude, episodes, success, collisions, timeouts, no_path`` (plus ``success_rate``, the mean map
   error near the track ``map_l1_m`` and the prior's ``prior_l1_m`` there).
 
-With ``--live`` the methods fly through the real services instead (:mod:`sim.live`: a Zenoh router,
+With ``--live`` the methods fly through the real services instead (:mod:`pipeline.live`: a Zenoh router,
 the SLAM service, the mapper with the method's ONNX model and the planner as processes, and the
-simulated drone :class:`sim.drone.LiveDrone` at ``--live-rate-hz`` in real time), on the same
+simulated drone :class:`pipeline.drone.LiveDrone` at ``--live-rate-hz`` in real time), on the same
 episodes; their rows are named ``vgf_rgb (live)`` and use the SLAM service's keypoints. Only
-:data:`sim.live.LIVE_METHODS` fly live. ``--with-inprocess`` also flies the methods in-process first
+:data:`pipeline.live.LIVE_METHODS` fly live. ``--with-inprocess`` also flies the methods in-process first
 (use ``--keypoints slam`` for the same keypoint source), and ``table3.md`` then compares the two per
 altitude. A live run writes each episode to ``episodes.live.jsonl`` as soon as it is flown, and
 SIGTERM ends it after the current episode with every output written for the episodes flown.
 
 ::
 
-    python -m sim.navigate --styles sprawl_blocks --altitudes 20 --episodes 2 --cities 1 \
+    python -m pipeline.navigate --styles sprawl_blocks --altitudes 20 --episodes 2 --cities 1 \
         --methods vgf_rgb --keypoints slam --live --with-inprocess --out runs/live_small
 
 The learned methods need the shipped ONNX models (``models/*.onnx``; ``--model-rgb`` / ``--model-rgbd``
@@ -53,11 +53,11 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
 from pathlib import Path
 
+from pipeline import episodes as E
+from pipeline import live as L
 from services.mapper.fusion import BLENDS, FusionParams
 from services.planner.costmap import CostmapConfig
 from sim import city as simcity
-from sim import episodes as E
-from sim import live as L
 
 DEFAULT_FUSION = FusionParams()
 
@@ -253,7 +253,7 @@ def write_csv(path: Path, rows: list[dict]) -> None:
 
 
 def run_live(args, tasks, methods: list[str], opts: dict, out: Path) -> tuple[list[dict], dict]:
-    """Fly ``tasks`` live with every method (:func:`sim.live.fly_live`); returns the rows and a summary
+    """Fly ``tasks`` live with every method (:func:`pipeline.live.fly_live`); returns the rows and a summary
     for the JSON config. Rows are appended to ``<out>/episodes.live.jsonl`` as they come; SIGTERM or
     Ctrl-C ends the run after the current episode."""
     episodes, rows = [], []
@@ -347,7 +347,7 @@ def field_overrides(items: list[str], default, skip: tuple[str, ...] = ()) -> di
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m sim.navigate", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m pipeline.navigate", description=__doc__.split("\n\n")[0])
     p.add_argument(
         "--styles",
         nargs="+",
@@ -450,7 +450,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--live",
         action="store_true",
-        help="fly the methods through the real services over Zenoh with the simulated drone (sim.live; "
+        help="fly the methods through the real services over Zenoh with the simulated drone (pipeline.live; "
         f"methods {', '.join(L.LIVE_METHODS)}; SLAM service keypoints; real time)",
     )
     p.add_argument(
@@ -627,7 +627,7 @@ def main(argv: list[str] | None = None) -> int:
         "run": asdict(E.RunConfig(keypoints=args.keypoints, sub=args.sub)) if inproc else None,
         "quick": bool(args.quick),
         "wall_s": round(time.perf_counter() - t0, 1),
-        "command": " ".join(["python -m sim.navigate", *(argv or sys.argv[1:])]),
+        "command": " ".join(["python -m pipeline.navigate", *(argv or sys.argv[1:])]),
         "cpu_count": os.cpu_count(),
     }
     (out / "table3.md").write_text(

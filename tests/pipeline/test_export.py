@@ -6,8 +6,8 @@ import onnx
 import pytest
 import torch
 
-from services.mapper import data as D
-from services.mapper.export import check_export, export_onnx, main, onnx_session
+from pipeline import data as D
+from pipeline.export import check_export, export_onnx, main, onnx_session
 from services.mapper.model import build_model, dummy_inputs
 from services.mapper.model_config import make_config
 

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from services.slam import annotate
+from pipeline import annotate
 
 cv2.setNumThreads(1)
 T, SUB, SIZE_M = 2, 5, 300.0

@@ -8,12 +8,12 @@ import math
 import numpy as np
 import pytest
 
+from pipeline import episodes as E
+from pipeline import navigate
 from services.mapper.backends import Backend
 from services.planner.core import PlannerCore
 from services.planner.costmap import build_weights
 from sim import city as simcity
-from sim import episodes as E
-from sim import navigate
 from tests.sim.scenes import box_city
 
 ALT = 20.0
@@ -97,7 +97,7 @@ def test_depth_projection_carves_a_phantom_building():
     m = E.DepthProjection()
     m.reset(ep)
     sensor = E.Sensor(city, ep, E.RunConfig(), E.WindowSpec(20, 2.0))
-    from sim.drone import Body, Kinematics
+    from sim.kinematics import Body, Kinematics
 
     body = Body(30.0, 48.0, ALT, yaw=0.0)
     kin = Kinematics(pitch=math.radians(30))
@@ -147,7 +147,7 @@ def test_kp_fusion_takes_the_median_keypoint_height():
 def test_depth_noise_is_monocular_like_and_seeded():
     city, ep = wall_episode()
     sensor = E.Sensor(city, ep, E.RunConfig(), E.WindowSpec(20, 2.0))
-    from sim.drone import Body, Kinematics
+    from sim.kinematics import Body, Kinematics
 
     T = Body(30.0, 48.0, ALT).camera(Kinematics())
     _, depth = sensor.frame(T, (30.0, 48.0, 0.0), frozenset({"depth"}))

@@ -2,7 +2,7 @@
 
 For each shard ``<split>/shard_XXXXX.npz`` it regenerates every sequence's city
 (``sim.city.generate(style, city_seed)``; external styles such as an imported GeoTIFF city are first
-registered from the dataset's manifest, ``sim.dataset.register_from_manifest``), re-renders all ``F``
+registered from the dataset's manifest, ``pipeline.dataset.register_from_manifest``), re-renders all ``F``
 frames of ``frame_poses`` at the SLAM resolution, runs :class:`services.slam.core.SlamCore` over them
 exactly as the node does (one core per sequence, frames in order), and writes the keypoints of each
 moment ``t`` (frame ``t*sub + sub - 1``) to the sidecar ``shard_XXXXX.kp.npz`` (docs/CONTRACTS.md):
@@ -15,8 +15,8 @@ The first moment of each sequence is checked against the shard: the regenerated 
 match the stored image (mean absolute difference below :data:`RENDER_CHECK_MAX`), otherwise the
 shard is skipped with an error (the city or the renderer changed since the dataset was written).
 
-Resumable: existing sidecars are skipped. Run as ``python -m services.slam.annotate DATASET_DIR`` or
-``vgf-slam annotate DATASET_DIR``.
+Resumable: existing sidecars are skipped. Run as ``python -m pipeline.annotate DATASET_DIR`` or
+``vgf-annotate DATASET_DIR``.
 """
 
 from __future__ import annotations
@@ -150,8 +150,8 @@ def annotate_shard(
     preroll: int = DEFAULT_PREROLL,
 ) -> dict:
     """Write the sidecar of one shard (atomically). Returns a summary dict."""
+    from pipeline.dataset import register_from_manifest
     from sim import render
-    from sim.dataset import register_from_manifest
 
     shard = Path(shard)
     register_from_manifest(str(shard.parent.parent))  # external styles (GeoTIFF cities), if any
@@ -251,7 +251,7 @@ def _city_kwargs(dataset: Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="vgf-slam annotate", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="vgf-annotate", description=__doc__.split("\n\n")[0])
     ap.add_argument("dataset", type=Path, help="dataset folder with manifest.json and train/ val/ test/")
     ap.add_argument(
         "--splits", default=",".join(SPLITS), help="comma-separated splits, in order (default %(default)s)"

@@ -2,14 +2,14 @@
 
 The street flights of :mod:`sim.flight` follow the street graph and are accepted only when every frame
 keeps clear of the buildings, so the cells straight ahead of the drone are almost always free. A
-navigation episode (:mod:`sim.episodes`) is different: the drone flies the path its planner found on
+navigation episode (:mod:`pipeline.episodes`) is different: the drone flies the path its planner found on
 the rough prior, over blocks and diagonally across the grid, and whenever the prior lacks a building
 (deleted, shrunk, moved or lowered) that path leads straight into it. A model trained only on street
 flights has never seen a wall in front of the drone, and keeps the prior's free cells there.
 
 A mission flight is flown like an episode with the ``prior`` method: a start and a goal drawn by
-:func:`sim.episodes.make_episode` on the sequence's own prior, the D* Lite path on that prior, the
-drone kinematics of the episodes (:class:`sim.drone.Kinematics`, :class:`sim.drone.PathFollower`,
+:func:`pipeline.episodes.make_episode` on the sequence's own prior, the D* Lite path on that prior, the
+drone kinematics of the episodes (:class:`pipeline.drone.Kinematics`, :class:`pipeline.drone.PathFollower`,
 turning on the spot at sharp corners), no replanning. The flight ends before the first frame that
 would enter a cell the true map blocks (the episodes' collision rule). With ``approach_share``
 probability a sequence is the stretch that ends just before that collision (the drone flies up to
@@ -23,10 +23,9 @@ import zlib
 
 import numpy as np
 
+from pipeline import episodes as E
 from services.planner.core import PlannerCore
-from sim import episodes as E
 from sim.city import City
-from sim.drone import Body, Kinematics, PathFollower
 from sim.flight import (
     FPS,
     INDOOR_ALTITUDE,
@@ -37,6 +36,7 @@ from sim.flight import (
     Flight,
     FlightError,
 )
+from sim.kinematics import Body, Kinematics, PathFollower
 
 
 def mission_flight(

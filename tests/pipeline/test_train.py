@@ -7,10 +7,10 @@ import json
 import pytest
 import torch
 
-from services.mapper import data as D
+from pipeline import data as D
+from pipeline.train import Rollout, carry_memory, load_model, main, sequence_loss
 from services.mapper.model import build_model
 from services.mapper.model_config import make_config
-from services.mapper.train import Rollout, carry_memory, load_model, main, sequence_loss
 
 torch.set_num_threads(1)
 
@@ -107,7 +107,7 @@ def test_cli_run_resume_and_outputs(synth, tmp_path) -> None:
 
 
 def test_lr_schedule_paper_default() -> None:
-    from services.mapper.train import build_parser, lr_at
+    from pipeline.train import build_parser, lr_at
 
     a = build_parser().parse_args(["--data", "x", "--out", "y"])
     assert a.optim == "sgd" and a.epochs == 30 and a.momentum == 0.9
@@ -174,7 +174,7 @@ def test_init_and_extra_train(synth, tmp_path) -> None:
 
 
 def test_under_weight_makes_the_l1_asymmetric() -> None:
-    from services.mapper.train import masked_l1
+    from pipeline.train import masked_l1
 
     gt = torch.zeros(1, 1, 2, 2)
     ok = torch.ones_like(gt)
@@ -191,8 +191,8 @@ def test_under_weight_makes_the_l1_asymmetric() -> None:
 def test_init_weights_starts_an_rgbd_model_as_its_rgb_checkpoint() -> None:
     import dataclasses
 
+    from pipeline.train import init_weights
     from services.mapper.model import dummy_inputs
-    from services.mapper.train import init_weights
 
     torch.manual_seed(0)
     rgb = build_model(make_config("lite", "full")).eval()

@@ -1,10 +1,10 @@
 """Navigation episodes flown live: the real services as processes over Zenoh, and the simulated drone.
 
-:func:`fly_live` flies the same :class:`sim.episodes.Episode` s as the in-process run
-(:func:`sim.episodes.run_episode`), but through what users run: a Zenoh router, the SLAM service, the
+:func:`fly_live` flies the same :class:`pipeline.episodes.Episode` s as the in-process run
+(:func:`pipeline.episodes.run_episode`), but through what users run: a Zenoh router, the SLAM service, the
 mapper with an ONNX model and the planner, each its own process (started by
-:class:`services.launcher.Launcher` as ``vgf up`` does), and :class:`sim.drone.LiveDrone` rendering
-JPEG frames at a set rate and following the published paths. ``python -m sim.navigate --live`` uses it.
+:class:`services.launcher.Launcher` as ``vgf up`` does), and :class:`pipeline.drone.LiveDrone` rendering
+JPEG frames at a set rate and following the published paths. ``python -m pipeline.navigate --live`` uses it.
 
 How the processes are shared between episodes (measured on the 2-core dev machine: router + mapper +
 planner start in about 4.6 s, one SLAM process in about 0.4 s):
@@ -41,13 +41,13 @@ from pathlib import Path
 
 import numpy as np
 
-from sim import episodes as E
+from pipeline import episodes as E
 
 log = logging.getLogger("vgf.sim.live")
 
 LIVE_METHODS = ("vgf_rgb", "vgf_rgbd", "prior")
-"""Methods of :data:`sim.episodes.METHODS` that fly live: the shipped RGB and RGB-D models, and
-``prior`` as the mapper with a pass-through model (:func:`sim.demo.stand_in_model`)."""
+"""Methods of :data:`pipeline.episodes.METHODS` that fly live: the shipped RGB and RGB-D models, and
+``prior`` as the mapper with a pass-through model (:func:`pipeline.demo.stand_in_model`)."""
 KEYPOINTS = "slam service"
 """What the ``keypoints`` column of a live row says."""
 
@@ -153,7 +153,7 @@ def resolve_model(cfg: LiveConfig) -> Path:
     if cfg.method == "prior":
         if cfg.model:
             return Path(cfg.model)
-        from sim.demo import stand_in_model
+        from pipeline.demo import stand_in_model
 
         return stand_in_model(Path(cfg.out_dir) / "pass_through.onnx")
     path = Path(cfg.model) if cfg.model else E.find_model(cfg.models_dir, depth=cfg.method == "vgf_rgbd")
@@ -260,9 +260,9 @@ def episode_row(method: str, ep: E.Episode) -> dict:
 
 def fly_one(launcher, endpoint: str, drone_id: str, city, ep: E.Episode, cfg: LiveConfig) -> dict:
     """Fly one episode on a running router + mapper + planner, with its own SLAM process."""
+    from pipeline.drone import LiveDrone, LiveDroneConfig
     from services.launcher import Launcher, LauncherConfig
     from services.maptools import query_map
-    from sim.drone import LiveDrone, LiveDroneConfig
 
     row = episode_row(cfg.method, ep)
     row["drone"] = drone_id
@@ -352,7 +352,7 @@ def fly_live(
     """Fly every episode live (see the module docstring); one row per episode, in the given order.
 
     Args:
-        episodes: the episodes (:func:`sim.episodes.make_episode`).
+        episodes: the episodes (:func:`pipeline.episodes.make_episode`).
         city_for: the episode's city (``sim.city.City``), called once per episode.
         cfg: services, model and drone settings.
         on_row: called with each row as soon as its episode is flown (partial results of long runs).
@@ -516,11 +516,11 @@ def read_rows(path: str | Path) -> list[dict]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m sim.live compare INPROC LIVE``: the per-altitude comparison of two navigate runs
+    """``python -m pipeline.live compare INPROC LIVE``: the per-altitude comparison of two navigate runs
     (``episodes.csv`` or ``episodes.live.jsonl`` each), and the episodes whose outcomes differ."""
     import argparse
 
-    p = argparse.ArgumentParser(prog="python -m sim.live", description=main.__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m pipeline.live", description=main.__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     c = sub.add_parser("compare", help="in-process against live successes on the same episodes")
     c.add_argument("inproc", help="episodes.csv of the in-process run")

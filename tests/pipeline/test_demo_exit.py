@@ -1,4 +1,4 @@
-"""``python -m sim.demo`` exit codes: 0 reached the goal, 1 did not (or no refined map), 2 setup failed.
+"""``python -m pipeline.demo`` exit codes: 0 reached the goal, 1 did not (or no refined map), 2 setup failed.
 
 No flight and no service process: the mapping itself, and ``main`` with the flight replaced by a stub
 (or with the launcher failing to start), on a small city.
@@ -11,9 +11,9 @@ import json
 import numpy as np
 import pytest
 
+from pipeline import demo
+from pipeline import episodes as E
 from sim import city as simcity
-from sim import demo
-from sim import episodes as E
 
 
 @pytest.mark.parametrize(
@@ -157,8 +157,8 @@ def test_query_refined_failures(monkeypatch, small_demo):
 
 def test_main_flight_crash_is_1(small_demo, monkeypatch, tmp_path, capsys):
     """The real ``fly_live`` with a launcher that 'starts' and a drone whose flight raises: exit 1."""
+    import pipeline.drone
     import services.maptools as maptools
-    import sim.drone
     from services.launcher import Launcher
 
     ep = small_demo
@@ -179,7 +179,7 @@ def test_main_flight_crash_is_1(small_demo, monkeypatch, tmp_path, capsys):
             raise RuntimeError("boom in the flight")
 
     monkeypatch.setattr(Launcher, "start", lambda self: None)
-    monkeypatch.setattr(sim.drone, "LiveDrone", CrashingDrone)
+    monkeypatch.setattr(pipeline.drone, "LiveDrone", CrashingDrone)
     monkeypatch.setattr(maptools, "query_map", lambda *a, **k: type("M", (), {"heights": ep.prior.copy()})())
     rc = demo.main(["--out", str(tmp_path), "--model", str(demo.DEFAULT_MODEL)])
     assert rc == 1

@@ -1,4 +1,4 @@
-"""``sim.live`` and ``python -m sim.navigate --live``: episodes flown through the real services."""
+"""``pipeline.live`` and ``python -m pipeline.navigate --live``: episodes flown through the real services."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import json
 
 import pytest
 
-from sim import episodes as E
-from sim import live as L
-from sim import navigate
+from pipeline import episodes as E
+from pipeline import live as L
+from pipeline import navigate
 from tests.conftest import ROOT
 
 MODEL = ROOT / "models" / "vgfnet_lite.onnx"
