@@ -432,7 +432,7 @@ def main(argv: list[str] | None = None) -> int:
     import json
     import logging
 
-    from services.runtime.configcli import parse_config
+    from common.configcli import parse_config
 
     cfg = parse_config(
         LiveDroneConfig,

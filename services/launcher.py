@@ -687,7 +687,7 @@ def main_up(argv: list[str] | None = None) -> int:
     """``vgf up``: start everything, print the status, supervise until SIGINT / SIGTERM, stop cleanly.
 
     Exit status 0 after a signal, 1 when a process did not start or the supervisor gave up."""
-    from services.runtime.configcli import parse_config
+    from common.configcli import parse_config
 
     cfg = parse_config(LauncherConfig, argv, prog="vgf up", description=__doc__.split("\n\n")[0])
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")

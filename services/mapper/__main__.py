@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import sys
 
+from common.configcli import parse_config
 from common.window import WindowSpec
 from services.mapper.backends import Backend, BackendError, load_backend
 from services.mapper.config import MapperConfig
@@ -20,7 +21,6 @@ from services.mapper.core import EmptyMapSpec, MapperCore
 from services.mapper.fusion import FusionParams
 from services.mapper.node import MapperNode, load_prior_factory
 from services.mapper.persist import MapStore, load_prior_file
-from services.runtime.configcli import parse_config
 from services.runtime.service import Service
 
 log = logging.getLogger("vgf.mapper")

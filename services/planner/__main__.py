@@ -10,10 +10,10 @@ Prints ``ready <status key>`` once it serves; SIGINT / SIGTERM stop it cleanly.
 
 from __future__ import annotations
 
+from common.configcli import parse_config
 from services.planner.config import PlannerConfig
 from services.planner.dstar import warm_up
 from services.planner.node import PlannerNode
-from services.runtime.configcli import parse_config
 from services.runtime.service import Service
 
 

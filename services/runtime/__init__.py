@@ -1,19 +1,11 @@
 """The one Zenoh service runtime shared by every service (see docs/CONTRACTS.md, "Service runtime").
 
 Public API: ``RuntimeConfig``, ``open_session``, ``zenoh_config``, ``Service``, ``BaseBus`` (the bus
-interface), ``FakeBus`` (``services.runtime.testing``), ``parse_config`` / ``build_parser`` /
-``config_from_dict`` (typed CLI configs), ``setup_logging``, ``run_router``.
+interface), ``FakeBus`` (``services.runtime.testing``), ``setup_logging``, ``run_router``.
 """
 
 from services.runtime.bus import BaseBus, Outputs
 from services.runtime.config import DEFAULT_ROUTER, RuntimeConfig, open_session, zenoh_config
-from services.runtime.configcli import (
-    ConfigError,
-    build_parser,
-    config_from_dict,
-    load_config_file,
-    parse_config,
-)
 from services.runtime.log import setup_logging
 from services.runtime.router import run_router
 from services.runtime.service import Service, Subscription, get_messages
@@ -21,17 +13,12 @@ from services.runtime.service import Service, Subscription, get_messages
 __all__ = [
     "DEFAULT_ROUTER",
     "BaseBus",
-    "ConfigError",
     "Outputs",
     "RuntimeConfig",
     "Service",
     "Subscription",
-    "build_parser",
-    "config_from_dict",
     "get_messages",
-    "load_config_file",
     "open_session",
-    "parse_config",
     "run_router",
     "setup_logging",
     "zenoh_config",

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from common.configcli import parse_config
 from proto import Message
 from services.runtime.bus import Outputs
 from services.runtime.config import RuntimeConfig
-from services.runtime.configcli import parse_config
 from services.runtime.service import Service
 
 

@@ -13,7 +13,7 @@ import sys
 
 
 def run(argv: list[str] | None = None) -> int:
-    from services.runtime.configcli import parse_config
+    from common.configcli import parse_config
     from services.runtime.service import Service
     from services.slam.config import SlamNodeConfig
     from services.slam.node import SlamNode

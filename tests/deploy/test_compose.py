@@ -12,8 +12,8 @@ import re
 
 import pytest
 
+from common.configcli import config_from_dict, load_config_file
 from services.launcher import SERVICES, LauncherConfig, service_argv
-from services.runtime.configcli import config_from_dict, load_config_file
 from tests.conftest import ROOT
 
 DEPLOY = ROOT / "deploy"

@@ -86,7 +86,10 @@ def test_a_geotiff_prior_is_read_with_its_georeference(tmp_path):
 
     h = np.arange(12, dtype=np.float32).reshape(3, 4)
     path = tmp_path / "prior.tif"
-    tags = [(33550, "d", 3, (2.0, 2.0, 0.0), False), (33922, "d", 6, (0.0, 0.0, 0.0, 100.0, 200.0, 0.0), False)]
+    tags = [
+        (33550, "d", 3, (2.0, 2.0, 0.0), False),
+        (33922, "d", 6, (0.0, 0.0, 0.0, 100.0, 200.0, 0.0), False),
+    ]
     tifffile.imwrite(path, h, extratags=tags)
     g = load_prior_file(path)
     assert g.res == 2.0 and g.origin == (100.0, 200.0 - 6.0)

@@ -83,7 +83,7 @@ def test_the_model_tools_have_a_help(module, capsys):
 def test_a_percent_sign_in_a_field_doc_or_default_is_shown_as_it_is():
     from dataclasses import dataclass
 
-    from services.runtime.configcli import build_parser, parse_config
+    from common.configcli import build_parser, parse_config
 
     @dataclass
     class WithPercent:
