@@ -1,6 +1,6 @@
 """The local map window ahead of the drone: cut out of a global height map, written back.
 
-Conventions (docs/CONTRACTS.md, DESIGN.md section 3):
+Conventions (docs/CONTRACTS.md, "Units and frames"):
 
 * Global grid: cell ``(r, c)`` has its centre at ``(x0 + (c + 0.5) * res, y0 + (r + 0.5) * res)``;
   rows grow with ``y`` (north).

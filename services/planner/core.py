@@ -6,7 +6,7 @@ fed to D* Lite incrementally; a pose becomes ``move_start``; a new goal starts a
 
 The inputs are plain data shaped like the ``proto`` messages (``HeightMap``: ``x0, y0, res, heights,
 version``; ``HeightMapTile``: the same plus ``grid_rows, grid_cols, row0, col0``), so tests need no
-transport. Grid convention (DESIGN.md section 3): cell ``(r, c)`` has its centre at
+transport. Grid convention (docs/CONTRACTS.md, "Units and frames"): cell ``(r, c)`` has its centre at
 ``(x0 + (c + 0.5) * res, y0 + (r + 0.5) * res)``.
 """
 

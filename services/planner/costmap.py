@@ -10,7 +10,7 @@ more). Unknown cells (NaN heights) are
 traversable at ``unknown_cost`` times the cost of a free cell, or obstacles when ``unknown_is_obstacle``
 is set.
 
-Two modes (DESIGN.md section 9, paper Table 3): ``outdoor`` flies at a fixed altitude of 10-30 m over
+Two modes (the paper's Table 3): ``outdoor`` flies at a fixed altitude of 10-30 m over
 the 2.5D city; ``indoor`` is 2D navigation at 0.5 m, where anything taller than 0.5 m minus the
 clearance blocks.
 """

@@ -14,8 +14,8 @@ Data layout (N = H * W cells, cell ``s = r * W + c``):
   cell or -1), so that insert, update (decrease or increase key) and remove are O(log n).
 - ``meta``: int64 (META_SIZE,) scalars: heap size, km, start, goal, expansions, H, W, last start, stamp.
 
-All keys are integers: comparisons are exact, which avoids the floating-point trap of DESIGN.md
-section 6 (a replan that stops early with a wrong cost).
+All keys are integers: comparisons are exact, which avoids the floating-point trap of float keys
+(a replan that stops early with a wrong cost; :mod:`services.planner.grid`).
 """
 
 from __future__ import annotations

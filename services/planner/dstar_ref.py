@@ -7,7 +7,7 @@ the goal: ``g(s)`` and ``rhs(s)`` estimate the cost from ``s`` to the goal, the 
 
 The open list is a binary heap (``heapq``) with lazy deletion: ``self._key`` holds the current key of
 every queued vertex, and heap entries whose key no longer matches are dropped when they surface.
-Keys are pairs of Python ints, so every comparison is exact (DESIGN.md section 6).
+Keys are pairs of Python ints, so every comparison is exact (:mod:`services.planner.grid` says why).
 
 It is slow (about 1e5 expansions per second) and meant for tests on small grids.
 """

@@ -14,7 +14,7 @@ with ``base = STRAIGHT`` (1,000,000) for a side move and ``DIAGONAL`` (1,414,214
 for a diagonal one; a diagonal move also needs both side cells traversable (no corner cutting). Costs
 are symmetric, so predecessors and successors are the same cells.
 
-Why integers: DESIGN.md section 6. With float keys and the octile heuristic a stored key can end one
+Why integers: with float keys and the octile heuristic a stored key can end one
 rounding unit above its true value after a replan and D* Lite stops early with a wrong cost. Integer
 costs make every key comparison exact. Dividing a cost by ``STRAIGHT`` gives it in cells.
 """
