@@ -37,14 +37,17 @@ import time
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as a script from anywhere: python bench/mapper.py
     sys.path.insert(0, str(REPO))
 
 from common.window import WindowSpec  # noqa: E402
+from proto import Frame, HeightMap, HeightMapTile, Intrinsics, Keypoints, decode, encode, encode_image, keys  # noqa: E402
 from services.mapper.backends import Backend, OrtBackend, TorchBackend  # noqa: E402
 from services.mapper.fusion import Fuser, FusionParams, GridMap  # noqa: E402
+from services.mapper.model_config import ModelConfig, make_config  # noqa: E402
 from services.mapper.raycast import CameraView  # noqa: E402
 from sim.render import camera_intrinsics, camera_pose  # noqa: E402
 
@@ -68,11 +71,10 @@ class NoModel(Backend):
 
 def model_for(size: str, tmp: Path):
     """(torch module, onnx path, where the onnx came from) for a size config."""
-    import torch
+    import torch  # deferred: torch is the optional train extra (ONNX-only benches run without it)
 
-    from pipeline.export import export_onnx
-    from services.mapper.model import build_model
-    from services.mapper.model_config import ModelConfig, make_config
+    from pipeline.export import export_onnx  # deferred: imports torch
+    from services.mapper.model import build_model  # deferred: imports torch
 
     cfg = make_config(size)
     if size == "lite" and SHIPPED_LITE.is_file():
@@ -158,20 +160,6 @@ def _free_port() -> int:
 
 def frame_to_tile(onnx: Path, n_frames: int, threads: int) -> dict[str, float]:
     """Frame put -> tile received through a real mapper process (see the module docstring)."""
-    import zenoh
-
-    from proto import (
-        Frame,
-        HeightMap,
-        HeightMapTile,
-        Intrinsics,
-        Keypoints,
-        decode,
-        encode,
-        encode_image,
-        keys,
-    )
-
     port = _free_port()
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
@@ -273,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
 
-    import torch
+    import torch  # deferred: torch is the optional train extra
 
     torch.set_num_threads(args.threads)
     steps = args.steps or (20 if args.quick else 60)

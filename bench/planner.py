@@ -27,9 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
+from services.planner.core import PlannerCore
 from services.planner.costmap import CostmapConfig, build_weights
 from services.planner.dstar import AStar, DStarLite, warm_up
 from services.planner.grid import BLOCKED, UNIT_WEIGHT
+from sim.city import generate
 
 RES = 2.0
 CFG = CostmapConfig(mode="outdoor", flight_altitude=20.0, safety_clearance=2.0, drone_radius=1.0)
@@ -39,23 +41,12 @@ AHEAD = 10
 
 
 def city_heights(n: int, seed: int) -> tuple[np.ndarray, str]:
-    """Heights float32 (n, n) metres: the simulator's city if importable, else random blocks."""
-    try:
-        from sim.city import generate
-
-        city = generate("downtown_mixed", seed, size_m=n * RES, render_res=RES)
-        heights = np.asarray(city.height_map(RES), dtype=np.float32)
-        if heights.shape == (n, n):
-            return heights, "sim.city downtown_mixed"
-    except Exception as exc:  # noqa: BLE001 - any failure falls back to the random city
-        print(f"sim.city unavailable ({type(exc).__name__}: {exc}); using random blocks", file=sys.stderr)
-    rng = np.random.default_rng(seed)
-    heights = np.zeros((n, n), dtype=np.float32)
-    for _ in range(n * n // 400):
-        r, c = rng.integers(0, n, 2)
-        bh, bw = rng.integers(3, 16, 2)
-        heights[r : r + bh, c : c + bw] = rng.uniform(5.0, 80.0)
-    return heights, "random blocks"
+    """Heights float32 (n, n) metres of a ``downtown_mixed`` simulator city, and its name."""
+    city = generate("downtown_mixed", seed, size_m=n * RES, render_res=RES)
+    heights = np.asarray(city.height_map(RES), dtype=np.float32)
+    if heights.shape != (n, n):
+        raise ValueError(f"the city's map is {heights.shape}, not ({n}, {n})")
+    return heights, "sim.city downtown_mixed"
 
 
 def nearest_free(weights: np.ndarray, r: int, c: int) -> tuple[int, int]:
@@ -159,8 +150,6 @@ def bench_blocked_goal(n: int, reps: int, seed: int, ahead: int = AHEAD) -> dict
     """``PlannerCore`` replans after a 7x7 tile ahead of the drone, with the goal cell free and with a
     roof over it (the plan then ends at the nearest reachable free cell, whose search labels the free
     components once per weight change). Same tiles, same drone positions."""
-    from services.planner.core import PlannerCore
-
     heights, _ = city_heights(n, seed)
     weights = build_weights(heights, RES, CFG)
     start = nearest_free(weights, int(0.04 * n), int(0.04 * n))
@@ -211,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     reps = args.reps or (5 if args.quick else 11)
     try:
-        import pyastar2d  # type: ignore[import-not-found]
+        import pyastar2d  # type: ignore[import-not-found]  # deferred: the optional bench extra
     except ImportError:
         pyastar2d = None
         print("pyastar2d not installed: pyastar2d_ms_512 is left out", file=sys.stderr)

@@ -15,8 +15,10 @@ south-west corner in the raster's projected coordinates (e.g. UTM metres). No-da
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+import tifffile
 
 
 @dataclass
@@ -37,8 +39,6 @@ def read_geotiff(path: str, subtract_min: bool = False) -> GeoHeightMap:
 
     ``subtract_min`` shifts heights so that the lowest valid cell is 0 (for a DSM without a DTM).
     """
-    import tifffile
-
     with tifffile.TiffFile(path) as tif:
         page = tif.pages[0]
         data = page.asarray()
@@ -82,3 +82,18 @@ def read_geotiff(path: str, subtract_min: bool = False) -> GeoHeightMap:
     if subtract_min and np.isfinite(h).any():
         h = h - np.nanmin(h)
     return GeoHeightMap(heights=h, origin=(float(x0), float(y0)), res=sx, crs=crs, nodata=nodata)
+
+
+def write_geotiff(path: str | Path, heights: np.ndarray, origin: tuple[float, float], res: float) -> None:
+    """Write a height map (rows growing north, ``origin`` its south-west corner) as a float32 GeoTIFF
+    that :func:`read_geotiff` reads back: north-up (rows flipped), ModelPixelScale and ModelTiepoint
+    tags, NaN no-data."""
+    h = np.asarray(heights)
+    img = np.ascontiguousarray(h[::-1], dtype=np.float32)
+    top = origin[1] + h.shape[0] * res
+    extratags = [
+        (33550, "d", 3, (res, res, 0.0), False),  # ModelPixelScaleTag
+        (33922, "d", 6, (0.0, 0.0, 0.0, origin[0], top, 0.0), False),  # ModelTiepointTag
+        (42113, "s", 0, "nan", False),  # GDAL_NODATA
+    ]
+    tifffile.imwrite(str(path), img, extratags=extratags)

@@ -44,7 +44,7 @@ def image(rgb: np.ndarray) -> dict:
     """An Image: JPEG when OpenCV is installed, else raw rgb8."""
     h, w = rgb.shape[:2]
     try:
-        import cv2
+        import cv2  # deferred: OpenCV is optional for a client (raw rgb8 without it)
 
         ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
         if ok:

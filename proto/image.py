@@ -56,7 +56,7 @@ def encode_image(rgb: np.ndarray, encoding: str = "rgb8", *, jpeg_quality: int =
     if encoding == "rgb8":  # cv2 is imported lazily: most services never touch compressed images
         data = np.ascontiguousarray(arr).tobytes()
     else:
-        import cv2
+        import cv2  # deferred: only JPEG/PNG need OpenCV; most services never touch compressed images
 
         bgr = cv2.cvtColor(np.ascontiguousarray(arr), cv2.COLOR_RGB2BGR)
         params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if encoding == "jpeg" else []
@@ -177,7 +177,7 @@ def decode_image(image: Image, limits: Limits = DEFAULT_LIMITS) -> np.ndarray:
     if image.encoding == "rgb8":
         return np.frombuffer(image.data, dtype=np.uint8).reshape(image.height, image.width, 3).copy()
     check_image_header(image, limits)
-    import cv2
+    import cv2  # deferred: only JPEG/PNG need OpenCV; most services never touch compressed images
 
     buf = np.frombuffer(image.data, dtype=np.uint8)
     bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)

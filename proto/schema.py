@@ -25,6 +25,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from proto.errors import ProtoError
+from proto.keys import validate_drone_id
 from proto.limits import DEFAULT_LIMITS, Limits
 
 SCHEMA_VERSION = 2
@@ -112,8 +113,6 @@ class DroneId(Str):
         super().__init__(ident=True, max_len=64)
 
     def coerce(self, v: Any) -> str:
-        from proto.keys import validate_drone_id
-
         try:
             return validate_drone_id(v)
         except ProtoError as e:

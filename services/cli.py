@@ -11,29 +11,69 @@ vgf slam|mapper|planner ...          (services.<name>.__main__:main(argv))
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import logging
 import sys
+from collections.abc import Callable
 
-SERVICE_COMMANDS = {
-    "slam": "services.slam.__main__",
-    "mapper": "services.mapper.__main__",
-    "planner": "services.planner.__main__",
-    "echo": "services.runtime.echo",
+from proto import Status
+from proto.keys import STATUS_ALL
+from services.runtime.config import DEFAULT_ROUTER, RuntimeConfig, open_session
+from services.runtime.log import setup_logging
+from services.runtime.router import run_router
+from services.runtime.service import get_messages
+
+# Each command imports only its own code (deferred: a service's dependencies, onnxruntime, numba, cv2,
+# cost a second of start-up and ~100 MB that ``vgf status`` or another service should not pay).
+
+
+def _slam(argv: list[str]) -> int:
+    from services.slam.__main__ import main  # deferred: see above
+
+    return main(argv)
+
+
+def _mapper(argv: list[str]) -> int:
+    from services.mapper.__main__ import main  # deferred: see above
+
+    return main(argv)
+
+
+def _planner(argv: list[str]) -> int:
+    from services.planner.__main__ import main  # deferred: see above
+
+    return main(argv)
+
+
+def _echo(argv: list[str]) -> int:
+    from services.runtime.echo import main  # deferred: see above
+
+    return main(argv)
+
+
+def _up(argv: list[str]) -> int:
+    from services.launcher import main_up  # deferred: see above
+
+    return main_up(argv)
+
+
+def _map(argv: list[str]) -> int:
+    from services.maptools import main_map  # deferred: see above (matplotlib)
+
+    return main_map(argv)
+
+
+SERVICE_COMMANDS: dict[str, Callable[[list[str]], int]] = {
+    "slam": _slam,
+    "mapper": _mapper,
+    "planner": _planner,
+    "echo": _echo,
 }
-# Tools that live beside the services: command -> (module, function taking argv).
-TOOL_COMMANDS = {
-    "up": ("services.launcher", "main_up"),
-    "map": ("services.maptools", "main_map"),
-}
+# Tools that live beside the services: command -> function taking argv.
+TOOL_COMMANDS: dict[str, Callable[[list[str]], int]] = {"up": _up, "map": _map}
 
 
 def _router(argv: list[str]) -> int:
-    from services.runtime.config import DEFAULT_ROUTER
-    from services.runtime.log import setup_logging
-    from services.runtime.router import run_router
-
     p = argparse.ArgumentParser(
         prog="vgf router", description="Run a Zenoh router from Python until SIGTERM."
     )
@@ -57,11 +97,6 @@ def _router(argv: list[str]) -> int:
 
 
 def _status(argv: list[str]) -> int:
-    from proto import Status
-    from proto.keys import STATUS_ALL
-    from services.runtime.config import RuntimeConfig, open_session
-    from services.runtime.service import get_messages
-
     p = argparse.ArgumentParser(prog="vgf status", description="Query the status of running services.")
     p.add_argument("service", nargs="?", default="*", help="service name (default: all)")
     p.add_argument("instance", nargs="?", default="*", help="instance id (default: all)")
@@ -130,15 +165,9 @@ def main(argv: list[str] | None = None) -> int:
     if cmd == "status":
         return _status(rest)
     if cmd in TOOL_COMMANDS:
-        module_name, func = TOOL_COMMANDS[cmd]
-        return int(getattr(importlib.import_module(module_name), func)(rest) or 0)
+        return int(TOOL_COMMANDS[cmd](rest) or 0)
     if cmd in SERVICE_COMMANDS:
-        try:
-            module = importlib.import_module(SERVICE_COMMANDS[cmd])
-        except ModuleNotFoundError as e:
-            print(f"vgf {cmd}: not available yet ({e})", file=sys.stderr)
-            return 2
-        return int(module.main(rest) or 0)
+        return int(SERVICE_COMMANDS[cmd](rest) or 0)
     logging.getLogger("vgf").error("unknown command %r", cmd)
     print(f"vgf: unknown command {cmd!r}; commands: {', '.join(commands)}", file=sys.stderr)
     return 2

@@ -24,23 +24,32 @@ import threading
 import time
 from pathlib import Path
 
+import matplotlib
 import numpy as np
+import zenoh
+
+from common.geotiff import write_geotiff
+from proto import Goal, HeightMap, HeightMapTile, MapInfo, ProtoError, decode, encode, keys
+from proto import Path as PathMsg
+from proto.keys import validate_drone_id
+from services.mapper.persist import load_prior_file
+from services.runtime.config import RuntimeConfig, open_session
+from services.runtime.delivery import Unconfirmed, declare_publisher
+from services.runtime.service import get_messages
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (after choosing the headless backend)
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 
 
 def _session(connect: str, zenoh_config: str | None):
-    from services.runtime.config import RuntimeConfig, open_session
-
     rc = RuntimeConfig(service="maptool", mode="client", connect=[connect], zenoh_config=zenoh_config or None)
     return open_session(rc)
 
 
 def query_map(session, drone: str, region: str = "", timeout: float = 5.0):
     """The drone's current ``HeightMap`` from the mapper (``vgf/<drone>/map/height``), or raise."""
-    from proto import HeightMap, keys
-    from services.runtime.service import get_messages
-
     selector = keys.height_key(drone) + (f"?{region}" if region else "")
     replies, errors = get_messages(session, selector, HeightMap, timeout)
     if not replies:
@@ -50,11 +59,6 @@ def query_map(session, drone: str, region: str = "", timeout: float = 5.0):
 
 def save_png(hm, path: str | Path, title: str = "") -> None:
     """Heights (colour, NaN grey) and confidence side by side, in world metres."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     h, w = hm.heights.shape
     extent = (hm.x0, hm.x0 + w * hm.res, hm.y0, hm.y0 + h * hm.res)
     fig, axes = plt.subplots(1, 2, figsize=(11, 5), constrained_layout=True)
@@ -86,18 +90,8 @@ def save_npz(hm, path: str | Path) -> None:
 
 
 def save_geotiff(hm, path: str | Path) -> None:
-    """A float32 GeoTIFF (north-up: rows flipped) with ModelPixelScale / ModelTiepoint tags, NaN nodata."""
-    import tifffile
-
-    h, w = hm.heights.shape
-    img = np.ascontiguousarray(hm.heights[::-1], dtype=np.float32)
-    top = hm.y0 + h * hm.res
-    extratags = [
-        (33550, "d", 3, (hm.res, hm.res, 0.0), False),  # ModelPixelScaleTag
-        (33922, "d", 6, (0.0, 0.0, 0.0, hm.x0, top, 0.0), False),  # ModelTiepointTag
-        (42113, "s", 0, "nan", False),  # GDAL_NODATA
-    ]
-    tifffile.imwrite(path, img, extratags=extratags)
+    """The map's heights as a GeoTIFF (:func:`common.geotiff.write_geotiff`)."""
+    write_geotiff(path, hm.heights, (hm.x0, hm.y0), hm.res)
 
 
 def _get(args) -> int:
@@ -132,10 +126,6 @@ def _get(args) -> int:
 
 
 def _watch(args) -> int:
-    import zenoh
-
-    from proto import HeightMapTile, ProtoError, decode, keys
-
     session = _session(args.connect, args.zenoh_config)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -190,9 +180,6 @@ def _watch(args) -> int:
 def _send_until_confirmed(args, key: str, data: bytes, confirm_key: str, msg_type, confirmed) -> int:
     """Put ``data`` on ``key`` until a ``msg_type`` message on ``confirm_key`` makes ``confirmed(msg)``
     return a text (printed)."""
-    from proto import ProtoError, decode
-    from services.runtime.delivery import Unconfirmed, declare_publisher
-
     session = _session(args.connect, args.zenoh_config)
     done = threading.Event()
     answer: list[str] = []
@@ -226,9 +213,6 @@ def _send_until_confirmed(args, key: str, data: bytes, confirm_key: str, msg_typ
 
 
 def _prior(args) -> int:
-    from proto import HeightMap, MapInfo, encode, keys
-    from services.mapper.persist import load_prior_file
-
     try:
         gmap = load_prior_file(args.file)
         heights = gmap.heights.astype(np.float32)
@@ -259,22 +243,20 @@ def _prior(args) -> int:
 
 
 def _goal(args) -> int:
-    from proto import Goal, Path, ProtoError, encode, keys
-
     try:
         msg = Goal(drone_id=args.drone, goal_id=args.goal_id, x=args.x, y=args.y, z=args.z)
     except ProtoError as e:
         print(f"vgf map goal: {e}", file=sys.stderr)
         return 2
 
-    def confirmed(path: Path) -> str:
+    def confirmed(path: PathMsg) -> str:
         if path.goal_id != msg.goal_id:
             return ""
         detail = f"{len(path.waypoints)} waypoints, {path.cost:.1f} m" if path.status == "ok" else path.reason
         return f"goal {msg.goal_id} taken by the planner: {path.status} ({detail})"
 
     return _send_until_confirmed(
-        args, keys.goal_key(args.drone), encode(msg), keys.path_key(args.drone), Path, confirmed
+        args, keys.goal_key(args.drone), encode(msg), keys.path_key(args.drone), PathMsg, confirmed
     )
 
 
@@ -310,8 +292,6 @@ def main_map(argv: list[str] | None = None) -> int:
         sp.add_argument("--connect", default=DEFAULT_CONNECT, help="router endpoint")
         sp.add_argument("--zenoh-config", default="", help="zenoh json5 file (credentials, TLS)")
     args = p.parse_args(argv)
-    from proto.keys import validate_drone_id
-
     try:
         validate_drone_id(args.drone)
     except Exception as e:  # noqa: BLE001 - print the reason, not a traceback

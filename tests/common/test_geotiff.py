@@ -46,3 +46,13 @@ def test_not_a_geotiff(tmp_path):
     tifffile.imwrite(path, np.zeros((4, 4), np.float32))
     with pytest.raises(ValueError):
         G.read_geotiff(path)
+
+
+def test_written_geotiff_reads_back_with_its_georeference(tmp_path):
+    h = np.arange(20, dtype=np.float32).reshape(4, 5)
+    h[1, 2] = np.nan
+    path = tmp_path / "w.tif"
+    G.write_geotiff(path, h, (500.0, -30.0), 2.5)
+    g = G.read_geotiff(str(path))
+    assert g.res == 2.5 and g.origin == (500.0, -30.0)
+    np.testing.assert_array_equal(g.heights, h)  # NaN in the same cell; rows grow north both ways
