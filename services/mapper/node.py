@@ -1,6 +1,8 @@
 """The mapper node: wires :class:`services.mapper.core.MapperCore` to a bus (Zenoh or the FakeBus).
 
-Subscriptions (every drone at once, the drone id taken from the key and validated by ``proto.keys``):
+Subscriptions (every drone at once; the runtime's per-drone dispatcher,
+:class:`services.runtime.drones.Drones`, takes the drone id from the key, validated there by
+``proto.keys``, and hands the message to the drone's state in the core):
 
 * ``vgf/*/camera/frame`` (Frame) and ``vgf/*/slam/keypoints`` (Keypoints): paired by seq in the core;
 * ``vgf/*/map/prior`` (HeightMap): replaces the drone's map (unless it is the prior the map already
@@ -46,6 +48,7 @@ from services.mapper.fusion import GridMap, Tile, pose_from_camera
 from services.mapper.persist import MapStore, load_map
 from services.mapper.raycast import CameraView
 from services.runtime.bus import BaseBus, Outputs
+from services.runtime.drones import Drones
 from services.runtime.epochs import NEW_EPOCH, STALE, EpochTracker
 from services.runtime.log import RateLimitedLog
 
@@ -261,6 +264,11 @@ class MapperNode:
         self._f2t_ms: deque[float] = deque(maxlen=256)
         self._declared = False
         self._ratelog = RateLimitedLog(log)
+        self.drones: Drones[DroneState] = Drones(
+            self._state, count=self._count_core, log=log, allowed=allowed, keep=False
+        )
+        """The runtime's per-drone dispatcher over the core's drones (``MapperCore.drone`` creates,
+        limits and evicts them)."""
 
     # ------------------------------------------------------------------------------ setup
     def restore(self) -> int:
@@ -299,14 +307,20 @@ class MapperNode:
     def declare(self) -> None:
         """Subscribe and declare the queryable on the bus."""
         b = self.bus
+        route = self.drones.route
         b.subscribe(
-            keys.any_drone("frame"), Frame, self.on_frame, latest_only=True, queue=FRAME_QUEUE, with_key=True
+            keys.any_drone("frame"),
+            Frame,
+            route(self.on_frame),
+            latest_only=True,
+            queue=FRAME_QUEUE,
+            with_key=True,
         )
-        b.subscribe(keys.any_drone("keypoints"), Keypoints, self.on_keypoints, with_key=True)
+        b.subscribe(keys.any_drone("keypoints"), Keypoints, route(self.on_keypoints), with_key=True)
         b.subscribe(
             keys.any_drone("prior"),
             HeightMap,
-            self.on_prior,
+            route(self.on_prior),
             latest_only=True,
             queue=PRIOR_QUEUE,
             with_key=True,
@@ -335,29 +349,20 @@ class MapperNode:
         self.save_all()
 
     # ------------------------------------------------------------------------------ handlers
-    def _drone_of(self, key: str) -> str | None:
-        try:
-            drone, _ = keys.parse_drone_key(key)
-        except ProtoError as e:
-            self.core.count_service("rejected_drone_id")
-            self._ratelog.warning("bad-drone", "rejected message on %s: %s", key, e)
-            self._sync_counters()
-            return None
-        if self.allowed is not None and drone not in self.allowed:
-            self.core.count_service("rejected_drone_id")
-            self._sync_counters()
-            return None
-        return drone
+    def _count_core(self, name: str, n: int = 1) -> None:
+        """A refusal of the dispatcher, counted with the core's service counters."""
+        self.core.count_service(name, n)
+        self._sync_counters()
 
-    def on_frame(self, msg: Frame, key: str) -> Outputs:
-        drone = self._drone_of(key)
-        if drone is None:
-            return None
-        verdict = self._epochs.observe(drone, msg.seq, msg.session)
+    def _state(self, drone: str) -> DroneState | None:
+        """The core's state of ``drone`` (None, counted by the core, when it serves too many)."""
         st = self.core.drone(drone)
         if st is None:
             self._sync_counters()
-            return None
+        return st
+
+    def on_frame(self, drone: str, st: DroneState, msg: Frame) -> Outputs:
+        verdict = self._epochs.observe(drone, msg.seq, msg.session)
         if verdict.action == STALE:
             with st.cache_lock:
                 st.counters["dropped_stale"] += 1
@@ -374,21 +379,13 @@ class MapperNode:
         self._sync_counters()
         return None
 
-    def on_keypoints(self, msg: Keypoints, key: str) -> Outputs:
-        drone = self._drone_of(key)
-        if drone is not None and self.core.on_keypoints(drone, msg.frame_seq, msg):
+    def on_keypoints(self, drone: str, st: DroneState, msg: Keypoints) -> Outputs:
+        if self.core.on_keypoints(drone, msg.frame_seq, msg):
             self._notify()
         self._sync_counters()
         return None
 
-    def on_prior(self, msg: HeightMap, key: str) -> Outputs:
-        drone = self._drone_of(key)
-        if drone is None:
-            return None
-        st = self.core.drone(drone)
-        if st is None:
-            self._sync_counters()
-            return None
+    def on_prior(self, drone: str, st: DroneState, msg: HeightMap) -> Outputs:
         if not np.isfinite(msg.heights).any():
             with st.lock:
                 st.counters["priors_rejected"] += 1
@@ -459,7 +456,7 @@ class MapperNode:
             return None
         if "*" in key:
             return [(keys.info_key(d), self.map_info(d)) for d in list(self.core.drones)]
-        drone = self._drone_of(key)
+        drone = self.drones.drone_of(key)
         if drone is None:
             raise ValueError(f"{key!r}: not a valid drone key")
         return self.map_info(drone)
@@ -477,7 +474,7 @@ class MapperNode:
                 if msg is not None:
                     out.append((keys.height_key(drone), msg))
             return out
-        drone = self._drone_of(key)
+        drone = self.drones.drone_of(key)
         if drone is None:
             raise ValueError(f"{key!r}: not a valid drone key")
         st = self.core.drones.get(drone)

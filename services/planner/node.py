@@ -1,7 +1,9 @@
 """The planner node: wires :class:`services.planner.core.PlannerCore` to a bus (Zenoh or the FakeBus).
 
 Subscriptions, per drone (``vgf/<drone>/...`` with ``--runtime.drone-id``, else ``vgf/*/...``; every
-drone has its own queues):
+drone has its own queues). Each message goes to the state of the drone its key names, through the
+runtime's per-drone dispatcher (:class:`services.runtime.drones.Drones`: a core and a track per drone,
+created on the drone's first message):
 
 * ``plan/goal`` (Goal): a new goal, a fresh D* Lite search. The same goal again (a client re-sending
   until it sees a Path with its ``goal_id``) changes nothing and is answered with the current plan; a
@@ -35,7 +37,7 @@ import math
 import os
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path as FsPath
 
 import numpy as np
@@ -44,6 +46,7 @@ from proto import Goal, HeightMap, HeightMapTile, Path, Pose, keys
 from services.planner.config import PlannerConfig
 from services.planner.core import PlannerCore, PlanResult, TileRejected
 from services.runtime.bus import BaseBus, Outputs
+from services.runtime.drones import Drones
 
 GOALS_FILE = "goals.json"
 
@@ -62,6 +65,14 @@ class DroneTrack:
     """(seq, stamp) of the frame behind the newest tile taken."""
     warned_no_goal: bool = False
     last_query: float = -math.inf
+
+
+@dataclass
+class PlannerDrone:
+    """One drone's state in the node: its D* Lite core and what the node tracks beside it."""
+
+    core: PlannerCore
+    track: DroneTrack = field(default_factory=DroneTrack)
 
 
 class GoalStore:
@@ -103,8 +114,11 @@ class PlannerNode:
     def __init__(self, bus: BaseBus, cfg: PlannerConfig) -> None:
         self.bus = bus
         self.cfg = cfg
-        self.cores: dict[str, PlannerCore] = {}
-        self.tracks: dict[str, DroneTrack] = {}
+        only = cfg.runtime.drone_id
+        self.drones: Drones[PlannerDrone] = Drones(
+            lambda drone: PlannerDrone(PlannerCore(cfg.costmap)), count=bus.count, log=bus.log, only=only
+        )
+        """Every drone's core and track, created on its first message (or saved goal)."""
         self._plan_seq = 0
         self._lock = threading.Lock()
         self._goal_store = GoalStore(cfg.state_dir) if cfg.state_dir else None
@@ -120,30 +134,41 @@ class PlannerNode:
             if goals:
                 bus.count("goals_restored", len(goals))
                 bus.log.info("restored the goals of %s from %s", sorted(goals), self._goal_store.path)
-        only = cfg.runtime.drone_id
 
         def key(stream: str) -> str:
             return keys.drone_key(only, stream) if only else keys.any_drone(stream)
 
-        bus.subscribe(key("goal"), Goal, self.on_goal)
-        bus.subscribe(key("pose"), Pose, self.on_pose, latest_only=True)
-        bus.subscribe(key("prior"), HeightMap, self.on_prior, latest_only=True)
-        bus.subscribe(key("update"), HeightMapTile, self.on_tile)
+        route = self.drones.route
+        bus.subscribe(key("goal"), Goal, route(self.on_goal), with_key=True)
+        bus.subscribe(key("pose"), Pose, route(self.on_pose), latest_only=True, with_key=True)
+        bus.subscribe(key("prior"), HeightMap, route(self.on_prior), latest_only=True, with_key=True)
+        bus.subscribe(key("update"), HeightMapTile, route(self.on_tile), with_key=True)
+
+    def _drone(self, drone_id: str) -> PlannerDrone:
+        st = self.drones.get(drone_id)
+        assert st is not None  # no limit on the planner's drones: a state is always created
+        return st
 
     def core(self, drone_id: str) -> PlannerCore:
-        if drone_id not in self.cores:
-            self.cores[drone_id] = PlannerCore(self.cfg.costmap)
-        return self.cores[drone_id]
+        return self._drone(drone_id).core
 
     def track(self, drone_id: str) -> DroneTrack:
-        return self.tracks.setdefault(drone_id, DroneTrack())
+        return self._drone(drone_id).track
+
+    @property
+    def cores(self) -> dict[str, PlannerCore]:
+        """Each drone's core (a snapshot)."""
+        return {d: st.core for d, st in self.drones.items()}
+
+    @property
+    def tracks(self) -> dict[str, DroneTrack]:
+        """Each drone's track (a snapshot)."""
+        return {d: st.track for d, st in self.drones.items()}
 
     # ------------------------------------------------------------------ handlers
-    def on_goal(self, msg: Goal) -> Outputs:
+    def on_goal(self, d: str, st: PlannerDrone, msg: Goal) -> Outputs:
         with self._lock:
-            d = msg.drone_id
-            tr = self.track(d)
-            core = self.core(d)
+            tr, core = st.track, st.core
             g = tr.goal
             if g is not None and (g.goal_id, g.x, g.y, g.z) == (msg.goal_id, msg.x, msg.y, msg.z):
                 self.bus.count("goals_repeated")  # a re-send: confirm with the current plan
@@ -168,21 +193,20 @@ class PlannerNode:
                 return self._publish(d, self._waiting(d, "no map yet"))
             return self._replan(d, force=True)
 
-    def on_pose(self, msg: Pose) -> Outputs:
+    def on_pose(self, d: str, st: PlannerDrone, msg: Pose) -> Outputs:
         with self._lock:
-            core = self.core(msg.drone_id)
+            core = st.core
             before = core.last_plan
             core.set_pose(msg.x, msg.y)
-            if self._recover_map(msg.drone_id):
-                return self._replan(msg.drone_id)
+            if self._recover_map(d):
+                return self._replan(d)
             if not self.cfg.replan_on_pose and before is not None:
                 return None
-            return self._replan(msg.drone_id)
+            return self._replan(d)
 
-    def on_prior(self, msg: HeightMap) -> Outputs:
+    def on_prior(self, d: str, st: PlannerDrone, msg: HeightMap) -> Outputs:
         with self._lock:
-            d = msg.drone_id
-            tr = self.track(d)
+            tr = st.track
             if not np.isfinite(msg.heights).any():
                 self.bus.count("priors_rejected")
                 self.bus.log.warning("prior for %s refused: no cell has a finite height", d)
@@ -190,16 +214,14 @@ class PlannerNode:
             if tr.map_epoch > 0:  # a map from the mapper: its tile of the new prior follows
                 self.bus.count("priors_ignored")
                 return None
-            self.core(d).set_map(msg)
+            st.core.set_map(msg)
             tr.map_epoch, tr.map_version = 0, msg.version
             self.bus.count("maps")
             return self._replan(d)
 
-    def on_tile(self, msg: HeightMapTile) -> Outputs:
+    def on_tile(self, d: str, st: PlannerDrone, msg: HeightMapTile) -> Outputs:
         with self._lock:
-            d = msg.drone_id
-            core = self.core(d)
-            tr = self.track(d)
+            core, tr = st.core, st.track
             if (msg.epoch, msg.version) < (tr.map_epoch, tr.map_version) and msg.epoch < tr.map_epoch:
                 self.bus.count("tiles_stale")
                 self.bus._ratelog.warning(
@@ -283,7 +305,7 @@ class PlannerNode:
     def _save_goals(self) -> None:
         if self._goal_store is None:
             return
-        goals = {d: t.goal for d, t in self.tracks.items() if t.goal is not None}
+        goals = {d: st.track.goal for d, st in self.drones.items() if st.track.goal is not None}
         try:
             self._goal_store.save(goals)  # type: ignore[arg-type]
         except OSError as exc:
@@ -295,7 +317,7 @@ class PlannerNode:
         return self.core(drone_id).no_path(reason)
 
     def _replan(self, drone_id: str, force: bool = False) -> Outputs:
-        core = self.cores[drone_id]
+        core = self.core(drone_id)
         result = core.plan()
         if result is None:
             return None

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from proto import Message, ProtoError, Status, decode, encode
-from proto.keys import parse_drone_key
+from services.runtime.drones import check_message_drone
 from services.runtime.log import RateLimitedLog
 from services.runtime.metrics import Counters, LatencyWindow
 
@@ -160,7 +160,7 @@ class BaseBus:
         else:
             try:
                 msg = decode(payload, None if sub.msg_type is Message else sub.msg_type)
-                self._check_drone(key, msg)
+                check_message_drone(key, msg)
             except ProtoError as e:
                 self.counters.inc("decode_errors")
                 self._ratelog.warning(f"decode:{sub.key}", "dropped bad message on %s: %s", key, e)
@@ -176,18 +176,6 @@ class BaseBus:
             self.log.error("handler for %s failed on %s: %r", sub.key, key, e, exc_info=True)
         finally:
             self.latency.add(time.perf_counter() - t)
-
-    @staticmethod
-    def _check_drone(key: str, msg: Message) -> None:
-        drone = getattr(msg, "drone_id", None)
-        if drone is None:
-            return
-        try:
-            key_drone, _ = parse_drone_key(key)
-        except ProtoError:
-            return  # not a per-drone key: nothing to check
-        if key_drone != drone:
-            raise ProtoError(type(msg).__name__, "drone_id", f"{drone!r} does not match key {key!r}")
 
     def _answer(
         self, declared: str, handler: QueryHandler, key: str, params: dict[str, str]

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import sys
 
+from common.configcli import parse_config
+from services.runtime.service import Service
+from services.slam.config import SlamNodeConfig
+from services.slam.node import SlamNode
+
 
 def run(argv: list[str] | None = None) -> int:
-    from common.configcli import parse_config
-    from services.runtime.service import Service
-    from services.slam.config import SlamNodeConfig
-    from services.slam.node import SlamNode
-
     cfg = parse_config(
         SlamNodeConfig, argv, prog="vgf-slam run", description="SLAM keypoints from camera frames"
     )

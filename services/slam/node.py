@@ -5,7 +5,8 @@ A thin wiring of :class:`services.slam.core.SlamCore` to the service runtime (an
 ``FakeBus`` of the tests). Frames are taken latest-only: when the core falls behind, older frames are
 dropped by the runtime and counted as ``dropped``.
 
-Per frame (:meth:`SlamNode.handle`):
+The frame goes through the runtime's per-drone dispatcher (:class:`services.runtime.drones.Drones`,
+which refuses a key of another drone) to the drone's tracker. Per frame (:meth:`SlamNode.handle`):
 
 * the drone's epoch rule (:mod:`services.runtime.epochs`, the same in every service): a ``seq`` at or
   just below the last one handled is dropped (``stale_frames``); a new session, a restarted seq or a
@@ -28,6 +29,7 @@ import numpy as np
 from proto import ProtoError, keys
 from proto.image import decode_image
 from proto.messages import Frame, Keypoints
+from services.runtime.drones import Drones
 from services.runtime.epochs import NEW_EPOCH, STALE, EpochTracker
 from services.runtime.log import RateLimitedLog
 from services.slam.config import SlamNodeConfig
@@ -43,19 +45,25 @@ class SlamNode:
         self.bus = bus
         self.config = config
         self.drone = config.runtime.drone_id
-        self.core = core or SlamCore(config.tracker)
-        self.out_key = keys.keypoints_key(self.drone)
+        self.drones: Drones[SlamCore] = Drones(
+            lambda drone: core or SlamCore(config.tracker), count=bus.count, log=log, only=self.drone
+        )
+        """The one drone this node serves (``runtime.drone_id``) and its tracker."""
+        self.core = self.drones.get(self.drone)
         self.epochs = EpochTracker()
         self._warn = RateLimitedLog(log, 1.0)
-        bus.subscribe(keys.frame_key(self.drone), Frame, self.handle, latest_only=True)
+        bus.subscribe(
+            keys.frame_key(self.drone), Frame, self.drones.route(self.handle), latest_only=True, with_key=True
+        )
 
     def _reject(self, frame: Frame, topic: str, reason: str) -> None:
         """Count and log (rate-limited per ``topic``) a dropped frame."""
         self.bus.count("rejected_frames")
-        self._warn.warning(topic, "frame seq %d of %s rejected: %s", frame.seq, self.drone, reason)
+        self._warn.warning(topic, "frame seq %d of %s rejected: %s", frame.seq, frame.drone_id, reason)
 
-    def handle(self, frame: Frame) -> list[tuple[str, Keypoints]] | None:
-        """Process one frame; returns what to publish (nothing for a dropped frame)."""
+    def handle(self, drone: str, core: SlamCore, frame: Frame) -> list[tuple[str, Keypoints]] | None:
+        """Process one frame of ``drone`` on its tracker; returns what to publish (nothing for a dropped
+        frame)."""
         use_slam = self.config.use_slam_image and frame.slam_image is not None
         if use_slam and frame.slam_intrinsics is None:
             self._reject(frame, "image", "slam_image without slam_intrinsics")
@@ -72,21 +80,19 @@ class SlamNode:
         if frame.drone_pose is not None:
             dp = np.asarray(frame.drone_pose, dtype=np.float64)
             drone_pose = (float(dp[0]), float(dp[1]), float(dp[3]))
-        verdict = self.epochs.observe(self.drone, frame.seq, frame.session)
+        verdict = self.epochs.observe(drone, frame.seq, frame.session)
         if verdict.action == STALE:
             self.bus.count("stale_frames")
-            self._warn.warning(
-                "stale", "frame of %s dropped: %s (stale or repeated)", self.drone, verdict.reason
-            )
+            self._warn.warning("stale", "frame of %s dropped: %s (stale or repeated)", drone, verdict.reason)
             return None
         if verdict.action == NEW_EPOCH:
             self.bus.count("epochs")
             if verdict.epoch > 1:
                 self.bus.count("tracking_resets")
                 log.warning(
-                    "drone %s epoch %d: %s; restarting tracking", self.drone, verdict.epoch, verdict.reason
+                    "drone %s epoch %d: %s; restarting tracking", drone, verdict.epoch, verdict.reason
                 )
-                self.core.reset()
+                core.reset()
         elif verdict.gap + 1 > self.config.max_seq_gap_reset:
             self.bus.count("tracking_resets")
             log.info(
@@ -94,20 +100,20 @@ class SlamNode:
                 verdict.gap + 1,
                 self.config.max_seq_gap_reset,
             )
-            self.core.reset()
+            core.reset()
         elif verdict.gap:
             self.bus.count("missed_frames", verdict.gap)
         t0 = time.perf_counter()
         try:
-            out = self.core.process(rgb, intr, np.asarray(frame.world_T_camera, dtype=np.float64), drone_pose)
+            out = core.process(rgb, intr, np.asarray(frame.world_T_camera, dtype=np.float64), drone_pose)
         except FrameRejected as e:
             self._reject(frame, "core", str(e))
             return None
         self.bus.set_metric("core_ms", 1000.0 * (time.perf_counter() - t0))
-        self.bus.set_metric("map_points", float(self.core.n_points))
+        self.bus.set_metric("map_points", float(core.n_points))
         v = out.valid
         msg = Keypoints(
-            drone_id=self.drone,
+            drone_id=drone,
             frame_seq=frame.seq,
             points=out.world[v].astype(np.float32),
             track_ids=out.track[v].astype(np.int64),
@@ -117,4 +123,4 @@ class SlamNode:
             session=frame.session,
         )
         self.bus.count("keypoints_published", int(v.sum()))
-        return [(self.out_key, msg)]
+        return [(keys.keypoints_key(drone), msg)]
