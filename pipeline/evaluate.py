@@ -31,12 +31,18 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+import onnx
 import torch
 
 from common.window import WindowSpec, cut_window, window_cell_centers, window_footprint
 from pipeline import data as D
+from pipeline.dataset import register_from_manifest
+from pipeline.export import onnx_session
 from pipeline.train import carry_memory
+from services.mapper.model import input_names, load_model
 from services.mapper.model_config import PAPER_ROW, ModelConfig
+from sim import city as C
+from sim.disturb import disturb_city
 
 THRESHOLDS = (3.0, 5.0, 10.0)
 WRONG_CELL_M = 1.0
@@ -49,10 +55,7 @@ WRONG_CELL_M = 1.0
 
 class TorchStep:
     def __init__(self, path: str | Path) -> None:
-        from pipeline.train import load_model
-
-        self.model = load_model(path)
-        self.cfg: ModelConfig = self.model.cfg
+        self.model, self.cfg = load_model(path)
 
     @torch.no_grad()
     def __call__(self, x: dict) -> tuple[torch.Tensor, torch.Tensor]:
@@ -70,11 +73,6 @@ class TorchStep:
 
 class OnnxStep:
     def __init__(self, path: str | Path) -> None:
-        import onnx
-
-        from pipeline.export import onnx_session
-        from services.mapper.model import input_names
-
         meta = {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
         self.cfg = ModelConfig.from_dict(json.loads(meta["vgf_config"]))
         self.sess = onnx_session(path)
@@ -217,12 +215,8 @@ _CITY: dict = {}
 
 def _register_external_styles(data) -> None:
     """Register the dataset's external styles (imported GeoTIFF cities) so that ``sim.city.generate``
-    rebuilds them; without the simulator, or when the raster is missing or changed, the sensitivity
-    falls back to the mapper's own disturber (with a warning)."""
-    try:
-        from pipeline.dataset import register_from_manifest
-    except Exception:
-        return
+    rebuilds them; when the raster is missing or changed, the sensitivity falls back to the mapper's own
+    disturber (with a warning)."""
     try:
         register_from_manifest(str(data))
     except (OSError, ValueError) as e:
@@ -240,17 +234,13 @@ def sim_priors(
     size_m: float | None = None,
     seqs: list[int] | None = None,
 ) -> np.ndarray | None:
-    """Priors ``(S, T, W, W)`` re-disturbed by the simulator, or None when ``sim`` is not importable.
+    """Priors ``(S, T, W, W)`` re-disturbed by the simulator, or None when a sequence's style is not a
+    simulator style (e.g. synthetic test shards).
 
     Each sequence's city is regenerated (``sim.city.generate(style, city_seed)``), disturbed once per
     city with ``sim.disturb.disturb_city(city, share, seed)`` (the dataset's own disturber) and cut at
     every drone pose, exactly like ``vgf-sim dataset`` cuts ``prior_window``.
     """
-    try:
-        from sim import city as C
-        from sim.disturb import disturb_city
-    except Exception:
-        return None
     S, T, W = shard["gt_window"].shape[:3]
     out = np.zeros((S, T, W, W), np.float32)
     for si in seqs if seqs is not None else range(S):

@@ -23,7 +23,9 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from services.mapper.model import OUTPUT_NAMES, VGFNet, dummy_inputs, input_names
+from pipeline import data as D
+from pipeline.train import carry_memory
+from services.mapper.model import OUTPUT_NAMES, VGFNet, build_model, dummy_inputs, input_names, load_model
 from services.mapper.model_config import ModelConfig
 
 OPSET = 17
@@ -111,9 +113,6 @@ def compare(model: VGFNet, sess, inputs: dict) -> dict:
 def real_inputs(model: VGFNet, data_root: str | Path, n_seq: int = 2, keypoints: str = "auto") -> list[dict]:
     """Contract inputs of real moments (first test shard): every moment of ``n_seq`` sequences,
     with memory carried and offsets fed back like inference."""
-    from pipeline import data as D
-    from pipeline.train import carry_memory
-
     cfg = model.cfg
     paths = D.list_shards(data_root, "test") or D.list_shards(data_root, "val")
     shard = D.load_shard(paths[0], cfg.n_keypoints, keypoints)
@@ -200,15 +199,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    from pipeline.train import load_model
-    from services.mapper.model import build_model
-
     if not args.config and not args.checkpoint:
         p.error("give --checkpoint or --config")
     if args.config:
         model = build_model(ModelConfig.load(args.config)).eval()
     else:
-        model = load_model(args.checkpoint)
+        model, _ = load_model(args.checkpoint)
     path = export_onnx(model, args.out)
     worst = check_export(model, path, args.data, keypoints=args.keypoints)
     ok = all(v <= args.tol for part in worst.values() for v in part.values())

@@ -32,7 +32,7 @@ import torch.distributed as dist
 import torch.nn as nn
 
 from pipeline import data as D
-from services.mapper.model import VGFNet, build_model, count_parameters
+from services.mapper.model import VGFNet, build_model, count_parameters, read_checkpoint
 from services.mapper.model_config import SIZES, VARIANTS, ModelConfig, make_config
 
 
@@ -326,14 +326,6 @@ def init_weights(model: VGFNet, src_cfg: ModelConfig, state: dict, name: str = "
     model.load_state_dict(mixed)
 
 
-def load_model(path: str | Path, map_location: str = "cpu") -> VGFNet:
-    """A trained model (eval mode) from a checkpoint written by ``vgf-train``."""
-    ck = torch.load(path, map_location=map_location, weights_only=False)
-    model = build_model(ModelConfig.from_dict(ck["config"]))
-    model.load_state_dict(ck["model"])
-    return model.eval()
-
-
 def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
     """Train; returns a summary (final losses). Rank 0 writes the run folder."""
     torch.set_num_threads(max(args.threads, 1))
@@ -372,8 +364,8 @@ def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
     ck_path = out / "last.pt"
     init = args.init
     if init and not (args.resume and ck_path.exists()):
-        ck = torch.load(init, map_location=device, weights_only=False)
-        init_weights(model, ModelConfig.from_dict(ck["config"]), ck["model"], str(init))
+        state, src_cfg = read_checkpoint(init, map_location=device)
+        init_weights(model, src_cfg, state, str(init))
         if main_proc:
             print(f"initialised from {init}", flush=True)
     if args.resume and ck_path.exists():

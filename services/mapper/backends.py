@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from services.mapper.model_config import ModelConfig
+
 log = logging.getLogger(__name__)
 
 INPUT_NAMES: tuple[str, ...] = (
@@ -176,47 +178,37 @@ class OrtBackend(Backend):
         return {**super().describe(), "path": str(self.path), "threads": self.threads}
 
 
-def _module_facts(module: Any) -> tuple[int | None, int | None, bool]:
-    """N, W and depth use read from a module's ``cfg`` / ``config`` attribute where it has one."""
-    cfg = getattr(module, "cfg", None) or getattr(module, "config", None)
-
-    def get(*names: str) -> Any:
-        for obj in (cfg, module):
-            for n in names:
-                v = getattr(obj, n, None) if obj is not None else None
-                if v is not None:
-                    return v
-        return None
-
-    n = get("n_keypoints", "num_keypoints", "N", "n")
-    w = get("window", "window_size", "W", "size")
-    depth = bool(get("use_depth", "depth", "rgbd") or False)
-    return (n if isinstance(n, int) else None), (w if isinstance(w, int) else None), depth
-
-
 class TorchBackend(Backend):
     """torch on the CPU, the fallback.
 
     Args:
-        model: a ``torch.nn.Module`` whose ``forward`` takes the contract inputs as keyword
-            arguments and returns the outputs as a dict (or a tuple in the contract's order), or the
-            path of a checkpoint that ``services.mapper.model`` can load.
+        model: a VGF-Net checkpoint path (``vgf-train``'s ``final.pt``: N, W and depth come from the
+            config it carries), a ``VGFNet`` (the same from its ``cfg``), or any other
+            ``torch.nn.Module`` whose ``forward`` takes the contract inputs as keyword arguments and
+            returns the outputs as a dict (or a tuple in the contract's order).
         threads: ``torch.set_num_threads`` value (process-wide in torch!), or ``None`` to leave it.
-        use_depth: override for whether the model takes ``depth`` (default: read from its config).
-        n_keypoints: override for N (default: read from its config).
+        use_depth: override for whether the model takes ``depth`` (default: the model config's
+            ``depth``; False for a module without one).
+        n_keypoints: override for N (default: the model config's; None for a module without one).
+        window: override for W (default: the model config's; None for a module without one).
     """
 
     kind = "torch"
 
     def __init__(
         self,
-        model: Any,
+        model: str | Path | Any,
         threads: int | None = None,
         use_depth: bool | None = None,
         n_keypoints: int | None = None,
+        window: int | None = None,
     ) -> None:
         try:
+            # deferred: torch (and services.mapper.model, which is torch) is the optional `train`
+            # extra; an onnxruntime-only mapper imports this module without it
             import torch
+
+            from services.mapper.model import VGFNet, load_model
         except ImportError as e:  # pragma: no cover
             raise BackendError("torch is not installed") from e
         self._torch = torch
@@ -225,21 +217,26 @@ class TorchBackend(Backend):
                 raise ValueError(f"TorchBackend threads must be an int >= 1, got {threads!r}")
             torch.set_num_threads(threads)
         self.threads = threads
+        cfg: ModelConfig | None = None
         if isinstance(model, (str, Path)):
             self.path: Path | None = Path(model)
-            model = load_torch_checkpoint(self.path)
+            try:
+                model, cfg = load_model(self.path)
+            except (OSError, ValueError) as e:
+                raise BackendError(f"cannot load {self.path}: {e}") from e
         else:
             self.path = None
+            if isinstance(model, VGFNet):
+                cfg = model.cfg
         if not isinstance(model, torch.nn.Module):
             raise BackendError(
                 f"TorchBackend needs a torch.nn.Module or a checkpoint path, got {type(model)}"
             )
         self.module = model.eval()
-        n, w, depth = _module_facts(model)
-        self.n_keypoints = n_keypoints if n_keypoints is not None else n
-        self.window = w
+        self.n_keypoints = n_keypoints if n_keypoints is not None else (cfg.n_keypoints if cfg else None)
+        self.window = window if window is not None else (cfg.window if cfg else None)
         if use_depth is None:
-            use_depth = depth
+            use_depth = cfg.depth if cfg else False
         self.input_names = tuple(nm for nm in INPUT_NAMES if nm != "depth" or use_depth)
 
     def _run(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -258,32 +255,6 @@ class TorchBackend(Backend):
 
     def describe(self) -> dict[str, Any]:
         return {**super().describe(), "path": str(self.path) if self.path else None, "threads": self.threads}
-
-
-def load_torch_checkpoint(path: str | Path) -> Any:
-    """A VGF-Net ``torch.nn.Module`` from a checkpoint written by ``pipeline.train``.
-
-    Uses the model package's own loader (``pipeline.train.load_model``, or a ``load_checkpoint`` /
-    ``load_model`` in ``services.mapper.model``) so the config travels with the weights.
-    """
-    import importlib
-
-    path = Path(path)
-    if not path.is_file():
-        raise BackendError(f"checkpoint not found: {path}")
-    problems = []
-    for mod_name in ("services.mapper.model", "pipeline.train"):
-        try:
-            mod = importlib.import_module(mod_name)
-        except ImportError as e:
-            problems.append(f"{mod_name} does not import ({e})")
-            continue
-        for name in ("load_checkpoint", "load_model"):
-            fn = getattr(mod, name, None)
-            if callable(fn):
-                out = fn(path)
-                return out[0] if isinstance(out, tuple) else out
-    raise BackendError(f"cannot load {path}: no checkpoint loader found ({'; '.join(problems) or 'none'})")
 
 
 def ort_available() -> bool:

@@ -24,6 +24,8 @@ Inputs and outputs follow docs/CONTRACTS.md ("VGF-Net model inputs and outputs")
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -407,6 +409,31 @@ class VGFNet(nn.Module):
 
 def build_model(cfg: ModelConfig) -> VGFNet:
     return VGFNet(cfg)
+
+
+def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[dict, ModelConfig]:
+    """The weights (``state_dict``) and the model config of a checkpoint written by ``vgf-train``
+    (``final.pt`` / ``last.pt``: the config travels with the weights under ``"config"``); builds no model.
+
+    Raises:
+        FileNotFoundError: there is no file at ``path``.
+        ValueError: the file holds no ``"model"`` / ``"config"`` (not a ``vgf-train`` checkpoint).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {p}")
+    ck = torch.load(p, map_location=map_location, weights_only=False)
+    if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
+        raise ValueError(f"{p} is not a vgf-train checkpoint (needs 'model' and 'config')")
+    return ck["model"], ModelConfig.from_dict(ck["config"])
+
+
+def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[VGFNet, ModelConfig]:
+    """A trained model (eval mode) and its config from a checkpoint written by ``vgf-train``."""
+    state, cfg = read_checkpoint(path, map_location)
+    model = build_model(cfg)
+    model.load_state_dict(state)
+    return model.eval(), cfg
 
 
 def count_parameters(model: nn.Module) -> int:

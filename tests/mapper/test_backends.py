@@ -219,5 +219,14 @@ def test_torch_backend_loads_a_training_checkpoint(real_lite, tmp_path):
     path = tmp_path / "ck.pt"
     torch.save({"model": m.state_dict(), "config": m.cfg.to_dict()}, path)
     b = load_backend("torch", checkpoint=path)
+    assert (b.n_keypoints, b.window, b.uses_depth) == (m.cfg.n_keypoints, m.cfg.window, m.cfg.depth)
     x = dummy_inputs(m.cfg.n_keypoints, m.cfg.window)
     np.testing.assert_allclose(b.step(x)["height_out"], TorchBackend(m).step(x)["height_out"], atol=1e-6)
+
+
+def test_torch_backend_refuses_a_file_that_is_no_checkpoint(tmp_path):
+    with pytest.raises(BackendError, match="not found"):
+        TorchBackend(tmp_path / "missing.pt")
+    torch.save({"weights": {}}, tmp_path / "other.pt")
+    with pytest.raises(BackendError, match="not a vgf-train checkpoint"):
+        TorchBackend(tmp_path / "other.pt")

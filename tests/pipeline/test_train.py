@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from pipeline import data as D
-from pipeline.train import Rollout, carry_memory, load_model, main, sequence_loss
-from services.mapper.model import build_model
+from pipeline.train import Rollout, carry_memory, main, sequence_loss
+from services.mapper.model import build_model, load_model
 from services.mapper.model_config import make_config
 
 torch.set_num_threads(1)
@@ -103,7 +103,8 @@ def test_cli_run_resume_and_outputs(synth, tmp_path) -> None:
     steps = [r["step"] for r in step_recs]
     assert steps == sorted(steps) and steps[-1] == 8  # 2 epochs x (8 sequences / batch 2), resumed at 4
     assert (out / "loss.png").stat().st_size > 1000
-    assert load_model(out / "final.pt").cfg.variant == "fusion_memory"
+    model, cfg = load_model(out / "final.pt")
+    assert cfg.variant == "fusion_memory" and model.cfg == cfg and not model.training
 
 
 def test_lr_schedule_paper_default() -> None:
