@@ -1,5 +1,8 @@
 """Global height-map fusion for one drone: cut the window, build the model inputs, write back.
 
+(Longer than 600 lines on purpose: the map, its tiles and the fuser's step are one concept, the
+write-back rules documented here; the geometry lives in ``common.window``, the rays in ``raycast``.)
+
 One mapping moment (:meth:`Fuser.step`):
 
 1. cut the rotated ``W x W`` window ahead of the drone out of the global map
@@ -21,8 +24,9 @@ One mapping moment (:meth:`Fuser.step`):
 Blending rule (per global cell, documented in docs/CONTRACTS.md's mapper section). The default,
 ``blend="raise"``, takes a model output ``m`` above the cell's height at once and averages one below
 it with the running weighted mean; ``blend="mean"`` averages both ways; ``blend="replace"`` is the
-memory the model is trained with: a cell seen in the window takes ``m``. Weight, count and confidence
-are kept as below in every rule::
+memory the model is trained with: a cell seen in the window takes ``m``. Each rule is one pure
+function of :data:`BLEND_RULES` (a new rule is one entry there). Weight, count and confidence are kept
+as below in every rule::
 
     w   = weight of the cell      (0 for unknown, prior_weight * prior confidence for a known prior cell)
     a   = obs_weight              (weight of one model observation)
@@ -65,6 +69,7 @@ from __future__ import annotations
 
 import hashlib
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -80,8 +85,37 @@ from common.window import (
 from services.mapper.backends import IMAGE_SIZE, Backend
 from services.mapper.raycast import CameraView, FreeSpace
 
-BLENDS = ("mean", "raise", "replace")
-"""The blending rules of :class:`FusionParams` (module docstring)."""
+BlendRule = Callable[[np.ndarray, np.ndarray, np.ndarray, np.float32], np.ndarray]
+"""``rule(h, w, m, a) -> h'``: the new height of the known cells a window writes into, from their
+heights ``h`` and weights ``w`` (float32 (M,) metres, weights) and the model's output ``m`` (float32
+(M,) metres); ``a`` is ``obs_weight``. Pure; unknown cells take ``m`` whatever the rule, and weight,
+count and confidence are kept the same way for every rule (module docstring)."""
+
+
+def _blend_mean(h: np.ndarray, w: np.ndarray, m: np.ndarray, a: np.float32) -> np.ndarray:
+    """Running weighted mean: ``h + (m - h) * a / (w + a)``."""
+    return h + (m - h) * (a / (w + a))
+
+
+def _blend_raise(h: np.ndarray, w: np.ndarray, m: np.ndarray, a: np.float32) -> np.ndarray:
+    """An obstacle seen is believed at once (``m > h`` takes ``m``); lowering is the running mean."""
+    return np.where(m > h, m, _blend_mean(h, w, m, a))
+
+
+def _blend_replace(h: np.ndarray, w: np.ndarray, m: np.ndarray, a: np.float32) -> np.ndarray:
+    """The model's output (the memory the model is trained with)."""
+    return m
+
+
+BLEND_RULES: dict[str, BlendRule] = {
+    "mean": _blend_mean,
+    "raise": _blend_raise,
+    "replace": _blend_replace,
+}
+"""The blending rules of :attr:`FusionParams.blend` by name: the one place a rule is added."""
+
+BLENDS = tuple(BLEND_RULES)
+"""The names of :data:`BLEND_RULES`."""
 
 
 @dataclass(frozen=True)
@@ -117,13 +151,14 @@ class FusionParams:
     sub-cells) flew 62 of 80 validation episodes at 10 m against 57 with whole cells and their 3 x 3
     neighbourhood (README)."""
     blend: str = "raise"
-    """``raise`` (the default): a higher model output is taken at once, a lower one averaged in with the
-    running weighted mean; ``mean``: running weighted mean both ways; ``replace``: a cell seen in the
-    window takes the model's output (the memory the model is trained with)."""
+    """Blending rule, a name of :data:`BLEND_RULES`: ``raise`` (the default): a higher model output is
+    taken at once, a lower one averaged in with the running weighted mean; ``mean``: running weighted
+    mean both ways; ``replace``: a cell seen in the window takes the model's output (the memory the
+    model is trained with)."""
 
     def __post_init__(self) -> None:
-        if self.blend not in BLENDS:
-            raise ValueError(f"FusionParams.blend must be one of {BLENDS}, got {self.blend!r}")
+        if self.blend not in BLEND_RULES:
+            raise ValueError(f"FusionParams.blend must be one of {tuple(BLEND_RULES)}, got {self.blend!r}")
         for name in ("prior_weight", "obs_weight", "weight_cap", "kp_floor", "carve_sigma", "carve_cell_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
@@ -581,13 +616,7 @@ class Fuser:
         w = m.weight[rows, cols]
         a = np.float32(p.obs_weight)
         unknown = ~np.isfinite(h) | (w <= 0)
-        if p.blend == "replace":
-            m.heights[rows, cols] = obs
-        else:
-            blended = h + (obs - h) * (a / (w + a))
-            if p.blend == "raise":  # an obstacle seen is believed at once; lowering is averaged
-                blended = np.where(obs > h, obs, blended)
-            m.heights[rows, cols] = np.where(unknown, obs, blended)
+        m.heights[rows, cols] = np.where(unknown, obs, BLEND_RULES[p.blend](h, w, obs, a))
         m.weight[rows, cols] = np.minimum(np.where(unknown, 0, w) + a, np.float32(p.weight_cap))
         m.count[rows, cols] += 1
         m.version += 1
