@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from proto.keys import validate_drone_id
 from services.runtime.delivery import Unconfirmed
 from sim.kinematics import Body, Kinematics, PathFollower
 
@@ -64,6 +65,9 @@ class LiveDroneConfig:
     """Re-send the prior until the mapper confirms it (a MapInfo naming its prior_id) and the goal until
     the planner does (a Path naming its goal_id), this often; both again whenever a planner or mapper
     instance (re)appears, and the prior whenever the mapper says it has no map for the drone."""
+
+    def __post_init__(self) -> None:
+        validate_drone_id(self.drone)  # the one rule (proto.keys), at the edge: a bad id fails here
 
 
 class LiveDrone:

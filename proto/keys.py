@@ -14,7 +14,11 @@ from proto.errors import ProtoError
 
 ROOT = "vgf"
 
-_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+ID_PUNCTUATION = "_.-"
+"""The characters beside ASCII letters and digits an id may hold (never first)."""
+ID_MAX_LEN = 64
+ID_RE = re.compile(rf"[A-Za-z0-9][A-Za-z0-9{re.escape(ID_PUNCTUATION)}]{{0,{ID_MAX_LEN - 1}}}")
+"""The one id rule (drone, service and instance ids); :func:`validate_drone_id` adds the reserved names."""
 RESERVED_DRONE_IDS = frozenset({"status", "alive"})
 
 # stream name -> key suffix after vgf/<drone>/
@@ -36,13 +40,24 @@ ALIVE_ALL = f"{ROOT}/alive/**"
 """Key expression of every liveliness token."""
 
 
+def _is_id_char(ch: str) -> bool:
+    return ch.isascii() and (ch.isalnum() or ch in ID_PUNCTUATION)
+
+
+def id_from(text: str, fallback: str = "id", max_len: int = 40) -> str:
+    """``text`` reduced to a valid id: other characters become ``-``, punctuation is stripped from both
+    ends, at most ``max_len`` characters (``fallback`` when nothing is left), e.g. a host name."""
+    out = "".join(ch if _is_id_char(ch) else "-" for ch in text).strip(ID_PUNCTUATION)[:max_len]
+    return out.strip(ID_PUNCTUATION) or fallback
+
+
 def _validate_id(value: object, what: str) -> str:
     if not isinstance(value, str):
         raise ProtoError("Key", what, f"expected str, got {type(value).__name__}")
     if not value:
         raise ProtoError("Key", what, "must not be empty")
-    if not _ID_RE.fullmatch(value):
-        bad = sorted({ch for ch in value if not (ch.isascii() and (ch.isalnum() or ch in "_.-"))})
+    if not ID_RE.fullmatch(value):
+        bad = sorted({ch for ch in value if not _is_id_char(ch)})
         detail = f" (bad characters: {''.join(bad)!r})" if bad else ""
         raise ProtoError(
             "Key", what, f"{value!r} is not a valid id: 1-64 of A-Z a-z 0-9 _ . -, alphanumeric first{detail}"

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from proto.keys import validate_drone_id, validate_name
+from proto.keys import id_from, validate_drone_id, validate_name
 from proto.limits import TRANSPORT_MAX_MESSAGE_BYTES
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
@@ -22,10 +22,7 @@ MODES = ("peer", "client", "router")
 
 def default_instance() -> str:
     """``<host>-<pid>`` reduced to the id alphabet."""
-    host = "".join(
-        ch if ch.isascii() and (ch.isalnum() or ch in "_.-") else "-" for ch in socket.gethostname()
-    )
-    return f"{host.strip('-._')[:40] or 'host'}-{os.getpid()}"
+    return f"{id_from(socket.gethostname(), 'host', 40)}-{os.getpid()}"
 
 
 @dataclass

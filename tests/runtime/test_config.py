@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 
@@ -98,3 +99,19 @@ def test_transport_limit_applies_to_a_config_file_unless_it_sets_one(tmp_path, m
     own.write_text('{ mode: "client", transport: { link: { rx: { max_message_size: 20000000 } } } }')
     monkeypatch.setenv("ZENOH_CONFIG", str(own))
     assert conf_json(RuntimeConfig(service="s", instance="i"), RX_MAX_MESSAGE_KEY) == 20_000_000
+
+
+@pytest.mark.parametrize(
+    ("host", "expected"),
+    [("node-7.lab", "node-7.lab"), ("-weird host!", "weird-host"), ("日本", "host"), ("a" * 60, "a" * 40)],
+)
+def test_default_instance_is_the_host_in_the_id_alphabet(monkeypatch, host, expected):
+    monkeypatch.setattr("socket.gethostname", lambda: host)
+    cfg = RuntimeConfig(service="s")
+    assert cfg.instance == f"{expected}-{os.getpid()}"  # and RuntimeConfig validated it
+
+
+@pytest.mark.parametrize("bad", ["", "status", "a/b", "-lead", "x" * 65])
+def test_a_bad_drone_id_fails_at_the_config(bad):
+    with pytest.raises(ProtoError, match="drone_id"):
+        RuntimeConfig(service="s", instance="i", drone_id=bad)
