@@ -37,6 +37,12 @@ class WindowSpec:
             raise ValueError(f"WindowSpec.cell must be a positive finite number, got {self.cell}")
 
 
+DEFAULT_WINDOW = WindowSpec()
+"""The one default window: W = 20 cells of 2 m, the window of the shipped model
+(``models/vgfnet_lite.onnx.json``: ``config.window``) and of the mapper's default ``--cell``. SLAM selects
+its keypoints in it, so they fall in the window the mapper cuts."""
+
+
 def _axes(yaw: float) -> tuple[np.ndarray, np.ndarray]:
     fwd = np.array([np.cos(yaw), np.sin(yaw)])
     right = np.array([np.sin(yaw), -np.cos(yaw)])

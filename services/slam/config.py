@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from common.window import WindowSpec
+from common.window import DEFAULT_WINDOW, WindowSpec
 from services.runtime.config import RuntimeConfig
 
 MODES = ("mapping", "vo")
@@ -79,8 +79,9 @@ class TrackerConfig:
     """N: keypoints published per frame (VGF-Net default 50)."""
     grid: tuple[int, int] = (8, 8)
     """Image buckets (cols, rows) used to spread the published keypoints."""
-    window: WindowSpec = field(default_factory=lambda: WindowSpec(20, 2.0))
-    """Local map window the keypoints must fall in (ahead of the drone)."""
+    window: WindowSpec = DEFAULT_WINDOW
+    """Local map window the keypoints must fall in (ahead of the drone); the shared default is the
+    mapper's and the shipped model's (``common.window.DEFAULT_WINDOW``)."""
     window_margin: float = 0.0
     """Cells of slack around the window when selecting keypoints."""
     vo_scale: float | None = None

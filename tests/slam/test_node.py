@@ -1,12 +1,17 @@
 """SlamNode on the in-memory FakeBus: frames in, Keypoints out, bad frames dropped with a reason."""
 
+import json
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
 
+from common.window import DEFAULT_WINDOW, WindowSpec
 from proto import ProtoError, encode, keys
 from proto.image import encode_image
 from proto.messages import Frame, Image, Intrinsics, Keypoints
+from services.mapper.config import MapperConfig
 from services.runtime.config import RuntimeConfig
 from services.runtime.testing import FakeBus
 from services.slam.config import SlamNodeConfig, TrackerConfig
@@ -16,6 +21,7 @@ from tests.slam.scenes import PlaneScene, intrinsics_for, straight_flight
 cv2.setNumThreads(1)
 DRONE = "d1"
 SIZE = (224, 224)
+MODELS = Path(__file__).resolve().parents[2] / "models"
 
 
 @pytest.fixture(scope="module")
@@ -123,3 +129,14 @@ def test_rejects_bad_frames_with_reason(frames, caplog):
     assert bus.status().counters["decode_errors"] == 1
     bus.inject(key, _frame(5, rgb, pose, intr))  # and the node keeps going
     assert [m.frame_seq for m in bus.messages(keys.keypoints_key(DRONE), Keypoints)] == [5]
+
+
+@pytest.mark.parametrize("model_file", ["vgfnet_lite.onnx.json", "vgfnet_lite.config.json"])
+def test_default_window_is_the_shipped_models(model_file):
+    """SLAM picks its keypoints in the window the mapper cuts: the model's W cells of the mapper's cell."""
+    raw = json.loads((MODELS / model_file).read_text())
+    model_window = raw.get("config", raw)["window"]
+    window = TrackerConfig().window
+    assert window == DEFAULT_WINDOW == WindowSpec(size=model_window, cell=MapperConfig().cell)
+    assert (window.size, window.cell) == (20, 2.0)
+    assert SlamNodeConfig().tracker.window == DEFAULT_WINDOW
