@@ -130,7 +130,7 @@ def mapper_options(cfg: LiveConfig, model: Path) -> list[str]:
             continue
         if k not in _MAPPER_FUSION:
             raise ValueError(f"fusion {k}={v!r}: the mapper service has no option for it")
-        argv += [_opt(k), str(v)]
+        argv += ["--fusion." + _opt(k)[2:], str(v)]
     return argv + list(cfg.mapper_args)
 
 

@@ -3,13 +3,14 @@
 ::
 
     vgf-mapper --model models/vgfnet_lite.onnx --state-dir runs/mapper_state \\
-        --prior d1=maps/d1_prior.npz --runtime.connect tcp/127.0.0.1:7447
+        --prior d1=maps/d1_prior.npz --runtime.connect tcp/127.0.0.1:7447 --fusion.blend raise
 
 Prints ``ready <status key>`` once it serves; SIGINT / SIGTERM save every map and exit 0.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import sys
 
@@ -18,7 +19,6 @@ from common.window import WindowSpec
 from services.mapper.backends import Backend, BackendError, load_backend
 from services.mapper.config import MapperConfig
 from services.mapper.core import EmptyMapSpec, MapperCore
-from services.mapper.fusion import FusionParams
 from services.mapper.node import MapperNode, load_prior_factory
 from services.mapper.persist import MapStore, load_prior_file
 from services.runtime.service import Service
@@ -47,20 +47,13 @@ def build_core(cfg: MapperConfig, backend: Backend) -> MapperCore:
         raise ValueError("the model does not say its keypoint count: pass --n-keypoints")
     if cfg.n_keypoints and backend.n_keypoints and cfg.n_keypoints != backend.n_keypoints:
         raise ValueError(f"--n-keypoints {cfg.n_keypoints} does not match the model's {backend.n_keypoints}")
-    params = FusionParams(
-        window=WindowSpec(size=int(window), cell=cfg.cell),
-        prior_weight=cfg.prior_weight,
-        obs_weight=cfg.obs_weight,
-        weight_cap=cfg.weight_cap,
-        blend=cfg.blend,
-        kp_floor=cfg.kp_floor,
-    )
+    params = dataclasses.replace(cfg.fusion, window=WindowSpec(size=int(window), cell=cfg.cell))
     empty = None
     if cfg.empty_rows:
         origin = (cfg.empty_origin[0], cfg.empty_origin[1]) if cfg.empty_origin else None
         empty = EmptyMapSpec((cfg.empty_rows, cfg.empty_cols or cfg.empty_rows), cfg.empty_res, origin)
     files = cfg.prior_files()
-    factory = load_prior_factory(files, cfg.prior_weight) if files else None
+    factory = load_prior_factory(files, params.prior_weight) if files else None
     return MapperCore(
         params,
         n_keypoints=int(n),
@@ -81,7 +74,9 @@ def main(argv: list[str] | None = None) -> int:
     except (BackendError, ValueError) as e:
         print(f"vgf-mapper: {e}", file=sys.stderr)
         return 2
-    store = MapStore(cfg.state_dir, cfg.weight_cap, max_maps=cfg.max_saved_maps) if cfg.state_dir else None
+    store = None
+    if cfg.state_dir:
+        store = MapStore(cfg.state_dir, cfg.fusion.weight_cap, max_maps=cfg.max_saved_maps)
     allowed = set(cfg.drones) if cfg.drones else None
     with Service(cfg.runtime, configure_logging=True, handle_signals=True) as svc:
         node = MapperNode(svc, core, backend, store, cfg.save_interval_s, allowed)
@@ -89,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
         # Explicit per-drone prior files; a saved map that started from the same prior is kept.
         for drone, path in cfg.prior_files().items():
             if drone != "*":
-                core.set_map(drone, load_prior_file(path, cfg.prior_weight))
+                core.set_map(drone, load_prior_file(path, cfg.fusion.prior_weight))
         log.info("backend %s, %d saved map(s) restored", backend.describe(), n)
         svc.set_metric("restored_maps", float(n))
         node.start()

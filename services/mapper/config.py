@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from common.window import WindowSpec
+from services.mapper.fusion import FusionParams
 from services.runtime.config import RuntimeConfig
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -33,19 +35,10 @@ class MapperConfig:
     """Window side W in cells; 0 = read it from the model (must match the model when set)."""
     n_keypoints: int = 0
     """Keypoints per moment N; 0 = read it from the model."""
-    prior_weight: float = 1.0
-    """Blending weight of a known prior cell, in observations (times the prior's confidence)."""
-    obs_weight: float = 1.0
-    """Blending weight of one model observation."""
-    weight_cap: float = 8.0
-    """Largest blending weight of a cell (confidence = weight / weight_cap)."""
-    kp_floor: float = 2.0
-    """Keypoint floor in keypoint sigmas (docs/CONTRACTS.md): a map cell holding a keypoint is raised
-    to at least its height minus kp_floor x sigma after blending; 0 = off."""
-    blend: str = "raise"
-    """Blending rule (docs/CONTRACTS.md): mean (running weighted mean), raise (the default: a cell the
-    model raises takes the model's height at once, lowering is the running mean), replace (the model's
-    output)."""
+    fusion: FusionParams = field(default_factory=FusionParams)
+    """How model windows are blended into each drone's map (docs/CONTRACTS.md): weights, blending rule,
+    keypoint floor, view mask, free-space carving. Its ``window`` is left at the default here: the
+    mapper takes the window from the model and --cell / --window."""
     state_dir: str = ""
     """Folder where each drone's map is saved (<drone>.npz) and reloaded at start; empty = no persistence."""
     save_interval_s: float = 5.0
@@ -74,6 +67,13 @@ class MapperConfig:
     many are reloaded at start."""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.fusion, FusionParams):
+            raise ValueError(f"MapperConfig.fusion: expected FusionParams, got {type(self.fusion).__name__}")
+        if self.fusion.window != WindowSpec():
+            raise ValueError(
+                "MapperConfig.fusion.window is not set in the mapper: the window side comes from the model "
+                "(or --window) and the cell size from --cell"
+            )
         if self.threads < 1:
             raise ValueError(f"MapperConfig.threads must be >= 1, got {self.threads}")
         if self.save_interval_s <= 0:

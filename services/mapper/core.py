@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from proto.keys import validate_drone_id
 from services.mapper.backends import Backend
 from services.mapper.fusion import Fuser, FusionParams, GridMap, StepResult
 from services.mapper.raycast import CameraView
@@ -513,20 +514,7 @@ class MapperCore:
 
 def default_validate_id(drone_id: str) -> None:
     """The wire contract's drone-id check (``proto.keys.validate_drone_id``); raises ``ValueError``."""
-    try:
-        from proto.keys import validate_drone_id
-    except ImportError:  # pragma: no cover - proto is part of this repository
-        _fallback_validate_id(drone_id)
-    else:
-        validate_drone_id(drone_id)  # ProtoError is a ValueError
-
-
-def _fallback_validate_id(drone_id: str) -> None:
-    """1-64 characters of ``[A-Za-z0-9_-]``."""
-    if not isinstance(drone_id, str) or not 1 <= len(drone_id) <= 64:
-        raise ValueError(f"drone id must be 1-64 characters, got {drone_id!r}")
-    if not all(ch.isascii() and (ch.isalnum() or ch in "_-") for ch in drone_id):
-        raise ValueError(f"drone id may only hold letters, digits, '_' and '-', got {drone_id!r}")
+    validate_drone_id(drone_id)  # ProtoError is a ValueError
 
 
 def parse_region(params: Mapping[str, str], gmap: GridMap) -> tuple[int, int, int, int] | None:

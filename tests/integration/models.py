@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-LOOP_MAPPER_ARGS = ("--kp-floor", "0")
+LOOP_MAPPER_ARGS = ("--fusion.kp-floor", "0")
 """The mapper's flags in the loop tests: the keypoint floor off, so the fused map stays exactly the prior
 (an oracle the tests check). With it on, SLAM keypoints triangulated at roof edges (a T-junction
 against the street behind it) raise street cells by up to ~19 m; where one lands on the goal cell the

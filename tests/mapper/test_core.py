@@ -5,7 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from common.configcli import parse_config
 from common.window import WindowSpec, window_sampled_cells
+from services.mapper.__main__ import build_core
+from services.mapper.config import MapperConfig
 from services.mapper.core import (
     EmptyMapSpec,
     MapperCore,
@@ -259,3 +262,37 @@ def test_crop_moves_the_origin():
     m.heights[5, 7] = 9.0
     c = m.crop(5, 10, 7, 12)
     assert c.origin == (114.0, 210.0) and c.shape == (5, 5) and c.heights[0, 0] == 9.0
+
+
+# --- the service config -------------------------------------------------------------------------
+
+
+def test_every_fusion_param_is_a_mapper_option():
+    argv = ["--fusion.kp-floor", "0", "--fusion.blend", "mean", "--no-fusion.carve", "--no-fusion.view-mask"]
+    argv += ["--fusion.carve-sigma", "2.5", "--fusion.carve-cell-m", "1", "--fusion.weight-cap", "4"]
+    argv += ["--fusion.prior-weight", "2", "--fusion.obs-weight", "0.5", "--cell", "1.5"]
+    cfg = parse_config(MapperConfig, argv)
+    core = build_core(cfg, ConstBackend(n=6, w=8))
+    assert core.params == FusionParams(
+        window=WindowSpec(size=8, cell=1.5),
+        prior_weight=2.0,
+        obs_weight=0.5,
+        weight_cap=4.0,
+        kp_floor=0.0,
+        view_mask=False,
+        carve=False,
+        carve_sigma=2.5,
+        carve_cell_m=1.0,
+        blend="mean",
+    )
+    default = build_core(MapperConfig(), ConstBackend(n=6, w=8)).params
+    assert default == FusionParams(window=WindowSpec(8, 2.0))
+
+
+def test_mapper_config_refuses_a_bad_fusion_and_a_window_of_its_own():
+    with pytest.raises(ValueError, match="blend"):
+        MapperConfig(fusion=FusionParams(blend="max"))
+    with pytest.raises(ValueError, match="--cell"):
+        MapperConfig(fusion=FusionParams(window=WindowSpec(16, 2.0)))
+    with pytest.raises(SystemExit):
+        parse_config(MapperConfig, ["--fusion.blend", "max"])

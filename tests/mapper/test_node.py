@@ -384,7 +384,9 @@ def test_build_core_checks_the_model_facts():
     from services.mapper.config import MapperConfig
 
     backend = ConstBackend(n=6, w=8)
-    core = build_core(MapperConfig(empty_rows=30, empty_origin=[0.0, 0.0], weight_cap=3.0), backend)
+    core = build_core(
+        MapperConfig(empty_rows=30, empty_origin=[0.0, 0.0], fusion=FusionParams(weight_cap=3.0)), backend
+    )
     assert core.params.window.size == 8 and core.n_keypoints == 6 and core.params.weight_cap == 3.0
     assert core.empty_map.shape == (30, 30) and core.empty_map.origin == (0.0, 0.0)
     with pytest.raises(ValueError, match="window"):

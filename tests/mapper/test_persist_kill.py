@@ -113,7 +113,7 @@ def _start_mapper(model: Path, state: Path, port: int) -> subprocess.Popen:
         str(state),
         "--save-interval-s",
         "0.2",
-        "--weight-cap",
+        "--fusion.weight-cap",
         "4",
         "--runtime.mode",
         "peer",

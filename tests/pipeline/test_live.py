@@ -51,7 +51,7 @@ def test_planner_and_mapper_options_carry_the_in_process_settings(tmp_path):
     assert "--costmap.standoff-m" in argv and "--costmap.unknown-is-obstacle" in argv
     assert argv[argv.index("--costmap.margin-m") + 1] == "1.5"
     model = tmp_path / "m.onnx"
-    assert L.mapper_options(cfg, model) == ["--model", str(model), "--blend", "mean"]
+    assert L.mapper_options(cfg, model) == ["--model", str(model), "--fusion.blend", "mean"]
     with pytest.raises(ValueError, match="no option"):
         L.mapper_options(L.LiveConfig(fusion={"carve": False}), tmp_path / "m.onnx")
     with pytest.raises(ValueError, match="does not fly live"):
