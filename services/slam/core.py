@@ -24,12 +24,14 @@ Per frame:
 6. Selection: triangulated points seen in this frame with at least ``min_obs_publish`` observations and
    sigma below ``max_sigma_publish_m``, inside the local window ahead of the drone, bucketed on an
    image grid (round robin over buckets, best sigma first), ordered best first, padded to N.
+
+The local map's containers are in :mod:`services.slam.localmap`, VO's pose estimation (motion model,
+PnP, essential matrix) in :mod:`services.slam.vo`, the camera geometry in :mod:`services.slam.geometry`.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -37,109 +39,15 @@ from scipy.spatial import cKDTree
 
 from common.window import world_to_window
 from services.slam import geometry as geo
+from services.slam import vo
 from services.slam.config import REFERENCE_WIDTH, TrackerConfig
+from services.slam.localmap import DESC_BYTES, Features, KeypointSet, Tracks, hamming
 
 log = logging.getLogger(__name__)
-
-DESC_BYTES = 32
-"""ORB descriptors are 256 bits."""
-
-_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
-
-
-def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise Hamming distance of uint8 descriptors ``(M, 32)`` and ``(M, 32)``: int ``(M,)`` bits."""
-    return _POPCOUNT[np.bitwise_xor(a, b)].sum(axis=1, dtype=np.int64)
-
-
-@dataclass
-class KeypointSet:
-    """Keypoints of one frame, padded to N. Arrays are indexed by keypoint slot."""
-
-    world: np.ndarray
-    """float32 (N, 3): world points (metres); zeros where not valid."""
-    window: np.ndarray
-    """float32 (N, 3): window coordinates (u, v, h) of the same points."""
-    valid: np.ndarray
-    """bool (N,): slot holds a keypoint."""
-    sigma: np.ndarray
-    """float32 (N,): uncertainty, RMS of the 3D covariance (metres); inf where not valid."""
-    track: np.ndarray
-    """int64 (N,): track id (stable across frames); -1 where not valid."""
-    n_obs: np.ndarray
-    """int32 (N,): observations the point was triangulated from."""
-    pixel: np.ndarray
-    """float32 (N, 2): where the point was seen in this frame (pixels)."""
-    world_T_camera: np.ndarray | None
-    """float64 (4, 4): the pose used (given, or estimated in VO mode); None while VO initialises."""
-    drone_pose: tuple[float, float, float] | None
-    """(x, y, yaw) the window was placed with."""
-    stats: dict = field(default_factory=dict)
-    """Counters of this frame: features, matches, tracks, points, ..."""
-
-    @property
-    def count(self) -> int:
-        return int(self.valid.sum())
-
-    @classmethod
-    def empty(cls, n: int, world_T_camera=None, drone_pose=None, stats=None) -> KeypointSet:
-        return cls(
-            world=np.zeros((n, 3), np.float32),
-            window=np.zeros((n, 3), np.float32),
-            valid=np.zeros(n, bool),
-            sigma=np.full(n, np.inf, np.float32),
-            track=np.full(n, -1, np.int64),
-            n_obs=np.zeros(n, np.int32),
-            pixel=np.zeros((n, 2), np.float32),
-            world_T_camera=world_T_camera,
-            drone_pose=drone_pose,
-            stats=dict(stats or {}),
-        )
 
 
 class FrameRejected(ValueError):
     """A frame that cannot be used (bad intrinsics, non-rigid pose, bad image); the message says why."""
-
-
-@dataclass
-class _Features:
-    uv: np.ndarray  # float64 (F, 2)
-    octave: np.ndarray  # int64 (F,)
-    desc: np.ndarray  # uint8 (F, 32)
-
-
-class _Tracks:
-    """Structure-of-arrays store of the local map (capacity fixed by the config)."""
-
-    def __init__(self, capacity: int, slots: int) -> None:
-        C, S = capacity, slots
-        self.S = S
-        self.alive = np.zeros(C, bool)
-        self.tid = np.full(C, -1, np.int64)
-        self.desc = np.zeros((C, DESC_BYTES), np.uint8)
-        self.n_added = np.zeros(C, np.int64)
-        self.obs_P = np.zeros((C, S, 3, 4))
-        self.obs_uv = np.zeros((C, S, 2))
-        self.obs_sig = np.ones((C, S))
-        self.obs_C = np.zeros((C, S, 3))
-        self.obs_ok = np.zeros((C, S), bool)
-        self.last_uv = np.zeros((C, 2))
-        self.last_oct = np.zeros(C, np.int64)
-        self.last_C = np.zeros((C, 3))
-        self.last_ray = np.zeros((C, 3))
-        self.last_seen = np.full(C, -(10**9), np.int64)
-        self.has_X = np.zeros(C, bool)
-        self.X = np.zeros((C, 3))
-        self.sigma = np.full(C, np.inf)
-        self.n_visible = np.zeros(C, np.int64)
-        self.n_found = np.zeros(C, np.int64)
-
-    def kill(self, idx: np.ndarray) -> None:
-        self.alive[idx] = False
-        self.has_X[idx] = False
-        self.obs_ok[idx] = False
-        self.n_added[idx] = 0
-        self.tid[idx] = -1
 
 
 class SlamCore:
@@ -169,13 +77,12 @@ class SlamCore:
     def reset(self) -> None:
         """Forget the local map (e.g. after a gap in the stream); track ids keep counting up."""
         c = self.config
-        self._t = _Tracks(c.max_tracks, c.obs_slots)
+        self._t = Tracks(c.max_tracks, c.obs_slots)
         self._frame = 0
         self._next_tid = getattr(self, "_next_tid", 0)
         self._vo_state = "init"
         self._vo_ref: dict | None = None
-        self._poses: list[np.ndarray] = []  # recent estimated/used poses (VO motion model)
-        self._vo_speed: float | None = None
+        self._motion = vo.MotionModel()  # recent estimated/used poses (VO)
 
     @property
     def n_points(self) -> int:
@@ -251,14 +158,14 @@ class SlamCore:
             raise FrameRejected(f"image size {a.shape[1]}x{a.shape[0]} outside 64..8192 pixels")
         return np.ascontiguousarray(a)
 
-    def _detect(self, gray: np.ndarray) -> _Features:
+    def _detect(self, gray: np.ndarray) -> Features:
         kps, desc = self._orb.detectAndCompute(gray, None)
         if desc is None or not kps:
-            return _Features(np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros((0, DESC_BYTES), np.uint8))
+            return Features(np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros((0, DESC_BYTES), np.uint8))
         uv = np.array([k.pt for k in kps], dtype=np.float64)
         octave = np.array([k.octave for k in kps], dtype=np.int64) & 0xFF
         octave = np.clip(octave, 0, self.config.n_levels - 1)
-        return _Features(uv, octave, desc)
+        return Features(uv, octave, desc)
 
     def _knn(self, query: np.ndarray, train: np.ndarray, mask: np.ndarray | None = None):
         """Ratio-tested kNN matches: (query index, train index, distance) int arrays."""
@@ -291,7 +198,7 @@ class SlamCore:
 
     def _map_step(
         self,
-        feats: _Features,
+        feats: Features,
         K: np.ndarray,
         pose: np.ndarray,
         size: tuple[int, int],
@@ -359,7 +266,7 @@ class SlamCore:
         keep[np.flatnonzero(hx)[~inside]] = False
         return alive[keep]
 
-    def _gate(self, ti, fi, feats: _Features, P, Ccur, sw: float, w: int) -> np.ndarray:
+    def _gate(self, ti, fi, feats: Features, P, Ccur, sw: float, w: int) -> np.ndarray:
         """Geometric check of descriptor matches with the frame's pose: bool per pair."""
         c, T = self.config, self._t
         ok = np.zeros(len(ti), bool)
@@ -394,7 +301,7 @@ class SlamCore:
         gate = np.sqrt(c.chi2_max * (sig_px**2 + proj**2))
         return np.minimum(gate, cap_px * scale)
 
-    def _guided(self, pts, uvp, ti, fi, feats: _Features, sw: float, P=None, z=None):
+    def _guided(self, pts, uvp, ti, fi, feats: Features, sw: float, P=None, z=None):
         """Search triangulated points not matched yet in a radius around their projection.
 
         Candidate pairs come from a KD-tree over the free features; the ratio test runs over the
@@ -439,7 +346,7 @@ class SlamCore:
         rows = np.flatnonzero(has)[ok]
         return pts[rows], f[first[ok]], best_d[ok]
 
-    def _add_obs(self, ti, fi, feats: _Features, P, pose, frame: int) -> None:
+    def _add_obs(self, ti, fi, feats: Features, P, pose, frame: int) -> None:
         T, S = self._t, self._t.S
         if len(ti) == 0:
             return
@@ -458,7 +365,7 @@ class SlamCore:
         T.last_seen[ti] = frame
         T.n_found[ti] += 1
 
-    def _new_tracks(self, fidx: np.ndarray, feats: _Features, P, pose, frame: int) -> np.ndarray:
+    def _new_tracks(self, fidx: np.ndarray, feats: Features, P, pose, frame: int) -> np.ndarray:
         T = self._t
         free = np.flatnonzero(~T.alive)
         if len(free) < len(fidx):
@@ -567,7 +474,7 @@ class SlamCore:
 
     # ------------------------------------------------------------------ visual odometry
 
-    def _vo_step(self, feats: _Features, K, given_pose, size, frame: int, stats: dict) -> np.ndarray | None:
+    def _vo_step(self, feats: Features, K, given_pose, size, frame: int, stats: dict) -> np.ndarray | None:
         """Estimate this frame's pose (VO mode) and run the mapping step with it; None while initialising."""
         c = self.config
         w, h = size
@@ -579,36 +486,19 @@ class SlamCore:
         qi, fi, dist = self._knn(T.desc[alive], feats.desc)
         ti = alive[qi]
         hx = T.has_X[ti]
-        pred = self._predict_pose()
+        pred = self._motion.predict()
         pose = None
-        if hx.sum() >= 6:
-            obj = T.X[ti[hx]].astype(np.float64)
-            img = feats.uv[fi[hx]].astype(np.float64)
-            cam_T_w = np.linalg.inv(pred)
-            rvec, _ = cv2.Rodrigues(cam_T_w[:3, :3])
-            tvec = cam_T_w[:3, 3].copy()
-            ok, rvec, tvec, inl = cv2.solvePnPRansac(
-                obj,
-                img,
+        if hx.sum() >= vo.MIN_PNP_MATCHES:
+            pose, inl, n_inl = vo.pnp_pose(
+                T.X[ti[hx]].astype(np.float64),
+                feats.uv[fi[hx]].astype(np.float64),
                 K,
-                None,
-                rvec=rvec.copy(),
-                tvec=tvec.reshape(3, 1),
-                useExtrinsicGuess=True,
-                iterationsCount=100,
-                reprojectionError=max(2.0, 3.0 * sw),
-                confidence=0.999,
-                flags=cv2.SOLVEPNP_ITERATIVE,
+                pred,
+                max(2.0, 3.0 * sw),
+                max(c.vo_min_inliers // 2, vo.MIN_PNP_MATCHES),
             )
-            n_inl = 0 if inl is None else len(inl)
             stats["pnp_inliers"] = int(n_inl)
-            if ok and n_inl >= max(c.vo_min_inliers // 2, 6):
-                inl = inl[:, 0]
-                rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
-                R, _ = cv2.Rodrigues(rvec)
-                cam_T_w = np.eye(4)
-                cam_T_w[:3, :3], cam_T_w[:3, 3] = R, tvec[:, 0]
-                pose = np.linalg.inv(cam_T_w)
+            if pose is not None:
                 # Drop the PnP outliers among the point matches; keep the candidate matches.
                 keep = np.ones(len(ti), bool)
                 hx_idx = np.flatnonzero(hx)
@@ -621,32 +511,18 @@ class SlamCore:
                 "VO lost at frame %d (%s PnP inliers); reinitialising", frame, stats.get("pnp_inliers", 0)
             )
             stats["vo_lost"] = 1
-            last = self._poses[-1] if self._poses else (given_pose if given_pose is not None else np.eye(4))
-            self._start_vo_init(feats, K, pred if self._poses else last, frame, given_pose)
+            last = given_pose if given_pose is not None else np.eye(4)
+            self._start_vo_init(feats, K, pred if self._motion.poses else last, frame, given_pose)
             return None
-        self._push_pose(pose)
+        self._motion.push(pose)
         self._map_step(feats, K, pose, size, frame, stats, pairs=(ti, fi, dist))
         return pose
-
-    def _predict_pose(self) -> np.ndarray:
-        if not self._poses:
-            return np.eye(4)
-        if len(self._poses) == 1:
-            return self._poses[-1]
-        a, b = self._poses[-2], self._poses[-1]
-        return b @ (np.linalg.inv(a) @ b)
-
-    def _push_pose(self, pose: np.ndarray) -> None:
-        if self._poses:
-            step = float(np.linalg.norm(pose[:3, 3] - self._poses[-1][:3, 3]))
-            self._vo_speed = step if self._vo_speed is None else 0.7 * self._vo_speed + 0.3 * step
-        self._poses = (self._poses + [pose])[-2:]
 
     def _start_vo_init(self, feats, K, ref_pose, frame, given_pose) -> None:
         self._vo_state = "init"
         self._vo_ref = {"feats": feats, "K": K, "pose": ref_pose, "frame": frame, "given": given_pose}
 
-    def _vo_init(self, feats: _Features, K, given_pose, size, frame, stats) -> np.ndarray | None:
+    def _vo_init(self, feats: Features, K, given_pose, size, frame, stats) -> np.ndarray | None:
         c = self.config
         w, h = size
         ref = self._vo_ref
@@ -655,7 +531,7 @@ class SlamCore:
             self._start_vo_init(feats, K, anchor, frame, given_pose)
             stats["vo_init"] = "reference"
             return None
-        rf: _Features = ref["feats"]
+        rf: Features = ref["feats"]
         qi, fi, _ = self._knn(rf.desc, feats.desc)
         stats["init_matches"] = int(len(qi))
         if len(qi) < 2 * c.vo_min_inliers:
@@ -667,33 +543,22 @@ class SlamCore:
         if flow < c.vo_min_init_flow_frac * w:
             stats["vo_init"] = "waiting for parallax"
             return None
-        E, emask = cv2.findEssentialMat(
-            p0, p1, K, method=cv2.RANSAC, prob=0.999, threshold=max(1.0, 1.5 * w / REFERENCE_WIDTH)
-        )
-        if E is None or E.shape != (3, 3):
-            stats["vo_init"] = "essential matrix failed"
+        motion = vo.essential_motion(p0, p1, K, max(1.0, 1.5 * w / REFERENCE_WIDTH))
+        if isinstance(motion, str):
+            stats["vo_init"] = motion
             return None
-        n_good, R, t, pmask = cv2.recoverPose(E, p0, p1, K, mask=emask.copy())
-        inl = np.flatnonzero(pmask.ravel() > 0)
+        R, t, inl = motion
         stats["init_inliers"] = int(len(inl))
         if len(inl) < c.vo_min_inliers:
             stats["vo_init"] = "too few essential inliers"
             return None
-        if c.vo_scale is not None:
-            scale = float(c.vo_scale)
-        elif ref["given"] is not None and given_pose is not None:
-            scale = float(np.linalg.norm(given_pose[:3, 3] - ref["given"][:3, 3]))
-        elif self._vo_speed is not None:
-            scale = self._vo_speed * (frame - ref["frame"])
-        else:
-            scale = 1.0
-        scale = max(scale, 1e-6)
+        scale = vo.start_scale(c.vo_scale, ref["given"], given_pose, self._motion.speed, frame - ref["frame"])
         cur_T_ref = np.eye(4)
-        cur_T_ref[:3, :3], cur_T_ref[:3, 3] = R, t[:, 0] * scale
+        cur_T_ref[:3, :3], cur_T_ref[:3, 3] = R, t * scale
         world_T_ref = np.asarray(ref["pose"], dtype=np.float64)
         pose = world_T_ref @ np.linalg.inv(cur_T_ref)
         # Fresh map from the two views.
-        self._t = _Tracks(c.max_tracks, c.obs_slots)
+        self._t = Tracks(c.max_tracks, c.obs_slots)
         P0 = geo.projection_matrix(ref["K"], world_T_ref)
         P1 = geo.projection_matrix(K, pose)
         slots = self._new_tracks(qi[inl], rf, P0, world_T_ref, ref["frame"])
@@ -702,8 +567,7 @@ class SlamCore:
         used[fi[inl]] = True
         self._new_tracks(np.flatnonzero(~used), feats, P1, pose, frame)
         self._triangulate(slots, stats)
-        self._poses = [world_T_ref, pose]
-        self._vo_speed = scale / max(frame - ref["frame"], 1)
+        self._motion.restart(world_T_ref, pose, scale / max(frame - ref["frame"], 1))
         self._vo_state = "tracking"
         self._vo_ref = None
         stats["vo_init"] = "initialised"
