@@ -1,3 +1,4 @@
+import dataclasses
 import hashlib
 
 import numpy as np
@@ -78,3 +79,19 @@ def test_indoor_floor_plan():
     # walls above and furniture both below and above the 0.5 m flight height
     furn = c.heights[c.semantic == C.FURNITURE]
     assert (furn < 0.5).any() and (furn > 0.5).any()
+
+
+def test_style_table_is_one_typed_keyword_only_entry_per_outdoor_style():
+    assert tuple(C.STYLE_PARAMS) == C.OUTDOOR_STYLES
+    assert all(isinstance(p, C.StyleParams) and p.modelled_on for p in C.STYLE_PARAMS.values())
+    with pytest.raises(TypeError):  # named fields only: no 11 positional arguments to get out of order
+        C.StyleParams("x", (60, 90), (45, 70), (14, 20), (18, 32), (0, 1), (0.3, 0.4, 0.3), 100, (1, 0, 0, 0))
+    p = dataclasses.replace(C.STYLE_PARAMS["highrise_grid"], hmax=50)
+    assert p.hmax == 50 and C.STYLE_PARAMS["highrise_grid"].hmax == 170
+
+
+@pytest.mark.parametrize("style", C.OUTDOOR_STYLES)
+def test_buildings_stay_below_the_style_hmax(style):
+    """Heights above 30 m are drawn up to ``hmax``; a rooftop plant room adds at most 4.5 m."""
+    c = C.generate(style, 0, size_m=256)
+    assert 0 < c.heights[c.instance > 0].max() <= C.STYLE_PARAMS[style].hmax + 4.5
