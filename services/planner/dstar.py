@@ -2,7 +2,7 @@
 
 ``DStarLite`` is the optimized D* Lite of Koenig & Likhachev 2002 (Fig. 4), the same algorithm as the
 readable ``dstar_ref.DStarLiteRef`` (the tests hold the two to each other and to scipy's Dijkstra).
-``AStar`` is a from-scratch A* written with the same numba functions (``_edge``, ``_octile``, the
+``AStar`` is a from-scratch A* written with the same numba functions (``edge``, ``octile_units``, the
 heap), so that a timing ratio between the two measures the algorithm, not the compiler.
 
 Data layout (N = H * W cells, cell ``s = r * W + c``):
@@ -24,177 +24,49 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from services.planner.grid import (
-    BLOCKED,
-    DIAGONAL,
-    INF,
-    MAX_WEIGHT,
-    OFFSETS,
-    STRAIGHT,
-    UNIT_WEIGHT,
-    octile,
-    validate_weights,
+from services.planner.astar import AStar
+from services.planner.grid import BLOCKED, INF, MAX_WEIGHT, STRAIGHT, UNIT_WEIGHT, octile, validate_weights
+from services.planner.gridgraph import (
+    M_EXP,
+    M_GOAL,
+    M_H,
+    M_KM,
+    M_LAST,
+    M_SIZE,
+    M_STAMP,
+    M_START,
+    M_W,
+    META_SIZE,
+    as_cell,
+    edge,
+    heap_remove,
+    heap_set,
+    key_less,
+    octile_units,
 )
 
 STATUS_OK = "ok"
 STATUS_NO_PATH = "no-path"
 
-_DR = np.ascontiguousarray(OFFSETS[:, 0])
-_DC = np.ascontiguousarray(OFFSETS[:, 1])
-_TWO_UNITS = 2 * UNIT_WEIGHT
-
-# meta slots
-M_SIZE, M_KM, M_START, M_GOAL, M_EXP, M_H, M_W, M_LAST, M_STAMP = range(9)
-META_SIZE = 9
+__all__ = ["STATUS_NO_PATH", "STATUS_OK", "AStar", "DStarLite", "warm_up"]
 
 
-# --------------------------------------------------------------------------- graph
-@njit(cache=True)
-def _octile(r0: int, c0: int, r1: int, c1: int) -> int:
-    dr = abs(r0 - r1)
-    dc = abs(c0 - c1)
-    if dr < dc:
-        return DIAGONAL * dr + STRAIGHT * (dc - dr)
-    return DIAGONAL * dc + STRAIGHT * (dr - dc)
-
-
-@njit(cache=True)
-def _edge(w, h, wd, s, r, c, k):  # type: ignore[no-untyped-def]
-    """(neighbour k of cell s = r * wd + c, or -1 outside the grid; cost of the edge or INF).
-
-    The caller passes ``r, c`` with ``s`` so the hot loops divide once per vertex, not once per edge.
-    """
-    dr = _DR[k]
-    dc = _DC[k]
-    r1 = r + dr
-    c1 = c + dc
-    if r1 < 0 or r1 >= h or c1 < 0 or c1 >= wd:
-        return -1, INF
-    v = r1 * wd + c1
-    wu = np.int64(w[s])
-    wv = np.int64(w[v])
-    if wu == BLOCKED or wv == BLOCKED:
-        return v, INF
-    if dr != 0 and dc != 0:
-        if w[r * wd + c1] == BLOCKED or w[r1 * wd + c] == BLOCKED:
-            return v, INF  # no corner cutting
-        return v, DIAGONAL * (wu + wv) // _TWO_UNITS
-    return v, STRAIGHT * (wu + wv) // _TWO_UNITS
-
-
-# --------------------------------------------------------------------------- heap
-@njit(cache=True)
-def _less(a1, a2, b1, b2):  # type: ignore[no-untyped-def]
-    return a1 < b1 or (a1 == b1 and a2 < b2)
-
-
-@njit(cache=True)
-def _sift_up(hn, hk1, hk2, hpos, i):  # type: ignore[no-untyped-def]
-    n = hn[i]
-    k1 = hk1[i]
-    k2 = hk2[i]
-    while i > 0:
-        p = (i - 1) >> 1
-        if _less(k1, k2, hk1[p], hk2[p]):
-            hn[i] = hn[p]
-            hk1[i] = hk1[p]
-            hk2[i] = hk2[p]
-            hpos[hn[i]] = i
-            i = p
-        else:
-            break
-    hn[i] = n
-    hk1[i] = k1
-    hk2[i] = k2
-    hpos[n] = i
-
-
-@njit(cache=True)
-def _sift_down(hn, hk1, hk2, hpos, i, size):  # type: ignore[no-untyped-def]
-    n = hn[i]
-    k1 = hk1[i]
-    k2 = hk2[i]
-    while True:
-        child = 2 * i + 1
-        if child >= size:
-            break
-        right = child + 1
-        if right < size and _less(hk1[right], hk2[right], hk1[child], hk2[child]):
-            child = right
-        if _less(hk1[child], hk2[child], k1, k2):
-            hn[i] = hn[child]
-            hk1[i] = hk1[child]
-            hk2[i] = hk2[child]
-            hpos[hn[i]] = i
-            i = child
-        else:
-            break
-    hn[i] = n
-    hk1[i] = k1
-    hk2[i] = k2
-    hpos[n] = i
-
-
-@njit(cache=True)
-def _heap_set(hn, hk1, hk2, hpos, meta, s, k1, k2):  # type: ignore[no-untyped-def]
-    """Insert cell s with key (k1, k2), or change its key if it is queued."""
-    i = hpos[s]
-    if i < 0:
-        i = meta[M_SIZE]
-        meta[M_SIZE] = i + 1
-        hn[i] = s
-        hk1[i] = k1
-        hk2[i] = k2
-        hpos[s] = i
-        _sift_up(hn, hk1, hk2, hpos, i)
-    else:
-        o1 = hk1[i]
-        o2 = hk2[i]
-        hk1[i] = k1
-        hk2[i] = k2
-        if _less(k1, k2, o1, o2):
-            _sift_up(hn, hk1, hk2, hpos, i)
-        else:
-            _sift_down(hn, hk1, hk2, hpos, i, meta[M_SIZE])
-
-
-@njit(cache=True)
-def _heap_remove(hn, hk1, hk2, hpos, meta, s):  # type: ignore[no-untyped-def]
-    i = hpos[s]
-    if i < 0:
-        return
-    last = meta[M_SIZE] - 1
-    meta[M_SIZE] = last
-    hpos[s] = -1
-    if i == last:
-        return
-    hn[i] = hn[last]
-    hk1[i] = hk1[last]
-    hk2[i] = hk2[last]
-    hpos[hn[i]] = i
-    if i > 0 and _less(hk1[i], hk2[i], hk1[(i - 1) >> 1], hk2[(i - 1) >> 1]):
-        _sift_up(hn, hk1, hk2, hpos, i)
-    else:
-        _sift_down(hn, hk1, hk2, hpos, i, last)
-
-
-# --------------------------------------------------------------------------- D* Lite
 @njit(cache=True)
 def _key(g, rhs, s, wd, sr, sc, km):  # type: ignore[no-untyped-def]
     m = min(g[s], rhs[s])
     if m >= INF:
         return INF, INF
     r = s // wd
-    return m + _octile(r, s - r * wd, sr, sc) + km, m
+    return m + octile_units(r, s - r * wd, sr, sc) + km, m
 
 
 @njit(cache=True)
 def _update_vertex(g, rhs, hn, hk1, hk2, hpos, meta, s, wd, sr, sc, km):  # type: ignore[no-untyped-def]
     if g[s] != rhs[s]:
         k1, k2 = _key(g, rhs, s, wd, sr, sc, km)
-        _heap_set(hn, hk1, hk2, hpos, meta, s, k1, k2)
+        heap_set(hn, hk1, hk2, hpos, meta, s, k1, k2)
     elif hpos[s] >= 0:
-        _heap_remove(hn, hk1, hk2, hpos, meta, s)
+        heap_remove(hn, hk1, hk2, hpos, meta, s)
 
 
 @njit(cache=True)
@@ -203,7 +75,7 @@ def _best_succ(w, g, h, wd, s):  # type: ignore[no-untyped-def]
     r = s // wd
     c = s - r * wd
     for k in range(8):
-        v, cost = _edge(w, h, wd, s, r, c, k)
+        v, cost = edge(w, h, wd, s, r, c, k)
         if cost < INF:
             gv = g[v]
             if gv < INF and cost + gv < best:
@@ -231,7 +103,7 @@ def _compute_shortest_path(w, g, rhs, hn, hk1, hk2, hpos, meta):  # type: ignore
             t1 = INF
             t2 = INF
         s1, s2 = _key(g, rhs, start, wd, sr, sc, km)
-        if not (_less(t1, t2, s1, s2) or rhs[start] > g[start]):
+        if not (key_less(t1, t2, s1, s2) or rhs[start] > g[start]):
             break
         if meta[M_SIZE] == 0:
             break  # unreachable while the invariants hold: an inconsistent start is queued
@@ -243,14 +115,14 @@ def _compute_shortest_path(w, g, rhs, hn, hk1, hk2, hpos, meta):  # type: ignore
         ur = u // wd
         uc = u - ur * wd
         n1, n2 = _key(g, rhs, u, wd, sr, sc, km)
-        if _less(t1, t2, n1, n2):
-            _heap_set(hn, hk1, hk2, hpos, meta, u, n1, n2)
+        if key_less(t1, t2, n1, n2):
+            heap_set(hn, hk1, hk2, hpos, meta, u, n1, n2)
         elif g[u] > rhs[u]:
             g[u] = rhs[u]
-            _heap_remove(hn, hk1, hk2, hpos, meta, u)
+            heap_remove(hn, hk1, hk2, hpos, meta, u)
             gu = g[u]
             for k in range(8):
-                v, cost = _edge(w, h, wd, u, ur, uc, k)
+                v, cost = edge(w, h, wd, u, ur, uc, k)
                 if cost >= INF:
                     continue
                 # Fig. 4 calls UpdateVertex on every predecessor; one whose rhs did not change keeps
@@ -263,7 +135,7 @@ def _compute_shortest_path(w, g, rhs, hn, hk1, hk2, hpos, meta):  # type: ignore
             g[u] = INF
             for k in range(9):
                 if k < 8:
-                    v, cost = _edge(w, h, wd, u, ur, uc, k)
+                    v, cost = edge(w, h, wd, u, ur, uc, k)
                     if cost >= INF:
                         continue
                 else:
@@ -310,7 +182,7 @@ def _update_cells(w, g, rhs, hn, hk1, hk2, hpos, meta, mark, rows, cols, new_w):
     for i in range(na):
         ar = aff[i] // wd
         for k in range(8):
-            old[i, k] = _edge(w, h, wd, aff[i], ar, aff[i] - ar * wd, k)[1]
+            old[i, k] = edge(w, h, wd, aff[i], ar, aff[i] - ar * wd, k)[1]
     for i in range(rows.shape[0]):
         w[rows[i] * wd + cols[i]] = new_w[i]
     for i in range(na):
@@ -318,7 +190,7 @@ def _update_cells(w, g, rhs, hn, hk1, hk2, hpos, meta, mark, rows, cols, new_w):
         ur = u // wd
         uc = u - ur * wd
         for k in range(8):
-            v, c_new = _edge(w, h, wd, u, ur, uc, k)
+            v, c_new = edge(w, h, wd, u, ur, uc, k)
             c_old = old[i, k]
             if c_old == c_new:
                 continue
@@ -368,7 +240,7 @@ def _extract_path(w, g, meta, out):  # type: ignore[no-untyped-def]
         r = s // wd
         c = s - r * wd
         for k in range(8):
-            v, cost = _edge(w, h, wd, s, r, c, k)
+            v, cost = edge(w, h, wd, s, r, c, k)
             if cost < INF:
                 gv = g[v]
                 if gv < INF and cost + gv < best:
@@ -390,64 +262,7 @@ def _refresh_key_of(g, rhs, hn, hk1, hk2, hpos, meta, s):  # type: ignore[no-unt
     _update_vertex(g, rhs, hn, hk1, hk2, hpos, meta, s, wd, sr, start - sr * wd, meta[M_KM])
 
 
-# --------------------------------------------------------------------------- A*
-@njit(cache=True)
-def _astar(w, h, wd, start, goal, g, parent, seen, closed, gen, hn, hk1, hk2, hpos, ameta):  # type: ignore[no-untyped-def]
-    """A* from scratch, key (f, h): same heap, edges and heuristic as the D* Lite. Returns (cost, expansions).
-
-    ``seen[s] == gen`` marks ``g[s]``/``parent[s]`` as written in this search and ``closed[s] == gen``
-    as expanded, so nothing is cleared between searches.
-    """
-    if w[start] == BLOCKED or w[goal] == BLOCKED:
-        return INF, 0
-    gr = goal // wd
-    gc = goal - gr * wd
-    ameta[M_SIZE] = 0
-    seen[start] = gen
-    g[start] = 0
-    parent[start] = -1
-    r = start // wd
-    h0 = _octile(r, start - r * wd, gr, gc)
-    _heap_set(hn, hk1, hk2, hpos, ameta, start, h0, h0)
-    cost = INF
-    n_exp = 0
-    while ameta[M_SIZE] > 0:
-        u = hn[0]
-        _heap_remove(hn, hk1, hk2, hpos, ameta, u)
-        closed[u] = gen
-        n_exp += 1
-        if u == goal:
-            cost = g[u]
-            break
-        gu = g[u]
-        ur = u // wd
-        uc = u - ur * wd
-        for k in range(8):
-            v, c = _edge(w, h, wd, u, ur, uc, k)
-            if c >= INF or closed[v] == gen:
-                continue
-            ng = gu + c
-            if seen[v] != gen or ng < g[v]:
-                seen[v] = gen
-                g[v] = ng
-                parent[v] = u
-                rv = v // wd
-                hv = _octile(rv, v - rv * wd, gr, gc)
-                _heap_set(hn, hk1, hk2, hpos, ameta, v, ng + hv, hv)
-    for i in range(ameta[M_SIZE]):
-        hpos[hn[i]] = -1
-    ameta[M_SIZE] = 0
-    return cost, n_exp
-
-
 # --------------------------------------------------------------------------- Python API
-def _as_cell(cell: tuple[int, int], shape: tuple[int, int], name: str) -> tuple[int, int]:
-    r, c = int(cell[0]), int(cell[1])
-    if not (0 <= r < shape[0] and 0 <= c < shape[1]):
-        raise ValueError(f"{name} {tuple(cell)} lies outside the {shape} grid")
-    return r, c
-
-
 class DStarLite:
     """Incremental D* Lite on a weight grid (``int (H, W)``, 0 = blocked, >= 1000 per-mille multiplier).
 
@@ -464,8 +279,8 @@ class DStarLite:
         self.shape: tuple[int, int] = (int(w.shape[0]), int(w.shape[1]))
         h, wd = self.shape
         n = h * wd
-        sr, sc = _as_cell(start, self.shape, "start")
-        gr, gc = _as_cell(goal, self.shape, "goal")
+        sr, sc = as_cell(start, self.shape, "start")
+        gr, gc = as_cell(goal, self.shape, "goal")
         self._w = w.ravel().copy()
         self._g = np.full(n, INF, dtype=np.int64)
         self._rhs = np.full(n, INF, dtype=np.int64)
@@ -564,7 +379,7 @@ class DStarLite:
 
     def move_start(self, new_start: tuple[int, int]) -> None:
         """The drone is now at ``new_start``: ``km += h(s_last, s_start)`` keeps stored keys lower bounds."""
-        r, c = _as_cell(new_start, self.shape, "start")
+        r, c = as_cell(new_start, self.shape, "start")
         wd = self.shape[1]
         lr, lc = self._cell(self._meta[M_LAST])
         self._meta[M_KM] += octile(lr, lc, r, c)
@@ -634,63 +449,6 @@ class DStarLite:
         if n < 0:
             return np.zeros((0, 2), dtype=np.int64)
         flat = self._path_buf[:n]
-        return np.stack(np.divmod(flat, self.shape[1]), axis=1)
-
-
-class AStar:
-    """A* from scratch on a weight grid, built from the same numba code as ``DStarLite``.
-
-    Buffers are allocated once; each ``search`` starts a fresh search (stamps, not clears, reset it).
-    """
-
-    def __init__(self, weights: NDArray[np.integer]) -> None:
-        w = validate_weights(weights)
-        self.shape: tuple[int, int] = (int(w.shape[0]), int(w.shape[1]))
-        n = w.size
-        self._w = w.ravel().copy()
-        self._g = np.zeros(n, dtype=np.int64)
-        self._parent = np.full(n, -1, dtype=np.int64)
-        self._seen = np.zeros(n, dtype=np.int64)
-        self._closed = np.zeros(n, dtype=np.int64)
-        self._hn = np.zeros(n, dtype=np.int64)
-        self._hk1 = np.zeros(n, dtype=np.int64)
-        self._hk2 = np.zeros(n, dtype=np.int64)
-        self._hpos = np.full(n, -1, dtype=np.int64)
-        self._meta = np.zeros(META_SIZE, dtype=np.int64)
-        self._gen = 0
-        self.last_expansions = 0
-        self._last: tuple[int, int] = (-1, -1)
-
-    def set_weights(self, weights: NDArray[np.integer]) -> None:
-        w = validate_weights(weights)
-        if w.shape != self.shape:
-            raise ValueError(f"weights shape {w.shape} differs from {self.shape}")
-        self._w[:] = w.ravel()
-
-    def search(self, start: tuple[int, int], goal: tuple[int, int]) -> int:
-        """Plan from scratch; returns the cost in integer units (``INF`` when there is no path)."""
-        sr, sc = _as_cell(start, self.shape, "start")
-        gr, gc = _as_cell(goal, self.shape, "goal")
-        wd = self.shape[1]
-        self._gen += 1
-        s, t = sr * wd + sc, gr * wd + gc
-        cost, n_exp = _astar(
-            self._w, self.shape[0], wd, s, t, self._g, self._parent, self._seen, self._closed,
-            self._gen, self._hn, self._hk1, self._hk2, self._hpos, self._meta,
-        )  # fmt: skip
-        self.last_expansions = int(n_exp)
-        self._last = (s, t) if cost < INF else (-1, -1)
-        return int(cost)
-
-    def path(self) -> NDArray[np.int64]:
-        """Cells ``(K, 2)`` of the last successful search, start first; ``(0, 2)`` otherwise."""
-        s, t = self._last
-        if s < 0:
-            return np.zeros((0, 2), dtype=np.int64)
-        cells = [t]
-        while cells[-1] != s:
-            cells.append(int(self._parent[cells[-1]]))
-        flat = np.array(cells[::-1], dtype=np.int64)
         return np.stack(np.divmod(flat, self.shape[1]), axis=1)
 
 
