@@ -27,10 +27,10 @@ mkdir -p "$RUNS"
     --seed 2 --workers 2 --no-progress
 
 # 2. RGB: 8 epochs on ds_v1 + ds_m1 from the base model, then 6 more with ds_m2 added
-"$PY" -m pipeline.train "${COMMON[@]}" --extra-train data/ds_m1 --config "$(dirname "$BASE")/config.json" \
+"$PY" -m pipeline.train "${COMMON[@]}" --extra-train data/ds_m1 --model-config "$(dirname "$BASE")/config.json" \
   --init "$BASE" --lr 5e-4 --epochs 8 --seed 0 --out "$RUNS/rgb_1" > "$RUNS/rgb_1.log" 2>&1
-"$PY" -m pipeline.train "${COMMON[@]}" --extra-train data/ds_m1 --extra-train data/ds_m2 \
-  --config "$RUNS/rgb_1/config.json" --init "$RUNS/rgb_1/final.pt" --lr 3e-4 --epochs 6 --seed 3 \
+"$PY" -m pipeline.train "${COMMON[@]}" --extra-train data/ds_m1 data/ds_m2 \
+  --model-config "$RUNS/rgb_1/config.json" --init "$RUNS/rgb_1/final.pt" --lr 3e-4 --epochs 6 --seed 3 \
   --out "$RUNS/rgb" > "$RUNS/rgb.log" 2>&1
 
 # 3. RGB-D: the RGB model of step 2's first stage with a depth channel (starting at zero), 6 epochs
@@ -39,7 +39,7 @@ import json, sys
 c = json.load(open(sys.argv[1])); c["depth"] = True
 json.dump(c, open(sys.argv[2], "w"), indent=2)
 EOF
-"$PY" -m pipeline.train "${COMMON[@]}" --extra-train data/ds_m1 --config "$RUNS/config_rgbd.json" \
+"$PY" -m pipeline.train "${COMMON[@]}" --extra-train data/ds_m1 --model-config "$RUNS/config_rgbd.json" \
   --init "$RUNS/rgb_1/final.pt" --lr 5e-4 --epochs 6 --seed 2 --out "$RUNS/rgbd" > "$RUNS/rgbd.log" 2>&1
 
 # 4. export both, Table 2 with the street-flight ablations of train_lite.sh and the two shipped models

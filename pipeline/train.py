@@ -4,18 +4,19 @@ Examples::
 
     vgf-train --data data/ds_v1 --size lite --variant full --out runs/lite_full --optim adam --epochs 6
     vgf-train --data data/ds_v1 --out runs/lite_full --resume          # continue from runs/lite_full/last.pt
+    vgf-train --config runs/train.toml --epochs 2                      # the same options from a file
     torchrun --nproc_per_node 2 -m pipeline.train --data ... --out ...  # DDP: gloo (CPU), nccl (GPU)
 
 Defaults follow the paper (Sec. "Training Details"): SGD, momentum 0.9, lr 1e-3 for the first half of
 the epochs then 1e-4, 30 epochs, L1 loss summed over the ``T = 8`` moments of a sequence, the refined
 map ``M^r`` of moment ``t`` carried into moment ``t + 1`` through ``carry_idx`` (cells with -1 come
-from ``prior_window``). The output folder gets ``config.json`` (model config), ``args.json``,
-``metrics.jsonl`` (one line per logged step and per epoch), ``loss.png``, ``last.pt`` and ``final.pt``.
+from ``prior_window``). The output folder gets ``config.json`` (model config), ``args.json`` (the
+:class:`TrainConfig`), ``metrics.jsonl`` (one line per logged step and per epoch), ``loss.png``,
+``last.pt`` and ``final.pt``.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -24,16 +25,109 @@ import random
 import socket
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn as nn
 
+from common.configcli import parse_config
 from pipeline import data as D
 from services.mapper.model import VGFNet, build_model, count_parameters, read_checkpoint
 from services.mapper.model_config import SIZES, VARIANTS, ModelConfig, make_config
+
+
+@dataclass
+class TrainConfig:
+    """Train VGF-Net on dataset shards (L1 over T moments with memory, paper schedule)."""
+
+    data: str
+    """Dataset folder (manifest.json + train/ val/ shards)."""
+    out: str
+    """Run folder (checkpoints, metrics, loss curve)."""
+    extra_train: list[str] = field(default_factory=list)
+    """More dataset folders whose train/ shards join the training set, all after one option
+    (``--extra-train A B``); validation stays on --data; with --keypoints auto each shard uses its SLAM
+    sidecar if it has one."""
+    init: str = ""
+    """Start from the weights of this checkpoint (fine-tuning; the optimiser starts afresh); ignored when
+    --resume finds OUT/last.pt; empty = fresh weights."""
+    size: str = "lite"
+    """Model size preset: ``lite`` or ``paper`` (``services.mapper.model_config.SIZES``)."""
+    variant: str = "full"
+    """Fusion strategy (the paper's Table 2 rows): visual_only, fusion, fusion_memory,
+    fusion_memory_exchange or full (``services.mapper.model_config.VARIANTS``)."""
+    depth: bool = False
+    """RGB-D model (depth as a 4th image channel)."""
+    model_config: str = ""
+    """Model config JSON (overrides --size / --variant / --depth); empty = the size preset."""
+    keypoints: str = "auto"
+    """Keypoint source (``pipeline.data.KP_SOURCES``): slam (the SLAM sidecar), depth-sim (simulated from
+    depth) or auto (the sidecar if present)."""
+    epochs: int = 30
+    """Training epochs."""
+    batch_size: int = 4
+    """Sequences per step (x T moments)."""
+    optim: Literal["sgd", "adam"] = "sgd"
+    """Optimiser."""
+    lr: float = 1e-3
+    """Learning rate until --lr-drop-at."""
+    lr_drop: float = 0.1
+    """Learning-rate factor after --lr-drop-at."""
+    lr_drop_at: float = 0.5
+    """Share of the epochs before the learning-rate drop."""
+    momentum: float = 0.9
+    """SGD momentum."""
+    weight_decay: float = 0.0
+    """Weight decay of either optimiser."""
+    grad_clip: float = 10.0
+    """Gradient norm clip; 0 = off."""
+    coarse_weight: float = 0.0
+    """Extra L1 weight on M^c (paper: 0)."""
+    under_weight: float = 1.0
+    """Weight of a cell predicted below its true height in the L1 (1 = the paper's L1; 3 trains the 0.75
+    quantile: a map that errs on the side of obstacles, for navigation)."""
+    seed: int = 0
+    """Seed of the weights, the shard order and the batches."""
+    threads: int = 1
+    """torch CPU threads per process."""
+    max_train_seqs: int = 0
+    """Sequences per epoch (0 = all)."""
+    max_val_seqs: int = 64
+    """Validation sequences per epoch (0 = all)."""
+    cache_shards: bool = False
+    """Keep loaded shards in memory across epochs."""
+    log_every: int = 10
+    """Steps between metrics lines."""
+    ckpt_every: int = 200
+    """Steps between mid-epoch checkpoints; 0 = only at epoch ends."""
+    resume: bool = False
+    """Continue from OUT/last.pt if it exists."""
+    device: str = "auto"
+    """auto, cpu or cuda[:i]."""
+    spawn: int = 0
+    """Start this many local DDP processes (gloo on CPU) instead of using torchrun."""
+    progress: bool = True
+    """tqdm progress bars (--no-progress: none)."""
+
+    def __post_init__(self) -> None:
+        for name, allowed in (("size", SIZES), ("variant", VARIANTS), ("keypoints", D.KP_SOURCES)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"TrainConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        for name in ("epochs", "batch_size", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("max_train_seqs", "max_val_seqs", "ckpt_every", "spawn"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+
+
+def parse_args(argv: list[str] | None = None) -> TrainConfig:
+    """``vgf-train``'s command line (and ``--config FILE``) as a :class:`TrainConfig`."""
+    return parse_config(TrainConfig, argv, prog="vgf-train", description=__doc__.split("\n")[0])
 
 
 def carry_memory(
@@ -128,9 +222,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def lr_at(args: argparse.Namespace, epoch: int) -> float:
+def lr_at(config: TrainConfig, epoch: int) -> float:
     """Step schedule: ``lr`` until ``lr_drop_at * epochs``, then ``lr * lr_drop``."""
-    return args.lr * (args.lr_drop if epoch >= math.ceil(args.lr_drop_at * args.epochs) else 1.0)
+    return config.lr * (config.lr_drop if epoch >= math.ceil(config.lr_drop_at * config.epochs) else 1.0)
 
 
 def count_sequences(paths: list[Path]) -> list[int]:
@@ -179,17 +273,17 @@ def plot_losses(metrics_path: Path, png: Path) -> None:
 def validate(
     model: nn.Module,
     paths: list[Path],
-    args: argparse.Namespace,
+    config: TrainConfig,
     cfg: ModelConfig,
     device: torch.device,
     cache: dict | None,
 ) -> dict:
     model.eval()
     it = D.BatchIterConfig(
-        batch_size=args.batch_size, shuffle=False, seed=args.seed, max_sequences=args.max_val_seqs
+        batch_size=config.batch_size, shuffle=False, seed=config.seed, max_sequences=config.max_val_seqs
     )
     err = n = acc3 = 0.0
-    for batch in D.iterate_batches(paths, it, 0, cfg.n_keypoints, args.keypoints, cfg.depth, cache):
+    for batch in D.iterate_batches(paths, it, 0, cfg.n_keypoints, config.keypoints, cfg.depth, cache):
         batch = to_device(batch, device)
         out, _, _ = model(batch)
         e = (out - batch["gt"]).abs() * batch["gt_valid"]
@@ -200,83 +294,14 @@ def validate(
     return {"val_l1": err / max(n, 1.0), "val_acc3": acc3 / max(n, 1.0)}
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="vgf-train",
-        description=__doc__.split("\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
-    p.add_argument("--data", required=True, help="dataset folder (manifest.json + train/ val/ shards)")
-    p.add_argument(
-        "--extra-train",
-        action="append",
-        default=[],
-        metavar="FOLDER",
-        help="another dataset folder whose train/ shards join the training set (repeatable; validation\n"
-        "stays on --data); with --keypoints auto each shard uses its SLAM sidecar if it has one",
-    )
-    p.add_argument(
-        "--init",
-        default=None,
-        metavar="CKPT",
-        help="start from the weights of this checkpoint (fine-tuning; the optimiser starts afresh);\n"
-        "ignored when --resume finds OUT/last.pt",
-    )
-    p.add_argument("--out", required=True, help="run folder (checkpoints, metrics, loss curve)")
-    p.add_argument("--size", choices=SIZES, default="lite")
-    p.add_argument("--variant", choices=VARIANTS, default="full")
-    p.add_argument("--depth", action="store_true", help="RGB-D model (depth as a 4th image channel)")
-    p.add_argument("--config", help="model config JSON (overrides --size/--variant/--depth)")
-    p.add_argument(
-        "--keypoints",
-        choices=D.KP_SOURCES,
-        default="auto",
-        help="keypoint source: SLAM sidecar, simulated from depth, or sidecar if present",
-    )
-    p.add_argument("--epochs", type=int, default=30)
-    p.add_argument("--batch-size", type=int, default=4, help="sequences per step (x T moments)")
-    p.add_argument("--optim", choices=("sgd", "adam"), default="sgd")
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--lr-drop", type=float, default=0.1, help="lr factor after --lr-drop-at")
-    p.add_argument("--lr-drop-at", type=float, default=0.5, help="share of the epochs before the lr drop")
-    p.add_argument("--momentum", type=float, default=0.9)
-    p.add_argument("--weight-decay", type=float, default=0.0)
-    p.add_argument("--grad-clip", type=float, default=10.0, help="0 = off")
-    p.add_argument("--coarse-weight", type=float, default=0.0, help="extra L1 weight on M^c (paper: 0)")
-    p.add_argument(
-        "--under-weight",
-        type=float,
-        default=1.0,
-        help="weight of a cell predicted below its true height in the L1 (1 = the paper's L1; 3 trains\n"
-        "the 0.75 quantile: a map that errs on the side of obstacles, for navigation)",
-    )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads per process")
-    p.add_argument("--max-train-seqs", type=int, default=0, help="sequences per epoch (0 = all)")
-    p.add_argument("--max-val-seqs", type=int, default=64, help="validation sequences per epoch (0 = all)")
-    p.add_argument("--cache-shards", action="store_true", help="keep loaded shards in memory across epochs")
-    p.add_argument("--log-every", type=int, default=10, help="steps between metrics lines")
-    p.add_argument("--ckpt-every", type=int, default=200, help="steps between mid-epoch checkpoints")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt if it exists")
-    p.add_argument("--device", default="auto", help="auto, cpu or cuda[:i]")
-    p.add_argument(
-        "--spawn",
-        type=int,
-        default=0,
-        help="start this many local DDP processes (gloo on CPU) instead of using torchrun",
-    )
-    p.add_argument("--no-progress", action="store_true", help="no tqdm bars")
-    return p
-
-
-def _model_config(args: argparse.Namespace) -> ModelConfig:
-    if args.config:
-        return ModelConfig.load(args.config)
-    return make_config(args.size, args.variant, depth=args.depth)
+def _model_config(config: TrainConfig) -> ModelConfig:
+    if config.model_config:
+        return ModelConfig.load(config.model_config)
+    return make_config(config.size, config.variant, depth=config.depth)
 
 
 def save_checkpoint(
-    path: Path, model: VGFNet, opt, epoch: int, step: int, batch_in_epoch: int, args: argparse.Namespace
+    path: Path, model: VGFNet, opt, epoch: int, step: int, batch_in_epoch: int, config: TrainConfig
 ) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save(
@@ -287,7 +312,7 @@ def save_checkpoint(
             "step": step,
             "batch_in_epoch": batch_in_epoch,
             "config": model.cfg.to_dict(),
-            "args": vars(args),
+            "args": dataclasses.asdict(config),
             "torch_rng": torch.get_rng_state(),
         },
         tmp,
@@ -326,49 +351,49 @@ def init_weights(model: VGFNet, src_cfg: ModelConfig, state: dict, name: str = "
     model.load_state_dict(mixed)
 
 
-def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
+def train(config: TrainConfig, rank: int = 0, world: int = 1) -> dict:
     """Train; returns a summary (final losses). Rank 0 writes the run folder."""
-    torch.set_num_threads(max(args.threads, 1))
-    if args.device == "auto":
+    torch.set_num_threads(max(config.threads, 1))
+    if config.device == "auto":
         device = torch.device(
             f"cuda:{rank % max(torch.cuda.device_count(), 1)}" if torch.cuda.is_available() else "cpu"
         )
     else:
-        device = torch.device(args.device)
-    seed_everything(args.seed + rank)
-    cfg = _model_config(args)
-    out = Path(args.out)
+        device = torch.device(config.device)
+    seed_everything(config.seed + rank)
+    cfg = _model_config(config)
+    out = Path(config.out)
     main_proc = rank == 0
     if main_proc:
         out.mkdir(parents=True, exist_ok=True)
         cfg.save(out / "config.json")
-        (out / "args.json").write_text(json.dumps(vars(args), indent=2) + "\n")
-    torch.manual_seed(args.seed)  # identical initial weights on every rank
+        (out / "args.json").write_text(json.dumps(dataclasses.asdict(config), indent=2) + "\n")
+    torch.manual_seed(config.seed)  # identical initial weights on every rank
     model = build_model(cfg).to(device)
-    train_paths = D.list_shards(args.data, "train")
-    for extra in args.extra_train:
+    train_paths = D.list_shards(config.data, "train")
+    for extra in config.extra_train:
         more = D.list_shards(extra, "train")
         if not more:
             raise FileNotFoundError(f"no training shards in {extra}/train")
         train_paths = train_paths + more
-    val_paths = D.list_shards(args.data, "val")
+    val_paths = D.list_shards(config.data, "val")
     if not train_paths:
-        raise FileNotFoundError(f"no training shards in {args.data}/train")
-    if args.optim == "sgd":
+        raise FileNotFoundError(f"no training shards in {config.data}/train")
+    if config.optim == "sgd":
         opt = torch.optim.SGD(
-            model.parameters(), lr=args.lr, momentum=args.momentum, weight_decay=args.weight_decay
+            model.parameters(), lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay
         )
     else:
-        opt = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+        opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     start_epoch, step, skip = 0, 0, 0
     ck_path = out / "last.pt"
-    init = args.init
-    if init and not (args.resume and ck_path.exists()):
+    init = config.init
+    if init and not (config.resume and ck_path.exists()):
         state, src_cfg = read_checkpoint(init, map_location=device)
         init_weights(model, src_cfg, state, str(init))
         if main_proc:
             print(f"initialised from {init}", flush=True)
-    if args.resume and ck_path.exists():
+    if config.resume and ck_path.exists():
         ck = torch.load(ck_path, map_location=device, weights_only=False)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optim"])
@@ -382,7 +407,7 @@ def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
         )
     # Equal number of steps on every rank (DDP needs it): min over ranks of the local batch count.
     counts = count_sequences(train_paths)
-    cache = {} if args.cache_shards else None
+    cache = {} if config.cache_shards else None
     metrics = (out / "metrics.jsonl").open("a") if main_proc else None
     t0 = time.time()
     summary: dict = {"params": count_parameters(model), "config": cfg.to_dict()}
@@ -399,28 +424,28 @@ def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
         rec.update(time_s=time.time() - t0, kp_source=kp_source)
         metrics.write(json.dumps(rec) + "\n")
 
-    for epoch in range(start_epoch, args.epochs):
-        lr = lr_at(args, epoch)
+    for epoch in range(start_epoch, config.epochs):
+        lr = lr_at(config, epoch)
         for g in opt.param_groups:
             g["lr"] = lr
         it = D.BatchIterConfig(
-            batch_size=args.batch_size,
+            batch_size=config.batch_size,
             shuffle=True,
-            seed=args.seed,
+            seed=config.seed,
             rank=rank,
             world=world,
-            max_sequences=args.max_train_seqs,
+            max_sequences=config.max_train_seqs,
         )
         order = list(range(len(train_paths)))
-        np.random.default_rng(args.seed + 1000 * epoch).shuffle(order)
+        np.random.default_rng(config.seed + 1000 * epoch).shuffle(order)
         mine = order[rank::world] if world > 1 else order
         n_seq = sum(counts[i] for i in mine) or counts[order[0]]
-        if args.max_train_seqs:
-            n_seq = min(n_seq, args.max_train_seqs)
+        if config.max_train_seqs:
+            n_seq = min(n_seq, config.max_train_seqs)
         n_batches = (
-            sum(math.ceil(counts[i] / args.batch_size) for i in mine)
-            if not args.max_train_seqs
-            else math.ceil(n_seq / args.batch_size)
+            sum(math.ceil(counts[i] / config.batch_size) for i in mine)
+            if not config.max_train_seqs
+            else math.ceil(n_seq / config.batch_size)
         )
         if world > 1:
             t = torch.tensor([n_batches], dtype=torch.int64)
@@ -428,14 +453,14 @@ def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
             n_batches = int(t)
         bar = tqdm(
             total=n_batches,
-            desc=f"epoch {epoch + 1}/{args.epochs}",
-            disable=not main_proc or args.no_progress,
+            desc=f"epoch {epoch + 1}/{config.epochs}",
+            disable=not main_proc or not config.progress,
             file=sys.stdout,
             dynamic_ncols=True,
         )
         run_loss, run_n, kp_source = 0.0, 0, None
         for b, batch in enumerate(
-            D.iterate_batches(train_paths, it, epoch, cfg.n_keypoints, args.keypoints, cfg.depth, cache)
+            D.iterate_batches(train_paths, it, epoch, cfg.n_keypoints, config.keypoints, cfg.depth, cache)
         ):
             if b >= n_batches:
                 break
@@ -446,14 +471,14 @@ def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
             batch = to_device(batch, device)
             hout, hc, _ = runner(batch)
             T = hout.shape[1]
-            uw = float(args.under_weight)
-            loss = sequence_loss(hout, hc, batch, args.coarse_weight, uw)
+            uw = float(config.under_weight)
+            loss = sequence_loss(hout, hc, batch, config.coarse_weight, uw)
             with torch.no_grad():  # the logged train_l1 is the plain L1 whatever the training loss
-                l1 = loss if uw == 1.0 else sequence_loss(hout, hc, batch, args.coarse_weight)
+                l1 = loss if uw == 1.0 else sequence_loss(hout, hc, batch, config.coarse_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            if args.grad_clip > 0:
-                nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
+            if config.grad_clip > 0:
+                nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
             opt.step()
             step += 1
             per_moment = float(l1.detach()) / T
@@ -463,18 +488,18 @@ def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
             run_n += 1
             bar.update(1)
             bar.set_postfix(l1=f"{per_moment:.3f}", lr=f"{lr:.0e}")
-            if main_proc and step % args.log_every == 0:
+            if main_proc and step % config.log_every == 0:
                 write_step(epoch, step, lr, run_loss / run_n)
                 metrics.flush()
                 run_loss, run_n = 0.0, 0
-            if main_proc and args.ckpt_every and step % args.ckpt_every == 0:
-                save_checkpoint(ck_path, model, opt, epoch, step, b + 1, args)
+            if main_proc and config.ckpt_every and step % config.ckpt_every == 0:
+                save_checkpoint(ck_path, model, opt, epoch, step, b + 1, config)
         bar.close()
         skip = 0
         if main_proc:
             if run_n:
                 write_step(epoch, step, lr, run_loss / run_n)
-            v = validate(Rollout(model), val_paths, args, cfg, device, cache) if val_paths else {}
+            v = validate(Rollout(model), val_paths, config, cfg, device, cache) if val_paths else {}
             rec = {
                 "kind": "epoch",
                 "epoch": epoch + 1,
@@ -491,13 +516,18 @@ def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
                 f"epoch {epoch + 1}: val L1 {rec['val_l1']} m, acc3 {rec['val_acc3']}, {rec['time_s']:.0f} s",
                 flush=True,
             )
-            save_checkpoint(ck_path, model, opt, epoch + 1, step, 0, args)
+            save_checkpoint(ck_path, model, opt, epoch + 1, step, 0, config)
             summary.update(rec)
         if world > 1:
             dist.barrier()
     if main_proc:
         torch.save(
-            {"model": model.state_dict(), "config": cfg.to_dict(), "args": vars(args), "step": step},
+            {
+                "model": model.state_dict(),
+                "config": cfg.to_dict(),
+                "args": dataclasses.asdict(config),
+                "step": step,
+            },
             out / "final.pt",
         )
         metrics.close()
@@ -505,26 +535,26 @@ def train(args: argparse.Namespace, rank: int = 0, world: int = 1) -> dict:
     return summary
 
 
-def _ddp_worker(rank: int, world: int, port: int, args: argparse.Namespace) -> None:
+def _ddp_worker(rank: int, world: int, port: int, config: TrainConfig) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world))
     dist.init_process_group("gloo", rank=rank, world_size=world)
     try:
-        train(args, rank, world)
+        train(config, rank, world)
     finally:
         dist.destroy_process_group()
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.spawn and args.spawn > 1:
+    config = parse_args(argv)
+    if config.spawn and config.spawn > 1:
         import torch.multiprocessing as mp
 
         # fork (Linux) starts the workers without re-importing torch; spawn elsewhere
         method = "fork" if sys.platform.startswith("linux") and not torch.cuda.is_available() else "spawn"
         mp.start_processes(
             _ddp_worker,
-            args=(args.spawn, free_port(), args),
-            nprocs=args.spawn,
+            args=(config.spawn, free_port(), config),
+            nprocs=config.spawn,
             join=True,
             start_method=method,
         )
@@ -532,16 +562,16 @@ def main(argv: list[str] | None = None) -> int:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1:  # started by torchrun
         rank = int(os.environ["RANK"])
-        backend = "nccl" if torch.cuda.is_available() and args.device != "cpu" else "gloo"
+        backend = "nccl" if torch.cuda.is_available() and config.device != "cpu" else "gloo"
         dist.init_process_group(backend)
         if backend == "nccl":
             torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
         try:
-            train(args, rank, world)
+            train(config, rank, world)
         finally:
             dist.destroy_process_group()
         return 0
-    train(args)
+    train(config)
     return 0
 
 

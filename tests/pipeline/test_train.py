@@ -108,9 +108,10 @@ def test_cli_run_resume_and_outputs(synth, tmp_path) -> None:
 
 
 def test_lr_schedule_paper_default() -> None:
-    from pipeline.train import build_parser, lr_at
+    from pipeline.train import TrainConfig, lr_at, parse_args
 
-    a = build_parser().parse_args(["--data", "x", "--out", "y"])
+    a = parse_args(["--data", "x", "--out", "y"])
+    assert a == TrainConfig(data="x", out="y")
     assert a.optim == "sgd" and a.epochs == 30 and a.momentum == 0.9
     assert lr_at(a, 0) == pytest.approx(1e-3) and lr_at(a, 14) == pytest.approx(1e-3)
     assert lr_at(a, 15) == pytest.approx(1e-4) and lr_at(a, 29) == pytest.approx(1e-4)
@@ -207,3 +208,18 @@ def test_init_weights_starts_an_rgbd_model_as_its_rgb_checkpoint() -> None:
         assert torch.allclose(u, v, atol=1e-5)
     with pytest.raises(ValueError, match="beyond depth"):
         init_weights(rgbd, dataclasses.replace(rgb.cfg, channels=16), rgb.state_dict())
+
+
+def test_train_config_keeps_the_cli_names_and_checks_its_values(tmp_path) -> None:
+    from pipeline.train import parse_args
+
+    a = parse_args(["--data", "x", "--out", "y", "--extra-train", "m1", "m2", "--no-progress", "--depth"])
+    assert a.extra_train == ["m1", "m2"] and not a.progress and a.depth and a.keypoints == "auto"
+    a = parse_args(["--data", "x", "--out", "y", "--model-config", "c.json", "--cache-shards", "--resume"])
+    assert a.model_config == "c.json" and a.cache_shards and a.resume
+    (tmp_path / "t.toml").write_text('data = "d"\nout = "o"\nepochs = 3\n')
+    a = parse_args(["--config", str(tmp_path / "t.toml"), "--epochs", "5"])
+    assert (a.data, a.out, a.epochs) == ("d", "o", 5)
+    for bad in (["--variant", "max"], ["--keypoints", "gps"], ["--epochs", "0"], []):
+        with pytest.raises(SystemExit):
+            parse_args((["--data", "x", "--out", "y"] if bad else ["--data", "x"]) + bad)
