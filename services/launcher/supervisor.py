@@ -1,231 +1,36 @@
-"""``vgf up``: a Zenoh router and the three services as separate processes, from one config.
-
-::
-
-    vgf up                                   # router on tcp/127.0.0.1:7447, slam (drone d1), mapper, planner
-    vgf up --config deploy/vgf.toml          # the same from a file (the compose files run these commands)
-    vgf up --print-commands                  # show the command of every process and exit
-    vgf up --no-restart                      # report exits only; a dead router stops everything
-
-The launcher starts the router (``vgf router``), waits until it accepts connections, then starts each
-service (``vgf slam|mapper|planner``, Zenoh client mode, connected to the router) with its stdout and
-stderr in ``<log_dir>/<service>.log``, and waits until every service's liveliness token
-(``vgf/alive/<service>/<instance>``) is present. It prints the status of each service (from its
-``vgf/status/...`` queryable), and then supervises (``restart = true``, the default; ``--no-restart``
-turns it off):
-
-* a service whose process exits is restarted after a backoff (``restart_backoff_s``, doubled for each
-  restart of that process within ``restart_window_s``, at most ``restart_backoff_max_s``); every
-  restart is counted (the ``restarts`` column of the status table) and logged;
-* the router, when it exits, is restarted on the same endpoint; the services stay up and reconnect by
-  themselves (a Zenoh client session retries its router, every 1 s to 4 s: their liveliness tokens
-  and subscriptions come back without a restart); services that exit while the router is down are
-  restarted once it listens again;
-* a process that exits more than ``max_restarts`` times within ``restart_window_s`` is given up on:
-  the launcher logs why (with the tail of its log), stops everything and ``vgf up`` exits with 1.
-
-With ``restart = false`` an exited service is only reported, and a dead router stops everything
-(exit 1). A service whose token disappears while its process runs (e.g. while the router is down) is
-reported; one whose token stays away ``ready_timeout_s`` with the router up (a session that does not
-reconnect) is killed, and restarted as above. SIGINT / SIGTERM stop everything cleanly: each service
-gets SIGTERM, then SIGKILL after ``stop_timeout_s``; the router goes last.
-
-:class:`Launcher` is the same machinery as a Python object (tests, ``pipeline.demo``, ``bench/pipeline.py``):
-:meth:`Launcher.start` starts the supervisor thread once everything is alive, :meth:`Launcher.stop`
-ends it before stopping the processes, and :attr:`Launcher.failure` says why it gave up.
-"""
+"""The launcher's machinery (:class:`Launcher`): start the router and the services, wait for their
+liveliness tokens, supervise and restart them, stop them (the behaviour is described in
+:mod:`services.launcher`)."""
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
-from collections import deque
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import zenoh
+
+from proto import Status
+from services.launcher.config import (
+    ROOT,
+    LauncherConfig,
+    instance_name,
+    port_open,
+    python_argv,
+    router_argv,
+    service_argv,
+)
+from services.launcher.process import Child, LaunchError
+from services.runtime.config import RuntimeConfig, open_session
+from services.runtime.service import get_messages
+
 log = logging.getLogger("vgf.launcher")
-
-SERVICES = ("slam", "mapper", "planner")
-"""The services ``vgf up`` runs, in start order."""
-ROOT = Path(__file__).resolve().parents[1]
-
-
-@dataclass
-class LauncherConfig:
-    """``vgf up``: a Zenoh router and the SLAM, mapper and planner services, each its own process."""
-
-    drone: str = "d1"
-    """Drone id the SLAM service serves (the mapper and the planner serve every drone)."""
-    router: bool = True
-    """Start a Zenoh router (``vgf router``); off = join the router already running at ``endpoint``."""
-    endpoint: str = "tcp/127.0.0.1:7447"
-    """The router's endpoint: where it listens and where every service connects."""
-    router_config: str = ""
-    """Zenoh json5 file for the router (e.g. deploy/zenoh/secure/ground.json5); empty = safe default."""
-    zenoh_config: str = ""
-    """Zenoh json5 file for the services and the launcher's own session (credentials, TLS); empty = none."""
-    services: list[str] = field(default_factory=lambda: list(SERVICES))
-    """Services to run, of slam, mapper, planner."""
-    slam: list[str] = field(default_factory=list)
-    """Extra options for ``vgf slam`` (e.g. ["--tracker.n-features", "1000"])."""
-    mapper: list[str] = field(default_factory=list)
-    """Extra options for ``vgf mapper`` (e.g. ["--model", "models/vgfnet_lite.onnx", "--state-dir", "x"])."""
-    planner: list[str] = field(default_factory=list)
-    """Extra options for ``vgf planner`` (e.g. ["--costmap.flight-altitude", "20"])."""
-    state_dir: str = ""
-    """Folder for what the services keep across restarts: the mapper's maps (<state_dir>/mapper) and the
-    planner's goals (<state_dir>/planner), unless their own options set --state-dir; empty = none."""
-    log_dir: str = "runs/logs"
-    """Folder for one log file per process (<name>.log, appended)."""
-    ready_timeout_s: float = 120.0
-    """Seconds to wait for the router and for each service's liveliness token."""
-    stop_timeout_s: float = 5.0
-    """Seconds between SIGTERM and SIGKILL when stopping a process."""
-    restart: bool = True
-    """Restart a process (service or router) that exits while the launcher runs; off = report it only
-    (and stop everything when the router exits)."""
-    max_restarts: int = 5
-    """Give up (stop everything, exit 1) when one process exits again after this many restarts within
-    ``restart_window_s``."""
-    restart_window_s: float = 60.0
-    """The window, seconds, over which ``max_restarts`` counts restarts (and the backoff doubles)."""
-    restart_backoff_s: float = 0.5
-    """Seconds between an exit and the restart, doubled for each earlier restart within the window."""
-    restart_backoff_max_s: float = 10.0
-    """The longest backoff, seconds."""
-    status_interval_s: float = 0.0
-    """Print every service's status this often (seconds); 0 = only at start and on changes."""
-    print_commands: bool = False
-    """Print the command line of every process and exit."""
-
-    def __post_init__(self) -> None:
-        bad = [s for s in self.services if s not in SERVICES]
-        if bad:
-            raise ValueError(f"LauncherConfig.services: unknown {bad}; choose from {list(SERVICES)}")
-        if "/" not in self.endpoint:
-            raise ValueError(f"LauncherConfig.endpoint looks like tcp/host:port, got {self.endpoint!r}")
-        for name in ("ready_timeout_s", "stop_timeout_s", "restart_window_s"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"LauncherConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("max_restarts", "restart_backoff_s", "restart_backoff_max_s", "status_interval_s"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"LauncherConfig.{name} must be >= 0, got {getattr(self, name)}")
-
-
-def instance_name(service: str, drone: str) -> str:
-    """The instance id the launcher gives a service (``slam-<drone>``, ``mapper``, ``planner``)."""
-    return f"slam-{drone}" if service == "slam" else service
-
-
-def router_argv(cfg: LauncherConfig) -> list[str]:
-    """``vgf router ...`` as the launcher runs it."""
-    argv = ["vgf", "router"]
-    if cfg.router_config:
-        argv += ["--zenoh-config", cfg.router_config]
-    argv += ["--listen", cfg.endpoint]
-    return argv
-
-
-def service_argv(cfg: LauncherConfig, service: str) -> list[str]:
-    """``vgf <service> ...`` as the launcher runs it (the docker-compose commands are these)."""
-    if service not in SERVICES:
-        raise ValueError(f"unknown service {service!r}")
-    argv = ["vgf", service, "--runtime.mode", "client", "--runtime.connect", cfg.endpoint]
-    argv += ["--runtime.instance", instance_name(service, cfg.drone)]
-    if service == "slam":
-        argv += ["--runtime.drone-id", cfg.drone]
-    if cfg.zenoh_config:
-        argv += ["--runtime.zenoh-config", cfg.zenoh_config]
-    extra = list(getattr(cfg, service))
-    if cfg.state_dir and service in ("mapper", "planner") and "--state-dir" not in extra:
-        argv += ["--state-dir", f"{cfg.state_dir.rstrip('/')}/{service}"]
-    argv += extra
-    return argv
-
-
-def python_argv(argv: list[str], python: str = sys.executable) -> list[str]:
-    """A ``vgf ...`` command as ``python -m services.cli ...`` (no console script needed)."""
-    assert argv[0] == "vgf"
-    return [python, "-m", "services.cli", *argv[1:]]
-
-
-def _host_port(endpoint: str) -> tuple[str, int] | None:
-    """``("127.0.0.1", 7447)`` of ``tcp/127.0.0.1:7447`` (None for forms we cannot probe)."""
-    try:
-        proto, addr = endpoint.split("/", 1)
-        host, port = addr.rsplit(":", 1)
-        host = host.strip("[]")
-        if host in ("0.0.0.0", "::"):
-            host = "127.0.0.1"
-        return host, int(port.split("#")[0])
-    except ValueError:
-        return None
-
-
-def port_open(endpoint: str, timeout: float = 0.5) -> bool:
-    """Whether something accepts TCP connections at the endpoint's host and port."""
-    hp = _host_port(endpoint)
-    if hp is None:
-        return False
-    try:
-        with socket.create_connection(hp, timeout=timeout):
-            return True
-    except OSError:
-        return False
-
-
-class LaunchError(RuntimeError):
-    """A process did not start or did not come alive in time."""
-
-
-@dataclass
-class Child:
-    name: str
-    argv: list[str]
-    log_path: Path
-    popen: subprocess.Popen | None = None
-    starts: int = 0
-    """Times the process was started (the first start, the supervisor's restarts, API restarts)."""
-    restarts: int = 0
-    """Times the supervisor restarted it after it exited."""
-    wanted: bool = False
-    """The launcher means it to run: the supervisor restarts it when it exits (off after stop_child)."""
-    started_at: float = 0.0
-    """``time.monotonic()`` of the last start."""
-    restart_times: deque[float] = field(default_factory=deque)
-    """``time.monotonic()`` of the supervisor's restarts within ``restart_window_s``."""
-    exit_seen: bool = False
-    """The supervisor has seen (and reported) the exit of the current process."""
-    due: float | None = None
-    """``time.monotonic()`` at which the pending restart is due; None: none pending."""
-    _log: Any = None
-
-    @property
-    def pid(self) -> int | None:
-        return self.popen.pid if self.popen is not None else None
-
-    @property
-    def running(self) -> bool:
-        return self.popen is not None and self.popen.poll() is None
-
-    @property
-    def returncode(self) -> int | None:
-        return None if self.popen is None else self.popen.poll()
-
-    def log_tail(self, n: int = 3000) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")[-n:]
-        except OSError:
-            return ""
-
 
 SUPERVISE_PERIOD_S = 0.1
 """How often the supervisor looks at the processes and the liveliness tokens."""
@@ -314,9 +119,6 @@ class Launcher:
             time.sleep(0.05)
 
     def _open_session(self) -> None:
-        import zenoh
-
-        from services.runtime.config import RuntimeConfig, open_session
 
         rc = RuntimeConfig(
             service="launcher",
@@ -634,8 +436,6 @@ class Launcher:
 
     def status(self, timeout: float = 2.0) -> list:
         """The ``Status`` of every running service instance (``vgf/status/**``)."""
-        from proto import Status
-        from services.runtime.service import get_messages
 
         if self._session is None:
             return []
@@ -681,57 +481,3 @@ class Launcher:
                 self._changed.clear()
                 print(self.status_table(), flush=True)
                 last_status = time.monotonic()
-
-
-def main_up(argv: list[str] | None = None) -> int:
-    """``vgf up``: start everything, print the status, supervise until SIGINT / SIGTERM, stop cleanly.
-
-    Exit status 0 after a signal, 1 when a process did not start or the supervisor gave up."""
-    from common.configcli import parse_config
-
-    cfg = parse_config(LauncherConfig, argv, prog="vgf up", description=__doc__.split("\n\n")[0])
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    if cfg.print_commands:
-        if cfg.router:
-            print(json.dumps(router_argv(cfg)))
-        for s in cfg.services:
-            print(json.dumps(service_argv(cfg, s)))
-        return 0
-    launcher = Launcher(cfg)
-    stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
-    rc = 0
-    try:
-        try:
-            launcher.start()
-        except LaunchError as e:
-            print(f"vgf up: {e}", file=sys.stderr)
-            rc = 1
-        else:
-            print(launcher.status_table(), flush=True)
-            restart = (
-                f"restart on, at most {cfg.max_restarts} per process within {cfg.restart_window_s:g} s"
-                if cfg.restart
-                else "restart off"
-            )
-            print(
-                f"vgf up: {len(cfg.services)} services alive on {cfg.endpoint}; logs in {cfg.log_dir}/; "
-                f"{restart} (Ctrl-C stops everything)",
-                flush=True,
-            )
-            launcher.watch(stop)
-            if launcher.failure is not None:
-                print(launcher.status_table(), flush=True)
-                print(f"vgf up: gave up: {launcher.failure}", file=sys.stderr, flush=True)
-                rc = 1
-    finally:
-        codes = launcher.stop()
-        for sig, h in previous.items():
-            signal.signal(sig, h)
-        if codes:
-            print("stopped: " + ", ".join(f"{n}={c}" for n, c in codes.items()), flush=True)
-    return rc
-
-
-if __name__ == "__main__":
-    raise SystemExit(main_up())
