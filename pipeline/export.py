@@ -3,6 +3,7 @@
 Example::
 
     vgf-export --checkpoint runs/lite_full/final.pt --out models/vgfnet_lite.onnx [--data data/ds_v1]
+    vgf-export --model-config models/config_lite_full.json --out /tmp/lite.onnx --time  # untrained
 
 Inputs and outputs are named as in docs/CONTRACTS.md. After writing, the file is run with
 onnxruntime and compared with torch on random inputs and, with ``--data``, on real moments of the
@@ -13,16 +14,17 @@ test split; the export fails when the largest absolute difference on ``height_ou
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn as nn
 
+from common.configcli import parse_config
 from pipeline import data as D
 from pipeline.train import carry_memory
 from services.mapper.model import OUTPUT_NAMES, VGFNet, build_model, dummy_inputs, input_names, load_model
@@ -187,33 +189,52 @@ def time_inference(model: VGFNet, path: str | Path, runs: int = 20, warmup: int 
     return out
 
 
+@dataclass
+class ExportConfig:
+    """VGF-Net checkpoint to ONNX (opset 17, fixed N and K, dynamic batch), checked against torch."""
+
+    out: str
+    """ONNX file to write (and ``<out>.json`` beside it)."""
+    checkpoint: str = ""
+    """final.pt / last.pt written by vgf-train."""
+    model_config: str = ""
+    """Export an untrained model of this model config JSON instead of a checkpoint."""
+    data: str = ""
+    """Dataset folder: also compare on real moments of its test split; empty = random inputs only."""
+    keypoints: str = "auto"
+    """Keypoint source of the real-input check (``pipeline.data.KP_SOURCES``)."""
+    tol: float = 1e-3
+    """Largest absolute difference allowed (m on the maps, window units on the offsets)."""
+    time: bool = False
+    """Also time one moment at batch 1 (torch, onnxruntime)."""
+    threads: int = 1
+    """torch (and timing) threads."""
+
+    def __post_init__(self) -> None:
+        if not self.checkpoint and not self.model_config:
+            raise ValueError("ExportConfig: give --checkpoint or --model-config")
+        if self.keypoints not in D.KP_SOURCES:
+            raise ValueError(f"ExportConfig.keypoints must be one of {D.KP_SOURCES}, got {self.keypoints!r}")
+        if self.threads < 1:
+            raise ValueError(f"ExportConfig.threads must be >= 1, got {self.threads}")
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="vgf-export", description=__doc__.split("\n")[0])
-    p.add_argument("--checkpoint", help="final.pt / last.pt written by vgf-train")
-    p.add_argument("--out", required=True, help="ONNX file to write")
-    p.add_argument("--data", help="dataset folder: also compare on real moments of its test split")
-    p.add_argument("--keypoints", default="auto", help="keypoint source for the real-input check")
-    p.add_argument("--tol", type=float, default=1e-3, help="max abs difference allowed (m / window units)")
-    p.add_argument("--time", action="store_true", help="also time one moment at batch 1 (torch, onnxruntime)")
-    p.add_argument("--config", help="export an untrained model of this config JSON instead of a checkpoint")
-    p.add_argument("--threads", type=int, default=1)
-    args = p.parse_args(argv)
+    args = parse_config(ExportConfig, argv, prog="vgf-export", description=__doc__.split("\n")[0])
     torch.set_num_threads(args.threads)
-    if not args.config and not args.checkpoint:
-        p.error("give --checkpoint or --config")
-    if args.config:
-        model = build_model(ModelConfig.load(args.config)).eval()
+    if args.model_config:
+        model = build_model(ModelConfig.load(args.model_config)).eval()
     else:
         model, _ = load_model(args.checkpoint)
     path = export_onnx(model, args.out)
-    worst = check_export(model, path, args.data, keypoints=args.keypoints)
+    worst = check_export(model, path, args.data or None, keypoints=args.keypoints)
     ok = all(v <= args.tol for part in worst.values() for v in part.values())
     meta = {
         "config": model.cfg.to_dict(),
         "inputs": input_names(model.cfg),
         "outputs": list(OUTPUT_NAMES),
         "opset": OPSET,
-        "checkpoint": str(args.checkpoint),
+        "checkpoint": str(args.checkpoint or None),
         "max_abs_diff": worst,
         "tol": args.tol,
         "parity_ok": ok,

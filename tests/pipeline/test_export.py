@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import onnx
 import pytest
 import torch
@@ -76,3 +78,13 @@ def test_export_cli_on_checkpoint(tmp_path, synth) -> None:
     rc = main(["--checkpoint", str(ck), "--out", str(tmp_path / "x.onnx"), "--data", str(synth)])
     assert rc == 0
     assert (tmp_path / "x.onnx.json").exists()
+
+
+def test_export_cli_on_a_model_config_and_its_refusals(tmp_path) -> None:
+    cfg = tmp_path / "config.json"
+    make_config("lite", "fusion").save(cfg)
+    assert main(["--model-config", str(cfg), "--out", str(tmp_path / "u.onnx")]) == 0
+    meta = json.loads((tmp_path / "u.onnx.json").read_text())
+    assert meta["config"]["variant"] == "fusion" and meta["parity_ok"] and meta["checkpoint"] == "None"
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path / "v.onnx")])  # neither --checkpoint nor --model-config
