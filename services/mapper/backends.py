@@ -250,7 +250,7 @@ class TorchBackend(Backend):
                 raise BackendError(f"torch model returned {len(out)} outputs, need {len(OUTPUT_NAMES)}")
             items = dict(zip(OUTPUT_NAMES, out))
         else:
-            items = {k: getattr(out, k) for k in OUTPUT_NAMES if hasattr(out, k)}
+            raise BackendError(f"torch model returned {type(out).__name__}: need a dict or a tuple")
         return {k: v.detach().cpu().numpy() for k, v in items.items()}
 
     def describe(self) -> dict[str, Any]:
