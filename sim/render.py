@@ -1,4 +1,4 @@
-"""A pinhole camera that ray-casts a :class:`~sim.city.City` height field: RGB (uint8) + metric depth.
+"""A pinhole camera that ray-casts a :class:`~sim.scene.City` height field: RGB (uint8) + metric depth.
 
 Camera model (docs/CONTRACTS.md): OpenCV pinhole, x right, y down, z forward; intrinsics
 ``(fx, fy, cx, cy)``; pixel ``(u, v)`` (integer column, row) looks along
@@ -6,34 +6,25 @@ Camera model (docs/CONTRACTS.md): OpenCV pinhole, x right, y down, z forward; in
 world. :func:`camera_intrinsics` puts the principal point at the image centre, ``((W - 1) / 2, (H - 1) / 2)``.
 
 Depth is the z-depth along the optical axis (metres, float32), ``inf`` for sky. Casting walks the
-grid in two levels: a per-block max-height map (``BLOCK x BLOCK`` fine cells) lets a ray skip every
-block it passes above, and inside a block the ray visits each fine cell it crosses; a cell is a
-vertical column of its height, so a hit is either its side (the ray enters the column below its top)
-or its top. The depth is therefore exact against the grid (up to float64 rounding).
-
-Two backends give the same result: ``"numpy"`` (casting vectorised over rays and shading
-vectorised over pixels, pure NumPy) and ``"numba"`` (the same per-ray walk and the same per-pixel
-shading formulas compiled with numba; its walk has one more level of skipping, super blocks of
-``SUPER_BLOCK x SUPER_BLOCK`` cells, which only changes where a ray resumes, never what it hits:
-every hit is decided by the same fine-cell test and boundary formulas). ``"auto"`` picks numba when
-it imports. Shading: facade colours with window grids per material, shop fronts, road markings,
-sidewalk tiles, noisy vegetation, sky gradient, Lambert sun shading, cast shadows from
-:attr:`City.shadow_height`, distance fog; indoors a ceiling with light panels and pictures on walls.
+grid per ray, compiled with numba (a hard dependency), in three levels: super blocks of
+``SUPER_BLOCK x SUPER_BLOCK`` fine cells and blocks of ``BLOCK x BLOCK`` cells (per-block max-height
+maps) let a ray skip every block it passes above, and inside a block the ray visits each fine cell
+it crosses; a cell is a vertical column of its height, so a hit is either its side (the ray enters
+the column below its top) or its top. The depth is therefore exact against the grid (up to float64
+rounding). Shading (per pixel, compiled too): facade colours with window grids per material, shop
+fronts, road markings, sidewalk tiles, noisy vegetation, sky gradient, Lambert sun shading, cast
+shadows from :attr:`City.shadow_height`, distance fog; indoors a ceiling with light panels and
+pictures on walls.
 """
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
-from sim import city as C
-
-try:  # numba is a dependency, but the NumPy path must work without it
-    import numba
-
-    HAVE_NUMBA = True
-except Exception:  # pragma: no cover - exercised only where numba is missing
-    numba = None
-    HAVE_NUMBA = False
+from sim import scene as C
 
 FACE_TOP, FACE_XWALL, FACE_YWALL, FACE_OUTSIDE, FACE_SKY, FACE_CEILING = 0, 1, 2, 3, 4, 5
 """Hit kinds: a cell top, a column side crossed along x / y, flat ground outside the map, sky, ceiling."""
@@ -86,7 +77,7 @@ def ray_directions(world_T_camera: np.ndarray, intrinsics, width: int, height: i
 
 
 # =====================================================================================================
-# Casting: the per-ray walk (shared formulas in both backends)
+# Casting: the per-ray walk
 # =====================================================================================================
 
 
@@ -152,246 +143,131 @@ def _finish_miss(o, d, t, face, miss, ceil):
     face[flat] = FACE_SKY
 
 
-def _cast_numpy(o: np.ndarray, d: np.ndarray, scene: tuple):
-    """Vectorised walk: every active ray advances one step (a block skip or a cell test) per iteration."""
-    heights, bmax, x0, y0, res, zmax, ceil, B = scene
+@numba.njit(parallel=False, cache=True)
+def _cast_kernel(
+    ox, oy, oz, d, t_enter, t_exit, axis0, invdx, invdy, heights, bmax, smax, x0, y0, res, B, SB
+):
+    """Walk each ray from its map entry: skip super blocks and blocks it passes above, test fine cells.
+
+    Returns ``(t, r, c, face)`` per ray; ``face`` is -1 where the ray left the map without a hit.
+    """
     H, W = heights.shape
     n = d.shape[0]
-    ox, oy, oz = (float(v) for v in o)
-    t_enter, t_exit, axis0, invdx, invdy = _setup(o, d, H, W, x0, y0, res, zmax)
-    t_out_all = np.full(n, np.inf)
-    face_all = np.full(n, FACE_SKY, dtype=np.int8)
+    t_all = np.full(n, np.inf)
+    face = np.full(n, -1, dtype=np.int8)  # -1: missed the map (finished in NumPy)
     r_all = np.zeros(n, dtype=np.int32)
     c_all = np.zeros(n, dtype=np.int32)
-    miss = np.zeros(n, dtype=bool)
-    live = t_enter < t_exit
-    miss[~live] = True
-    idx = np.nonzero(live)[0]
-    dx, dy, dz = d[idx, 0], d[idx, 1], d[idx, 2]
-    ivx, ivy = invdx[idx], invdy[idx]
-    te = t_exit[idx]
-    t_in = t_enter[idx]
-    c = np.clip(np.floor((ox + dx * t_in - x0) / res), 0, W - 1).astype(np.int64)
-    r = np.clip(np.floor((oy + dy * t_in - y0) / res), 0, H - 1).astype(np.int64)
-    ax = axis0[idx]
-    sx = np.where(dx > 0, 1, -1)
-    sy = np.where(dy > 0, 1, -1)
-    px = (dx > 0).astype(np.int64)
-    py = (dy > 0).astype(np.int64)
-    while idx.size:
-        inside = (r >= 0) & (r < H) & (c >= 0) & (c < W) & (t_in < te)
-        if not inside.all():
-            miss[idx[~inside]] = True
-            keep = inside
-            idx, dx, dy, dz, ivx, ivy, te, t_in, c, r, ax, sx, sy, px, py = (
-                a[keep] for a in (idx, dx, dy, dz, ivx, ivy, te, t_in, c, r, ax, sx, sy, px, py)
-            )
-            if not idx.size:
+    nbc = bmax.shape[1]
+    nsc = smax.shape[1]
+    for k in range(n):
+        te = t_exit[k]
+        t_in = t_enter[k]
+        if not (t_in < te):
+            continue
+        dx, dy, dz = d[k, 0], d[k, 1], d[k, 2]
+        ivx, ivy = invdx[k], invdy[k]
+        c = int(min(max(math.floor((ox + dx * t_in - x0) / res), 0), W - 1))
+        r = int(min(max(math.floor((oy + dy * t_in - y0) / res), 0), H - 1))
+        ax = axis0[k]
+        sx = 1 if dx > 0 else -1
+        sy = 1 if dy > 0 else -1
+        px = 1 if dx > 0 else 0
+        py = 1 if dy > 0 else 0
+        known_sb = -1  # flat index of the super block known not to be skippable along this ray
+        known_b = -1  # same for the block
+        while True:
+            if r < 0 or r >= H or c < 0 or c >= W or not (t_in < te):
                 break
-        br, bc = r // B, c // B
-        tbx = np.where(dx != 0, (x0 + ((bc + px) * B) * res - ox) * ivx, np.inf)
-        tby = np.where(dy != 0, (y0 + ((br + py) * B) * res - oy) * ivy, np.inf)
-        tb = np.minimum(np.minimum(tbx, tby), te)
-        zlow = oz + dz * np.where(dz < 0, tb, t_in)
-        skip = zlow > bmax[br, bc]
-        done = np.zeros(idx.size, dtype=bool)
-        # --- block skips
-        if skip.any():
-            s = skip
-            leave = s & (tb >= te)
-            miss[idx[leave]] = True
-            done |= leave
-            s = s & ~leave
-            alongx = s & (tbx <= tby)
-            alongy = s & ~(tbx <= tby)
-            if alongx.any():
-                yv = oy + dy[alongx] * tbx[alongx]
-                brx = br[alongx]
-                c[alongx] = np.where(sx[alongx] > 0, (bc[alongx] + 1) * B, bc[alongx] * B - 1)
-                r[alongx] = np.clip(
-                    np.floor((yv - y0) / res).astype(np.int64), brx * B, np.minimum(brx * B + B, H) - 1
-                )
-                ax[alongx] = 0
-                t_in[alongx] = tbx[alongx]
-            if alongy.any():
-                xv = ox + dx[alongy] * tby[alongy]
-                bcy = bc[alongy]
-                r[alongy] = np.where(sy[alongy] > 0, (br[alongy] + 1) * B, br[alongy] * B - 1)
-                c[alongy] = np.clip(
-                    np.floor((xv - x0) / res).astype(np.int64), bcy * B, np.minimum(bcy * B + B, W) - 1
-                )
-                ax[alongy] = 1
-                t_in[alongy] = tby[alongy]
-        # --- cell tests
-        f = ~skip
-        if f.any():
-            fi = np.nonzero(f)[0]
-            rf, cf = r[fi], c[fi]
-            h = heights[rf, cf].astype(np.float64)
-            z_in = oz + dz[fi] * t_in[fi]
-            wall = z_in <= h
-            tnx = np.where(dx[fi] != 0, (x0 + (cf + px[fi]) * res - ox) * ivx[fi], np.inf)
-            tny = np.where(dy[fi] != 0, (y0 + (rf + py[fi]) * res - oy) * ivy[fi], np.inf)
-            t_o = np.minimum(np.minimum(tnx, tny), te[fi])
-            z_out = oz + dz[fi] * t_o
-            top = ~wall & (z_out <= h)
-            hit = wall | top
-            g = idx[fi]
-            gw = g[wall]
-            t_out_all[gw] = t_in[fi][wall]
-            a = ax[fi][wall]
-            face_all[gw] = np.where(a == 0, FACE_XWALL, np.where(a == 1, FACE_YWALL, FACE_TOP))
-            gt = g[top]
-            t_out_all[gt] = (h[top] - oz) / dz[fi][top]
-            face_all[gt] = FACE_TOP
-            r_all[g[hit]] = rf[hit]
-            c_all[g[hit]] = cf[hit]
-            leave = ~hit & (t_o >= te[fi])
-            miss[g[leave]] = True
-            nd = np.zeros(fi.size, dtype=bool)
-            nd[hit | leave] = True
-            done[fi[nd]] = True
-            adv = ~nd
-            xi = fi[adv & (tnx <= tny)]
-            yi = fi[adv & ~(tnx <= tny)]
-            c[xi] += sx[xi]
-            ax[xi] = 0
-            t_in[xi] = tnx[adv & (tnx <= tny)]
-            r[yi] += sy[yi]
-            ax[yi] = 1
-            t_in[yi] = tny[adv & ~(tnx <= tny)]
-        if done.any():
-            keep = ~done
-            idx, dx, dy, dz, ivx, ivy, te, t_in, c, r, ax, sx, sy, px, py = (
-                a[keep] for a in (idx, dx, dy, dz, ivx, ivy, te, t_in, c, r, ax, sx, sy, px, py)
-            )
-    _finish_miss(o, d, t_out_all, face_all, miss, ceil)
-    return t_out_all, r_all, c_all, face_all
-
-
-if HAVE_NUMBA:
-    import math
-
-    @numba.njit(parallel=False, cache=True)
-    def _cast_numba_kernel(
-        ox, oy, oz, d, t_enter, t_exit, axis0, invdx, invdy, heights, bmax, smax, x0, y0, res, B, SB
-    ):
-        H, W = heights.shape
-        n = d.shape[0]
-        t_all = np.full(n, np.inf)
-        face = np.full(n, -1, dtype=np.int8)  # -1: missed the map (finished in NumPy)
-        r_all = np.zeros(n, dtype=np.int32)
-        c_all = np.zeros(n, dtype=np.int32)
-        nbc = bmax.shape[1]
-        nsc = smax.shape[1]
-        for k in range(n):
-            te = t_exit[k]
-            t_in = t_enter[k]
-            if not (t_in < te):
-                continue
-            dx, dy, dz = d[k, 0], d[k, 1], d[k, 2]
-            ivx, ivy = invdx[k], invdy[k]
-            c = int(min(max(math.floor((ox + dx * t_in - x0) / res), 0), W - 1))
-            r = int(min(max(math.floor((oy + dy * t_in - y0) / res), 0), H - 1))
-            ax = axis0[k]
-            sx = 1 if dx > 0 else -1
-            sy = 1 if dy > 0 else -1
-            px = 1 if dx > 0 else 0
-            py = 1 if dy > 0 else 0
-            known_sb = -1  # flat index of the super block known not to be skippable along this ray
-            known_b = -1  # same for the block
-            while True:
-                if r < 0 or r >= H or c < 0 or c >= W or not (t_in < te):
-                    break
-                br = r // B
-                bc = c // B
-                if br * nbc + bc != known_b:
-                    # level 1: super blocks of SB x SB cells
-                    sbr = r // SB
-                    sbc = c // SB
-                    if sbr * nsc + sbc != known_sb:
-                        tsx = (x0 + ((sbc + px) * SB) * res - ox) * ivx if dx != 0 else np.inf
-                        tsy = (y0 + ((sbr + py) * SB) * res - oy) * ivy if dy != 0 else np.inf
-                        tsb = min(min(tsx, tsy), te)
-                        if oz + dz * (tsb if dz < 0 else t_in) > smax[sbr, sbc]:
-                            if tsb >= te:
-                                break
-                            if tsx <= tsy:
-                                yv = oy + dy * tsx
-                                c = (sbc + 1) * SB if sx > 0 else sbc * SB - 1
-                                r = int(
-                                    min(max(math.floor((yv - y0) / res), sbr * SB), min(sbr * SB + SB, H) - 1)
-                                )
-                                ax = 0
-                                t_in = tsx
-                            else:
-                                xv = ox + dx * tsy
-                                r = (sbr + 1) * SB if sy > 0 else sbr * SB - 1
-                                c = int(
-                                    min(max(math.floor((xv - x0) / res), sbc * SB), min(sbc * SB + SB, W) - 1)
-                                )
-                                ax = 1
-                                t_in = tsy
-                            continue
-                        known_sb = sbr * nsc + sbc
-                    # level 2: blocks of B x B cells
-                    tbx = (x0 + ((bc + px) * B) * res - ox) * ivx if dx != 0 else np.inf
-                    tby = (y0 + ((br + py) * B) * res - oy) * ivy if dy != 0 else np.inf
-                    tb = min(min(tbx, tby), te)
-                    if oz + dz * (tb if dz < 0 else t_in) > bmax[br, bc]:
-                        if tb >= te:
+            br = r // B
+            bc = c // B
+            if br * nbc + bc != known_b:
+                # level 1: super blocks of SB x SB cells
+                sbr = r // SB
+                sbc = c // SB
+                if sbr * nsc + sbc != known_sb:
+                    tsx = (x0 + ((sbc + px) * SB) * res - ox) * ivx if dx != 0 else np.inf
+                    tsy = (y0 + ((sbr + py) * SB) * res - oy) * ivy if dy != 0 else np.inf
+                    tsb = min(min(tsx, tsy), te)
+                    if oz + dz * (tsb if dz < 0 else t_in) > smax[sbr, sbc]:
+                        if tsb >= te:
                             break
-                        if tbx <= tby:
-                            yv = oy + dy * tbx
-                            c = (bc + 1) * B if sx > 0 else bc * B - 1
-                            r = int(min(max(math.floor((yv - y0) / res), br * B), min(br * B + B, H) - 1))
+                        if tsx <= tsy:
+                            yv = oy + dy * tsx
+                            c = (sbc + 1) * SB if sx > 0 else sbc * SB - 1
+                            r = int(
+                                min(max(math.floor((yv - y0) / res), sbr * SB), min(sbr * SB + SB, H) - 1)
+                            )
                             ax = 0
-                            t_in = tbx
+                            t_in = tsx
                         else:
-                            xv = ox + dx * tby
-                            r = (br + 1) * B if sy > 0 else br * B - 1
-                            c = int(min(max(math.floor((xv - x0) / res), bc * B), min(bc * B + B, W) - 1))
+                            xv = ox + dx * tsy
+                            r = (sbr + 1) * SB if sy > 0 else sbr * SB - 1
+                            c = int(
+                                min(max(math.floor((xv - x0) / res), sbc * SB), min(sbc * SB + SB, W) - 1)
+                            )
                             ax = 1
-                            t_in = tby
+                            t_in = tsy
                         continue
-                    known_b = br * nbc + bc
-                # level 3: the fine cell
-                h = np.float64(heights[r, c])
-                z_in = oz + dz * t_in
-                if z_in <= h:
-                    t_all[k] = t_in
-                    face[k] = FACE_XWALL if ax == 0 else (FACE_YWALL if ax == 1 else FACE_TOP)
-                    r_all[k] = r
-                    c_all[k] = c
-                    break
-                tnx = (x0 + (c + px) * res - ox) * ivx if dx != 0 else np.inf
-                tny = (y0 + (r + py) * res - oy) * ivy if dy != 0 else np.inf
-                t_o = min(min(tnx, tny), te)
-                z_out = oz + dz * t_o
-                if z_out <= h:
-                    t_all[k] = (h - oz) / dz
-                    face[k] = FACE_TOP
-                    r_all[k] = r
-                    c_all[k] = c
-                    break
-                if t_o >= te:
-                    break
-                if tnx <= tny:
-                    c += sx
-                    ax = 0
-                    t_in = tnx
-                else:
-                    r += sy
-                    ax = 1
-                    t_in = tny
-        return t_all, r_all, c_all, face
+                    known_sb = sbr * nsc + sbc
+                # level 2: blocks of B x B cells
+                tbx = (x0 + ((bc + px) * B) * res - ox) * ivx if dx != 0 else np.inf
+                tby = (y0 + ((br + py) * B) * res - oy) * ivy if dy != 0 else np.inf
+                tb = min(min(tbx, tby), te)
+                if oz + dz * (tb if dz < 0 else t_in) > bmax[br, bc]:
+                    if tb >= te:
+                        break
+                    if tbx <= tby:
+                        yv = oy + dy * tbx
+                        c = (bc + 1) * B if sx > 0 else bc * B - 1
+                        r = int(min(max(math.floor((yv - y0) / res), br * B), min(br * B + B, H) - 1))
+                        ax = 0
+                        t_in = tbx
+                    else:
+                        xv = ox + dx * tby
+                        r = (br + 1) * B if sy > 0 else br * B - 1
+                        c = int(min(max(math.floor((xv - x0) / res), bc * B), min(bc * B + B, W) - 1))
+                        ax = 1
+                        t_in = tby
+                    continue
+                known_b = br * nbc + bc
+            # level 3: the fine cell
+            h = np.float64(heights[r, c])
+            z_in = oz + dz * t_in
+            if z_in <= h:
+                t_all[k] = t_in
+                face[k] = FACE_XWALL if ax == 0 else (FACE_YWALL if ax == 1 else FACE_TOP)
+                r_all[k] = r
+                c_all[k] = c
+                break
+            tnx = (x0 + (c + px) * res - ox) * ivx if dx != 0 else np.inf
+            tny = (y0 + (r + py) * res - oy) * ivy if dy != 0 else np.inf
+            t_o = min(min(tnx, tny), te)
+            z_out = oz + dz * t_o
+            if z_out <= h:
+                t_all[k] = (h - oz) / dz
+                face[k] = FACE_TOP
+                r_all[k] = r
+                c_all[k] = c
+                break
+            if t_o >= te:
+                break
+            if tnx <= tny:
+                c += sx
+                ax = 0
+                t_in = tnx
+            else:
+                r += sy
+                ax = 1
+                t_in = tny
+    return t_all, r_all, c_all, face
 
 
-def _cast_numba(o: np.ndarray, d: np.ndarray, scene: tuple, smax: np.ndarray):
+def _cast_rays(o: np.ndarray, d: np.ndarray, scene: tuple, smax: np.ndarray):
+    """Enter the map box (vectorised), walk every ray (compiled), finish the misses (vectorised)."""
     heights, bmax, x0, y0, res, zmax, ceil, B = scene
     H, W = heights.shape
     t_enter, t_exit, axis0, invdx, invdy = _setup(o, d, H, W, x0, y0, res, zmax)
-    t, r, c, face = _cast_numba_kernel(
+    t, r, c, face = _cast_kernel(
         float(o[0]),
         float(o[1]),
         float(o[2]),
@@ -424,7 +300,10 @@ def cast(
     backend: str = "auto",
 ):
     """Cast one ray per pixel. Returns ``(t, r, c, face, d)``: z-depth (float64, inf = sky), hit cell,
-    hit kind (``FACE_*``) as flat ``(H*W,)`` arrays, and the ray directions ``(H*W, 3)``."""
+    hit kind (``FACE_*``) as flat ``(H*W,)`` arrays, and the ray directions ``(H*W, 3)``.
+
+    ``backend`` is kept for callers: ``"auto"`` or ``"numba"`` (the same compiled walk), else ValueError.
+    """
     intrinsics = camera_intrinsics(width, height) if intrinsics is None else intrinsics
     T = np.asarray(world_T_camera, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
@@ -432,22 +311,18 @@ def cast(
     d = ray_directions(T, intrinsics, width, height)
     o = T[:3, 3].copy()
     scene = _scene_args(city)
-    backend = resolve_backend(backend)
-    if backend == "numba":
-        t, r, c, face = _cast_numba(o, d, scene, city.super_max)
-    else:
-        t, r, c, face = _cast_numpy(o, d, scene)
+    _check_backend(backend)
+    t, r, c, face = _cast_rays(o, d, scene, city.super_max)
     return t, r, c, face, d
 
 
-def resolve_backend(backend: str) -> str:
-    if backend == "auto":
-        return "numba" if HAVE_NUMBA else "numpy"
-    if backend not in ("numpy", "numba"):
-        raise ValueError(f"backend must be 'auto', 'numpy' or 'numba', got {backend!r}")
-    if backend == "numba" and not HAVE_NUMBA:
-        raise RuntimeError("backend 'numba' asked for but numba does not import")
-    return backend
+BACKENDS = ("auto", "numba")
+"""Accepted ``backend`` arguments: both mean the compiled (numba) renderer, the only one."""
+
+
+def _check_backend(backend: str) -> None:
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS} (numba is a dependency), got {backend!r}")
 
 
 def render(
@@ -465,7 +340,7 @@ def render(
         world_T_camera: float (4, 4) camera-to-world pose (OpenCV axes).
         intrinsics: ``(fx, fy, cx, cy)`` in pixels; default :func:`camera_intrinsics` (90 deg horizontal FOV).
         width, height: image size in pixels.
-        backend: ``"auto"``, ``"numpy"`` or ``"numba"``.
+        backend: ``"auto"`` or ``"numba"`` (the same compiled renderer; anything else is a ValueError).
         fog_m: fog distance (metres); default 900 m outdoors, 200 m indoors.
 
     Returns:
@@ -477,26 +352,13 @@ def render(
     )
     t, r, c, face, d = cast(city, world_T_camera, intrinsics, width, height, backend)
     o = np.asarray(world_T_camera, dtype=np.float64)[:3, 3]
-    if resolve_backend(backend) == "numba":
-        rgb = shade_numba(city, o, d, t, r, c, face, fog_m)
-    else:
-        rgb = shade(city, o, d, t, r, c, face, fog_m)
+    rgb = shade(city, o, d, t, r, c, face, fog_m)
     return rgb.reshape(height, width, 3), t.astype(np.float32).reshape(height, width)
 
 
 # =====================================================================================================
 # Shading
 # =====================================================================================================
-
-
-def _hash(ix: np.ndarray, iy: np.ndarray, salt: int = 0) -> np.ndarray:
-    """Deterministic per-integer-cell noise in [0, 1)."""
-    h = (ix.astype(np.int64) * 73856093) ^ (iy.astype(np.int64) * 19349663) ^ (salt * 83492791)
-    h = (h & 0xFFFFFFFF).astype(np.uint64)
-    h ^= h >> np.uint64(13)
-    h = (h * np.uint64(0x5BD1E995)) & np.uint64(0xFFFFFFFF)
-    h ^= h >> np.uint64(15)
-    return (h & np.uint64(0xFFFFFF)).astype(np.float64) / float(1 << 24)
 
 
 _SEM_RGB = np.zeros((16, 3))
@@ -525,164 +387,6 @@ _WIN = np.array(
 )
 _SKY_ZENITH = np.array([105.0, 148.0, 210.0])
 _SKY_HORIZON = np.array([200.0, 214.0, 228.0])
-
-
-def shade(city: C.City, o, d, t, r, c, face, fog_m: float | None = None) -> np.ndarray:
-    """Colour every ray from its hit: uint8 ``(N, 3)``."""
-    n = d.shape[0]
-    dn = d / np.linalg.norm(d, axis=1, keepdims=True)
-    out = np.zeros((n, 3))
-    # sky
-    el = np.clip(dn[:, 2], 0.0, 1.0)[:, None]
-    sky = _SKY_HORIZON * (1 - el) ** 2 + _SKY_ZENITH * (1 - (1 - el) ** 2)
-    is_sky = face == FACE_SKY
-    out[is_sky] = sky[is_sky]
-    hit = ~is_sky
-    if not hit.any():
-        return np.clip(out, 0, 255).astype(np.uint8)
-    hi = np.nonzero(hit)[0]
-    th = t[hi]
-    P = o[None, :] + d[hi] * th[:, None]
-    fh = face[hi]
-    rr, cc = r[hi].astype(np.int64), c[hi].astype(np.int64)
-    in_grid = (fh == FACE_TOP) | (fh == FACE_XWALL) | (fh == FACE_YWALL)
-    sem = np.where(in_grid, city.semantic[rr, cc], C.GROUND).astype(np.int64)
-    inst = np.where(in_grid, city.instance[rr, cc], 0).astype(np.int64)
-    wall = (fh == FACE_XWALL) | (fh == FACE_YWALL)
-    # normals
-    nrm = np.zeros((hi.size, 3))
-    nrm[:, 2] = 1.0
-    xw, yw = fh == FACE_XWALL, fh == FACE_YWALL
-    nrm[xw] = np.stack([-np.sign(d[hi][xw, 0]), np.zeros(xw.sum()), np.zeros(xw.sum())], axis=1)
-    nrm[yw] = np.stack([np.zeros(yw.sum()), -np.sign(d[hi][yw, 1]), np.zeros(yw.sum())], axis=1)
-    nrm[fh == FACE_CEILING] = (0.0, 0.0, -1.0)
-    # base colours
-    base = _SEM_RGB[sem].copy()
-    is_bld = (inst > 0) & ((sem == C.BUILDING) | (sem == C.FURNITURE) | (sem == C.WALL))
-    base[is_bld] = city.colors[inst[is_bld]].astype(np.float64)
-    res = city.res
-    gx, gy = np.floor(P[:, 0] / res), np.floor(P[:, 1] / res)
-    gz = np.floor(P[:, 2] / res)
-    # along-face coordinate for walls
-    s_face = np.where(xw, P[:, 1], P[:, 0])
-    noise_cell = np.where(wall, _hash(np.floor(s_face / res), gz, 7), _hash(gx, gy, 1))
-    amp = _SEM_NOISE[sem]
-    base *= (1.0 - amp / 2 + amp * noise_cell)[:, None]
-    # large-scale ground variation (patches of 4 m) to give the ground trackable texture
-    top = fh == FACE_TOP
-    patch = _hash(np.floor(P[:, 0] / 4.0), np.floor(P[:, 1] / 4.0), 3)
-    g_like = top & np.isin(sem, (C.GROUND, C.PARK, C.HILL, C.ROAD, C.PLAZA))
-    base[g_like] *= (0.88 + 0.24 * patch[g_like])[:, None]
-    # sidewalk tiles
-    sw = top & (sem == C.SIDEWALK)
-    joint = (np.mod(P[:, 0], 1.5) < 0.12) | (np.mod(P[:, 1], 1.5) < 0.12)
-    base[sw & joint] *= 0.78
-    # roofs: darker, greyer than the facade
-    roof = top & is_bld & (sem == C.BUILDING)
-    base[roof] = 0.55 * base[roof] + 0.45 * np.array([120.0, 118.0, 112.0]) * (
-        0.8 + 0.4 * noise_cell[roof, None]
-    )
-    # facades with windows
-    fac = wall & (sem == C.BUILDING) & (inst > 0)
-    if fac.any():
-        mat = city.material[inst[fac]].astype(np.int64)
-        fl, sp, wx, wz = _WIN[mat].T
-        z = P[fac, 2]
-        s = s_face[fac]
-        iz, ixw = np.floor(z / fl), np.floor(s / sp)
-        u, v = s / sp - ixw, z / fl - iz
-        win = (np.abs(u - 0.5) < wx / 2) & (np.abs(v - 0.55) < wz / 2) & (iz >= 1)
-        wn = _hash(ixw + 31 * inst[fac], iz, 11)
-        glass = np.array([38.0, 52.0, 68.0])[None, :] * (0.7 + 0.9 * wn[:, None])
-        lit = wn > 0.93
-        glass[lit] = np.array([235.0, 220.0, 160.0])
-        b = base[fac]
-        b[win] = glass[win]
-        band = (np.abs(v - 0.02) < 0.04) & ~win  # floor slab lines
-        b[band] *= 0.82
-        shop = (iz == 0) & (np.abs(u - 0.5) < 0.42) & (v > 0.1) & (v < 0.8)
-        b[shop] = np.array([60.0, 62.0, 66.0]) * (0.8 + 0.4 * wn[shop, None])
-        base[fac] = b
-    # indoor walls: skirting, a dado stripe and framed pictures
-    iw = wall & (sem == C.WALL)
-    if iw.any():
-        z = P[iw, 2]
-        s = s_face[iw]
-        b = base[iw]
-        b[z < 0.12] *= 0.45
-        b[np.abs(z - 0.95) < 0.04] *= 0.7
-        k = np.floor(s / 1.7)
-        pic = (_hash(k, np.zeros_like(k), 5) < 0.45) & (np.mod(s, 1.7) > 0.35) & (np.mod(s, 1.7) < 1.35)
-        pic &= (z > 1.25) & (z < 1.95)
-        col = np.stack([_hash(k, k, 21), _hash(k, k, 22), _hash(k, k, 23)], axis=1) * 200 + 30
-        stripes = (np.floor(np.mod(s, 1.7) * 6 + z * 4) % 2) == 0
-        b[pic] = col[pic] * np.where(stripes[pic], 1.0, 0.6)[:, None]
-        base[iw] = b
-    fw = sem == C.FURNITURE
-    if fw.any():
-        edge = (np.mod(P[:, 0], 0.5) < 0.03) | (np.mod(P[:, 1], 0.5) < 0.03) | (np.mod(P[:, 2], 0.3) < 0.03)
-        base[fw & edge] *= 0.6
-    fl_ = top & (sem == C.FLOOR)
-    if fl_.any():
-        plank = np.floor(P[:, 0] / 0.2)
-        base[fl_] *= (0.85 + 0.3 * _hash(plank, np.floor(P[:, 1] / 1.2 + 0.5 * plank), 9))[fl_, None]
-        tiles = np.mod(P[:, 0], 0.2) < 0.015
-        base[fl_ & tiles] *= 0.7
-    # outside the map: fields
-    outs = fh == FACE_OUTSIDE
-    base[outs] = (
-        np.array([110.0, 125.0, 80.0])
-        * (0.8 + 0.4 * _hash(np.floor(P[outs, 0] / 6), np.floor(P[outs, 1] / 6), 4))[:, None]
-    )
-    ceil = fh == FACE_CEILING
-    if ceil.any():
-        panel = (np.mod(P[:, 0], 1.2) < 0.05) | (np.mod(P[:, 1], 1.2) < 0.05)
-        lamp = (np.abs(np.mod(P[:, 0], 2.4) - 1.2) < 0.3) & (np.abs(np.mod(P[:, 1], 2.4) - 1.2) < 0.3)
-        base[ceil] = 232.0
-        base[ceil & panel] = 190.0
-        base[ceil & lamp] = 255.0
-    # water: mix in sky by view angle
-    wt = top & (sem == C.WATER)
-    if wt.any():
-        fres = (1.0 - np.abs(dn[hi][wt, 2])) ** 3
-        base[wt] = base[wt] * (1 - fres[:, None]) + _SKY_HORIZON * fres[:, None]
-    # lighting
-    if city.indoor:
-        L = np.array([0.3, 0.5, 0.81])
-        L /= np.linalg.norm(L)
-        lam = np.abs(nrm @ L)
-        light = 0.62 + 0.38 * lam
-        light = light * np.where(wall, 0.75 + 0.25 * np.clip(P[:, 2] / 1.0, 0, 1), 1.0)
-    else:
-        dc, dr, elev = city.sun
-        L = np.array([dc * np.cos(elev), dr * np.cos(elev), np.hypot(dc, dr) * np.sin(elev)])
-        L /= np.linalg.norm(L)
-        lam = np.clip(nrm @ L, 0.0, 1.0)
-        # cast shadows: the lit test uses the cell in front of a wall (the one the ray came from)
-        sh = city.shadow_height
-        Hh, Ww = sh.shape
-        sxv = np.where(d[hi, 0] > 0, 1, -1)
-        syv = np.where(d[hi, 1] > 0, 1, -1)
-        rq = np.where(yw, rr - syv, rr)
-        cq = np.where(xw, cc - sxv, cc)
-        okq = in_grid & (rq >= 0) & (rq < Hh) & (cq >= 0) & (cq < Ww)
-        shadow = np.zeros(hi.size, dtype=bool)
-        shadow[okq] = P[okq, 2] < sh[rq[okq], cq[okq]] - 0.05
-        light = 0.42 + 0.7 * lam * ~shadow
-        light = light * np.where(wall, 0.78 + 0.22 * np.clip(P[:, 2] / 4.0, 0, 1), 1.0)  # ground occlusion
-    col = base * light[:, None]
-    # fog
-    if fog_m is None:
-        fog_m = INDOOR_FOG_M if city.indoor else OUTDOOR_FOG_M
-    dist = th * np.linalg.norm(d[hi], axis=1)
-    f = 1.0 - np.exp(-dist / fog_m)
-    col = col * (1 - f[:, None]) + _SKY_HORIZON * f[:, None]
-    out[hi] = col
-    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
-
-
-# --- the same shading, per pixel, compiled (used by the numba backend) --------------------------------
-
 _GLASS_RGB = np.array([38.0, 52.0, 68.0])
 _LIT_RGB = np.array([235.0, 220.0, 160.0])
 _SHOP_RGB = np.array([60.0, 62.0, 66.0])
@@ -691,6 +395,7 @@ _FIELD_RGB = np.array([110.0, 125.0, 80.0])
 
 
 def _light_dir(city: C.City) -> np.ndarray:
+    """Unit vector towards the light: the sun outdoors, a fixed diffuse direction indoors."""
     if city.indoor:
         L = np.array([0.3, 0.5, 0.81])
     else:
@@ -699,184 +404,185 @@ def _light_dir(city: C.City) -> np.ndarray:
     return L / np.linalg.norm(L)
 
 
-if HAVE_NUMBA:
+@numba.njit(cache=True, inline="always")
+def _hash1(ix, iy, salt):
+    """Deterministic per-integer-cell noise in [0, 1)."""
+    h = (np.int64(ix) * 73856093) ^ (np.int64(iy) * 19349663) ^ (salt * 83492791)
+    h = h & 0xFFFFFFFF
+    h ^= h >> 13
+    h = (h * 0x5BD1E995) & 0xFFFFFFFF
+    h ^= h >> 15
+    return np.float64(h & 0xFFFFFF) / 16777216.0
 
-    @numba.njit(cache=True, inline="always")
-    def _hash1(ix, iy, salt):
-        h = (np.int64(ix) * 73856093) ^ (np.int64(iy) * 19349663) ^ (salt * 83492791)
-        h = h & 0xFFFFFFFF
-        h ^= h >> 13
-        h = (h * 0x5BD1E995) & 0xFFFFFFFF
-        h ^= h >> 15
-        return np.float64(h & 0xFFFFFF) / 16777216.0
 
-    @numba.njit(parallel=False, cache=True)
-    def _shade_numba_kernel(
-        o,
-        d,
-        t,
-        r,
-        c,
-        face,
-        semantic,
-        instance,
-        colors,
-        material,
-        sh,
-        sem_rgb,
-        sem_noise,
-        win_tab,
-        L,
-        indoor,
-        fog_m,
-        res,
-        sky_h,
-        sky_z,
-        glass_rgb,
-        lit_rgb,
-        shop_rgb,
-        roof_rgb,
-        field_rgb,
-    ):
-        n = d.shape[0]
-        out = np.zeros((n, 3), dtype=np.uint8)
-        Hh, Ww = sh.shape
-        base = np.zeros(3)
-        for k in range(n):
-            dx, dy, dz = d[k, 0], d[k, 1], d[k, 2]
-            dnorm = math.sqrt(dx * dx + dy * dy + dz * dz)
-            fk = face[k]
-            if fk == FACE_SKY:
-                el = min(max(dz / dnorm, 0.0), 1.0)
-                a = (1 - el) ** 2
-                for j in range(3):
-                    v = sky_h[j] * a + sky_z[j] * (1 - a)
-                    out[k, j] = np.uint8(min(max(np.rint(v), 0.0), 255.0))
-                continue
-            tk = t[k]
-            px, py, pz = o[0] + dx * tk, o[1] + dy * tk, o[2] + dz * tk
-            rr, cc = np.int64(r[k]), np.int64(c[k])
-            in_grid = fk == FACE_TOP or fk == FACE_XWALL or fk == FACE_YWALL
-            sem = np.int64(semantic[rr, cc]) if in_grid else np.int64(C.GROUND)
-            inst = np.int64(instance[rr, cc]) if in_grid else np.int64(0)
-            wall = fk == FACE_XWALL or fk == FACE_YWALL
-            top = fk == FACE_TOP
-            nx, ny, nz = 0.0, 0.0, 1.0
-            if fk == FACE_XWALL:
-                nx, nz = (-1.0 if dx > 0 else (1.0 if dx < 0 else 0.0)), 0.0
-            elif fk == FACE_YWALL:
-                ny, nz = (-1.0 if dy > 0 else (1.0 if dy < 0 else 0.0)), 0.0
-            elif fk == FACE_CEILING:
-                nz = -1.0
-            is_bld = inst > 0 and (sem == C.BUILDING or sem == C.FURNITURE or sem == C.WALL)
+@numba.njit(parallel=False, cache=True)
+def _shade_kernel(
+    o,
+    d,
+    t,
+    r,
+    c,
+    face,
+    semantic,
+    instance,
+    colors,
+    material,
+    sh,
+    sem_rgb,
+    sem_noise,
+    win_tab,
+    L,
+    indoor,
+    fog_m,
+    res,
+    sky_h,
+    sky_z,
+    glass_rgb,
+    lit_rgb,
+    shop_rgb,
+    roof_rgb,
+    field_rgb,
+):
+    """Per-pixel shading of :func:`shade`; the colour tables and the city's layers are arguments."""
+    n = d.shape[0]
+    out = np.zeros((n, 3), dtype=np.uint8)
+    Hh, Ww = sh.shape
+    base = np.zeros(3)
+    for k in range(n):
+        dx, dy, dz = d[k, 0], d[k, 1], d[k, 2]
+        dnorm = math.sqrt(dx * dx + dy * dy + dz * dz)
+        fk = face[k]
+        if fk == FACE_SKY:
+            el = min(max(dz / dnorm, 0.0), 1.0)
+            a = (1 - el) ** 2
             for j in range(3):
-                base[j] = colors[inst, j] if is_bld else sem_rgb[sem, j]
-            s_face = py if fk == FACE_XWALL else px
-            if wall:
-                noise_cell = _hash1(math.floor(s_face / res), math.floor(pz / res), 7)
-            else:
-                noise_cell = _hash1(math.floor(px / res), math.floor(py / res), 1)
-            amp = sem_noise[sem]
-            f = 1.0 - amp / 2 + amp * noise_cell
+                v = sky_h[j] * a + sky_z[j] * (1 - a)
+                out[k, j] = np.uint8(min(max(np.rint(v), 0.0), 255.0))
+            continue
+        tk = t[k]
+        px, py, pz = o[0] + dx * tk, o[1] + dy * tk, o[2] + dz * tk
+        rr, cc = np.int64(r[k]), np.int64(c[k])
+        in_grid = fk == FACE_TOP or fk == FACE_XWALL or fk == FACE_YWALL
+        sem = np.int64(semantic[rr, cc]) if in_grid else np.int64(C.GROUND)
+        inst = np.int64(instance[rr, cc]) if in_grid else np.int64(0)
+        wall = fk == FACE_XWALL or fk == FACE_YWALL
+        top = fk == FACE_TOP
+        nx, ny, nz = 0.0, 0.0, 1.0
+        if fk == FACE_XWALL:
+            nx, nz = (-1.0 if dx > 0 else (1.0 if dx < 0 else 0.0)), 0.0
+        elif fk == FACE_YWALL:
+            ny, nz = (-1.0 if dy > 0 else (1.0 if dy < 0 else 0.0)), 0.0
+        elif fk == FACE_CEILING:
+            nz = -1.0
+        is_bld = inst > 0 and (sem == C.BUILDING or sem == C.FURNITURE or sem == C.WALL)
+        for j in range(3):
+            base[j] = colors[inst, j] if is_bld else sem_rgb[sem, j]
+        s_face = py if fk == FACE_XWALL else px
+        if wall:
+            noise_cell = _hash1(math.floor(s_face / res), math.floor(pz / res), 7)
+        else:
+            noise_cell = _hash1(math.floor(px / res), math.floor(py / res), 1)
+        amp = sem_noise[sem]
+        f = 1.0 - amp / 2 + amp * noise_cell
+        for j in range(3):
+            base[j] *= f
+        if top and (sem == C.GROUND or sem == C.PARK or sem == C.HILL or sem == C.ROAD or sem == C.PLAZA):
+            f = 0.88 + 0.24 * _hash1(math.floor(px / 4.0), math.floor(py / 4.0), 3)
             for j in range(3):
                 base[j] *= f
-            if top and (sem == C.GROUND or sem == C.PARK or sem == C.HILL or sem == C.ROAD or sem == C.PLAZA):
-                f = 0.88 + 0.24 * _hash1(math.floor(px / 4.0), math.floor(py / 4.0), 3)
-                for j in range(3):
-                    base[j] *= f
-            if top and sem == C.SIDEWALK and (np.mod(px, 1.5) < 0.12 or np.mod(py, 1.5) < 0.12):
-                for j in range(3):
-                    base[j] *= 0.78
-            if top and is_bld and sem == C.BUILDING:
-                for j in range(3):
-                    base[j] = 0.55 * base[j] + 0.45 * roof_rgb[j] * (0.8 + 0.4 * noise_cell)
-            if wall and sem == C.BUILDING and inst > 0:
-                m = np.int64(material[inst])
-                fl, sp, wx, wz = win_tab[m, 0], win_tab[m, 1], win_tab[m, 2], win_tab[m, 3]
-                iz, ixw = math.floor(pz / fl), math.floor(s_face / sp)
-                u, v = s_face / sp - ixw, pz / fl - iz
-                win = abs(u - 0.5) < wx / 2 and abs(v - 0.55) < wz / 2 and iz >= 1
-                wn = _hash1(ixw + 31 * inst, iz, 11)
-                if win:
-                    for j in range(3):
-                        base[j] = lit_rgb[j] if wn > 0.93 else glass_rgb[j] * (0.7 + 0.9 * wn)
-                if abs(v - 0.02) < 0.04 and not win:
-                    for j in range(3):
-                        base[j] *= 0.82
-                if iz == 0 and abs(u - 0.5) < 0.42 and v > 0.1 and v < 0.8:
-                    for j in range(3):
-                        base[j] = shop_rgb[j] * (0.8 + 0.4 * wn)
-            if wall and sem == C.WALL:
-                if pz < 0.12:
-                    for j in range(3):
-                        base[j] *= 0.45
-                if abs(pz - 0.95) < 0.04:
-                    for j in range(3):
-                        base[j] *= 0.7
-                kk = math.floor(s_face / 1.7)
-                ms = np.mod(s_face, 1.7)
-                if _hash1(kk, 0.0, 5) < 0.45 and ms > 0.35 and ms < 1.35 and pz > 1.25 and pz < 1.95:
-                    stripe = 1.0 if (math.floor(ms * 6 + pz * 4) % 2) == 0 else 0.6
-                    for j in range(3):
-                        base[j] = (_hash1(kk, kk, 21 + j) * 200 + 30) * stripe
-            if sem == C.FURNITURE and (
-                np.mod(px, 0.5) < 0.03 or np.mod(py, 0.5) < 0.03 or np.mod(pz, 0.3) < 0.03
-            ):
-                for j in range(3):
-                    base[j] *= 0.6
-            if top and sem == C.FLOOR:
-                plank = math.floor(px / 0.2)
-                f = 0.85 + 0.3 * _hash1(plank, math.floor(py / 1.2 + 0.5 * plank), 9)
-                if np.mod(px, 0.2) < 0.015:
-                    f2 = 0.7
-                else:
-                    f2 = 1.0
-                for j in range(3):
-                    base[j] = base[j] * f * f2
-            if fk == FACE_OUTSIDE:
-                f = 0.8 + 0.4 * _hash1(math.floor(px / 6), math.floor(py / 6), 4)
-                for j in range(3):
-                    base[j] = field_rgb[j] * f
-            if fk == FACE_CEILING:
-                v = 232.0
-                if np.mod(px, 1.2) < 0.05 or np.mod(py, 1.2) < 0.05:
-                    v = 190.0
-                if abs(np.mod(px, 2.4) - 1.2) < 0.3 and abs(np.mod(py, 2.4) - 1.2) < 0.3:
-                    v = 255.0
-                for j in range(3):
-                    base[j] = v
-            if top and sem == C.WATER:
-                fres = (1.0 - abs(dz / dnorm)) ** 3
-                for j in range(3):
-                    base[j] = base[j] * (1 - fres) + sky_h[j] * fres
-            nl = nx * L[0] + ny * L[1] + nz * L[2]
-            if indoor:
-                light = 0.62 + 0.38 * abs(nl)
-                if wall:
-                    light = light * (0.75 + 0.25 * min(max(pz / 1.0, 0.0), 1.0))
-            else:
-                lam = min(max(nl, 0.0), 1.0)
-                rq = rr - (1 if dy > 0 else -1) if fk == FACE_YWALL else rr
-                cq = cc - (1 if dx > 0 else -1) if fk == FACE_XWALL else cc
-                shadow = False
-                if in_grid and rq >= 0 and rq < Hh and cq >= 0 and cq < Ww:
-                    shadow = pz < sh[rq, cq] - 0.05
-                light = 0.42 + 0.7 * lam * (0.0 if shadow else 1.0)
-                if wall:
-                    light = light * (0.78 + 0.22 * min(max(pz / 4.0, 0.0), 1.0))
-            dist = tk * dnorm
-            fg = 1.0 - math.exp(-dist / fog_m)
+        if top and sem == C.SIDEWALK and (np.mod(px, 1.5) < 0.12 or np.mod(py, 1.5) < 0.12):
             for j in range(3):
-                v = base[j] * light * (1 - fg) + sky_h[j] * fg
-                out[k, j] = np.uint8(min(max(np.rint(v), 0.0), 255.0))
-        return out
+                base[j] *= 0.78
+        if top and is_bld and sem == C.BUILDING:
+            for j in range(3):
+                base[j] = 0.55 * base[j] + 0.45 * roof_rgb[j] * (0.8 + 0.4 * noise_cell)
+        if wall and sem == C.BUILDING and inst > 0:
+            m = np.int64(material[inst])
+            fl, sp, wx, wz = win_tab[m, 0], win_tab[m, 1], win_tab[m, 2], win_tab[m, 3]
+            iz, ixw = math.floor(pz / fl), math.floor(s_face / sp)
+            u, v = s_face / sp - ixw, pz / fl - iz
+            win = abs(u - 0.5) < wx / 2 and abs(v - 0.55) < wz / 2 and iz >= 1
+            wn = _hash1(ixw + 31 * inst, iz, 11)
+            if win:
+                for j in range(3):
+                    base[j] = lit_rgb[j] if wn > 0.93 else glass_rgb[j] * (0.7 + 0.9 * wn)
+            if abs(v - 0.02) < 0.04 and not win:
+                for j in range(3):
+                    base[j] *= 0.82
+            if iz == 0 and abs(u - 0.5) < 0.42 and v > 0.1 and v < 0.8:
+                for j in range(3):
+                    base[j] = shop_rgb[j] * (0.8 + 0.4 * wn)
+        if wall and sem == C.WALL:
+            if pz < 0.12:
+                for j in range(3):
+                    base[j] *= 0.45
+            if abs(pz - 0.95) < 0.04:
+                for j in range(3):
+                    base[j] *= 0.7
+            kk = math.floor(s_face / 1.7)
+            ms = np.mod(s_face, 1.7)
+            if _hash1(kk, 0.0, 5) < 0.45 and ms > 0.35 and ms < 1.35 and pz > 1.25 and pz < 1.95:
+                stripe = 1.0 if (math.floor(ms * 6 + pz * 4) % 2) == 0 else 0.6
+                for j in range(3):
+                    base[j] = (_hash1(kk, kk, 21 + j) * 200 + 30) * stripe
+        if sem == C.FURNITURE and (
+            np.mod(px, 0.5) < 0.03 or np.mod(py, 0.5) < 0.03 or np.mod(pz, 0.3) < 0.03
+        ):
+            for j in range(3):
+                base[j] *= 0.6
+        if top and sem == C.FLOOR:
+            plank = math.floor(px / 0.2)
+            f = 0.85 + 0.3 * _hash1(plank, math.floor(py / 1.2 + 0.5 * plank), 9)
+            if np.mod(px, 0.2) < 0.015:
+                f2 = 0.7
+            else:
+                f2 = 1.0
+            for j in range(3):
+                base[j] = base[j] * f * f2
+        if fk == FACE_OUTSIDE:
+            f = 0.8 + 0.4 * _hash1(math.floor(px / 6), math.floor(py / 6), 4)
+            for j in range(3):
+                base[j] = field_rgb[j] * f
+        if fk == FACE_CEILING:
+            v = 232.0
+            if np.mod(px, 1.2) < 0.05 or np.mod(py, 1.2) < 0.05:
+                v = 190.0
+            if abs(np.mod(px, 2.4) - 1.2) < 0.3 and abs(np.mod(py, 2.4) - 1.2) < 0.3:
+                v = 255.0
+            for j in range(3):
+                base[j] = v
+        if top and sem == C.WATER:
+            fres = (1.0 - abs(dz / dnorm)) ** 3
+            for j in range(3):
+                base[j] = base[j] * (1 - fres) + sky_h[j] * fres
+        nl = nx * L[0] + ny * L[1] + nz * L[2]
+        if indoor:
+            light = 0.62 + 0.38 * abs(nl)
+            if wall:
+                light = light * (0.75 + 0.25 * min(max(pz / 1.0, 0.0), 1.0))
+        else:
+            lam = min(max(nl, 0.0), 1.0)
+            rq = rr - (1 if dy > 0 else -1) if fk == FACE_YWALL else rr
+            cq = cc - (1 if dx > 0 else -1) if fk == FACE_XWALL else cc
+            shadow = False
+            if in_grid and rq >= 0 and rq < Hh and cq >= 0 and cq < Ww:
+                shadow = pz < sh[rq, cq] - 0.05
+            light = 0.42 + 0.7 * lam * (0.0 if shadow else 1.0)
+            if wall:
+                light = light * (0.78 + 0.22 * min(max(pz / 4.0, 0.0), 1.0))
+        dist = tk * dnorm
+        fg = 1.0 - math.exp(-dist / fog_m)
+        for j in range(3):
+            v = base[j] * light * (1 - fg) + sky_h[j] * fg
+            out[k, j] = np.uint8(min(max(np.rint(v), 0.0), 255.0))
+    return out
 
 
-def shade_numba(city: C.City, o, d, t, r, c, face, fog_m: float | None = None) -> np.ndarray:
-    """:func:`shade` compiled per pixel with numba (same formulas): uint8 ``(N, 3)``."""
+def shade(city: C.City, o, d, t, r, c, face, fog_m: float | None = None) -> np.ndarray:
+    """Colour every ray from its hit (:func:`cast`'s outputs), compiled per pixel: uint8 ``(N, 3)``."""
     if fog_m is None:
         fog_m = INDOOR_FOG_M if city.indoor else OUTDOOR_FOG_M
-    return _shade_numba_kernel(
+    return _shade_kernel(
         np.asarray(o, np.float64),
         np.ascontiguousarray(d),
         t,

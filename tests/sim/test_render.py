@@ -23,7 +23,6 @@ def _analytic_depth(o, d, box):
     return np.minimum(t_box, t_g)
 
 
-@pytest.mark.parametrize("backend", ["numpy", "numba"])
 @pytest.mark.parametrize(
     "eye,yaw,pitch",
     [
@@ -33,12 +32,12 @@ def _analytic_depth(o, d, box):
         ((45.0, 50.0, 30.0), 0.0, 1.5),
     ],
 )
-def test_depth_exact_on_a_box(backend, eye, yaw, pitch):
+def test_depth_exact_on_a_box(eye, yaw, pitch):
     box = BOX
     city = box_city(100.0, 100.0, [box])
     T = R.camera_pose(*eye, yaw, pitch)
     K = R.camera_intrinsics(64, 48, 80.0)
-    rgb, depth = R.render(city, T, K, 64, 48, backend=backend)
+    rgb, depth = R.render(city, T, K, 64, 48)
     d = R.ray_directions(T, K, 64, 48)
     want = _analytic_depth(T[:3, 3], d, box).reshape(48, 64)
     assert rgb.shape == (48, 64, 3) and rgb.dtype == np.uint8 and depth.dtype == np.float32
@@ -77,18 +76,60 @@ def test_sky_is_inf_and_camera_pose_convention():
     np.testing.assert_allclose(Tp[:3, 1], [0, 0, -1], atol=1e-12)
 
 
-@pytest.mark.skipif(not R.HAVE_NUMBA, reason="numba not installed")
-def test_numpy_and_numba_agree_on_a_city(small_city):
-    K = R.camera_intrinsics(96, 96)
-    for k, (x, y) in enumerate(small_city.graph_nodes[:3]):
+@pytest.mark.parametrize("eye,yaw,pitch", [((50.0, 50.0, 20.0), 0.3, 0.5), ((5.0, 90.0, 3.0), -0.8, 0.05)])
+def test_depth_of_a_flat_ground_plane(eye, yaw, pitch):
+    """No buildings: the z-depth is ``-z0 / d_z`` (``d`` scaled to camera-z 1), inside and outside the map."""
+    city = box_city(100.0, 100.0, [])
+    T = R.camera_pose(*eye, yaw, pitch)
+    K = R.camera_intrinsics(80, 60, 90.0)
+    _, depth = R.render(city, T, K, 80, 60)
+    dz = R.ray_directions(T, K, 80, 60)[:, 2].reshape(60, 80)
+    with np.errstate(divide="ignore"):
+        want = np.where(dz < 0, -eye[2] / dz, np.inf)
+    assert np.array_equal(np.isinf(depth), np.isinf(want)) and np.isfinite(depth).any()
+    fin = np.isfinite(want)
+    np.testing.assert_allclose(depth[fin], want[fin], rtol=1e-6)
+    t, r, c, face, d = R.cast(city, T, K, 80, 60)
+    P = T[:3, 3] + d * t[:, None]
+    inside = (P[:, 0] >= 0) & (P[:, 0] < 100) & (P[:, 1] >= 0) & (P[:, 1] < 100) & np.isfinite(t)
+    assert np.all(face[inside] == R.FACE_TOP) and np.all(face[np.isfinite(t) & ~inside] == R.FACE_OUTSIDE)
+
+
+def test_city_hits_lie_on_the_height_field_and_rays_reach_them_in_free_space(small_city):
+    """Oracle for the block-skipping walk: the hit point is on its cell's column (top or side), and
+    points sampled along the ray before it are above the height field."""
+    K = R.camera_intrinsics(64, 64)
+    city, res = small_city, small_city.res
+    H, W = city.shape
+    n_hit = 0
+    for k, (x, y) in enumerate(city.graph_nodes[:3]):
         T = R.camera_pose(x, y, 15.0 + 5 * k, 0.4 + k, np.deg2rad(30))
-        a_rgb, a_d = R.render(small_city, T, K, 96, 96, backend="numpy")
-        b_rgb, b_d = R.render(small_city, T, K, 96, 96, backend="numba")
-        assert np.array_equal(np.isinf(a_d), np.isinf(b_d))
-        fin = np.isfinite(a_d)
-        np.testing.assert_allclose(a_d[fin], b_d[fin], rtol=1e-6)
-        diff = np.abs(a_rgb.astype(int) - b_rgb.astype(int))
-        assert diff.max() <= 1 or np.mean(diff > 1) < 1e-3
+        t, r, c, face, d = R.cast(city, T, K, 64, 64)
+        o = T[:3, 3]
+        grid = (face == R.FACE_TOP) | (face == R.FACE_XWALL) | (face == R.FACE_YWALL)
+        n_hit += int(grid.sum())
+        P = o + d[grid] * t[grid, None]
+        rg, cg = r[grid], c[grid]
+        assert np.all(P[:, 2] <= city.heights[rg, cg] + 1e-6)
+        assert np.all(np.abs(P[:, 0] - (cg + 0.5) * res) <= 0.5 * res + 1e-6)
+        assert np.all(np.abs(P[:, 1] - (rg + 0.5) * res) <= 0.5 * res + 1e-6)
+        top = face[grid] == R.FACE_TOP
+        np.testing.assert_allclose(P[top, 2], city.heights[rg[top], cg[top]], atol=1e-6)
+        s = np.linspace(0.0, 0.995, 200)
+        Q = o + (d[grid, None, :] * t[grid, None, None]) * s[None, :, None]  # (N, 200, 3)
+        qc, qr = np.floor(Q[..., 0] / res).astype(int), np.floor(Q[..., 1] / res).astype(int)
+        on_map = (qr >= 0) & (qr < H) & (qc >= 0) & (qc < W)
+        assert np.all(Q[..., 2][on_map] > city.heights[qr[on_map], qc[on_map]] - 1e-6)
+    assert n_hit > 3 * 64 * 64 // 2
+
+
+def test_backend_argument_names_the_one_renderer(small_city):
+    T = R.camera_pose(*small_city.graph_nodes[0], 20.0, 0.3, np.deg2rad(30))
+    a_rgb, a_d = R.render(small_city, T, width=48, height=48)
+    b_rgb, b_d = R.render(small_city, T, width=48, height=48, backend="numba")
+    assert np.array_equal(a_rgb, b_rgb) and np.array_equal(a_d, b_d)
+    with pytest.raises(ValueError):
+        R.render(small_city, T, width=48, height=48, backend="numpy")
 
 
 def test_a_street_view_looks_like_a_city(small_city):
