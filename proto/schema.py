@@ -17,7 +17,6 @@ import ast
 import dataclasses
 import inspect
 import math
-import re
 import textwrap
 from collections.abc import Mapping
 from typing import Any, ClassVar
@@ -25,13 +24,11 @@ from typing import Any, ClassVar
 import numpy as np
 
 from proto.errors import ProtoError
-from proto.keys import validate_drone_id
+from proto.keys import ID_RE, validate_drone_id
 from proto.limits import DEFAULT_LIMITS, Limits
 
 SCHEMA_VERSION = 2
 """Value of ``"v"`` in every message this code writes; the only version it reads."""
-
-_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 
 class Bad(Exception):
@@ -93,7 +90,7 @@ class Str(Spec):
             raise Bad("", "must not be empty")
         if len(v) > self.max_len:
             raise Bad("", f"longer than {self.max_len} characters")
-        if self.ident and not _ID_RE.fullmatch(v):
+        if self.ident and not ID_RE.fullmatch(v):
             raise Bad("", f"{v!r} is not a valid id (1-64 of A-Z a-z 0-9 _ . -, starting alphanumeric)")
         return v
 

@@ -45,7 +45,7 @@ from proto import Frame, HeightMap, HeightMapTile, Keypoints, MapInfo, Message, 
 from services.mapper.backends import Backend
 from services.mapper.core import DroneState, MapperCore, Moment, parse_query_params, parse_region
 from services.mapper.fusion import GridMap, Tile, pose_from_camera
-from services.mapper.persist import MapStore, load_map
+from services.mapper.persist import MapStore, load_map, load_prior_file
 from services.mapper.raycast import CameraView
 from services.runtime.bus import BaseBus, Outputs
 from services.runtime.drones import Drones
@@ -647,8 +647,6 @@ class MapperNode:
 
 def load_prior_factory(files: dict[str, Path], prior_weight: float):
     """``map_factory`` for :class:`MapperCore`: a drone's prior file (``"*"`` for every drone), read once."""
-    from services.mapper.persist import load_prior_file
-
     cache: dict[Path, GridMap] = {}
 
     def factory(drone_id: str, near: tuple[float, float]) -> GridMap | None:
