@@ -5,7 +5,8 @@ For each shard ``<split>/shard_XXXXX.npz`` it regenerates every sequence's city
 registered from the dataset's manifest, ``pipeline.dataset.register_from_manifest``), re-renders all ``F``
 frames of ``frame_poses`` at the SLAM resolution, runs :class:`services.slam.core.SlamCore` over them
 exactly as the node does (one core per sequence, frames in order), and writes the keypoints of each
-moment ``t`` (frame ``t*sub + sub - 1``) to the sidecar ``shard_XXXXX.kp.npz`` (docs/CONTRACTS.md):
+moment ``t`` (frame ``t*sub + sub - 1``) to the sidecar ``shard_XXXXX.kp.npz``
+(:func:`common.shards.write_sidecar`; keys :data:`common.shards.SIDECAR_KEYS`):
 
 ``kp_world`` float32 (S, T, N, 3), ``kp_window`` float32 (S, T, N, 3), ``kp_valid`` bool (S, T, N),
 ``kp_sigma`` float32 (S, T, N), ``kp_track`` int64 (S, T, N); plus ``kp_meta`` (a JSON string: SLAM
@@ -24,16 +25,21 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
+from common.shards import list_shards, load_shard, n_sequences, read_manifest, sidecar_path, write_sidecar
+from pipeline.dataset import register_from_manifest
 from services.slam.config import TrackerConfig
 from services.slam.core import SlamCore
+from sim import city as simcity
+from sim import render
 
 log = logging.getLogger("vgf.slam.annotate")
 
@@ -45,12 +51,9 @@ with ``--use-slam-image`` and frames that carry a 640x480 ``slam_image``."""
 RENDER_CHECK_MAX = 3.0
 """Largest mean absolute RGB difference (0-255) between the stored and the regenerated image."""
 SPLITS = ("val", "test", "train")
+"""Default annotation order of the splits (:data:`common.shards.SPLITS`): the small ones first."""
 DEFAULT_PREROLL = 16
 """Frames flown before each sequence starts (8 m at 5 m/s and 10 Hz)."""
-
-
-def sidecar_path(shard: Path) -> Path:
-    return shard.with_name(shard.name.replace(".npz", ".kp.npz"))
 
 
 def hfov_from_intrinsics(intrinsics: np.ndarray, width: int) -> float:
@@ -65,8 +68,6 @@ class _CityCache:
         self.city = None
 
     def get(self, style: str, seed: int):
-        from sim import city as simcity
-
         if self.key != (style, seed):
             self.city = simcity.generate(style, int(seed), **self.kwargs)
             self.key = (style, seed)
@@ -107,8 +108,6 @@ def annotate_sequence(
     Returns:
         dict of ``kp_*`` arrays with a leading ``T`` axis.
     """
-    from sim import render
-
     F = frame_poses.shape[0]
     sub = F // T
     if sub < 1 or sub * T != F:
@@ -149,14 +148,11 @@ def annotate_shard(
     progress=None,
     preroll: int = DEFAULT_PREROLL,
 ) -> dict:
-    """Write the sidecar of one shard (atomically). Returns a summary dict."""
-    from pipeline.dataset import register_from_manifest
-    from sim import render
-
+    """Write the sidecar of one shard (checked, atomically). Returns a summary dict."""
     shard = Path(shard)
     register_from_manifest(str(shard.parent.parent))  # external styles (GeoTIFF cities), if any
     t0 = time.perf_counter()
-    data = np.load(shard, allow_pickle=False)
+    data = load_shard(shard, ("images", "intrinsics", "frame_poses", "drone_pose", "style", "city_seed"))
     S, T = data["images"].shape[:2]
     intr224 = data["intrinsics"]
     cache = _CityCache(city_kwargs or {})
@@ -200,10 +196,7 @@ def annotate_shard(
         "seconds": time.perf_counter() - t0,
     }
     res["kp_meta"] = np.array(json.dumps(meta, default=str))
-    out = sidecar_path(shard)
-    tmp = out.with_name(out.name + ".tmp.npz")
-    np.savez_compressed(tmp, **res)
-    os.replace(tmp, out)
+    write_sidecar(shard, res, compress=True, dims={"S": S, "T": T})
     valid = res["kp_valid"]
     return {
         "shard": str(shard),
@@ -216,32 +209,24 @@ def annotate_shard(
 
 def _worker(args):
     shard, cfg_dict, size, city_kwargs, preroll = args
-    import cv2
-
     cv2.setNumThreads(1)
     return annotate_shard(Path(shard), TrackerConfig(**cfg_dict), tuple(size), city_kwargs, preroll=preroll)
 
 
 def find_shards(dataset: Path, splits=SPLITS, max_shards: dict[str, int] | None = None) -> list[Path]:
-    shards = []
+    """The shards of ``splits`` in that order (:func:`common.shards.list_shards`), capped per split."""
+    found = []
     for split in splits:
-        files = sorted(
-            p
-            for p in (dataset / split).glob("shard_*.npz")
-            if not p.name.endswith(".kp.npz") and ".tmp" not in p.name
-        )
+        files = list_shards(dataset, split)
         if max_shards and split in max_shards:
             files = files[: max_shards[split]]
-        shards += files
-    return shards
+        found += files
+    return found
 
 
 def _city_kwargs(dataset: Path) -> dict:
     """City generation parameters recorded in the manifest (size, render resolution), if any."""
-    man = dataset / "manifest.json"
-    if not man.exists():
-        return {}
-    m = json.loads(man.read_text())
+    m = read_manifest(dataset)
     kw = {}
     for src in (m, m.get("config") or {}, m.get("city") or {}):
         for key in ("size_m", "render_res"):
@@ -271,8 +256,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", type=Path, help="JSON file of TrackerConfig fields")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    from tqdm import tqdm
-
     w, h = (int(v) for v in args.size.lower().split("x"))
     cfg = TrackerConfig(**json.loads(args.config.read_text())) if args.config else TrackerConfig()
     caps = {k: int(v) for k, v in (kv.split("=") for kv in args.max_shards.split(",") if kv)}
@@ -290,13 +273,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     failed = 0
     if args.workers <= 1:
-        import cv2
-
         cv2.setNumThreads(1)
-        n_seq = 0
-        for s in todo:
-            with np.load(s) as d:
-                n_seq += d["style"].shape[0]
+        n_seq = sum(n_sequences(s) for s in todo)
         with tqdm(total=n_seq, unit="seq", desc="annotate") as bar:
             for s in todo:
                 try:

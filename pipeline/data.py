@@ -1,6 +1,7 @@
-"""Dataset shards for VGF-Net training and evaluation (format: docs/CONTRACTS.md, "Dataset shards").
+"""Dataset shards for VGF-Net training and evaluation (the format: :mod:`common.shards`).
 
-* :func:`load_shard` reads one ``shard_XXXXX.npz`` and its keypoints: the SLAM sidecar
+* :func:`load_shard` reads one ``shard_XXXXX.npz`` (checked by :func:`common.shards.load_shard`) and its
+  keypoints: the SLAM sidecar
   ``shard_XXXXX.kp.npz`` when it exists (``kp_source = "slam"``), otherwise keypoints simulated from
   the stored depth images (``kp_source = "depth-sim"``, :func:`depth_sim_keypoints`), never mixed up:
   the source is stored with every shard and written into training and evaluation logs.
@@ -8,22 +9,28 @@
 * :func:`iterate_batches` yields batches shard by shard (one shard in memory at a time), which is
   what training and evaluation use; with ``rank/world`` it splits shards between DDP processes.
 * :func:`write_synthetic_dataset` writes a tiny fake dataset of the same format (random boxes, fake
-  images) for tests and smoke runs; it needs no simulator.
+  images) for tests and smoke runs, through :func:`common.shards.write_shard`; it needs no simulator.
+* :func:`list_shards`, :func:`read_manifest` and :func:`window_spec_from_manifest` are
+  :mod:`common.shards`'s, re-exported here for the trainer and the evaluator.
 
 Windows of NaN prior become ``height_map = 0, known = 0``; NaN ground truth is masked in the loss.
 """
 
 from __future__ import annotations
 
-import json
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from common import shards
+from common.shards import list_shards as list_shards  # re-exported (trainer, evaluator)
+from common.shards import read_manifest as read_manifest  # re-exported
+from common.shards import window_spec_from_manifest as window_spec_from_manifest  # re-exported
 from common.window import WindowSpec, carry_index, cut_window, world_to_window
 
 KP_SOURCES = ("auto", "slam", "depth-sim")
@@ -32,26 +39,6 @@ DEPTH_MAX = 150.0
 SIM_NOISE_BASE = 0.3
 """depth-sim keypoint noise: sigma = SIM_NOISE_BASE + SIM_NOISE_PER_M * range (metres)."""
 SIM_NOISE_PER_M = 0.01
-
-
-def list_shards(root: str | Path, split: str) -> list[Path]:
-    """Sorted ``shard_XXXXX.npz`` paths of a split (sidecars excluded)."""
-    d = Path(root) / split
-    return sorted(p for p in d.glob("shard_*.npz") if not p.name.endswith(".kp.npz"))
-
-
-def read_manifest(root: str | Path) -> dict:
-    p = Path(root) / "manifest.json"
-    return json.loads(p.read_text()) if p.exists() else {}
-
-
-def window_spec_from_manifest(manifest: dict, size: int) -> WindowSpec:
-    """Window spec of a dataset: ``manifest["window"] = {"size", "cell"}`` if given, else cell 2 m."""
-    w = manifest.get("window", {})
-    cell = manifest.get("window_cell", 2.0)
-    if isinstance(w, dict):
-        cell = w.get("cell", cell)
-    return WindowSpec(size=size, cell=float(cell))
 
 
 def depth_sim_keypoints(
@@ -76,8 +63,6 @@ def depth_sim_keypoints(
 
     Returns ``(kp_window (n, 3) float32, kp_valid (n,) bool, kp_world (n, 3) float32)``.
     """
-    import cv2
-
     grey = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
     corners = cv2.goodFeaturesToTrack(grey, maxCorners=4 * n, qualityLevel=0.005, minDistance=4)
     out = np.zeros((n, 3), np.float32)
@@ -130,16 +115,15 @@ def load_shard(
     if keypoints not in KP_SOURCES:
         raise ValueError(f"keypoints must be one of {KP_SOURCES}, got {keypoints!r}")
     path = Path(path)
-    with np.load(path, allow_pickle=False) as z:
-        d = {k: z[k] for k in z.files}
+    d = shards.load_shard(path)
     S, T, W = d["gt_window"].shape[:3]
     if spec is None:
         spec = window_spec_from_manifest(read_manifest(path.parent.parent), W)
-    side = path.with_name(path.name[: -len(".npz")] + ".kp.npz")
+    side = shards.sidecar_path(path)
     if keypoints in ("auto", "slam") and side.exists():
-        with np.load(side, allow_pickle=False) as z:
-            d["kp_window"] = _fit_n(z["kp_window"].astype(np.float32), n_keypoints)
-            d["kp_valid"] = _fit_n(z["kp_valid"].astype(bool), n_keypoints)
+        z = shards.read_sidecar(path, dims={"S": S, "T": T})
+        d["kp_window"] = _fit_n(z["kp_window"].astype(np.float32), n_keypoints)
+        d["kp_valid"] = _fit_n(z["kp_valid"].astype(bool), n_keypoints)
         d["kp_source"] = "slam"
     elif keypoints == "slam":
         raise FileNotFoundError(f"no SLAM keypoint sidecar {side}")
@@ -227,9 +211,7 @@ class ShardDataset(Dataset):
         )
         self.index: list[tuple[int, int]] = []
         for si, p in enumerate(self.paths):
-            with np.load(p, allow_pickle=False) as z:
-                n = z["style"].shape[0]
-            self.index += [(si, j) for j in range(n)]
+            self.index += [(si, j) for j in range(shards.n_sequences(p))]
         self._cache: tuple[int, dict] | None = None
 
     def shard(self, si: int) -> dict:
@@ -345,7 +327,8 @@ def write_synthetic_shard(
     with_sidecar: bool = True,
     image_size: int = 224,
 ) -> None:
-    """Write a fake shard of the contract format: random box cities, images that show the true window.
+    """Write a fake shard (:mod:`common.shards`, stored uncompressed, without the simulator's optional
+    keys): random box cities, images that show the true window.
 
     The image is the true window's heights drawn as grey levels (upscaled) plus noise, so the visual
     branch has something to learn; depth is a flat-ground depth from a camera 20 m up pitched 30 deg
@@ -406,34 +389,32 @@ def write_synthetic_shard(
             kpv[s, t, :m] = True
             x, y = x + 4.0 * np.cos(yaw), y + 4.0 * np.sin(yaw)
             yaw += rng.uniform(-0.2, 0.2)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    frame_poses = np.repeat(wTc, 2, axis=1)
-    np.savez(
-        path,
-        images=imgs,
-        depths=depths,
-        world_T_camera=wTc,
-        intrinsics=K,
-        drone_pose=pose,
-        gt_window=gt,
-        prior_window=prior,
-        carry_idx=carry,
-        frame_poses=frame_poses,
-        style=np.array([style] * n_seq),
-        city_seed=np.arange(n_seq, dtype=np.int64) + seed,
-        disturb_share=np.full(n_seq, 0.3, np.float32),
-        disturb_seed=np.arange(n_seq, dtype=np.int64),
-    )
+    # the key order is this writer's own (kept: the same seed gives the same bytes)
+    arrays = {
+        "images": imgs,
+        "depths": depths,
+        "world_T_camera": wTc,
+        "intrinsics": K,
+        "drone_pose": pose,
+        "gt_window": gt,
+        "prior_window": prior,
+        "carry_idx": carry,
+        "frame_poses": np.repeat(wTc, 2, axis=1),
+        "style": np.array([style] * n_seq),
+        "city_seed": np.arange(n_seq, dtype=np.int64) + seed,
+        "disturb_share": np.full(n_seq, 0.3, np.float32),
+        "disturb_seed": np.arange(n_seq, dtype=np.int64),
+    }
+    shards.write_shard(path, arrays, compress=False)
     if with_sidecar:
-        np.savez(
-            path.with_name(path.name[:-4] + ".kp.npz"),
-            kp_world=np.zeros_like(kp),
-            kp_window=kp,
-            kp_valid=kpv,
-            kp_sigma=np.full(kpv.shape, 0.5, np.float32),
-            kp_track=np.zeros(kpv.shape, np.int64),
-        )
+        side = {
+            "kp_world": np.zeros_like(kp),
+            "kp_window": kp,
+            "kp_valid": kpv,
+            "kp_sigma": np.full(kpv.shape, 0.5, np.float32),
+            "kp_track": np.zeros(kpv.shape, np.int64),
+        }
+        shards.write_sidecar(path, side, compress=False, dims={"S": n_seq, "T": T})
 
 
 def write_synthetic_dataset(
@@ -458,7 +439,5 @@ def write_synthetic_dataset(
                 style=styles.get(split, split),
                 with_sidecar=with_sidecar,
             )
-    (root / "manifest.json").write_text(
-        json.dumps({"synthetic": True, "T": T, "window": {"size": 20, "cell": 2.0}})
-    )
+    shards.write_manifest(root, {"synthetic": True, "T": T, "window": {"size": 20, "cell": 2.0}}, indent=None)
     return root

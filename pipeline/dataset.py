@@ -1,6 +1,9 @@
-"""Training / validation / test shards of simulated flights (format: docs/CONTRACTS.md, "Dataset shards").
+"""Training / validation / test shards of simulated flights (the format: :mod:`common.shards`).
 
 A dataset folder holds ``manifest.json`` and ``train/``, ``val/``, ``test/`` with ``shard_00000.npz``, ...
+Every file is written through :mod:`common.shards` (:func:`common.shards.write_shard`,
+:func:`common.shards.write_manifest`), which checks keys, dtypes and shapes.
+
 Each shard is one procedural city (its style cycles through the split's styles, its seed is derived
 from the dataset seed, the split and the shard index) and ``S`` sequences flown in it. A sequence is
 a flight of ``T * sub`` frames; at each of its ``T`` moments (frame ``t * sub + sub - 1``) the shard
@@ -20,21 +23,23 @@ dataset, sha256); a consumer that regenerates cities calls :func:`register_from_
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import os
 import zlib
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+from tqdm import tqdm
 
+from common import shards
+from common.shards import FORMAT_VERSION, MANIFEST_FORMAT, SPLITS
+from common.shards import load_shard as load_shard  # re-exported: all arrays of a shard, checked
 from common.window import WindowSpec, carry_index, cut_window
 from pipeline.missions import mission_flight
 from sim import city as C
 from sim.disturb import WRONG_TOL_M, disturb_city
 from sim.flight import SUB, sequence
 from sim.render import camera_intrinsics, render
-
-SPLITS = ("train", "val", "test")
-FORMAT_VERSION = 1
 
 
 @dataclass
@@ -158,7 +163,7 @@ def plan(cfg: DatasetConfig) -> list[ShardJob]:
             share = cfg.mission_share if split == "train" else 0.0
             krng = np.random.default_rng(_derive(cfg.seed, split, j, "kinds"))
             kinds = ["mission" if krng.random() < share else "street" for _ in range(s)]
-            path = os.path.join(cfg.out, split, f"shard_{j:05d}.npz")
+            path = str(shards.shard_path(cfg.out, split, j))
             jobs.append(ShardJob(split, j, path, style, city_seed, fseeds, dseeds, targets, kinds))
     return jobs
 
@@ -182,8 +187,10 @@ def make_sequence(
     cfg: DatasetConfig,
     kind: str = "street",
 ) -> dict:
-    """One sequence's arrays (no leading S axis), see docs/CONTRACTS.md. ``kind``: ``street`` or
-    ``mission`` (:func:`pipeline.missions.mission_flight` on this sequence's prior)."""
+    """One sequence's arrays (no leading S axis; keys: :data:`common.shards.SHARD_KEYS`).
+
+    ``kind``: ``street`` or ``mission`` (:func:`pipeline.missions.mission_flight` on this sequence's
+    prior)."""
     spec = cfg.window
     true = city.height_map()
     dist = disturb_city(city, target, disturb_seed)
@@ -244,11 +251,7 @@ def register_from_manifest(root: str) -> dict:
     ``root``; its checksum must match (:class:`ValueError` otherwise). Returns name -> entry ({} when
     there is no manifest or no external style).
     """
-    mpath = os.path.join(root, "manifest.json")
-    if not os.path.exists(mpath):
-        return {}
-    with open(mpath) as f:
-        man = json.load(f)
+    man = shards.read_manifest(root)
     ext = man.get("external_styles") or (man.get("config") or {}).get("external") or {}
     out = {}
     for name, e in ext.items():
@@ -260,7 +263,8 @@ def register_from_manifest(root: str) -> dict:
 
 
 def write_shard(job: ShardJob, cfg: DatasetConfig) -> dict:
-    """Write one shard (temp file + rename). Returns a small summary."""
+    """Write one shard (checked, temp file + rename: :func:`common.shards.write_shard`). Returns a small
+    summary."""
     _register_external(cfg)
     city = _city(job.style, job.city_seed, cfg.size_m)
     kinds = job.kinds or ["street"] * len(job.targets)
@@ -277,11 +281,7 @@ def write_shard(job: ShardJob, cfg: DatasetConfig) -> dict:
     arrays["disturb_target"] = np.array(job.targets, np.float32)
     if "mission" in kinds:  # street-only shards keep the format they had
         arrays["flight_kind"] = np.array(kinds)
-    os.makedirs(os.path.dirname(job.path), exist_ok=True)
-    tmp = job.path + f".tmp{os.getpid()}"
-    with open(tmp, "wb") as f:
-        np.savez_compressed(f, **arrays)
-    os.replace(tmp, job.path)
+    shards.write_shard(job.path, arrays, compress=True)
     return {"split": job.split, "index": job.index, "n": S, "share": arrays["disturb_share"].tolist()}
 
 
@@ -304,23 +304,19 @@ def _config_json(cfg: DatasetConfig) -> dict:
 def build(cfg: DatasetConfig, progress: bool = True) -> dict:
     """Write the whole dataset (skipping complete shards) and its manifest. Returns the manifest."""
     os.makedirs(cfg.out, exist_ok=True)
-    mpath = os.path.join(cfg.out, "manifest.json")
     conf = _config_json(cfg)
-    if os.path.exists(mpath):
-        with open(mpath) as f:
-            old = json.load(f)
-        if old.get("config") != conf:
-            raise ValueError(
-                f"{mpath} was written with another configuration; use another --out or remove it"
-            )
+    old = shards.read_manifest(cfg.out)
+    if old and old.get("config") != conf:
+        raise ValueError(
+            f"{shards.manifest_path(cfg.out)} was written with another configuration; "
+            "use another --out or remove it"
+        )
     jobs = plan(cfg)
     todo = [j for j in jobs if not os.path.exists(j.path)]
-    _write_manifest(cfg, jobs, mpath, complete=False)
+    _write_manifest(cfg, jobs, complete=False)
     total = sum(len(j.targets) for j in todo)
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=total, unit="seq", desc=f"vgf-sim dataset -> {cfg.out}", smoothing=0.05)
     try:
         if cfg.workers <= 1 or len(todo) <= 1:
@@ -329,8 +325,6 @@ def build(cfg: DatasetConfig, progress: bool = True) -> dict:
                 if bar:
                     bar.update(s["n"])
         else:
-            import multiprocessing as mp
-
             ctx = mp.get_context("fork" if hasattr(os, "fork") else "spawn")
             with ctx.Pool(cfg.workers, maxtasksperchild=8) as pool:
                 for s in pool.imap_unordered(_run_job, [(j, cfg) for j in todo]):
@@ -339,18 +333,18 @@ def build(cfg: DatasetConfig, progress: bool = True) -> dict:
     finally:
         if bar:
             bar.close()
-    return _write_manifest(cfg, jobs, mpath, complete=True)
+    return _write_manifest(cfg, jobs, complete=True)
 
 
-def _write_manifest(cfg: DatasetConfig, jobs: list[ShardJob], path: str, complete: bool) -> dict:
+def _write_manifest(cfg: DatasetConfig, jobs: list[ShardJob], complete: bool) -> dict:
+    """Write ``cfg.out/manifest.json`` (keys: :mod:`common.shards`); ``complete``: every shard is there."""
     splits = {}
     for split in SPLITS:
         sj = [j for j in jobs if j.split == split]
         shares = []
         if complete:
             for j in sj:
-                with np.load(j.path) as z:
-                    shares.extend(z["disturb_share"].tolist())
+                shares.extend(load_shard(j.path, ("disturb_share",))["disturb_share"].tolist())
         lo, hi = cfg.disturb_range(split)
         splits[split] = {
             "n_sequences": sum(len(j.targets) for j in sj),
@@ -375,7 +369,7 @@ def _write_manifest(cfg: DatasetConfig, jobs: list[ShardJob], path: str, complet
             ],
         }
     man = {
-        "format": "vgfnav-sim-dataset",
+        "format": MANIFEST_FORMAT,
         "version": FORMAT_VERSION,
         "complete": complete,
         "T": cfg.T,
@@ -404,25 +398,10 @@ def _write_manifest(cfg: DatasetConfig, jobs: list[ShardJob], path: str, complet
             }
             for name, e in cfg.external.items()
         }
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(man, f, indent=1)
-    os.replace(tmp, path)
+    shards.write_manifest(cfg.out, man, indent=1)
     return man
 
 
-def load_shard(path: str) -> dict:
-    """All arrays of a shard as a dict (loaded into memory)."""
-    with np.load(path) as z:
-        return {k: z[k] for k in z.files}
-
-
 def shard_paths(root: str, split: str) -> list[str]:
-    d = os.path.join(root, split)
-    if not os.path.isdir(d):
-        return []
-    return sorted(
-        os.path.join(d, f)
-        for f in os.listdir(d)
-        if f.startswith("shard_") and f.endswith(".npz") and not f.endswith(".kp.npz")
-    )
+    """:func:`common.shards.list_shards` as strings."""
+    return [str(p) for p in shards.list_shards(root, split)]

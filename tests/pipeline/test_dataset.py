@@ -1,13 +1,18 @@
 import json
 import os
 
+import cv2
 import numpy as np
 import pytest
 
+from common import shards
 from common.window import WindowSpec, carry_index, cut_window
 from pipeline import dataset as D
 from pipeline.cli import _share, main
+from pipeline.missions import mission_flight
 from sim import city as C
+from sim.disturb import disturb_city
+from sim.flight import sequence
 
 
 @pytest.fixture(scope="module")
@@ -55,15 +60,17 @@ def test_shards_follow_the_contract(tiny):
     assert np.all(z["carry_idx"][:, 0] == -1) and (z["carry_idx"][:, 1:] >= 0).any()
     np.testing.assert_array_equal(z["world_T_camera"], z["frame_poses"][:, 1::2])
     assert np.all((z["disturb_share"] >= 0.1) & (z["disturb_share"] <= 0.52))
+    rec = shards.read_shard(paths[0])  # the simulator writes the format's keys in the table's order
+    assert list(z) == [k for k in shards.SHARD_KEYS if k != "flight_kind"] and rec.key_order == tuple(z)
+    assert (rec.S, rec.T, rec.sub, rec.window_size) == (S, T, 2, W)
+    assert rec.altitude.dtype == np.float32 and rec.flight_seed.dtype == np.int64
+    assert not [f for f in os.listdir(os.path.dirname(paths[0])) if ".tmp" in f]  # renamed into place
 
 
 def test_sequence_regenerates_from_stored_seeds(tiny):
     cfg, _ = tiny
     z = D.load_shard(D.shard_paths(cfg.out, "train")[1])
     city = C.generate(str(z["style"][0]), int(z["city_seed"][0]), size_m=256)
-    from sim.disturb import disturb_city
-    from sim.flight import sequence
-
     fl = sequence(city, int(z["flight_seed"][0]), T=3, sub=2)
     np.testing.assert_allclose(fl.frame_poses, z["frame_poses"][0], atol=1e-4)
     spec = WindowSpec()
@@ -83,6 +90,7 @@ def test_sequence_regenerates_from_stored_seeds(tiny):
 def test_manifest_and_resume(tiny):
     cfg, man = tiny
     m = json.load(open(os.path.join(cfg.out, "manifest.json")))
+    assert m == shards.read_manifest(cfg.out) and m["format"] == shards.MANIFEST_FORMAT
     assert m["complete"] and m["T"] == 3 and m["window"] == {"size": 20, "cell": 2.0}
     assert m["splits"]["train"]["n_sequences"] == 3 and m["splits"]["val"]["styles"] == list(C.VAL_STYLES)
     assert m["splits"]["test"]["disturb_target"]["low"] == 0.3
@@ -122,8 +130,6 @@ def test_cli_city_and_share_parsing(tmp_path):
         )
         == 0
     )
-    import cv2
-
     assert cv2.imread(png).shape[0] >= 256
 
 
@@ -152,9 +158,6 @@ def test_mission_share_writes_mission_flights(tmp_path):
     z = D.load_shard(D.shard_paths(cfg.out, "train")[0])
     assert list(z["flight_kind"]) == ["mission", "mission"]
     assert "flight_kind" not in D.load_shard(D.shard_paths(cfg.out, "val")[0])  # val: street flights
-    from pipeline.missions import mission_flight
-    from sim.disturb import disturb_city
-
     city = C.generate(str(z["style"][0]), int(z["city_seed"][0]), size_m=256)
     prior = disturb_city(city, float(z["disturb_target"][1]), int(z["disturb_seed"][1])).prior
     fl = mission_flight(city, prior, int(z["flight_seed"][1]), 6, sub=2)
