@@ -34,6 +34,9 @@ from pipeline.slam_eval import keypoint_errors, load_kitti, run_vo, summarize  #
 from services.slam import geometry as geo  # noqa: E402
 from services.slam.config import TrackerConfig  # noqa: E402
 from services.slam.core import SlamCore  # noqa: E402
+from sim import city as simcity  # noqa: E402
+from sim import flight as simflight  # noqa: E402
+from sim import render  # noqa: E402
 
 KITTI = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "kitti_06_frames_000_050"
 SIZES = ((224, 224), (640, 480))
@@ -42,9 +45,6 @@ WARMUP = 4
 
 
 def _flights(n_frames: int, seeds=(1,), style: str = "sprawl_blocks"):
-    from sim import city as simcity
-    from sim import flight as simflight
-
     out = []
     for seed in seeds:
         city = simcity.generate(style, seed)
@@ -56,8 +56,6 @@ def _flights(n_frames: int, seeds=(1,), style: str = "sprawl_blocks"):
 
 def bench_keypoints(flights, size, hfov: float = 90.0):
     """Core fps and keypoint errors (vs the 224x224 depth) for one SLAM size."""
-    from sim import render
-
     w, h = size
     intr = render.camera_intrinsics(w, h, hfov)
     intr_t = render.camera_intrinsics(224, 224, hfov)
@@ -83,10 +81,6 @@ def bench_keypoints(flights, size, hfov: float = 90.0):
 
 
 def bench_vo_sim(n_frames: int, size=DEFAULT_SLAM_SIZE):
-    from sim import city as simcity
-    from sim import flight as simflight
-    from sim import render
-
     city = simcity.generate("sprawl_blocks", 2)
     fl = simflight.fly(city, 7, n_frames, altitude=20.0, pitch_deg=30.0)
     w, h = size

@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import cv2
@@ -18,6 +19,7 @@ import numpy as np
 from services.slam import geometry as geo
 from services.slam.config import TrackerConfig
 from services.slam.core import KeypointSet, SlamCore
+from sim import render
 
 
 def load_kitti(folder: str | Path, max_frames: int | None = None):
@@ -125,8 +127,6 @@ def street_flight(
     The drone flies at ``altitude`` metres, ``step_m`` metres per frame, camera pitched ``pitch_deg``
     down and looking along the street.
     """
-    from sim import render
-
     nodes, edges = city.graph_nodes, city.graph_edges
     if len(edges) == 0:
         raise ValueError("city has no street graph")
@@ -151,10 +151,6 @@ def measure_city_keypoints(
 
     Returns ``(errors (n,), sigmas (n,), seconds spent in the core, frames)`` over frames after ``warmup``.
     """
-    import time
-
-    from sim import render
-
     core = SlamCore(config or TrackerConfig())
     intr = render.camera_intrinsics(*size)
     intr_t = render.camera_intrinsics(*truth_size)
