@@ -11,6 +11,8 @@ from common.window import WindowSpec, cut_window
 from pipeline import dataset as D
 from pipeline.cli import main
 from sim import city as C
+from sim.disturb import disturb_city
+from sim.flight import sequence
 
 HAG = os.path.join(os.path.dirname(__file__), "../../../shared/data/real/alexandria_ndsm/hag.tif")
 HAG = os.path.abspath(HAG) if os.path.exists(HAG) else "/work/shared/data/real/alexandria_ndsm/hag.tif"
@@ -40,9 +42,6 @@ def test_manifest_records_the_external_style(real):
 
 
 def test_regenerated_city_matches_the_stored_windows(real, monkeypatch):
-    from sim.disturb import disturb_city
-    from sim.flight import sequence
-
     monkeypatch.setattr(C, "EXTERNAL_STYLES", {})
     z = D.load_shard(D.shard_paths(str(real), "test")[0])
     with pytest.raises(ValueError):

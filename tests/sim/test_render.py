@@ -1,3 +1,4 @@
+import cv2
 import numpy as np
 import pytest
 
@@ -138,8 +139,6 @@ def test_a_street_view_looks_like_a_city(small_city):
     assert rgb.shape == (224, 224, 3)
     assert np.isinf(depth).any() and np.isfinite(depth).mean() > 0.5  # some sky, mostly scene
     assert rgb.std() > 20  # texture, not a flat colour
-    import cv2
-
     kp = cv2.ORB_create(500).detect(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), None)
     assert len(kp) > 100  # enough corners for an ORB tracker
 
