@@ -45,7 +45,9 @@ if str(ROOT) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(ROOT))
 
 from pipeline import episodes as E  # noqa: E402
-from pipeline.drone import LiveDrone, LiveDroneConfig  # noqa: E402
+from pipeline.demo import stand_in_model  # noqa: E402
+from pipeline.drone import LiveDrone, LiveDroneConfig, drone_runtime  # noqa: E402
+from proto import Keypoints, decode, keys  # noqa: E402
 from services.launcher import Launcher, LauncherConfig  # noqa: E402
 from sim import city as simcity  # noqa: E402
 
@@ -135,9 +137,6 @@ def summarize(flog, kp_arrivals: dict[int, float], tiles, paths, first_seq: int)
 
 
 def run(frames: int, rate_hz: float, model: Path | None, log_dir: Path, slam_args: list[str]) -> dict:
-    from pipeline.demo import stand_in_model
-    from proto import Keypoints, decode, keys
-
     stand_in = model is None or not model.is_file()
     if stand_in:
         model = stand_in_model(log_dir / "stand_in.onnx")
@@ -154,7 +153,7 @@ def run(frames: int, rate_hz: float, model: Path | None, log_dir: Path, slam_arg
     )
     with Launcher(cfg) as launcher:
         launcher.start()
-        dcfg = LiveDroneConfig(drone="d1", connect=endpoint, altitude=20.0, rate_hz=rate_hz)
+        dcfg = LiveDroneConfig(runtime=drone_runtime("d1", endpoint), altitude=20.0, rate_hz=rate_hz)
         with LiveDrone(dcfg, city=city, episode=ep) as drone:
             kp_arrivals: dict[int, float] = {}
 
@@ -226,10 +225,10 @@ def _ms(v: float | None) -> str:
 
 def plot(res: dict, path: Path) -> None:
     """Per-frame latencies from the camera: keypoints, tile and path, one point per frame."""
-    import matplotlib
+    import matplotlib  # deferred: heavy, and only --plot needs it
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred: after the Agg backend is chosen
 
     rows = res["per_frame"]
     fig, (ax, ah) = plt.subplots(1, 2, figsize=(13, 4.2), gridspec_kw={"width_ratios": [3, 1]})

@@ -15,6 +15,10 @@ import json
 import sys
 import time
 
+from pipeline.dataset import DatasetConfig, build
+from sim.city import STYLES, generate, height_stats
+from sim.preview import preview
+
 
 def _share(text: str) -> tuple[float, float]:
     """``"0.3"`` -> (0.3, 0.3); ``"0.1-0.6"`` or ``"0.1:0.6"`` -> (0.1, 0.6)."""
@@ -27,8 +31,6 @@ def _share(text: str) -> tuple[float, float]:
 
 
 def _cmd_city(a) -> int:
-    from sim.city import generate, height_stats
-
     city = generate(a.style, a.seed, size_m=a.size_m)
     city.to_npz(a.out)
     hm = city.height_map()
@@ -38,16 +40,12 @@ def _cmd_city(a) -> int:
 
 
 def _cmd_preview(a) -> int:
-    from sim.preview import preview
-
     preview(a.style, a.seed, a.out, n_frames=a.frames, size_m=a.size_m)
     print(f"wrote {a.out}")
     return 0
 
 
 def _cmd_dataset(a) -> int:
-    from pipeline.dataset import DatasetConfig, build
-
     kw = {}
     if a.disturb is not None:
         kw = {
@@ -99,8 +97,6 @@ def _cmd_dataset(a) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from sim.city import STYLES
-
     p = argparse.ArgumentParser(
         prog="vgf-sim", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
     )

@@ -4,6 +4,7 @@
 
     python -m pipeline.demo                     # what `make demo` runs
     python -m pipeline.demo --style midrise_trees --altitude 15 --out runs/demo2 [--rerun]
+    python -m pipeline.demo --help                # every option (also from a file: --config demo.toml)
 
 Everything runs on this machine, nothing else is needed: the launcher (:mod:`services.launcher`) starts
 a Zenoh router and the SLAM, mapper (with ``models/vgfnet_lite.onnx``) and planner services as separate
@@ -21,23 +22,62 @@ Without the trained model the demo says so and runs the mapper with a pass-throu
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import socket
 import sys
 import time
 import traceback
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from pipeline import episodes as E
+from common.configcli import parse_config
+from pipeline.drone import LiveDrone, LiveDroneConfig, drone_runtime
+from pipeline.episodes import Episode, EpisodeError, make_episode
+from pipeline.methods import PriorMethod, TrueMapMethod
+from pipeline.runner import run_episode, track_l1
+from services.launcher import Launcher, LauncherConfig, LaunchError
+from services.maptools import query_map
 from sim import city as simcity
 
 log = logging.getLogger("vgf.demo")
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_MODEL = ROOT / "models" / "vgfnet_lite.onnx"
+
+EXIT_HELP = (
+    "exit status: 0 the drone reached the goal; 1 it did not, or the refined map could not be queried; "
+    "2 the services did not start or the demo could not be set up"
+)
+
+
+@dataclass
+class DemoConfig:
+    """``python -m pipeline.demo``: one closed-loop episode over Zenoh with the shipped model."""
+
+    style: str = "sprawl_blocks"
+    """City style, one of the outdoor styles (sim.city.OUTDOOR_STYLES)."""
+    city_seed: int = 9003
+    """Seed of the generated city."""
+    altitude: float = 20.0
+    """Flight altitude, metres (10-30)."""
+    disturb: float = 0.3
+    """Share of wrong cells in the prior."""
+    model: str = str(DEFAULT_MODEL)
+    """ONNX model of the mapper; a missing file runs a pass-through stand-in (the map stays the prior)."""
+    out: str = "runs/demo"
+    """Folder for demo.png, demo.json and the services' logs."""
+    rate_hz: float = 10.0
+    """Frames per second of the simulated drone."""
+    rerun: bool = False
+    """Also log to Rerun (needs rerun-sdk)."""
+    log_level: str = "WARNING"
+    """Python logging level."""
+
+    def __post_init__(self) -> None:
+        if self.style not in simcity.OUTDOOR_STYLES:
+            raise ValueError(f"style: {self.style!r} is not one of {list(simcity.OUTDOOR_STYLES)}")
 
 
 def free_endpoint() -> str:
@@ -51,22 +91,22 @@ def pick_episode(city, altitude: float, disturb: float, seeds=range(40), dist_m=
     first = None
     for seed in seeds:
         try:
-            ep = E.make_episode(city, seed, altitude, disturb, dist_m=dist_m)
-        except E.EpisodeError:
+            ep = make_episode(city, seed, altitude, disturb, dist_m=dist_m)
+        except EpisodeError:
             continue
         first = first or ep
-        if E.run_episode(city, ep, E.PriorMethod()).outcome == "collision":
-            if E.run_episode(city, ep, E.TrueMapMethod()).outcome == "success":
+        if run_episode(city, ep, PriorMethod()).outcome == "collision":
+            if run_episode(city, ep, TrueMapMethod()).outcome == "success":
                 return ep, True
     if first is None:
-        raise E.EpisodeError("no episode found")
+        raise EpisodeError("no episode found")
     return first, False
 
 
 def stand_in_model(path: Path) -> Path:
     """A pass-through ONNX with the model contract (height_out = height_map): the map stays the prior."""
-    import onnx
-    from onnx import TensorProto, helper
+    import onnx  # deferred: optional (the demo says so and stops when it is missing)
+    from onnx import TensorProto, helper  # deferred: as above
 
     def vi(name, *shape):
         return helper.make_tensor_value_info(name, TensorProto.FLOAT, ["B", *shape])
@@ -94,18 +134,13 @@ def stand_in_model(path: Path) -> Path:
     return path
 
 
-def track_l1(a: np.ndarray, truth: np.ndarray, traj_xy: np.ndarray, origin, res, radius_m: float) -> float:
-    mask = E._cells_near(traj_xy, truth.shape, origin, res, radius_m)
-    return E._l1(a, truth, mask)
-
-
 def draw(
-    path: Path, ep: E.Episode, refined: np.ndarray, traj: np.ndarray, plans: list, result: dict, title: str
+    path: Path, ep: Episode, refined: np.ndarray, traj: np.ndarray, plans: list, result: dict, title: str
 ) -> None:
-    import matplotlib
+    import matplotlib  # deferred: heavy, and only the picture needs it
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred: after the Agg backend is chosen
 
     H, W = ep.true_map.shape
     ext = (ep.origin[0], ep.origin[0] + W * ep.res, ep.origin[1], ep.origin[1] + H * ep.res)
@@ -154,9 +189,9 @@ def draw(
     plt.close(fig)
 
 
-def rerun_log(ep: E.Episode, refined: np.ndarray, traj: np.ndarray, plans: list) -> bool:
+def rerun_log(ep: Episode, refined: np.ndarray, traj: np.ndarray, plans: list) -> bool:
     try:
-        import rerun as rr
+        import rerun as rr  # deferred: optional (rerun-sdk), only with --rerun
     except ImportError:
         print("--rerun: rerun-sdk is not installed (pip install rerun-sdk); skipped")
         return False
@@ -217,10 +252,8 @@ def _no_flight(outcome: str, reason: str) -> dict:
     return {"outcome": outcome, "reason": reason, "frames": 0, "flown_m": 0.0, "counters": {}}
 
 
-def query_refined(session, ep: E.Episode) -> tuple[np.ndarray | None, str | None]:
+def query_refined(session, ep: Episode) -> tuple[np.ndarray | None, str | None]:
     """The mapper's map of ``d1`` (``vgf/d1/map/height``) as ``(heights, None)``, or ``(None, why not)``."""
-    from services.maptools import query_map
-
     try:
         hm = query_map(session, "d1")
     except Exception as e:  # noqa: BLE001 - LookupError (no reply) or anything else: the map is not there
@@ -230,17 +263,14 @@ def query_refined(session, ep: E.Episode) -> tuple[np.ndarray | None, str | None
     return hm.heights, None
 
 
-def fly_live(args, city, ep: E.Episode, model: Path, out: Path, t0: float):
+def fly_live(cfg: DemoConfig, city, ep: Episode, model: Path, out: Path, t0: float):
     """Start the services, fly the episode, query the refined map.
 
     Returns ``(result, trajectory, plans, refined or None, map_error or None, status table)``; never
     raises for a failure of the services or of the flight (that is in ``result``), only for Ctrl-C.
     """
-    from pipeline.drone import LiveDrone, LiveDroneConfig
-    from services.launcher import Launcher, LauncherConfig, LaunchError
-
     endpoint = free_endpoint()
-    cfg = LauncherConfig(
+    launch = LauncherConfig(
         endpoint=endpoint,
         log_dir=str(out / "logs"),
         drone="d1",
@@ -252,7 +282,7 @@ def fly_live(args, city, ep: E.Episode, model: Path, out: Path, t0: float):
     refined = None
     map_error: str | None = None
     status = ""
-    with Launcher(cfg) as launcher:
+    with Launcher(launch) as launcher:
         try:
             launcher.start()
         except LaunchError as e:
@@ -263,7 +293,7 @@ def fly_live(args, city, ep: E.Episode, model: Path, out: Path, t0: float):
             flush=True,
         )
         dcfg = LiveDroneConfig(
-            drone="d1", connect=endpoint, altitude=ep.altitude, rate_hz=args.rate_hz, send_depth=False
+            runtime=drone_runtime("d1", endpoint), altitude=ep.altitude, rate_hz=cfg.rate_hz, send_depth=False
         )
         drone = None
         try:
@@ -294,38 +324,28 @@ def write_summary(out: Path, summary: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
+    cfg = parse_config(
+        DemoConfig,
+        argv,
         prog="python -m pipeline.demo",
-        description=__doc__.split("\n\n")[0],
-        epilog="exit status: 0 the drone reached the goal; 1 it did not, or the refined map could not be "
-        "queried; 2 the services did not start or the demo could not be set up",
+        description=__doc__.split("\n\n")[0] + " " + EXIT_HELP,
     )
-    p.add_argument("--style", default="sprawl_blocks", choices=simcity.OUTDOOR_STYLES)
-    p.add_argument("--city-seed", type=int, default=9003)
-    p.add_argument("--altitude", type=float, default=20.0)
-    p.add_argument("--disturb", type=float, default=0.3)
-    p.add_argument("--model", default=str(DEFAULT_MODEL))
-    p.add_argument("--out", default="runs/demo")
-    p.add_argument("--rate-hz", type=float, default=10.0)
-    p.add_argument("--rerun", action="store_true", help="also log to Rerun (needs rerun-sdk)")
-    p.add_argument("--log-level", default="WARNING")
-    args = p.parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(level=cfg.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
-    out = Path(args.out)
+    out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    base = {"style": args.style, "city_seed": args.city_seed, "altitude": args.altitude}
-    city = simcity.generate(args.style, args.city_seed)
+    base = {"style": cfg.style, "city_seed": cfg.city_seed, "altitude": cfg.altitude}
+    city = simcity.generate(cfg.style, cfg.city_seed)
     try:
-        ep, prior_crashes = pick_episode(city, args.altitude, args.disturb)
-    except E.EpisodeError as e:
-        reason = f"no episode in {args.style} seed {args.city_seed} at {args.altitude:g} m: {e}"
+        ep, prior_crashes = pick_episode(city, cfg.altitude, cfg.disturb)
+    except EpisodeError as e:
+        reason = f"no episode in {cfg.style} seed {cfg.city_seed} at {cfg.altitude:g} m: {e}"
         write_summary(out, {"outcome": "not_started", "reason": reason, **base})
         print(verdict("not_started", reason, None), file=sys.stderr)
         return EXIT_SETUP
     print(
-        f"city: {args.style} (test style, seed {args.city_seed}), {ep.true_map.shape[1] * ep.res:.0f} m; "
+        f"city: {cfg.style} (test style, seed {cfg.city_seed}), {ep.true_map.shape[1] * ep.res:.0f} m; "
         f"flight altitude {ep.altitude:.0f} m; prior with {ep.prior_share:.0%} wrong cells"
     )
     print(
@@ -335,7 +355,7 @@ def main(argv: list[str] | None = None) -> int:
         flush=True,
     )
 
-    model = Path(args.model)
+    model = Path(cfg.model)
     stand_in = False
     result = None
     if not model.is_file():
@@ -360,7 +380,7 @@ def main(argv: list[str] | None = None) -> int:
     map_error = None
     status = ""
     if result is None:
-        result, traj, plans, refined, map_error, status = fly_live(args, city, ep, model, out, t0)
+        result, traj, plans, refined, map_error, status = fly_live(cfg, city, ep, model, out, t0)
 
     outcome, reason = result["outcome"], result["reason"]
     counters = result.get("counters", {})
@@ -369,9 +389,9 @@ def main(argv: list[str] | None = None) -> int:
     if traj_a.ndim != 2 or len(traj_a) == 0:  # nothing flown: the map error and the picture use the start
         traj_a = np.array([[ep.start[0], ep.start[1], 0.0]])
     radius = 40.0
-    l1_prior = track_l1(ep.prior, ep.true_map, traj_a[:, :2], ep.origin, ep.res, radius)
+    l1_prior = track_l1(ep.prior, ep.true_map, traj_a, ep.origin, ep.res, radius)
     l1_refined = (
-        None if refined is None else track_l1(refined, ep.true_map, traj_a[:, :2], ep.origin, ep.res, radius)
+        None if refined is None else track_l1(refined, ep.true_map, traj_a, ep.origin, ep.res, radius)
     )
     if status:
         print(status)
@@ -391,7 +411,7 @@ def main(argv: list[str] | None = None) -> int:
             f"none ({map_error or 'the loop did not run'}); the picture shows the prior in its place"
         )
     title = (
-        f"{args.style}, {ep.altitude:.0f} m: {'success' if outcome == 'success' else outcome}, "
+        f"{cfg.style}, {ep.altitude:.0f} m: {'success' if outcome == 'success' else outcome}, "
         + (
             f"map L1 near the track {l1_prior:.1f} m (prior) -> {l1_refined:.1f} m (refined)"
             if l1_refined is not None
@@ -420,7 +440,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     write_summary(out, summary)
     print(f"wrote {out / 'demo.png'} and {out / 'demo.json'}")
-    if args.rerun and refined is not None:
+    if cfg.rerun and refined is not None:
         rerun_log(ep, refined, traj_a, plans)
     print(verdict(outcome, reason, map_error), file=sys.stdout if rc == EXIT_SUCCESS else sys.stderr)
     return rc

@@ -9,14 +9,37 @@ wire format.
 from __future__ import annotations
 
 import hashlib
+import json
+import logging
 import math
+import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+import zenoh
 
-from proto.keys import validate_drone_id
-from services.runtime.delivery import Unconfirmed
+from common.configcli import parse_config
+from pipeline.episodes import make_episode
+from proto import (
+    Frame,
+    Goal,
+    HeightMap,
+    HeightMapTile,
+    Intrinsics,
+    MapInfo,
+    Path,
+    Pose,
+    ProtoError,
+    decode,
+    encode,
+    encode_image,
+    keys,
+)
+from services.runtime.config import DEFAULT_ROUTER, RuntimeConfig, open_session
+from services.runtime.delivery import Unconfirmed, declare_publisher
+from sim import city as simcity
+from sim import render
 from sim.kinematics import Body, Kinematics, PathFollower
 
 
@@ -32,16 +55,28 @@ def prior_id_of(prior: np.ndarray) -> int:
 # =====================================================================================================
 
 
+def drone_runtime(
+    drone: str = "d1", connect: str = DEFAULT_ROUTER, zenoh_config: str | None = None
+) -> RuntimeConfig:
+    """How a simulated drone joins Zenoh: drone id ``drone``, client mode, the router at ``connect``,
+    ``zenoh_config`` the json5 file of the session (credentials, TLS; None = the safe default)."""
+    return RuntimeConfig(
+        service="drone",
+        drone_id=drone,
+        mode="client",
+        connect=[connect] if connect else [],
+        zenoh_config=zenoh_config,
+    )
+
+
 @dataclass
 class LiveDroneConfig:
     """``python -m pipeline.drone``: a simulated drone flying one episode against the running services."""
 
-    drone: str = "d1"
-    """Drone id (the ``<drone>`` of every key)."""
-    connect: str = "tcp/127.0.0.1:7447"
-    """Zenoh router to join (client mode)."""
-    zenoh_config: str = ""
-    """Zenoh json5 file for the session (credentials, TLS); empty = the safe default."""
+    runtime: RuntimeConfig = field(default_factory=drone_runtime)
+    """How to join Zenoh: ``--runtime.drone-id`` is the ``<drone>`` of every key (default d1),
+    ``--runtime.connect`` the router (client mode), ``--runtime.zenoh-config`` a json5 file for the
+    session (credentials, TLS)."""
     style: str = "sprawl_blocks"
     """City style (sim.city.STYLES)."""
     city_seed: int = 9000
@@ -67,7 +102,18 @@ class LiveDroneConfig:
     instance (re)appears, and the prior whenever the mapper says it has no map for the drone."""
 
     def __post_init__(self) -> None:
-        validate_drone_id(self.drone)  # the one rule (proto.keys), at the edge: a bad id fails here
+        if not isinstance(self.runtime, RuntimeConfig):
+            raise ValueError(f"runtime: expected a RuntimeConfig, got {type(self.runtime).__name__}")
+        if self.runtime.drone_id is None:  # RuntimeConfig validates a given id (proto.keys)
+            raise ValueError("runtime.drone_id: the simulated drone needs a drone id")
+        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise ValueError(f"rate_hz must be > 0, got {self.rate_hz}")
+
+    @property
+    def drone(self) -> str:
+        """The drone id (``runtime.drone_id``), the ``<drone>`` of every key."""
+        assert self.runtime.drone_id is not None
+        return self.runtime.drone_id
 
 
 class LiveDrone:
@@ -79,12 +125,9 @@ class LiveDrone:
     """
 
     def __init__(self, cfg: LiveDroneConfig, city=None, episode=None, kin: Kinematics | None = None) -> None:
-        from pipeline import episodes as E
-        from sim import city as simcity
-
         self.cfg = cfg
         self.city = city or simcity.generate(cfg.style, cfg.city_seed, size_m=cfg.size_m or None)
-        self.episode = episode or E.make_episode(self.city, cfg.episode_seed, cfg.altitude, cfg.disturb)
+        self.episode = episode or make_episode(self.city, cfg.episode_seed, cfg.altitude, cfg.disturb)
         ep = self.episode
         self.kin = kin or (Kinematics.indoor() if ep.indoor else Kinematics.outdoor())
         self.body = Body(
@@ -122,8 +165,6 @@ class LiveDrone:
         """(arrival time, plan_seq, map_version, status, frame_seq, frame_stamp) of every Path."""
         self.tile_log: list[tuple[float, int, float, tuple[int, int, int, int], int | None]] = []
         """(arrival time, version, stamp, (row0, col0, h, w), frame_seq) of every map tile."""
-        import threading
-
         self._lock = threading.Lock()
         self._latest_path = None
         self._path_seen = 0
@@ -134,21 +175,8 @@ class LiveDrone:
 
     # ------------------------------------------------------------------ zenoh
     def open(self) -> None:
-        import zenoh
-
-        from proto import HeightMapTile, MapInfo, Path, keys
-        from services.runtime.config import RuntimeConfig, open_session
-        from services.runtime.delivery import declare_publisher
-
         d = self.cfg.drone
-        rc = RuntimeConfig(
-            service="drone",
-            instance=f"drone-{d}",
-            mode="client",
-            connect=[self.cfg.connect],
-            zenoh_config=self.cfg.zenoh_config or None,
-        )
-        self.session = open_session(rc)
+        self.session = open_session(self.cfg.runtime)
         s = self.session
         self.pub_frame = declare_publisher(s, keys.frame_key(d))  # droppable: the newest frame counts
         self.pub_pose = declare_publisher(s, keys.pose_key(d))
@@ -210,8 +238,6 @@ class LiveDrone:
 
     def _decoded(self, sample, msg_type):
         """The sample as ``msg_type`` for this drone, or None (counted as ``bad_messages``)."""
-        from proto import ProtoError, decode
-
         try:
             msg = decode(sample.payload.to_bytes(), msg_type)
         except ProtoError:
@@ -248,9 +274,7 @@ class LiveDrone:
             time.sleep(0.02)
         return True
 
-    def prior_message(self):
-        from proto import HeightMap
-
+    def prior_message(self) -> HeightMap:
         ep = self.episode
         return HeightMap(
             drone_id=self.cfg.drone,
@@ -265,8 +289,6 @@ class LiveDrone:
 
     def send_prior(self) -> None:
         """Put the prior, and keep re-sending it until the mapper confirms it."""
-        from proto import encode
-
         data = encode(self.prior_message())
 
         def put() -> None:
@@ -277,8 +299,6 @@ class LiveDrone:
 
     def send_goal(self) -> None:
         """Put the goal, and keep re-sending it until a Path names it."""
-        from proto import Goal, encode
-
         ep = self.episode
         data = encode(
             Goal(drone_id=self.cfg.drone, goal_id=self.goal_id, x=ep.goal[0], y=ep.goal[1], z=ep.altitude)
@@ -296,17 +316,12 @@ class LiveDrone:
         self.send_goal()
 
     def publish_pose(self, seq: int) -> None:
-        from proto import Pose, encode
-
         b = self.body
         msg = Pose(drone_id=self.cfg.drone, seq=seq, x=b.x, y=b.y, z=b.z, yaw=b.yaw, session=self.session_id)
         self.pub_pose.put(encode(msg))
 
     def publish_frame(self, seq: int) -> float:
         """Render and publish one frame at the body's camera pose; returns its stamp."""
-        from proto import Frame, Intrinsics, encode, encode_image
-        from sim import render
-
         n = 224
         intr = render.camera_intrinsics(n, n)
         T = self.body.camera(self.kin)
@@ -433,11 +448,6 @@ class LiveDrone:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m pipeline.drone``: fly one episode against running services; prints a JSON result."""
-    import json
-    import logging
-
-    from common.configcli import parse_config
-
     cfg = parse_config(
         LiveDroneConfig,
         argv,

@@ -1,7 +1,7 @@
 """Navigation episodes flown live: the real services as processes over Zenoh, and the simulated drone.
 
 :func:`fly_live` flies the same :class:`pipeline.episodes.Episode` s as the in-process run
-(:func:`pipeline.episodes.run_episode`), but through what users run: a Zenoh router, the SLAM service, the
+(:func:`pipeline.runner.run_episode`), but through what users run: a Zenoh router, the SLAM service, the
 mapper with an ONNX model and the planner, each its own process (started by
 :class:`services.launcher.Launcher` as ``vgf up`` does), and :class:`pipeline.drone.LiveDrone` rendering
 JPEG frames at a set rate and following the published paths. ``python -m pipeline.navigate --live`` uses it.
@@ -30,6 +30,10 @@ failed (the reason says what; such an episode counts as flown and not successful
 
 from __future__ import annotations
 
+import argparse
+import csv
+import dataclasses
+import json
 import logging
 import math
 import socket
@@ -41,12 +45,19 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import episodes as E
+from pipeline.demo import stand_in_model
+from pipeline.drone import LiveDrone, LiveDroneConfig, drone_runtime
+from pipeline.episodes import Episode
+from pipeline.methods import find_model
+from pipeline.runner import OUTCOMES, track_l1
+from services.launcher import Launcher, LauncherConfig, LaunchError
+from services.mapper.fusion import FusionParams
+from services.maptools import query_map
 
 log = logging.getLogger("vgf.sim.live")
 
 LIVE_METHODS = ("vgf_rgb", "vgf_rgbd", "prior")
-"""Methods of :data:`pipeline.episodes.METHODS` that fly live: the shipped RGB and RGB-D models, and
+"""Methods of :data:`pipeline.methods.METHODS` that fly live: the shipped RGB and RGB-D models, and
 ``prior`` as the mapper with a pass-through model (:func:`pipeline.demo.stand_in_model`)."""
 KEYPOINTS = "slam service"
 """What the ``keypoints`` column of a live row says."""
@@ -78,10 +89,8 @@ class LiveConfig:
     ``--costmap``); passed to the planner as ``--costmap.<field>``."""
     standoff_m: float | None = None
     """The planner's standoff band (None: its default), as ``make_episode(standoff_m=...)``."""
-    fusion: dict = field(default_factory=dict)
-    """Overrides of the mapper's fusion (``blend``, ``kp_floor``, ``weight_cap``, ``prior_weight``,
-    ``obs_weight``); other FusionParams fields have no mapper option and raise ValueError when they
-    differ from the default."""
+    fusion: FusionParams = field(default_factory=FusionParams)
+    """The mapper's fusion, as in-process (passed as ``--fusion.<field>``; the window is the model's)."""
     mapper_args: list[str] = field(default_factory=list)
     """Extra ``vgf mapper`` options."""
     slam_args: list[str] = field(default_factory=list)
@@ -112,25 +121,25 @@ class LiveConfig:
 
 # --- commands ----------------------------------------------------------------------------------------
 
-_MAPPER_FUSION = ("blend", "kp_floor", "weight_cap", "prior_weight", "obs_weight")
 
-
-def _opt(name: str) -> str:
-    return "--" + name.replace("_", "-")
+def _dotted(group: str, name: str, value: object) -> list[str]:
+    """``value`` as the dotted option of a nested config field (``--costmap.margin-m 1.5``; a bool is
+    ``--group.name`` / ``--no-group.name``)."""
+    opt = f"{group}.{name.replace('_', '-')}"
+    if isinstance(value, bool):
+        return [f"--{opt}" if value else f"--no-{opt}"]
+    return [f"--{opt}", str(value)]
 
 
 def mapper_options(cfg: LiveConfig, model: Path) -> list[str]:
-    """``vgf mapper`` options: the model and the fusion overrides that differ from the defaults."""
-    from services.mapper.fusion import FusionParams
-
+    """``vgf mapper`` options: the model and the fusion fields away from their defaults
+    (``--fusion.<field>``; the window is the model's)."""
     default = FusionParams()
     argv = ["--model", str(model)]
-    for k, v in sorted(cfg.fusion.items()):
-        if v == getattr(default, k, object()):
-            continue
-        if k not in _MAPPER_FUSION:
-            raise ValueError(f"fusion {k}={v!r}: the mapper service has no option for it")
-        argv += ["--fusion." + _opt(k)[2:], str(v)]
+    for f in sorted(dataclasses.fields(FusionParams), key=lambda f: f.name):
+        k, v = f.name, getattr(cfg.fusion, f.name)
+        if k != "window" and v != getattr(default, k):
+            argv += _dotted("fusion", k, v)
     return argv + list(cfg.mapper_args)
 
 
@@ -140,11 +149,7 @@ def planner_options(cfg: LiveConfig, altitude: float, indoor: bool) -> list[str]
     if cfg.standoff_m is not None:
         argv += ["--costmap.standoff-m", f"{cfg.standoff_m:g}"]
     for k, v in sorted(cfg.costmap.items()):
-        if isinstance(v, bool):
-            name = k.replace("_", "-")
-            argv.append(f"--costmap.{name}" if v else f"--no-costmap.{name}")
-        else:
-            argv += [f"--costmap.{k.replace('_', '-')}", str(v)]
+        argv += _dotted("costmap", k, v)
     return argv + list(cfg.planner_args)
 
 
@@ -153,10 +158,8 @@ def resolve_model(cfg: LiveConfig) -> Path:
     if cfg.method == "prior":
         if cfg.model:
             return Path(cfg.model)
-        from pipeline.demo import stand_in_model
-
         return stand_in_model(Path(cfg.out_dir) / "pass_through.onnx")
-    path = Path(cfg.model) if cfg.model else E.find_model(cfg.models_dir, depth=cfg.method == "vgf_rgbd")
+    path = Path(cfg.model) if cfg.model else find_model(cfg.models_dir, depth=cfg.method == "vgf_rgbd")
     if path is None or not path.is_file():
         raise FileNotFoundError(f"{cfg.method}: no ONNX model ({cfg.model or cfg.models_dir})")
     return path
@@ -169,7 +172,7 @@ def free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
-def groups_of(episodes: list[E.Episode], per_stack: int) -> list[list[int]]:
+def groups_of(episodes: list[Episode], per_stack: int) -> list[list[int]]:
     """Indices of the episodes, grouped by (indoor, altitude) and split into at most ``per_stack`` each;
     in a group the episodes of one city come together."""
     by: dict[tuple[bool, float], list[int]] = {}
@@ -230,14 +233,11 @@ class _NoPathWatch:
                 return
 
 
-def _track_l1(grid: np.ndarray, ep: E.Episode, traj: np.ndarray, radius_m: float) -> float:
-    if len(traj) == 0:
-        return 0.0
-    mask = E._cells_near(traj[:, :2], ep.true_map.shape, ep.origin, ep.res, radius_m)
-    return E._l1(np.asarray(grid, np.float32), ep.true_map, mask)
+def _track_l1(grid: np.ndarray, ep: Episode, traj: np.ndarray, radius_m: float) -> float:
+    return track_l1(grid, ep.true_map, traj, ep.origin, ep.res, radius_m)
 
 
-def episode_row(method: str, ep: E.Episode) -> dict:
+def episode_row(method: str, ep: Episode) -> dict:
     """The keys every row of an episode has (navigate's row format), before the flight."""
     return {
         "method": live_name(method),
@@ -258,12 +258,8 @@ def episode_row(method: str, ep: E.Episode) -> dict:
     }
 
 
-def fly_one(launcher, endpoint: str, drone_id: str, city, ep: E.Episode, cfg: LiveConfig) -> dict:
+def fly_one(launcher, endpoint: str, drone_id: str, city, ep: Episode, cfg: LiveConfig) -> dict:
     """Fly one episode on a running router + mapper + planner, with its own SLAM process."""
-    from pipeline.drone import LiveDrone, LiveDroneConfig
-    from services.launcher import Launcher, LauncherConfig
-    from services.maptools import query_map
-
     row = episode_row(cfg.method, ep)
     row["drone"] = drone_id
     t0 = time.perf_counter()
@@ -286,8 +282,7 @@ def fly_one(launcher, endpoint: str, drone_id: str, city, ep: E.Episode, cfg: Li
         while ready not in slam.children["slam"].log_tail(4000) and time.monotonic() < deadline:
             time.sleep(0.02)
         dcfg = LiveDroneConfig(
-            drone=drone_id,
-            connect=endpoint,
+            runtime=drone_runtime(drone_id, endpoint),
             style=ep.style,
             city_seed=ep.city_seed,
             episode_seed=ep.seed,
@@ -313,7 +308,7 @@ def fly_one(launcher, endpoint: str, drone_id: str, city, ep: E.Episode, cfg: Li
         outcome, reason = result["outcome"], result.get("reason", "")
         if outcome == "stopped" and watch.fired:
             outcome, reason = "no_path", f"no path for {cfg.no_path_frames} frames"
-        elif outcome not in E.OUTCOMES:
+        elif outcome not in OUTCOMES:
             outcome, reason = "error", f"{outcome}: {reason}"
         row.update(
             outcome=outcome,
@@ -343,8 +338,8 @@ def fly_one(launcher, endpoint: str, drone_id: str, city, ep: E.Episode, cfg: Li
 
 
 def fly_live(
-    episodes: Iterable[E.Episode],
-    city_for: Callable[[E.Episode], object],
+    episodes: Iterable[Episode],
+    city_for: Callable[[Episode], object],
     cfg: LiveConfig | None = None,
     on_row: Callable[[dict], None] | None = None,
     stop: threading.Event | None = None,
@@ -363,8 +358,6 @@ def fly_live(
         ``"slam service"``), plus ``drone``, ``setup_s``, the drone's counters and ``restarts`` (service
         restarts by the launcher's supervisor so far in the episode's stack).
     """
-    from services.launcher import Launcher, LauncherConfig, LaunchError
-
     cfg = cfg or LiveConfig()
     eps = list(episodes)
     rows: list[dict | None] = [None] * len(eps)
@@ -505,9 +498,6 @@ __all__ = [
 
 def read_rows(path: str | Path) -> list[dict]:
     """Episode rows from navigate's ``episodes.csv`` or ``episodes.live.jsonl``."""
-    import csv
-    import json
-
     p = Path(path)
     if p.suffix == ".jsonl":
         return [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
@@ -517,9 +507,10 @@ def read_rows(path: str | Path) -> list[dict]:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m pipeline.live compare INPROC LIVE``: the per-altitude comparison of two navigate runs
-    (``episodes.csv`` or ``episodes.live.jsonl`` each), and the episodes whose outcomes differ."""
-    import argparse
+    (``episodes.csv`` or ``episodes.live.jsonl`` each), and the episodes whose outcomes differ.
 
+    A subcommand with two positional files, which :func:`common.configcli.parse_config` does not express:
+    a plain argparse parser."""
     p = argparse.ArgumentParser(prog="python -m pipeline.live", description=main.__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     c = sub.add_parser("compare", help="in-process against live successes on the same episodes")

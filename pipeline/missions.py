@@ -9,7 +9,7 @@ flights has never seen a wall in front of the drone, and keeps the prior's free 
 
 A mission flight is flown like an episode with the ``prior`` method: a start and a goal drawn by
 :func:`pipeline.episodes.make_episode` on the sequence's own prior, the D* Lite path on that prior, the
-drone kinematics of the episodes (:class:`pipeline.drone.Kinematics`, :class:`pipeline.drone.PathFollower`,
+drone kinematics of the episodes (:class:`sim.kinematics.Kinematics`, :class:`sim.kinematics.PathFollower`,
 turning on the spot at sharp corners), no replanning. The flight ends before the first frame that
 would enter a cell the true map blocks (the episodes' collision rule). With ``approach_share``
 probability a sequence is the stretch that ends just before that collision (the drone flies up to
@@ -23,7 +23,8 @@ import zlib
 
 import numpy as np
 
-from pipeline import episodes as E
+from pipeline.episodes import EpisodeError, make_episode, map_msg
+from pipeline.runner import first_blocked
 from services.planner.core import PlannerCore
 from sim.city import City
 from sim.flight import (
@@ -73,12 +74,12 @@ def mission_flight(
         alt = float(rng.uniform(*alt_rng)) if altitude is None else float(altitude)
         pitch = math.radians(float(rng.uniform(*pitch_rng)) if pitch_deg is None else float(pitch_deg))
         try:
-            ep = E.make_episode(city, int(rng.integers(1 << 30)), alt, prior=prior, tries=60)
-        except E.EpisodeError:
+            ep = make_episode(city, int(rng.integers(1 << 30)), alt, prior=prior, tries=60)
+        except EpisodeError:
             continue
         kin = (Kinematics.indoor if indoor else Kinematics.outdoor)(pitch=pitch)
         planner = PlannerCore(ep.costmap)
-        planner.set_map(E.map_msg(ep.origin[0], ep.origin[1], ep.res, ep.prior))
+        planner.set_map(map_msg(ep.origin[0], ep.origin[1], ep.res, ep.prior))
         planner.set_goal(*ep.goal)
         planner.set_pose(*ep.start)
         plan = planner.plan()
@@ -96,7 +97,7 @@ def mission_flight(
         while not follower.done and len(poses) < limit:
             px, py = body.x, body.y
             follower.step(body)
-            if E.first_blocked(blocked, ep.origin, ep.res, (px, py), (body.x, body.y)) is not None:
+            if first_blocked(blocked, ep.origin, ep.res, (px, py), (body.x, body.y)) is not None:
                 collided = True
                 break
             poses.append(body.pose())

@@ -34,11 +34,15 @@ SIGTERM ends it after the current episode with every output written for the epis
 The learned methods need the shipped ONNX models (``models/*.onnx``; ``--model-rgb`` / ``--model-rgbd``
 pick files); a method whose model is missing is skipped with a warning and listed in
 ``config.skipped``.
+
+The options are the fields of :class:`NavigateConfig` (``--help``; the same from ``--config FILE``,
+JSON or TOML). The learned methods' fusion (:class:`services.mapper.fusion.FusionParams`) and the
+planner's cost map (:class:`services.planner.costmap.CostmapConfig`) are nested, as dotted options:
+``--fusion.blend mean``, ``--no-fusion.carve``, ``--costmap.margin-m 2``, ``--costmap.standoff-m 4``.
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import json
@@ -50,16 +54,20 @@ import threading
 import time
 from collections import defaultdict
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Literal
 
-from pipeline import episodes as E
+from common.configcli import parse_config
+from common.window import WindowSpec
 from pipeline import live as L
-from services.mapper.fusion import BLENDS, FusionParams
+from pipeline import methods as M
+from pipeline.episodes import Episode, EpisodeError, costmap_for, make_episode
+from pipeline.live import LiveConfig
+from pipeline.runner import RunConfig, run_episode
+from services.mapper.fusion import FusionParams
 from services.planner.costmap import CostmapConfig
 from sim import city as simcity
-
-DEFAULT_FUSION = FusionParams()
 
 log = logging.getLogger("vgf.sim.navigate")
 
@@ -99,27 +107,30 @@ def _get_city(style: str, seed: int, size_m: float | None) -> simcity.City:
     return _CITY[key]
 
 
-def _get_method(name: str, opts: dict) -> E.MappingMethod:
+def _get_method(name: str, cfg: NavigateConfig) -> M.MappingMethod:
     if name not in _METHODS:
-        model = opts.get("model_rgbd") if name == "vgf_rgbd" else opts.get("model_rgb")
-        _METHODS[name] = E.make_method(
-            name, models_dir=opts["models_dir"], model=model, fusion=opts["fusion"]
+        _METHODS[name] = M.make_method(
+            name, models_dir=cfg.models_dir, model=cfg.model_for(name), fusion=cfg.fusion
         )
     return _METHODS[name]
 
 
-def _episode(city, task: tuple[str, int, float, int], opts: dict) -> E.Episode:
+def _episode(city, task: tuple[str, int, float, int], cfg: NavigateConfig) -> Episode:
     """The episode of ``task`` (style, city seed, altitude, seed) in ``city`` with the run's options."""
     _style, _city_seed, alt, seed = task
-    return E.make_episode(
+    return make_episode(
         city,
         seed,
         alt,
-        disturb_share=opts["disturb"],
-        dist_m=opts.get("dist_m"),
-        standoff_m=opts["standoff"],
-        costmap=opts["costmap"],
+        disturb_share=cfg.disturb,
+        dist_m=tuple(cfg.dist_m) if cfg.dist_m else None,
+        standoff_m=cfg.costmap.standoff_m,
+        costmap=cfg.costmap_overrides(),
     )
+
+
+def _run_config(cfg: NavigateConfig) -> RunConfig:
+    return RunConfig(keypoints=cfg.keypoints, sub=cfg.sub)
 
 
 def _skipped(task: tuple[str, int, float, int], names: list[str], reason: str) -> list[dict]:
@@ -139,19 +150,19 @@ def _skipped(task: tuple[str, int, float, int], names: list[str], reason: str) -
     ]
 
 
-def run_task(task: tuple[str, int, float, int], methods: list[str], opts: dict) -> list[dict]:
-    """Fly one episode with every method; returns one row per method (or one ``error`` row)."""
+def run_task(task: tuple[str, int, float, int], methods: list[str], cfg: NavigateConfig) -> list[dict]:
+    """Fly one episode with every method; returns one row per method (or one ``skipped`` row each)."""
     style, city_seed, alt, seed = task
-    city = _get_city(style, city_seed, opts["size_m"])
+    city = _get_city(style, city_seed, cfg.size_m)
     try:
-        ep = _episode(city, task, opts)
-    except E.EpisodeError as e:
+        ep = _episode(city, task, cfg)
+    except EpisodeError as e:
         log.warning("skipping %s: %s", task, e)
         return _skipped(task, methods, str(e))
-    cfg = E.RunConfig(keypoints=opts["keypoints"], sub=opts["sub"])
+    run = _run_config(cfg)
     rows = []
     for m in methods:
-        r = E.run_episode(city, ep, _get_method(m, opts), cfg)
+        r = run_episode(city, ep, _get_method(m, cfg), run)
         row = r.row()
         row.update(city_seed=city_seed, prior_share=round(ep.prior_share, 4), wall_s=round(r.wall_s, 2))
         rows.append(row)
@@ -252,16 +263,16 @@ def write_csv(path: Path, rows: list[dict]) -> None:
 # --- live ------------------------------------------------------------------------------------------------
 
 
-def run_live(args, tasks, methods: list[str], opts: dict, out: Path) -> tuple[list[dict], dict]:
+def run_live(cfg: NavigateConfig, tasks, methods: list[str], out: Path) -> tuple[list[dict], dict]:
     """Fly ``tasks`` live with every method (:func:`pipeline.live.fly_live`); returns the rows and a summary
     for the JSON config. Rows are appended to ``<out>/episodes.live.jsonl`` as they come; SIGTERM or
     Ctrl-C ends the run after the current episode."""
     episodes, rows = [], []
     for task in tasks:
-        city = _get_city(task[0], task[1], opts["size_m"])
+        city = _get_city(task[0], task[1], cfg.size_m)
         try:
-            episodes.append(_episode(city, task, opts))
-        except E.EpisodeError as e:
+            episodes.append(_episode(city, task, cfg))
+        except EpisodeError as e:
             log.warning("skipping %s: %s", task, e)
             rows += _skipped(task, [L.live_name(m) for m in methods], str(e))
     stop = threading.Event()
@@ -276,7 +287,7 @@ def run_live(args, tasks, methods: list[str], opts: dict, out: Path) -> tuple[li
     if threading.current_thread() is threading.main_thread():
         previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     jsonl = out / "episodes.live.jsonl"
-    info: dict = {"methods": [L.live_name(m) for m in methods], "rate_hz": args.live_rate_hz}
+    info: dict = {"methods": [L.live_name(m) for m in methods], "rate_hz": cfg.live_rate_hz}
     try:
         with open(jsonl, "a") as f:
 
@@ -287,22 +298,22 @@ def run_live(args, tasks, methods: list[str], opts: dict, out: Path) -> tuple[li
             for m in methods:
                 if stop.is_set():
                     break
-                cfg = L.LiveConfig(
+                live_cfg = LiveConfig(
                     method=m,
-                    model=(opts.get("model_rgbd") if m == "vgf_rgbd" else opts.get("model_rgb")) or "",
-                    models_dir=opts["models_dir"],
+                    model=cfg.model_for(m) or "",
+                    models_dir=cfg.models_dir,
                     out_dir=str(out / "live"),
-                    rate_hz=args.live_rate_hz,
-                    costmap=opts["costmap"],
-                    standoff_m=opts["standoff"],
-                    fusion=opts["fusion"],
-                    wait_s=args.live_wait_s,
-                    no_path_frames=args.live_no_path_frames,
+                    rate_hz=cfg.live_rate_hz,
+                    costmap=cfg.costmap_overrides(),
+                    standoff_m=cfg.costmap.standoff_m,
+                    fusion=cfg.fusion,
+                    wait_s=cfg.live_wait_s,
+                    no_path_frames=cfg.live_no_path_frames,
                 )
                 got = L.fly_live(
                     episodes,
-                    lambda ep: _get_city(ep.style, ep.city_seed, opts["size_m"]),
-                    cfg,
+                    lambda ep: _get_city(ep.style, ep.city_seed, cfg.size_m),
+                    live_cfg,
                     on_row=on_row,
                     stop=stop,
                 )
@@ -324,246 +335,161 @@ def run_live(args, tasks, methods: list[str], opts: dict, out: Path) -> tuple[li
 
 # --- CLI -------------------------------------------------------------------------------------------------
 
-
-def field_overrides(items: list[str], default, skip: tuple[str, ...] = ()) -> dict:
-    """``KEY=VALUE`` strings to overrides of the dataclass instance ``default``'s fields, each value
-    parsed as the type of the field's value in ``default`` (a None default takes a float)."""
-    names = {f.name for f in dataclasses.fields(default)} - set(skip)
-    out: dict = {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        key = key.strip()
-        if not sep or key not in names:
-            raise ValueError(f"{item!r}: expected KEY=VALUE with KEY one of {sorted(names)}")
-        value = getattr(default, key)
-        kind = float if value is None else type(value)
-        if kind is bool:
-            if text.lower() not in ("true", "false", "1", "0"):
-                raise ValueError(f"{item!r}: {key} takes true or false")
-            out[key] = text.lower() in ("true", "1")
-        else:
-            out[key] = kind(text)
-    return out
+FIXED_COSTMAP = ("mode", "flight_altitude", "standoff_m")
+"""CostmapConfig fields not taken as overrides: each episode sets its mode and altitude, and the standoff
+band goes to ``make_episode(standoff_m=...)`` apart."""
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m pipeline.navigate", description=__doc__.split("\n\n")[0])
-    p.add_argument(
-        "--styles",
-        nargs="+",
-        default=[*simcity.TEST_STYLES, "indoor"],
-        help="city styles (default: the test styles and indoor)",
-    )
-    p.add_argument(
-        "--altitudes",
-        nargs="+",
-        type=float,
-        default=list(OUTDOOR_ALTITUDES),
-        help="outdoor flight altitudes in metres (10-30)",
-    )
-    p.add_argument("--episodes", type=int, default=10, help="episodes per style and altitude")
-    p.add_argument("--cities", type=int, default=5, help="generated cities per style")
-    p.add_argument(
-        "--city-seed-base",
-        type=int,
-        default=CITY_SEED_BASE,
-        help="seed of the first city of each style (seeds base .. base + cities - 1); another base gives\n"
-        "episodes in cities no earlier run looked at",
-    )
-    p.add_argument("--methods", nargs="+", default=list(E.METHODS), choices=E.METHODS)
-    p.add_argument("--disturb", type=float, default=0.3, help="target share of wrong prior cells")
-    p.add_argument("--size-m", type=float, default=None, help="side of the outdoor cities (default 1024 m)")
-    p.add_argument(
-        "--dist-m",
-        nargs=2,
-        type=float,
-        default=None,
-        metavar=("LO", "HI"),
-        help="start-goal distance of the episodes, metres (default 120-240 outdoors, 8-20 indoors)",
-    )
-    p.add_argument(
-        "--keypoints",
-        choices=("sim", "slam"),
-        default="sim",
-        help="simulated SLAM keypoints (fast) or the real SLAM core on every frame (slow)",
-    )
-    p.add_argument(
-        "--sub",
-        type=int,
-        default=E.RunConfig.sub,
-        help="frames per mapping moment (RunConfig.sub: the mapping method and the planner run each moment)",
-    )
-    p.add_argument(
-        "--blend",
-        choices=BLENDS,
-        default=DEFAULT_FUSION.blend,
-        help="how the learned methods blend model windows into the map (services.mapper.fusion)",
-    )
-    p.add_argument(
-        "--kp-floor",
-        type=float,
-        default=DEFAULT_FUSION.kp_floor,
-        help="keypoint floor of the learned methods in keypoint sigmas (FusionParams.kp_floor; 0 = off)",
-    )
-    p.add_argument(
-        "--carve-sigma",
-        type=float,
-        default=DEFAULT_FUSION.carve_sigma,
-        help="free-space carving of the learned methods: a keypoint's ray counts as free up to this many "
-        "sigmas short of the point (FusionParams.carve_sigma)",
-    )
-    p.add_argument(
-        "--no-view-mask",
-        action="store_true",
-        help="the learned methods write every window cell, seen or not (FusionParams.view_mask = False)",
-    )
-    p.add_argument(
-        "--no-carve",
-        action="store_true",
-        help="no free-space carving in the learned methods (FusionParams.carve = False)",
-    )
-    p.add_argument(
-        "--standoff",
-        type=float,
-        default=None,
-        metavar="M",
-        help="the planner's standoff band, metres (CostmapConfig.standoff_m; default 6 outdoors, 0 indoors)",
-    )
-    p.add_argument(
-        "--fusion",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="any other FusionParams field of the learned methods, e.g. --fusion weight_cap=4 (repeatable)",
-    )
-    p.add_argument(
-        "--costmap",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="any other CostmapConfig field of the planner, e.g. --costmap margin_m=2 (repeatable)",
-    )
-    p.add_argument("--models-dir", default="models")
-    p.add_argument("--model-rgb", default=None, help="ONNX file for vgf_rgb (default: found in --models-dir)")
-    p.add_argument("--model-rgbd", default=None, help="ONNX file for vgf_rgbd")
-    p.add_argument("--workers", type=int, default=1, help="worker processes (in-process episodes)")
-    p.add_argument(
-        "--live",
-        action="store_true",
-        help="fly the methods through the real services over Zenoh with the simulated drone (pipeline.live; "
-        f"methods {', '.join(L.LIVE_METHODS)}; SLAM service keypoints; real time)",
-    )
-    p.add_argument(
-        "--with-inprocess",
-        action="store_true",
-        help="with --live: also fly the same methods in-process first (same episodes), and compare",
-    )
-    p.add_argument("--live-rate-hz", type=float, default=10.0, help="frames per second of the live drone")
-    p.add_argument(
-        "--live-wait-s", type=float, default=60.0, help="how long the live drone waits for services, path"
-    )
-    p.add_argument(
-        "--live-no-path-frames",
-        type=int,
-        default=L.LiveConfig.no_path_frames,
-        help="stop a live flight as no_path after this many frames on a no-path plan (0 = never)",
-    )
-    p.add_argument("--out", default="runs/table3", help="folder for table3.md, table3.csv, episodes.csv")
-    p.add_argument("--json", default=None, metavar="PATH", help="also write {rows, config} JSON here")
-    p.add_argument(
-        "--quick",
-        action="store_true",
-        help="tiny run for tests: one test style at 20 m and indoor, 2 episodes, 384 m cities",
-    )
-    p.add_argument("--log-level", default="INFO")
-    return p
+@dataclass
+class NavigateConfig:
+    """Navigation success rates (the paper's Table 3) on the held-out test styles."""
+
+    styles: list[str] = field(default_factory=lambda: [*simcity.TEST_STYLES, "indoor"])
+    """City styles (sim.city.STYLES; default: the test styles and indoor)."""
+    altitudes: list[float] = field(default_factory=lambda: list(OUTDOOR_ALTITUDES))
+    """Outdoor flight altitudes in metres (10-30); indoor styles fly at 0.5 m."""
+    episodes: int = 10
+    """Episodes per style and altitude."""
+    cities: int = 5
+    """Generated cities per style."""
+    city_seed_base: int = CITY_SEED_BASE
+    """Seed of the first city of each style (seeds base .. base + cities - 1); another base gives episodes
+    in cities no earlier run looked at."""
+    methods: list[str] = field(default_factory=lambda: list(M.METHODS))
+    """Mapping methods (pipeline.methods.METHODS), in table order."""
+    disturb: float = 0.3
+    """Target share of wrong prior cells."""
+    size_m: float | None = None
+    """Side of the outdoor cities, metres (default 1024 m)."""
+    dist_m: list[float] = field(default_factory=list)
+    """Start-goal distance of the episodes, LO HI metres (default 120-240 outdoors, 8-20 indoors)."""
+    keypoints: Literal["sim", "slam"] = "sim"
+    """Simulated SLAM keypoints (fast) or the real SLAM core on every frame (slow)."""
+    sub: int = RunConfig.sub
+    """Frames per mapping moment (RunConfig.sub: the mapping method and the planner run each moment)."""
+    fusion: FusionParams = field(default_factory=FusionParams)
+    """The mapper fusion of the learned methods (services.mapper.fusion; the window comes from the model)."""
+    costmap: CostmapConfig = field(default_factory=CostmapConfig)
+    """The planner's cost map (services.planner.costmap; each episode sets the mode and flight altitude,
+    ``standoff_m`` unset = 6 m outdoors, 0 indoors)."""
+    models_dir: str = "models"
+    """Where the shipped ONNX models of the learned methods are found."""
+    model_rgb: str | None = None
+    """ONNX file for vgf_rgb (default: found in --models-dir)."""
+    model_rgbd: str | None = None
+    """ONNX file for vgf_rgbd (default: found in --models-dir)."""
+    workers: int = 1
+    """Worker processes (in-process episodes)."""
+    live: bool = False
+    """Fly the methods through the real services over Zenoh with the simulated drone (pipeline.live;
+    methods of pipeline.live.LIVE_METHODS; SLAM service keypoints; real time)."""
+    with_inprocess: bool = False
+    """With --live: also fly the same methods in-process first (same episodes), and compare."""
+    live_rate_hz: float = 10.0
+    """Frames per second of the live drone."""
+    live_wait_s: float = 60.0
+    """How long the live drone waits for the services and the first path, seconds."""
+    live_no_path_frames: int = LiveConfig.no_path_frames
+    """Stop a live flight as no_path after this many frames on a no-path plan (0 = never)."""
+    out: str = "runs/table3"
+    """Folder for table3.md, table3.csv, episodes.csv."""
+    json: str | None = None
+    """Also write {rows, config} JSON here."""
+    quick: bool = False
+    """Tiny run for tests: one test style at 20 m and indoor, at most 2 episodes, 1 city, 384 m cities."""
+    log_level: str = "INFO"
+    """Python logging level."""
+
+    def __post_init__(self) -> None:
+        bad = [s for s in self.styles if s not in simcity.STYLES]
+        if bad:
+            raise ValueError(f"styles: unknown {bad}; choose from {list(simcity.STYLES)}")
+        if self.quick:
+            self.styles = [simcity.TEST_STYLES[0], "indoor"]
+            self.altitudes = [20.0]
+            self.episodes = min(self.episodes, 2)
+            self.cities = 1
+            self.size_m = self.size_m or 384.0
+        bad = [m for m in self.methods if m not in M.METHODS]
+        if bad:
+            raise ValueError(f"methods: unknown {bad}; choose from {list(M.METHODS)}")
+        if self.live:
+            bad = [m for m in self.methods if m not in L.LIVE_METHODS]
+            if bad:
+                raise ValueError(f"live: {bad} do not fly live; choose from {list(L.LIVE_METHODS)}")
+        if len(self.dist_m) not in (0, 2):
+            raise ValueError(f"dist_m: expected LO HI, got {self.dist_m}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+        for name in ("mode", "flight_altitude"):
+            if getattr(self.costmap, name) != getattr(CostmapConfig(), name):
+                raise ValueError(f"costmap.{name}: set per episode (by its style and --altitudes), not here")
+        if self.fusion.window != WindowSpec():
+            raise ValueError("fusion.window: the learned methods take their window from the model")
+
+    def costmap_overrides(self) -> dict:
+        """The cost map fields set away from their defaults (``make_episode(costmap=...)``), but
+        :data:`FIXED_COSTMAP`."""
+        default = CostmapConfig()
+        return {
+            f.name: getattr(self.costmap, f.name)
+            for f in dataclasses.fields(CostmapConfig)
+            if f.name not in FIXED_COSTMAP and getattr(self.costmap, f.name) != getattr(default, f.name)
+        }
+
+    def fusion_fields(self) -> dict:
+        """The learned methods' fusion as plain data (every FusionParams field but the window)."""
+        return {k: v for k, v in dataclasses.asdict(self.fusion).items() if k != "window"}
+
+    def model_for(self, method: str) -> str | None:
+        """The ONNX file given for a learned method (None: found in ``models_dir``)."""
+        return self.model_rgbd if method == "vgf_rgbd" else self.model_rgb
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    if args.quick:
-        args.styles = [simcity.TEST_STYLES[0], "indoor"]
-        args.altitudes = [20.0]
-        args.episodes = min(args.episodes, 2)
-        args.cities = 1
-        args.size_m = args.size_m or 384.0
-    for s in args.styles:
-        if s not in simcity.STYLES:
-            print(f"unknown style {s!r}; choose from {simcity.STYLES}", file=sys.stderr)
-            return 2
+    cfg = parse_config(NavigateConfig, argv, prog="python -m pipeline.navigate")
+    logging.basicConfig(level=cfg.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     methods, skipped = [], {}
-    fusion = {
-        "blend": args.blend,
-        "kp_floor": args.kp_floor,
-        "view_mask": not args.no_view_mask,
-        "carve": not args.no_carve,
-        "carve_sigma": args.carve_sigma,
-    }
-    try:
-        fusion.update(field_overrides(args.fusion, DEFAULT_FUSION, skip=("window",)))
-        fixed = ("mode", "flight_altitude", "standoff_m")
-        costmap = field_overrides(args.costmap, CostmapConfig(), skip=fixed)
-    except ValueError as e:
-        print(f"--fusion/--costmap: {e}", file=sys.stderr)
-        return 2
-    opts = {
-        "models_dir": args.models_dir,
-        "model_rgb": args.model_rgb,
-        "model_rgbd": args.model_rgbd,
-        "size_m": args.size_m,
-        "disturb": args.disturb,
-        "keypoints": args.keypoints,
-        "fusion": fusion,
-        "standoff": args.standoff,
-        "costmap": costmap,
-        "sub": args.sub,
-    }
-    for m in args.methods:
-        if m in E.LEARNED:
+    for m in cfg.methods:
+        if m in M.LEARNED:
             try:
-                _get_method(m, opts)
+                _get_method(m, cfg)
             except (FileNotFoundError, OSError, ValueError) as e:
                 log.warning("skipping %s: %s", m, e)
                 skipped[m] = str(e)
                 continue
         methods.append(m)
-    if args.live:
-        bad = [m for m in methods if m not in L.LIVE_METHODS]
-        if bad:
-            print(f"--live: {bad} do not fly live; choose from {list(L.LIVE_METHODS)}", file=sys.stderr)
-            return 2
-        if args.with_inprocess and args.keypoints != "slam":
-            log.warning("--live flies with the SLAM service's keypoints; --keypoints slam would match them")
-    if args.dist_m is not None:
-        opts["dist_m"] = tuple(args.dist_m)
-    inproc = methods if (not args.live or args.with_inprocess) else []
-    lives = list(methods) if args.live else []
+    if cfg.live and cfg.with_inprocess and cfg.keypoints != "slam":
+        log.warning("--live flies with the SLAM service's keypoints; --keypoints slam would match them")
+    costmap = cfg.costmap_overrides()
+    standoff = cfg.costmap.standoff_m
+    inproc = methods if (not cfg.live or cfg.with_inprocess) else []
+    lives = list(methods) if cfg.live else []
     all_methods = inproc + [L.live_name(m) for m in lives]
-    keypoints_of = {m: f"{args.keypoints} (in-process)" for m in inproc}
+    keypoints_of = {m: f"{cfg.keypoints} (in-process)" for m in inproc}
     keypoints_of.update({L.live_name(m): L.KEYPOINTS for m in lives})
     tasks = plan_tasks(
-        args.styles,
-        args.altitudes,
-        args.episodes,
-        args.cities,
+        cfg.styles,
+        cfg.altitudes,
+        cfg.episodes,
+        cfg.cities,
         indoor=False,
-        city_seed_base=args.city_seed_base,
+        city_seed_base=cfg.city_seed_base,
     )
     log.info("%d episodes x %d methods (%s)", len(tasks), len(all_methods), ", ".join(all_methods) or "none")
     t0 = time.perf_counter()
     ep_rows: list[dict] = []
     done = 0
-    if inproc and args.workers > 1:
-        with ProcessPoolExecutor(args.workers) as ex:
-            futs = [ex.submit(run_task, t, inproc, opts) for t in tasks]
+    if inproc and cfg.workers > 1:
+        with ProcessPoolExecutor(cfg.workers) as ex:
+            futs = [ex.submit(run_task, t, inproc, cfg) for t in tasks]
             for f in as_completed(futs):
                 ep_rows.extend(f.result())
                 done += 1
                 log.info("%d/%d episodes (%.0f s)", done, len(tasks), time.perf_counter() - t0)
     elif inproc:
         for t in tasks:
-            ep_rows.extend(run_task(t, inproc, opts))
+            ep_rows.extend(run_task(t, inproc, cfg))
             done += 1
             log.info(
                 "%d/%d episodes (%.0f s) %s",
@@ -572,17 +498,17 @@ def main(argv: list[str] | None = None) -> int:
                 time.perf_counter() - t0,
                 " ".join(f"{r['method']}={r['outcome']}" for r in ep_rows[-len(inproc) :]),
             )
-    out = Path(args.out)
+    out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     live_info: dict = {}
     if lives:
         t_live = time.perf_counter()
-        live_rows, live_info = run_live(args, tasks, lives, opts, out)
+        live_rows, live_info = run_live(cfg, tasks, lives, out)
         ep_rows.extend(live_rows)
         live_info["wall_s"] = round(time.perf_counter() - t_live, 1)
     ep_rows.sort(key=lambda r: (r["style"], r["altitude"], r["seed"], all_methods.index(r["method"])))
     rows = aggregate(ep_rows, all_methods)
-    md = markdown(rows, all_methods, args.styles, keypoints=keypoints_of if lives else None)
+    md = markdown(rows, all_methods, cfg.styles, keypoints=keypoints_of if lives else None)
     if lives and inproc:
         md += (
             "\nThe same episodes in-process and live (successes; a live row pairs with the in-process row "
@@ -593,24 +519,24 @@ def main(argv: list[str] | None = None) -> int:
             )
         )
     config = {
-        "styles": args.styles,
-        "altitudes": args.altitudes,
+        "styles": cfg.styles,
+        "altitudes": cfg.altitudes,
         "indoor_altitude": INDOOR_ALTITUDE,
-        "episodes_per_style_altitude": args.episodes,
-        "cities_per_style": args.cities,
-        "city_seed_base": args.city_seed_base,
-        "disturb_share": args.disturb,
-        "size_m": args.size_m,
-        "keypoints": args.keypoints,
-        "fusion": fusion,
+        "episodes_per_style_altitude": cfg.episodes,
+        "cities_per_style": cfg.cities,
+        "city_seed_base": cfg.city_seed_base,
+        "disturb_share": cfg.disturb,
+        "size_m": cfg.size_m,
+        "keypoints": cfg.keypoints,
+        "fusion": cfg.fusion_fields(),
         "standoff_m": {
-            "outdoor": E.costmap_for(False, 20.0, args.standoff).standoff,
-            "indoor": E.costmap_for(True, INDOOR_ALTITUDE, args.standoff).standoff,
+            "outdoor": costmap_for(False, 20.0, standoff).standoff,
+            "indoor": costmap_for(True, INDOOR_ALTITUDE, standoff).standoff,
         },
         **{
             name: {
-                "outdoor": getattr(E.costmap_for(False, 20.0, args.standoff, **costmap), prop),
-                "indoor": getattr(E.costmap_for(True, INDOOR_ALTITUDE, args.standoff, **costmap), prop),
+                "outdoor": getattr(costmap_for(False, 20.0, standoff, **costmap), prop),
+                "indoor": getattr(costmap_for(True, INDOOR_ALTITUDE, standoff, **costmap), prop),
             }
             for name, prop in (
                 ("margin_m", "margin"),
@@ -621,32 +547,32 @@ def main(argv: list[str] | None = None) -> int:
         "costmap": costmap,
         "methods": all_methods,
         "skipped": skipped,
-        "dist_m": list(args.dist_m) if args.dist_m else None,
+        "dist_m": list(cfg.dist_m) or None,
         "live": live_info or None,
-        "models": {m: str(getattr(_METHODS.get(m), "path", "")) for m in methods if m in E.LEARNED},
-        "run": asdict(E.RunConfig(keypoints=args.keypoints, sub=args.sub)) if inproc else None,
-        "quick": bool(args.quick),
+        "models": {m: str(getattr(_METHODS.get(m), "path", "")) for m in methods if m in M.LEARNED},
+        "run": asdict(_run_config(cfg)) if inproc else None,
+        "quick": bool(cfg.quick),
         "wall_s": round(time.perf_counter() - t0, 1),
         "command": " ".join(["python -m pipeline.navigate", *(argv or sys.argv[1:])]),
         "cpu_count": os.cpu_count(),
     }
     (out / "table3.md").write_text(
-        f"Navigation success (Table 3), disturbed share {args.disturb:.0%}, {args.episodes} episodes "
+        f"Navigation success (Table 3), disturbed share {cfg.disturb:.0%}, {cfg.episodes} episodes "
         f"per style and altitude"
         + ("; `(live)` rows flew through the services over Zenoh (SLAM service keypoints)" if lives else "")
         + f".\n\n{md}"
     )
     write_csv(out / "table3.csv", rows)
     write_csv(out / "episodes.csv", ep_rows)
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"rows": rows, "config": config}, indent=2) + "\n")
+    if cfg.json:
+        Path(cfg.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(cfg.json).write_text(json.dumps({"rows": rows, "config": config}, indent=2) + "\n")
     print(md)
     for m, why in skipped.items():
         print(f"skipped {m}: {why}")
     print(
         f"wrote {out / 'table3.md'}, {out / 'table3.csv'}, {out / 'episodes.csv'}"
-        + (f", {args.json}" if args.json else "")
+        + (f", {cfg.json}" if cfg.json else "")
     )
     return 0
 

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from pipeline.drone import LiveDrone, LiveDroneConfig
+from pipeline.drone import LiveDrone, LiveDroneConfig, drone_runtime
 from proto import keys
 from services import maptools
 from tests.conftest import ROOT
@@ -29,7 +29,7 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 def drone_for(stack, short_episode) -> LiveDrone:
     city, ep = short_episode
-    cfg = LiveDroneConfig(drone="d1", connect=stack.cfg.endpoint, altitude=ep.altitude, wait_s=60.0)
+    cfg = LiveDroneConfig(runtime=drone_runtime("d1", stack.cfg.endpoint), altitude=ep.altitude, wait_s=60.0)
     return LiveDrone(cfg, city=city, episode=ep)
 
 

@@ -316,12 +316,14 @@ def test_router_killed_mid_flight_the_drone_still_reaches_the_goal(
     """A flying drone (the simulated one, with its own client session) loses the router for the time
     the launcher takes to restart it: the drone flies on, its session and the services' reconnect, and
     tiles and paths flow again; it reaches the goal."""
-    from pipeline.drone import LiveDrone, LiveDroneConfig
+    from pipeline.drone import LiveDrone, LiveDroneConfig, drone_runtime
 
     city, ep = short_episode
     launcher = launcher_factory(fault_config(tmp_path, ["slam", "mapper", "planner"], str(stand_in_model)))
     router = launcher.children["router"]
-    cfg = LiveDroneConfig(drone=DRONE, connect=launcher.cfg.endpoint, altitude=ep.altitude, wait_s=60.0)
+    cfg = LiveDroneConfig(
+        runtime=drone_runtime(DRONE, launcher.cfg.endpoint), altitude=ep.altitude, wait_s=60.0
+    )
     box: dict = {}
     with LiveDrone(cfg, city=city, episode=ep) as drone:
         t = threading.Thread(target=lambda: box.update(drone.fly()), daemon=True)

@@ -132,7 +132,7 @@ def test_free_space_never_cuts_a_true_building_where_single_rays_do(sub):
     """Exact keypoints on a rendered scene whose buildings do not line up with the 2 m cells: the raw
     per-ray bounds cut partly built cells (a ray along the street half), the FreeSpace bounds never do
     (the 3 x 3 rule of whole cells, and the rule of 0.5 m sub-cells, the scene's own resolution)."""
-    from pipeline import episodes as E
+    from pipeline import keypoints as E
     from sim import render
     from sim.kinematics import Body, Kinematics
     from tests.sim.scenes import box_city

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from pipeline import demo
-from pipeline import episodes as E
+from pipeline.episodes import EpisodeError, make_episode
+from services.launcher import Launcher, LaunchError
 from sim import city as simcity
 
 
@@ -56,7 +57,7 @@ def test_verdict_says_why():
 def small_demo(monkeypatch):
     """``main`` on a 256 m city with a short episode (the default city's episode search is left out)."""
     city = simcity.generate("sprawl_blocks", 9001, size_m=256.0)
-    ep = E.make_episode(city, 5, 20.0, disturb_share=0.3, dist_m=(60.0, 80.0))
+    ep = make_episode(city, 5, 20.0, disturb_share=0.3, dist_m=(60.0, 80.0))
     monkeypatch.setattr(demo.simcity, "generate", lambda *a, **k: city)
     monkeypatch.setattr(demo, "pick_episode", lambda *a, **k: (ep, False))
     return ep
@@ -102,7 +103,6 @@ def test_main_exit_code_and_outputs(small_demo, monkeypatch, tmp_path, capsys, o
 
 def test_main_services_not_started_is_2(small_demo, monkeypatch, tmp_path, capsys):
     """The real ``fly_live`` with a launcher that fails to start: exit 2, and still the json and picture."""
-    from services.launcher import Launcher, LaunchError
 
     def fail(self):
         raise LaunchError("router exited with 1")
@@ -121,7 +121,7 @@ def test_main_no_episode_is_2(monkeypatch, tmp_path):
     monkeypatch.setattr(demo.simcity, "generate", lambda *a, **k: None)
 
     def no_episode(*a, **k):
-        raise E.EpisodeError("no episode found")
+        raise EpisodeError("no episode found")
 
     monkeypatch.setattr(demo, "pick_episode", no_episode)
     assert demo.main(["--out", str(tmp_path)]) == 2
@@ -130,37 +130,31 @@ def test_main_no_episode_is_2(monkeypatch, tmp_path):
 
 
 def test_query_refined_failures(monkeypatch, small_demo):
-    import services.maptools as maptools
-
     ep = small_demo
 
     def no_map(session, drone, *a, **k):
         raise LookupError("no map for 'd1' (no mapper answered)")
 
-    monkeypatch.setattr(maptools, "query_map", no_map)
+    monkeypatch.setattr(demo, "query_map", no_map)
     assert demo.query_refined(None, ep) == (None, "no map for 'd1' (no mapper answered)")
 
     class Small:
         heights = np.zeros((4, 4), np.float32)
 
-    monkeypatch.setattr(maptools, "query_map", lambda *a, **k: Small())
+    monkeypatch.setattr(demo, "query_map", lambda *a, **k: Small())
     refined, why = demo.query_refined(None, ep)
     assert refined is None and "(4, 4)" in why
 
     class Right:
         heights = ep.prior.copy()
 
-    monkeypatch.setattr(maptools, "query_map", lambda *a, **k: Right())
+    monkeypatch.setattr(demo, "query_map", lambda *a, **k: Right())
     refined, why = demo.query_refined(None, ep)
     assert why is None and refined.shape == ep.prior.shape
 
 
 def test_main_flight_crash_is_1(small_demo, monkeypatch, tmp_path, capsys):
     """The real ``fly_live`` with a launcher that 'starts' and a drone whose flight raises: exit 1."""
-    import pipeline.drone
-    import services.maptools as maptools
-    from services.launcher import Launcher
-
     ep = small_demo
 
     class CrashingDrone:
@@ -179,8 +173,8 @@ def test_main_flight_crash_is_1(small_demo, monkeypatch, tmp_path, capsys):
             raise RuntimeError("boom in the flight")
 
     monkeypatch.setattr(Launcher, "start", lambda self: None)
-    monkeypatch.setattr(pipeline.drone, "LiveDrone", CrashingDrone)
-    monkeypatch.setattr(maptools, "query_map", lambda *a, **k: type("M", (), {"heights": ep.prior.copy()})())
+    monkeypatch.setattr(demo, "LiveDrone", CrashingDrone)
+    monkeypatch.setattr(demo, "query_map", lambda *a, **k: type("M", (), {"heights": ep.prior.copy()})())
     rc = demo.main(["--out", str(tmp_path), "--model", str(demo.DEFAULT_MODEL)])
     assert rc == 1
     summary = json.loads((tmp_path / "demo.json").read_text())

@@ -2,18 +2,26 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
 import numpy as np
 import pytest
 
+from common.configcli import parse_config
+from common.window import WindowSpec
 from pipeline import episodes as E
+from pipeline import methods as M
 from pipeline import navigate
+from pipeline import runner as R
+from pipeline.keypoints import Sensor
 from services.mapper.backends import Backend
+from services.mapper.fusion import FusionParams
 from services.planner.core import PlannerCore
 from services.planner.costmap import build_weights
 from sim import city as simcity
+from sim.kinematics import Body, Kinematics
 from tests.sim.scenes import box_city
 
 ALT = 20.0
@@ -59,7 +67,7 @@ def wall_episode(prior_kind: str = "deleted"):
 
 def test_true_map_reaches_the_goal_along_the_shortest_path():
     city, ep = wall_episode()
-    r = E.run_episode(city, ep, E.TrueMapMethod())
+    r = R.run_episode(city, ep, M.TrueMapMethod())
     assert r.outcome == "success", r.reason
     assert ep.shortest_m > 120.0 + 10.0  # the wall forces a detour
     assert r.flown_m == pytest.approx(ep.shortest_m, rel=0.06)
@@ -71,7 +79,7 @@ def test_true_map_reaches_the_goal_along_the_shortest_path():
 
 def test_prior_without_the_wall_collides_with_it():
     city, ep = wall_episode()
-    r = E.run_episode(city, ep, E.PriorMethod())
+    r = R.run_episode(city, ep, M.PriorMethod())
     assert r.outcome == "collision"
     assert "40.0 m" in r.reason
     assert 70.0 - 21.0 - 1.0 <= r.flown_m <= 70.0 - 21.0 + 1.0  # it hits the wall's west face
@@ -79,8 +87,8 @@ def test_prior_without_the_wall_collides_with_it():
 
 def test_depth_projection_sees_the_wall_and_flies_around_it():
     city, ep = wall_episode()
-    m = E.DepthProjection()
-    r = E.run_episode(city, ep, m)
+    m = M.DepthProjection()
+    r = R.run_episode(city, ep, m)
     assert r.outcome == "success", r.reason
     # the wall's west face (column 35, rows 8..39) is now an obstacle in the belief
     face = m.belief[10:38, 35]
@@ -94,11 +102,9 @@ def test_depth_projection_carves_a_phantom_building():
     prior = true.copy()
     prior[20:28, 30:36] = 35.0  # a phantom building 60-72 m east, 40-56 m north
     ep = scene_episode(city, prior)
-    m = E.DepthProjection()
+    m = M.DepthProjection()
     m.reset(ep)
-    sensor = E.Sensor(city, ep, E.RunConfig(), E.WindowSpec(20, 2.0))
-    from sim.kinematics import Body, Kinematics
-
+    sensor = Sensor(city, ep, WindowSpec(20, 2.0))
     body = Body(30.0, 48.0, ALT, yaw=0.0)
     kin = Kinematics(pitch=math.radians(30))
     obs = E.Observation(0, 0, body.pose(), ALT, body.camera(kin), sensor.intr)
@@ -114,7 +120,7 @@ def test_kp_carve_lowers_a_phantom_building_that_kp_fusion_keeps():
     prior[20:28, 30:36] = 35.0  # a phantom building 60-72 m east, 40-56 m north
     ep = scene_episode(city, prior)
     beliefs = {}
-    for m in (E.KeypointFusion(), E.make_method("kp_carve")):
+    for m in (M.KeypointFusion(), M.make_method("kp_carve")):
         m.reset(ep)
         # cameras at x = 40 m, 20 m up, every 0.25 m from y = 39 to 57, each with a ground point due east
         # at x = 100 m: the rays cross every 0.5 m sub-cell of the phantom, at 20 (100 - x) / 60 m
@@ -134,7 +140,7 @@ def test_kp_carve_lowers_a_phantom_building_that_kp_fusion_keeps():
 
 def test_kp_fusion_takes_the_median_keypoint_height():
     city, ep = wall_episode()
-    m = E.KeypointFusion()
+    m = M.KeypointFusion()
     m.reset(ep)
     obs = E.Observation(0, 0, (21.0, 49.0, 0.0), ALT, np.eye(4), np.zeros(4, np.float32))
     obs.kp_world = np.array([[71.0, 41.0, 30.0], [71.5, 41.5, 10.0], [71.2, 40.2, 12.0], [5.0, 5.0, -3.0]])
@@ -146,12 +152,10 @@ def test_kp_fusion_takes_the_median_keypoint_height():
 
 def test_depth_noise_is_monocular_like_and_seeded():
     city, ep = wall_episode()
-    sensor = E.Sensor(city, ep, E.RunConfig(), E.WindowSpec(20, 2.0))
-    from sim.kinematics import Body, Kinematics
-
+    sensor = Sensor(city, ep, WindowSpec(20, 2.0))
     T = Body(30.0, 48.0, ALT).camera(Kinematics())
     _, depth = sensor.frame(T, (30.0, 48.0, 0.0), frozenset({"depth"}))
-    noise = E.DepthNoise()
+    noise = M.DepthNoise()
     a = noise.apply(depth, np.random.default_rng(1))
     b = noise.apply(depth, np.random.default_rng(1))
     np.testing.assert_array_equal(a, b)
@@ -167,9 +171,9 @@ def test_no_path_and_timeout_are_counted_apart():
     city, ep = wall_episode()
     closed = ep.prior.copy()
     closed[:, 40] = 50.0  # a wall from border to border in the belief
-    r = E.run_episode(city, E.Episode(**{**ep.__dict__, "prior": closed}), E.PriorMethod())
+    r = R.run_episode(city, E.Episode(**{**ep.__dict__, "prior": closed}), M.PriorMethod())
     assert r.outcome == "no_path" and r.reason == "goal unreachable"
-    r = E.run_episode(city, ep, E.TrueMapMethod(), E.RunConfig(budget_factor=0.2, budget_slack=0))
+    r = R.run_episode(city, ep, M.TrueMapMethod(), R.RunConfig(budget_factor=0.2, budget_slack=0))
     assert r.outcome == "timeout"
 
 
@@ -206,9 +210,9 @@ class IdentityBackend(Backend):
 def test_vgf_method_drives_the_mappers_fusion_core():
     city, ep = wall_episode(prior_kind="true")
     fake = IdentityBackend()
-    m = E.VgfMethod(backend=fake)
+    m = M.VgfMethod(backend=fake)
     assert m.needs == {"rgb", "keypoints"} and m.name == "vgf_rgb"
-    r = E.run_episode(city, ep, m)
+    r = R.run_episode(city, ep, m)
     assert r.outcome == "success", r.reason
     assert len(fake.calls) == r.moments
     first = fake.calls[0]
@@ -239,10 +243,10 @@ def test_navigate_cli_writes_table_csv_and_json(tmp_path):
             str(out),
             "--json",
             str(out / "t3.json"),
-            "--fusion",
-            "weight_cap=4",
-            "--costmap",
-            "margin_m=2",
+            "--fusion.weight-cap",
+            "4",
+            "--costmap.margin-m",
+            "2",
             "--log-level",
             "WARNING",
         ]
@@ -261,31 +265,88 @@ def test_navigate_cli_writes_table_csv_and_json(tmp_path):
     assert (out / "episodes.csv").read_text().count("\n") == 1 + 4
     assert doc["config"]["methods"] == ["true_map", "prior"]
     assert doc["config"]["city_seed_base"] == navigate.CITY_SEED_BASE
-    assert doc["config"]["fusion"] == {
-        "blend": "raise",
-        "kp_floor": 2.0,
-        "view_mask": True,
-        "carve": True,
-        "carve_sigma": 3.0,
-        "weight_cap": 4.0,
-    }
+    fusion = {k: v for k, v in dataclasses.asdict(FusionParams(weight_cap=4.0)).items() if k != "window"}
+    assert doc["config"]["fusion"] == fusion and fusion["weight_cap"] == 4.0 and fusion["blend"] == "raise"
     assert doc["config"]["costmap"] == {"margin_m": 2.0} and doc["config"]["margin_m"]["indoor"] == 2.0
     assert doc["config"]["escape_m"] == {"outdoor": 6.0, "indoor": 0.75}
-    assert doc["config"]["run"]["sub"] == E.RunConfig.sub
+    assert doc["config"]["run"]["sub"] == R.RunConfig.sub
 
 
-def test_field_overrides_parse_each_value_as_its_field_type():
-    from services.mapper.fusion import FusionParams
-    from services.planner.costmap import CostmapConfig
+def test_navigate_config_nests_fusion_and_costmap_as_dotted_options():
+    cfg = parse_config(
+        navigate.NavigateConfig,
+        [
+            "--fusion.blend",
+            "mean",
+            "--no-fusion.carve",
+            "--costmap.margin-m",
+            "1.5",
+            "--costmap.standoff-m",
+            "4",
+        ],
+    )
+    assert cfg.fusion == FusionParams(blend="mean", carve=False)
+    assert cfg.fusion_fields()["blend"] == "mean" and "window" not in cfg.fusion_fields()
+    assert cfg.costmap_overrides() == {"margin_m": 1.5}  # the standoff goes to make_episode apart
+    assert cfg.costmap.standoff_m == 4.0
+    # the README's Table 3 flags
+    cfg = parse_config(
+        navigate.NavigateConfig,
+        "--styles sprawl_blocks indoor --altitudes 20 30 --episodes 3 --cities 1 --city-seed-base 9100 "
+        "--methods prior kp_fusion vgf_rgb --keypoints slam --workers 2 --out o --json o/t.json".split(),
+    )
+    assert (cfg.styles, cfg.altitudes, cfg.episodes, cfg.cities) == (
+        ["sprawl_blocks", "indoor"],
+        [20.0, 30.0],
+        3,
+        1,
+    )
+    assert (cfg.city_seed_base, cfg.methods, cfg.keypoints, cfg.workers) == (
+        9100,
+        ["prior", "kp_fusion", "vgf_rgb"],
+        "slam",
+        2,
+    )
+    quick = parse_config(navigate.NavigateConfig, ["--quick", "--episodes", "5"])
+    assert (quick.styles, quick.altitudes, quick.episodes, quick.size_m) == (
+        [simcity.TEST_STYLES[0], "indoor"],
+        [20.0],
+        2,
+        384.0,
+    )
 
-    got = navigate.field_overrides(["carve=false", "weight_cap=4", "blend=mean"], FusionParams())
-    assert got == {"carve": False, "weight_cap": 4.0, "blend": "mean"}
-    assert navigate.field_overrides(["margin_m=1.5"], CostmapConfig()) == {"margin_m": 1.5}  # None default
-    with pytest.raises(ValueError, match="KEY=VALUE"):
-        navigate.field_overrides(["window=3"], FusionParams(), skip=("window",))
-    with pytest.raises(ValueError, match="true or false"):
-        navigate.field_overrides(["carve=maybe"], FusionParams())
-    assert navigate.main(["--fusion", "nonsense=1", "--quick"]) == 2
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--fusion", "weight_cap=4"],  # the old KEY=VALUE form: ambiguous among --fusion.*
+        ["--blend", "mean"],  # now --fusion.blend
+        ["--styles", "atlantis"],
+        ["--methods", "oracle"],
+        ["--dist-m", "60"],
+        ["--costmap.flight-altitude", "25"],  # set per episode
+        ["--fusion.window.size", "10"],  # the model's
+        ["--live", "--methods", "true_map"],  # does not fly live
+    ],
+)
+def test_navigate_rejects_bad_options_with_status_2(argv, tmp_path):
+    with pytest.raises(SystemExit) as e:
+        navigate.main([*argv, "--quick", "--out", str(tmp_path)])
+    assert e.value.code == 2
+
+
+def test_every_registered_method_is_built_by_name(tmp_path):
+    assert M.METHODS[:2] == ("true_map", "prior") and M.LEARNED == ("vgf_rgb", "vgf_rgbd")
+    for name in M.METHODS:
+        if name in M.LEARNED:
+            with pytest.raises(FileNotFoundError, match=name):
+                M.make_method(name, models_dir=tmp_path)  # no model there
+            continue
+        assert M.make_method(name).name == name
+    assert M.make_method("kp_carve").carve_sigma == FusionParams().carve_sigma
+    assert M.make_method("depth_noisy").noise == M.DepthNoise()
+    with pytest.raises(ValueError, match="unknown mapping method"):
+        M.make_method("oracle")
 
 
 def test_plan_tasks_city_seed_base_moves_every_city():

@@ -7,9 +7,10 @@ import json
 
 import pytest
 
-from pipeline import episodes as E
 from pipeline import live as L
 from pipeline import navigate
+from pipeline.runner import OUTCOMES
+from services.mapper.fusion import FusionParams
 from tests.conftest import ROOT
 
 MODEL = ROOT / "models" / "vgfnet_lite.onnx"
@@ -44,7 +45,9 @@ def test_compare_pairs_live_rows_with_the_same_episode_in_process():
 
 def test_planner_and_mapper_options_carry_the_in_process_settings(tmp_path):
     cfg = L.LiveConfig(
-        costmap={"margin_m": 1.5, "unknown_is_obstacle": True}, standoff_m=4.0, fusion={"blend": "mean"}
+        costmap={"margin_m": 1.5, "unknown_is_obstacle": True},
+        standoff_m=4.0,
+        fusion=FusionParams(blend="mean"),
     )
     argv = L.planner_options(cfg, 10.0, indoor=False)
     assert argv[:4] == ["--costmap.mode", "outdoor", "--costmap.flight-altitude", "10"]
@@ -52,15 +55,23 @@ def test_planner_and_mapper_options_carry_the_in_process_settings(tmp_path):
     assert argv[argv.index("--costmap.margin-m") + 1] == "1.5"
     model = tmp_path / "m.onnx"
     assert L.mapper_options(cfg, model) == ["--model", str(model), "--fusion.blend", "mean"]
-    with pytest.raises(ValueError, match="no option"):
-        L.mapper_options(L.LiveConfig(fusion={"carve": False}), tmp_path / "m.onnx")
+    fusion = FusionParams(carve=False, carve_sigma=2.5)
+    assert L.mapper_options(L.LiveConfig(fusion=fusion), model) == [
+        "--model",
+        str(model),
+        "--no-fusion.carve",
+        "--fusion.carve-sigma",
+        "2.5",
+    ]
     with pytest.raises(ValueError, match="does not fly live"):
         L.LiveConfig(method="true_map")
 
 
 def test_navigate_live_refuses_methods_that_do_not_fly_live(tmp_path):
     argv = ["--live", "--methods", "true_map", "--quick", "--out", str(tmp_path), "--log-level", "ERROR"]
-    assert navigate.main(argv) == 2
+    with pytest.raises(SystemExit) as e:
+        navigate.main(argv)
+    assert e.value.code == 2
 
 
 @pytest.mark.slow
@@ -109,9 +120,9 @@ def test_one_short_episode_live_and_in_process(tmp_path, capsys):
     assert len(live) == 1 and len(inproc) == 1
     lr, ir = live[0], inproc[0]
     logs = out / "live" / "logs"
-    assert lr["outcome"] in E.OUTCOMES, (lr, {p.name: p.read_text()[-2000:] for p in logs.glob("*.log")})
+    assert lr["outcome"] in OUTCOMES, (lr, {p.name: p.read_text()[-2000:] for p in logs.glob("*.log")})
     assert int(lr["frames"]) > 0 and lr["keypoints"] == L.KEYPOINTS
-    assert ir["outcome"] in E.OUTCOMES and int(ir["frames"]) > 0
+    assert ir["outcome"] in OUTCOMES and int(ir["frames"]) > 0
     key = ("style", "city_seed", "altitude", "seed", "shortest_m")
     assert [lr[k] for k in key] == [ir[k] for k in key]  # the same episode
     first = json.loads((out / "episodes.live.jsonl").read_text().splitlines()[0])

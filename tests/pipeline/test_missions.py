@@ -7,15 +7,16 @@ import math
 import numpy as np
 import pytest
 
-from pipeline import episodes as E
+from pipeline.episodes import costmap_for, make_episode
 from pipeline.missions import mission_flight
+from pipeline.runner import first_blocked
 from sim.disturb import disturb_city
 from sim.flight import FlightError
 from sim.kinematics import Kinematics
 
 
 def _blocked(city, alt):
-    return city.height_map() + np.float32(E.costmap_for(city.indoor, alt).clearance) >= np.float32(alt)
+    return city.height_map() + np.float32(costmap_for(city.indoor, alt).clearance) >= np.float32(alt)
 
 
 def test_mission_flight_is_free_smooth_and_deterministic(small_city) -> None:
@@ -30,7 +31,7 @@ def test_mission_flight_is_free_smooth_and_deterministic(small_city) -> None:
     assert moves.max() <= step + 1e-9
     blocked = _blocked(small_city, a.altitude)
     for p, q in zip(a.drone_poses[:-1], a.drone_poses[1:]):
-        assert E.first_blocked(blocked, small_city.origin, small_city.nav_res, p[:2], q[:2]) is None
+        assert first_blocked(blocked, small_city.origin, small_city.nav_res, p[:2], q[:2]) is None
     # the camera is the drone's: at its position and altitude
     np.testing.assert_allclose(a.frame_poses[:, :2, 3], a.drone_poses[:, :2], atol=1e-6)
     np.testing.assert_allclose(a.frame_poses[:, 2, 3], a.altitude, atol=1e-6)
@@ -48,7 +49,7 @@ def test_mission_flight_approaches_an_obstacle_the_prior_lacks(small_city) -> No
         blocked = _blocked(small_city, fl.altitude)
         reach = (sub + 2) * step + res
         end = (x + reach * math.cos(yaw), y + reach * math.sin(yaw))
-        ahead.append(E.first_blocked(blocked, small_city.origin, res, (x, y), end) is not None)
+        ahead.append(first_blocked(blocked, small_city.origin, res, (x, y), end) is not None)
     assert sum(ahead) >= 3, ahead
 
 
@@ -60,9 +61,9 @@ def test_mission_flight_raises_when_no_mission_fits(small_city) -> None:
 
 def test_make_episode_takes_a_given_prior(small_city) -> None:
     prior = disturb_city(small_city, 0.3, 4).prior
-    ep = E.make_episode(small_city, 1, 20.0, prior=prior)
+    ep = make_episode(small_city, 1, 20.0, prior=prior)
     np.testing.assert_array_equal(ep.prior, prior)
     wrong = np.mean(np.abs(prior - small_city.height_map()) > 1.0)
     assert ep.prior_share == pytest.approx(wrong)
     with pytest.raises(ValueError, match="shape"):
-        E.make_episode(small_city, 1, 20.0, prior=prior[:-1])
+        make_episode(small_city, 1, 20.0, prior=prior[:-1])
