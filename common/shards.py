@@ -353,8 +353,11 @@ def _save_npz(path: str | Path, arrays: Mapping[str, np.ndarray], compress: bool
     return path
 
 
-def _load_npz(path: str | Path, keys: Iterable[str] | None) -> dict[str, np.ndarray]:
-    """The arrays of an ``.npz`` (all, or ``keys``), in file order, loaded into memory."""
+def _load_npz(
+    path: str | Path, keys: Iterable[str] | None, optional: Iterable[str] = ()
+) -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz`` (all, or ``keys`` and those of ``optional`` it has), in file order,
+    loaded into memory."""
     try:
         z = np.load(path, allow_pickle=False)
     except (ValueError, OSError) as e:
@@ -370,6 +373,7 @@ def _load_npz(path: str | Path, keys: Iterable[str] | None) -> dict[str, np.ndar
         missing = sorted(want - set(z.files))
         if missing:
             raise ShardFormatError(f"{path}: missing key {missing[0]!r}")
+        want |= set(optional)
         return {k: z[k] for k in z.files if k in want}
 
 
@@ -388,9 +392,12 @@ def read_shard(path: str | Path) -> Shard:
     return Shard.from_arrays(_load_npz(path, None), str(path))
 
 
-def load_shard(path: str | Path, keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
-    """A shard's arrays as a plain dict in file order, checked: all of them, or only ``keys``."""
-    arrays = _load_npz(path, keys)
+def load_shard(
+    path: str | Path, keys: Iterable[str] | None = None, optional: Iterable[str] = ()
+) -> dict[str, np.ndarray]:
+    """A shard's arrays as a plain dict in file order, checked: all of them, or only ``keys`` (each
+    must be there) and those of ``optional`` the shard has."""
+    arrays = _load_npz(path, keys, optional)
     check_shard(arrays, str(path), complete=keys is None)
     return arrays
 

@@ -34,6 +34,7 @@ import numpy as np
 import onnx
 import torch
 
+from common import shards
 from common.window import WindowSpec, cut_window, window_cell_centers, window_footprint
 from pipeline import data as D
 from pipeline.dataset import register_from_manifest
@@ -417,8 +418,7 @@ def sensitivity(
         for pi, p in enumerate(paths):
             if max_seqs and done >= max_seqs:
                 break
-            with np.load(p, allow_pickle=False) as z:
-                shard = {k: z[k] for k in ("drone_pose", "gt_window", "style", "city_seed") if k in z.files}
+            shard = shards.load_shard(p, ("drone_pose", "gt_window", "style"), optional=("city_seed",))
             S = shard["gt_window"].shape[0]
             seqs = list(range(S if not max_seqs else min(S, max_seqs - done)))
             spec = D.window_spec_from_manifest(manifest, shard["gt_window"].shape[-1])

@@ -34,6 +34,7 @@ import torch
 import torch.distributed as dist
 import torch.nn as nn
 
+from common import shards
 from common.configcli import parse_config
 from pipeline import data as D
 from services.mapper.model import VGFNet, build_model, count_parameters, read_checkpoint
@@ -228,11 +229,7 @@ def lr_at(config: TrainConfig, epoch: int) -> float:
 
 
 def count_sequences(paths: list[Path]) -> list[int]:
-    out = []
-    for p in paths:
-        with np.load(p, allow_pickle=False) as z:
-            out.append(int(z["style"].shape[0]))
-    return out
+    return [shards.n_sequences(p) for p in paths]
 
 
 def plot_losses(metrics_path: Path, png: Path) -> None:
