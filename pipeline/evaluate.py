@@ -30,9 +30,11 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 import onnx
 import torch
+from scipy import ndimage
 
 from common import shards
 from common.window import WindowSpec, cut_window, window_cell_centers, window_footprint
@@ -44,6 +46,9 @@ from services.mapper.model import input_names, load_model
 from services.mapper.model_config import PAPER_ROW, ModelConfig
 from sim import city as C
 from sim.disturb import disturb_city
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (after choosing the headless backend)
 
 THRESHOLDS = (3.0, 5.0, 10.0)
 WRONG_CELL_M = 1.0
@@ -173,8 +178,6 @@ def disturb_grid(
     ``px`` is the number of grid cells per window cell. This is the evaluation's own disturber, used
     when ``sim.disturb`` is not available.
     """
-    from scipy import ndimage
-
     out = h.copy()
     mask = np.ones(h.shape, bool) if mask is None else mask
     n_cells = max(int(mask.sum()), 1)
@@ -482,11 +485,6 @@ def write_table(rows: list[dict], out: Path) -> str:
 
 
 def plot_sensitivity(rows: list[dict], png: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     fig, ax = plt.subplots(figsize=(6, 4))
     for m in dict.fromkeys(r["method"] for r in rows):
         rs = [r for r in rows if r["method"] == m]

@@ -16,11 +16,14 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import onnx
+import onnxruntime as ort
 import torch
 import torch.nn as nn
 
@@ -77,8 +80,6 @@ def export_onnx(model: VGFNet, path: str | Path, batch: int = 2) -> Path:
             dynamo=False,
             do_constant_folding=True,
         )
-    import onnx
-
     m = onnx.load(str(path))
     meta = m.metadata_props.add()
     meta.key, meta.value = "vgf_config", json.dumps(cfg.to_dict())
@@ -87,8 +88,6 @@ def export_onnx(model: VGFNet, path: str | Path, batch: int = 2) -> Path:
 
 
 def onnx_session(path: str | Path, threads: int = 1):
-    import onnxruntime as ort
-
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
@@ -165,8 +164,6 @@ def check_export(
 
 def time_inference(model: VGFNet, path: str | Path, runs: int = 20, warmup: int = 3) -> dict:
     """Median latency (ms) of one moment at batch 1, torch (eval) and onnxruntime, on the current threads."""
-    import time
-
     x = dummy_inputs(model.cfg, 1, torch.Generator().manual_seed(5))
     names = input_names(model.cfg)
     sess = onnx_session(path, threads=torch.get_num_threads())

@@ -29,16 +29,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+import matplotlib
 import numpy as np
 import torch
 import torch.distributed as dist
+import torch.multiprocessing as mp
 import torch.nn as nn
+from tqdm import tqdm
 
 from common import shards
 from common.configcli import parse_config
 from pipeline import data as D
 from services.mapper.model import VGFNet, build_model, count_parameters, read_checkpoint
 from services.mapper.model_config import SIZES, VARIANTS, ModelConfig, make_config
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (after choosing the headless backend)
 
 
 @dataclass
@@ -234,11 +240,6 @@ def count_sequences(paths: list[Path]) -> list[int]:
 
 def plot_losses(metrics_path: Path, png: Path) -> None:
     """Loss curve from ``metrics.jsonl``: training loss per logged step, validation L1 per epoch."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     steps, losses, ep_steps, val = [], [], [], []
     for line in metrics_path.read_text().splitlines():
         r = json.loads(line)
@@ -414,7 +415,6 @@ def train(config: TrainConfig, rank: int = 0, world: int = 1) -> dict:
             f"{len(train_paths)} train shards, world {world}, device {device}",
             flush=True,
         )
-    from tqdm import tqdm
 
     def write_step(epoch: int, step: int, lr: float, train_l1: float) -> None:
         rec = {"kind": "step", "epoch": epoch, "step": step, "lr": lr, "train_l1": train_l1}
@@ -544,8 +544,6 @@ def _ddp_worker(rank: int, world: int, port: int, config: TrainConfig) -> None:
 def main(argv: list[str] | None = None) -> int:
     config = parse_args(argv)
     if config.spawn and config.spawn > 1:
-        import torch.multiprocessing as mp
-
         # fork (Linux) starts the workers without re-importing torch; spawn elsewhere
         method = "fork" if sys.platform.startswith("linux") and not torch.cuda.is_available() else "spawn"
         mp.start_processes(

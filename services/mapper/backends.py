@@ -134,7 +134,7 @@ class OrtBackend(Backend):
         spin: bool = False,
     ) -> None:
         try:
-            import onnxruntime as ort
+            import onnxruntime as ort  # deferred: where it does not install, torch is the fallback
         except ImportError as e:  # pragma: no cover - exercised only where onnxruntime is missing
             raise BackendError("onnxruntime is not installed") from e
         if not isinstance(threads, int) or threads < 1:
@@ -206,9 +206,9 @@ class TorchBackend(Backend):
         try:
             # deferred: torch (and services.mapper.model, which is torch) is the optional `train`
             # extra; an onnxruntime-only mapper imports this module without it
-            import torch
+            import torch  # deferred: the optional train extra (above)
 
-            from services.mapper.model import VGFNet, load_model
+            from services.mapper.model import VGFNet, load_model  # deferred: it is torch (above)
         except ImportError as e:  # pragma: no cover
             raise BackendError("torch is not installed") from e
         self._torch = torch
@@ -260,7 +260,7 @@ class TorchBackend(Backend):
 def ort_available() -> bool:
     """Whether onnxruntime imports here."""
     try:
-        import onnxruntime  # noqa: F401
+        import onnxruntime  # noqa: F401  # deferred: the probe of the torch fallback
     except ImportError:
         return False
     return True
