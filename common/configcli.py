@@ -187,8 +187,9 @@ def _add_options(parser: argparse.ArgumentParser, cls: type, prefix: str, defaul
         origin = typing.get_origin(inner)
         if inner is bool:
             kwargs["action"] = argparse.BooleanOptionalAction
-        elif origin in (list, tuple):
+        elif origin in (list, tuple):  # --tags a b, or repeated: --tags a --tags b (the CLI's list wins)
             kwargs["nargs"] = "*"
+            kwargs["action"] = "extend"
             kwargs["metavar"] = "VALUE"
         elif origin is typing.Literal:
             kwargs["choices"] = list(typing.get_args(inner))

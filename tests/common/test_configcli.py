@@ -82,3 +82,12 @@ def test_print_config(capsys):
         parse_config(DemoConfig, ["--window", "7", "--print-config"])
     assert info.value.code == 0
     assert json.loads(capsys.readouterr().out)["window"] == 7
+
+
+def test_a_list_option_takes_values_after_one_flag_or_repeated_flags(tmp_path):
+    jf = tmp_path / "c.json"
+    jf.write_text(json.dumps({"tags": ["from-file"]}))
+    assert parse_config(DemoConfig, ["--tags", "a", "b"]).tags == ["a", "b"]
+    assert parse_config(DemoConfig, ["--tags", "a", "--tags", "b", "c"]).tags == ["a", "b", "c"]
+    assert parse_config(DemoConfig, ["--config", str(jf)]).tags == ["from-file"]
+    assert parse_config(DemoConfig, ["--config", str(jf), "--tags", "x"]).tags == ["x"]  # replaced, not added
