@@ -23,11 +23,11 @@ cells (0-80 %), the priors being re-disturbed (see :func:`redisturb_sequence`).
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import sys
 from collections import defaultdict
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import matplotlib
@@ -37,6 +37,7 @@ import torch
 from scipy import ndimage
 
 from common import shards
+from common.configcli import parse_config
 from common.window import WindowSpec, cut_window, window_cell_centers, window_footprint
 from pipeline import data as D
 from pipeline.dataset import register_from_manifest
@@ -498,28 +499,51 @@ def plot_sensitivity(rows: list[dict], png: Path) -> None:
     plt.close(fig)
 
 
+@dataclass
+class EvalConfig:
+    """``vgf-eval``: the paper's Table 2 (and its sensitivity curve) on a dataset's split."""
+
+    data: str
+    """Dataset folder (``vgf-sim dataset``; ``vgf-annotate`` for SLAM keypoints)."""
+    out: str
+    """Folder for table2.md / table2.csv (and sensitivity.csv / .png)."""
+    model: list[str] = field(default_factory=list)
+    """NAME=checkpoint.pt, one per torch model (repeat the option or give several)."""
+    onnx: list[str] = field(default_factory=list)
+    """NAME=model.onnx, one per exported model (repeat the option or give several)."""
+    json: str = ""
+    """Also write ``{'rows': [...], 'config': {...}}`` here (empty = no)."""
+    split: str = "test"
+    """The split to evaluate."""
+    keypoints: str = "auto"
+    """Keypoint source: auto (the SLAM sidecar when the shard has one), slam, depth-sim."""
+    max_seqs: int = 0
+    """Sequences to evaluate (0 = all)."""
+    batch_size: int = 8
+    threads: int = 1
+    """Compute threads of torch and onnxruntime."""
+    sensitivity: bool = False
+    """Also the L1-vs-disturbance curve."""
+    shares: str = "0,0.1,0.2,0.3,0.4,0.5,0.6,0.7,0.8"
+    """Comma-separated shares of disturbed prior cells for the curve."""
+    sens_seqs: int = 32
+    """Sequences per point of the curve."""
+    sim_disturb: bool = True
+    """Disturb with the simulator's own disturber (``--no-sim-disturb``: always the mapper's)."""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.keypoints not in D.KP_SOURCES:
+            raise ValueError(f"keypoints must be one of {D.KP_SOURCES}, got {self.keypoints!r}")
+        for name in ("max_seqs", "sens_seqs"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0")
+        if self.batch_size < 1 or self.threads < 1:
+            raise ValueError("batch_size and threads must be >= 1")
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
-        prog="vgf-eval",
-        description=__doc__.split("\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
-    p.add_argument("--data", required=True, help="dataset folder")
-    p.add_argument("--model", action="append", default=[], help="NAME=checkpoint.pt (repeatable)")
-    p.add_argument("--onnx", action="append", default=[], help="NAME=model.onnx (repeatable)")
-    p.add_argument("--out", required=True, help="folder for table2.md/.csv (and sensitivity.*)")
-    p.add_argument("--json", help="also write {'rows': [...], 'config': {...}} here")
-    p.add_argument("--split", default="test")
-    p.add_argument("--keypoints", choices=D.KP_SOURCES, default="auto")
-    p.add_argument("--max-seqs", type=int, default=0, help="sequences to evaluate (0 = all)")
-    p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--sensitivity", action="store_true", help="also the L1-vs-disturbance curve")
-    p.add_argument("--shares", default="0,0.1,0.2,0.3,0.4,0.5,0.6,0.7,0.8")
-    p.add_argument("--sens-seqs", type=int, default=32, help="sequences per point of the curve")
-    p.add_argument("--no-sim-disturb", action="store_true", help="always use the mapper's own disturber")
-    p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args(argv)
+    args = parse_config(EvalConfig, argv, prog="vgf-eval", description=__doc__.split("\n")[0])
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -545,7 +569,7 @@ def main(argv: list[str] | None = None) -> int:
             args.sens_seqs,
             args.batch_size,
             args.seed,
-            not args.no_sim_disturb,
+            args.sim_disturb,
         )
         with (out / "sensitivity.csv").open("w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=["share", "method", "l1_m", "acc_3m", "samples"])
