@@ -4,7 +4,8 @@ Every service declares one config dataclass with a docstring under each field (o
 ``field(metadata={"help": ...})``); ``parse_config`` turns it into ``--help`` text and options, and
 reads ``--config FILE`` (``.json`` or ``.toml``) with the same field names. Precedence: defaults <
 config file < command line. Nested dataclass fields become dotted options (``--runtime.drone-id``) and
-nested tables in the file. ``--print-config`` prints the resolved config as JSON and exits.
+nested tables in the file; a ``dict`` field is a table of config files only.
+``--print-config`` prints the resolved config as JSON and exits.
 
 ::
 
@@ -179,6 +180,8 @@ def _add_options(parser: argparse.ArgumentParser, cls: type, prefix: str, defaul
         if isinstance(inner, type) and dataclasses.is_dataclass(inner):
             _add_options(parser, inner, dest + ".", default if default is not dataclasses.MISSING else None)
             continue
+        if inner is dict or typing.get_origin(inner) is dict:
+            continue  # a table: config files only
         flag = "--" + dest.replace("_", "-")
         shown = "required" if default is dataclasses.MISSING else f"default: {default!r}"
         # argparse %-formats help texts: a literal % (a "95%" in a docstring, a default of "50%") is doubled

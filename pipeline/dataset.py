@@ -57,9 +57,13 @@ class DatasetConfig:
     """Frames per moment (the SLAM rate is ``fps``; a moment is every ``sub`` frames)."""
     seqs_per_shard: int = 10
     train_disturb: tuple[float, float] = (0.1, 0.6)
-    """Target share of wrong prior cells for training: ``(lo, hi)`` drawn uniformly (lo == hi: fixed)."""
+    """Target share of wrong prior cells for training: ``lo hi`` drawn uniformly (one value: fixed)."""
     val_disturb: tuple[float, float] = (0.3, 0.3)
+    """The same for validation."""
     test_disturb: tuple[float, float] = (0.3, 0.3)
+    """The same for the test split."""
+    disturb: tuple[float, ...] = ()
+    """The share for every split (one value, or ``lo hi``); empty = the per-split shares above."""
     width: int = 224
     height: int = 224
     hfov_deg: float = 90.0
@@ -76,12 +80,36 @@ class DatasetConfig:
     sequence's prior, up to an obstacle the prior lacks) instead of street flights; val and test
     sequences are always street flights."""
     workers: int = 2
+    """Worker processes (1: in-process)."""
+    progress: bool = True
+    """Show a progress bar."""
     extra: dict = field(default_factory=dict)
+    """Free metadata stored in the manifest (config files only)."""
     external: dict = field(default_factory=dict)
     """External styles: name -> GeoTIFF path (or ``{"path", "sha256"}``), registered with
-    :func:`sim.city.register_external` so that the split styles may name them."""
+    :func:`sim.city.register_external` so that the split styles may name them (config files only; on
+    the command line ``--geotiff``)."""
+    geotiff: list[str] = field(default_factory=list)
+    """``NAME=PATH``: an imported height-above-ground GeoTIFF as the external style NAME (repeatable);
+    the named cities become the test split's only styles (recorded in the manifest with their sha256)."""
 
     def __post_init__(self) -> None:
+        if self.disturb:
+            self.train_disturb = self.val_disturb = self.test_disturb = tuple(self.disturb)  # type: ignore[assignment]
+        for name in ("train_disturb", "val_disturb", "test_disturb"):
+            v = tuple(getattr(self, name))
+            if len(v) not in (1, 2):
+                raise ValueError(f"DatasetConfig.{name} takes one share or lo hi, got {v}")
+            setattr(self, name, (v[0], v[-1]))
+        if self.geotiff:
+            ext = dict(self.external)
+            for item in self.geotiff:
+                name, sep, path = item.partition("=")
+                if not sep or not name or not path:
+                    raise ValueError(f"DatasetConfig.geotiff wants NAME=PATH, got {item!r}")
+                ext[name] = path
+            self.external = ext
+            self.test_styles = tuple(ext)  # the named external cities are the test split's styles
         for name in ("train_seqs", "val_seqs", "test_seqs"):
             if getattr(self, name) < 0:
                 raise ValueError(f"DatasetConfig.{name} must be >= 0, got {getattr(self, name)}")
@@ -292,8 +320,8 @@ def _run_job(args) -> dict:
 
 def _config_json(cfg: DatasetConfig) -> dict:
     d = asdict(cfg)
-    d.pop("workers")
-    d.pop("out")
+    for how_not_what in ("workers", "out", "progress", "disturb", "geotiff"):  # folded in or not content
+        d.pop(how_not_what)
     if not d["external"]:  # datasets without external styles keep the manifest they had
         d.pop("external")
     if not d["mission_share"]:  # so do street-only datasets

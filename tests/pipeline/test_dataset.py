@@ -8,7 +8,7 @@ import pytest
 from common import shards
 from common.window import WindowSpec, carry_index, cut_window
 from pipeline import dataset as D
-from pipeline.cli import _share, main
+from pipeline.cli import main
 from pipeline.missions import mission_flight
 from sim import city as C
 from sim.disturb import disturb_city
@@ -105,8 +105,20 @@ def test_manifest_and_resume(tiny):
         )
 
 
-def test_cli_city_and_share_parsing(tmp_path):
-    assert _share("0.3") == (0.3, 0.3) and _share("0.1-0.6") == (0.1, 0.6)
+def test_disturbance_shares_take_one_value_or_lo_hi(tmp_path):
+    out = str(tmp_path / "d")
+    cfg = D.DatasetConfig(out=out, test_disturb=(0.2,), train_disturb=(0.1, 0.5))  # type: ignore[arg-type]
+    assert cfg.test_disturb == (0.2, 0.2) and cfg.train_disturb == (0.1, 0.5)
+    assert cfg.val_disturb == (0.3, 0.3)
+    every = D.DatasetConfig(out=out, disturb=(0.4,))
+    assert every.train_disturb == every.val_disturb == every.test_disturb == (0.4, 0.4)
+    with pytest.raises(ValueError, match="lo hi"):
+        D.DatasetConfig(out=out, test_disturb=(0.1, 0.2, 0.3))  # type: ignore[arg-type]
+    # the manifest records what was written, not how the command spelled it
+    assert "disturb" not in D._config_json(every) and every.progress is True
+
+
+def test_cli_city_and_preview(tmp_path):
     out = str(tmp_path / "m.npz")
     assert main(["city", "--style", "lowrise_water", "--seed", "2", "--size-m", "128", "--out", out]) == 0
     z = np.load(out)
