@@ -4,7 +4,9 @@ Every service declares one config dataclass with a docstring under each field (o
 ``field(metadata={"help": ...})``); ``parse_config`` turns it into ``--help`` text and options, and
 reads ``--config FILE`` (``.json`` or ``.toml``) with the same field names. Precedence: defaults <
 config file < command line. Nested dataclass fields become dotted options (``--runtime.drone-id``) and
-nested tables in the file; a ``dict`` field is a table of config files only.
+nested tables in the file; a ``dict`` field is a table of config files only. A top-level field with
+``field(metadata={"positional": True})`` is a positional argument (``vgf-annotate DATASET``), also
+settable from the file.
 ``--print-config`` prints the resolved config as JSON and exits.
 
 ::
@@ -186,8 +188,18 @@ def _add_options(parser: argparse.ArgumentParser, cls: type, prefix: str, defaul
         shown = "required" if default is dataclasses.MISSING else f"default: {default!r}"
         # argparse %-formats help texts: a literal % (a "95%" in a docstring, a default of "50%") is doubled
         help_text = help_escape(f"{docs.get(f.name, '')} ({shown})".strip())
-        kwargs: dict[str, Any] = {"dest": dest, "help": help_text, "default": argparse.SUPPRESS}
         origin = typing.get_origin(inner)
+        if f.metadata.get("positional") and not prefix:
+            many = origin in (list, tuple)
+            group.add_argument(
+                dest,
+                metavar=f.name.upper(),
+                nargs="*" if many else "?",
+                default=argparse.SUPPRESS,
+                help=help_text,
+            )
+            continue
+        kwargs: dict[str, Any] = {"dest": dest, "help": help_text, "default": argparse.SUPPRESS}
         if inner is bool:
             kwargs["action"] = argparse.BooleanOptionalAction
         elif origin in (list, tuple):  # --tags a b, or repeated: --tags a --tags b (the CLI's list wins)

@@ -22,18 +22,19 @@ Resumable: existing sidecars are skipped. Run as ``python -m pipeline.annotate D
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 from tqdm import tqdm
 
+from common.configcli import parse_config
 from common.shards import list_shards, load_shard, n_sequences, read_manifest, sidecar_path, write_sidecar
 from pipeline.dataset import register_from_manifest
 from services.slam.config import TrackerConfig
@@ -46,7 +47,7 @@ log = logging.getLogger("vgf.slam.annotate")
 DEFAULT_SLAM_SIZE = (224, 224)
 """SLAM image size of the annotation: the mapper's own image, which every live frame carries (the node's
 default ``use_slam_image=False`` matches). 640x480 gives about 2.5x smaller keypoint errors
-(``bench/slam.py``) but costs 5x the rendering here; pass ``--size 640x480`` together with a node run
+(``bench/slam.py``) but costs 5x the rendering here; pass ``--size 640 480`` together with a node run
 with ``--use-slam-image`` and frames that carry a 640x480 ``slam_image``."""
 RENDER_CHECK_MAX = 3.0
 """Largest mean absolute RGB difference (0-255) between the stored and the regenerated image."""
@@ -235,31 +236,49 @@ def _city_kwargs(dataset: Path) -> dict:
     return kw
 
 
+@dataclass
+class AnnotateConfig:
+    """``vgf-annotate``: SLAM keypoint sidecars for a dataset's shards (the live SLAM core)."""
+
+    dataset: str = field(metadata={"positional": True})
+    """Dataset folder with manifest.json and train/ val/ test/."""
+    splits: list[str] = field(default_factory=lambda: list(SPLITS))
+    """Splits to annotate, in order (``--splits val test``; commas also separate)."""
+    size: tuple[int, int] = DEFAULT_SLAM_SIZE
+    """SLAM image width and height (``--size 640 480``)."""
+    max_shards: list[str] = field(default_factory=list)
+    """Caps per split, ``SPLIT=N`` (``--max-shards train=4``; default: all shards)."""
+    workers: int = 1
+    """Worker processes."""
+    preroll: int = DEFAULT_PREROLL
+    """Frames flown before each sequence."""
+    overwrite: bool = False
+    """Redo shards that already have a sidecar."""
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    """The SLAM core's settings (the live node's ``TrackerConfig``)."""
+
+    def __post_init__(self) -> None:
+        self.splits = [x for s in self.splits for x in s.split(",") if x]
+        self.max_shards = [x for s in self.max_shards for x in s.split(",") if x]
+        bad = [kv for kv in self.max_shards if not kv.partition("=")[2].isdigit()]
+        if bad:
+            raise ValueError(f"max_shards wants SPLIT=N, got {bad}")
+        if len(self.size) != 2 or min(self.size) < 16:
+            raise ValueError(f"size wants WIDTH HEIGHT (>= 16), got {self.size}")
+        if self.workers < 1 or self.preroll < 0:
+            raise ValueError("workers must be >= 1 and preroll >= 0")
+
+    @property
+    def caps(self) -> dict[str, int]:
+        return {k: int(v) for k, _, v in (kv.partition("=") for kv in self.max_shards)}
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="vgf-annotate", description=__doc__.split("\n\n")[0])
-    ap.add_argument("dataset", type=Path, help="dataset folder with manifest.json and train/ val/ test/")
-    ap.add_argument(
-        "--splits", default=",".join(SPLITS), help="comma-separated splits, in order (default %(default)s)"
-    )
-    ap.add_argument(
-        "--size", default="x".join(map(str, DEFAULT_SLAM_SIZE)), help="SLAM image WxH (default %(default)s)"
-    )
-    ap.add_argument("--max-shards", default="", help="cap per split, e.g. train=4 (default: all)")
-    ap.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
-    ap.add_argument(
-        "--preroll",
-        type=int,
-        default=DEFAULT_PREROLL,
-        help="frames flown before each sequence (default %(default)s)",
-    )
-    ap.add_argument("--overwrite", action="store_true", help="redo shards that already have a sidecar")
-    ap.add_argument("--config", type=Path, help="JSON file of TrackerConfig fields")
-    args = ap.parse_args(argv)
+    args = parse_config(AnnotateConfig, argv, prog="vgf-annotate", description=__doc__.split("\n\n")[0])
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    w, h = (int(v) for v in args.size.lower().split("x"))
-    cfg = TrackerConfig(**json.loads(args.config.read_text())) if args.config else TrackerConfig()
-    caps = {k: int(v) for k, v in (kv.split("=") for kv in args.max_shards.split(",") if kv)}
-    shards = find_shards(args.dataset, tuple(s for s in args.splits.split(",") if s), caps)
+    w, h = args.size
+    cfg = args.tracker
+    shards = find_shards(Path(args.dataset), tuple(args.splits), args.caps)
     todo = [s for s in shards if args.overwrite or not sidecar_path(s).exists()]
     log.info(
         "%d shards, %d to annotate at %dx%d (%d skipped: sidecar exists)",
@@ -269,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
         h,
         len(shards) - len(todo),
     )
-    city_kwargs = _city_kwargs(args.dataset)
+    city_kwargs = _city_kwargs(Path(args.dataset))
     t0 = time.perf_counter()
     failed = 0
     if args.workers <= 1:

@@ -91,3 +91,22 @@ def test_a_list_option_takes_values_after_one_flag_or_repeated_flags(tmp_path):
     assert parse_config(DemoConfig, ["--tags", "a", "--tags", "b", "c"]).tags == ["a", "b", "c"]
     assert parse_config(DemoConfig, ["--config", str(jf)]).tags == ["from-file"]
     assert parse_config(DemoConfig, ["--config", str(jf), "--tags", "x"]).tags == ["x"]  # replaced, not added
+
+
+@dataclass
+class WithPositional:
+    dataset: str = field(metadata={"positional": True})
+    """The dataset folder."""
+    inputs: list[str] = field(default_factory=list, metadata={"positional": True})
+    workers: int = 1
+
+
+def test_a_positional_field_is_an_argument_or_comes_from_the_file(tmp_path, capsys):
+    cfg = parse_config(WithPositional, ["data/ds", "a", "b", "--workers", "2"])
+    assert (cfg.dataset, cfg.inputs, cfg.workers) == ("data/ds", ["a", "b"], 2)
+    jf = tmp_path / "c.json"
+    jf.write_text(json.dumps({"dataset": "from-file"}))
+    assert parse_config(WithPositional, ["--config", str(jf)]).dataset == "from-file"
+    assert "DATASET" in build_parser(WithPositional, prog="x").format_help()
+    with pytest.raises(SystemExit):
+        parse_config(WithPositional, [])  # required, given nowhere
