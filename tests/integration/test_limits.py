@@ -267,7 +267,9 @@ def test_a_mapper_full_of_saved_maps_still_serves_a_new_drone(spawn, stand_in_mo
         assert wait_until(
             lambda: (state / "newcomer.npz").exists() and not (state / "old000.npz").exists(), 40
         )
-        assert len(list(state.glob("*.npz"))) == 64
+        # ...and settles at 64 (the evicted drone's own save, which may land after the newcomer's,
+        # deletes one more oldest file)
+        assert wait_until(lambda: len(list(state.glob("*.npz"))) == 64, 20), sorted(state.glob("*.npz"))
     finally:
         session.close()
     log_text = mapper.log_text()
