@@ -10,15 +10,16 @@ vgf slam|mapper|planner ...          (services.<name>.__main__:main(argv))
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
 from collections.abc import Callable
+from dataclasses import dataclass, field
 
+from common.configcli import parse_config
 from proto import Status
 from proto.keys import STATUS_ALL
-from services.runtime.config import DEFAULT_ROUTER, RuntimeConfig, open_session
+from services.runtime.config import RuntimeConfig, open_session
 from services.runtime.log import setup_logging
 from services.runtime.router import run_router
 from services.runtime.service import get_messages
@@ -73,38 +74,46 @@ SERVICE_COMMANDS: dict[str, Callable[[list[str]], int]] = {
 TOOL_COMMANDS: dict[str, Callable[[list[str]], int]] = {"up": _up, "map": _map}
 
 
+@dataclass
+class RouterCommand:
+    """``vgf router``: run a Zenoh router from Python until SIGTERM."""
+
+    listen: list[str] = field(default_factory=list)
+    """Endpoints to listen on (default: the runtime's loopback router); repeatable."""
+    connect: list[str] = field(default_factory=list)
+    """Other routers to connect to; repeatable."""
+    zenoh_config: str = ""
+    """Zenoh json5 config file (the mode is forced to router)."""
+    log_level: str = "INFO"
+
+
+@dataclass
+class StatusCommand:
+    """``vgf status``: query the status of running services."""
+
+    service: str = field(default="*", metadata={"positional": True})
+    """Service name (default: all)."""
+    instance: str = field(default="*", metadata={"positional": True})
+    """Instance id (default: all)."""
+    connect: list[str] = field(default_factory=list)
+    """Router / peer to connect to (client mode); repeatable."""
+    zenoh_config: str = ""
+    """Zenoh json5 file (credentials, TLS)."""
+    timeout: float = 2.0
+    """Seconds to wait for replies."""
+    json: bool = False
+    """Print one JSON object per reply."""
+
+
 def _router(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(
-        prog="vgf router", description="Run a Zenoh router from Python until SIGTERM."
-    )
-    p.add_argument(
-        "--listen",
-        action="append",
-        metavar="ENDPOINT",
-        help=f"endpoint to listen on (default {DEFAULT_ROUTER}); repeatable",
-    )
-    p.add_argument(
-        "--connect", action="append", metavar="ENDPOINT", help="another router to connect to; repeatable"
-    )
-    p.add_argument(
-        "--zenoh-config", metavar="FILE", help="zenoh json5 config file (mode is forced to router)"
-    )
-    p.add_argument("--log-level", default="INFO")
-    args = p.parse_args(argv)
+    args = parse_config(RouterCommand, argv, prog="vgf router")
     setup_logging("router", None, args.log_level)
-    run_router(args.listen, args.connect, args.zenoh_config)
+    run_router(args.listen or None, args.connect or None, args.zenoh_config or None)
     return 0
 
 
 def _status(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="vgf status", description="Query the status of running services.")
-    p.add_argument("service", nargs="?", default="*", help="service name (default: all)")
-    p.add_argument("instance", nargs="?", default="*", help="instance id (default: all)")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="router / peer to connect to")
-    p.add_argument("--zenoh-config", metavar="FILE")
-    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for replies")
-    p.add_argument("--json", action="store_true", help="print one JSON object per reply")
-    args = p.parse_args(argv)
+    args = parse_config(StatusCommand, argv, prog="vgf status")
     selector = (
         STATUS_ALL
         if args.service == "*" and args.instance == "*"
@@ -114,7 +123,7 @@ def _status(argv: list[str]) -> int:
         service="cli",
         mode="client" if args.connect else None,
         connect=args.connect or [],
-        zenoh_config=args.zenoh_config,
+        zenoh_config=args.zenoh_config or None,
     )
     session = open_session(cfg)
     try:

@@ -17,17 +17,20 @@ client mode; ``--zenoh-config`` gives a file with credentials / TLS instead.
 
 from __future__ import annotations
 
-import argparse
 import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 import numpy as np
 import zenoh
 
+from common.configcli import parse_config
 from common.geotiff import write_geotiff
 from proto import Goal, HeightMap, HeightMapTile, MapInfo, ProtoError, decode, encode, keys
 from proto import Path as PathMsg
@@ -260,44 +263,96 @@ def _goal(args) -> int:
     )
 
 
+@dataclass(kw_only=True)
+class MapCommand:
+    """What every ``vgf map`` sub-command takes."""
+
+    drone: str = field(metadata={"positional": True})
+    """The drone id (the ``<drone>`` of the keys)."""
+    connect: str = DEFAULT_CONNECT
+    """Router endpoint to join (client mode)."""
+    zenoh_config: str = ""
+    """Zenoh json5 file (credentials, TLS) instead of --connect."""
+
+    def __post_init__(self) -> None:
+        validate_drone_id(self.drone)  # the one rule (proto.keys), at the edge
+
+
+@dataclass(kw_only=True)
+class GetCommand(MapCommand):
+    """``vgf map get``: query the whole map (or a region) and save it."""
+
+    png: str = ""
+    """Picture of heights and confidence."""
+    npz: str = ""
+    """Numbers: heights, confidence, origin, res, version."""
+    tif: str = ""
+    """float32 GeoTIFF (north-up, NaN nodata)."""
+    region: str = ""
+    """Query parameters, e.g. "r0=0;c0=0;h=50;w=50" or "x0=..;y0=..;x1=..;y1=.."."""
+    timeout: float = 5.0
+    """Seconds to wait for the mapper's reply."""
+
+
+@dataclass(kw_only=True)
+class WatchCommand(MapCommand):
+    """``vgf map watch``: a live summary of the map tiles."""
+
+    interval: float = 1.0
+    """Seconds between summary lines."""
+    count: int = 0
+    """Stop after this many tiles (0 = never)."""
+
+
+@dataclass(kw_only=True)
+class SendCommand(MapCommand):
+    resend_s: float = 1.0
+    """Seconds between re-sends."""
+    timeout: float = 30.0
+    """Give up after this many seconds (exit 1)."""
+
+
+@dataclass(kw_only=True)
+class PriorCommand(SendCommand):
+    """``vgf map prior``: send a prior map (.npz or GeoTIFF) until the mapper confirms it."""
+
+    file: str = field(metadata={"positional": True})
+    """The prior: .npz (heights, origin or x0/y0, res) or GeoTIFF."""
+    prior_id: int | None = None
+    """The prior's id (default: now in ms)."""
+
+
+@dataclass(kw_only=True)
+class GoalCommand(SendCommand):
+    """``vgf map goal``: send a goal until the planner confirms it."""
+
+    x: float = field(metadata={"positional": True})
+    """Goal x, metres (map frame)."""
+    y: float = field(metadata={"positional": True})
+    """Goal y, metres."""
+    z: float = field(metadata={"positional": True})
+    """Flight height, metres above ground."""
+    goal_id: int = 1
+
+
+COMMANDS: dict[str, tuple[type[MapCommand], Callable[[Any], int]]] = {
+    "get": (GetCommand, _get),
+    "watch": (WatchCommand, _watch),
+    "prior": (PriorCommand, _prior),
+    "goal": (GoalCommand, _goal),
+}
+
+
 def main_map(argv: list[str] | None = None) -> int:
-    """``vgf map get|watch|prior|goal ...``."""
-    p = argparse.ArgumentParser(prog="vgf map", description="Query or watch a drone's height map.")
-    sub = p.add_subparsers(dest="cmd", required=True)
-    g = sub.add_parser("get", help="query the whole map (or a region) and save it")
-    g.add_argument("drone")
-    g.add_argument("--png", help="picture of heights and confidence")
-    g.add_argument("--npz", help="numbers: heights, confidence, origin, res, version")
-    g.add_argument("--tif", help="float32 GeoTIFF (north-up, NaN nodata)")
-    g.add_argument("--region", default="", help='query parameters, e.g. "r0=0;c0=0;h=50;w=50"')
-    g.add_argument("--timeout", type=float, default=5.0)
-    w = sub.add_parser("watch", help="live summary of the map tiles")
-    w.add_argument("drone")
-    w.add_argument("--interval", type=float, default=1.0, help="seconds between summary lines")
-    w.add_argument("--count", type=int, default=0, help="stop after this many tiles (0 = never)")
-    pr = sub.add_parser("prior", help="send a prior map (.npz or GeoTIFF) until the mapper confirms it")
-    pr.add_argument("drone")
-    pr.add_argument("file")
-    pr.add_argument("--prior-id", type=int, default=None, help="the prior's id (default: now in ms)")
-    go = sub.add_parser("goal", help="send a goal until the planner confirms it")
-    go.add_argument("drone")
-    go.add_argument("x", type=float)
-    go.add_argument("y", type=float)
-    go.add_argument("z", type=float, help="flight height, metres above ground")
-    go.add_argument("--goal-id", type=int, default=1)
-    for sp in (pr, go):
-        sp.add_argument("--resend-s", type=float, default=1.0, help="seconds between re-sends")
-        sp.add_argument("--timeout", type=float, default=30.0, help="give up after this many seconds")
-    for sp in (g, w, pr, go):
-        sp.add_argument("--connect", default=DEFAULT_CONNECT, help="router endpoint")
-        sp.add_argument("--zenoh-config", default="", help="zenoh json5 file (credentials, TLS)")
-    args = p.parse_args(argv)
-    try:
-        validate_drone_id(args.drone)
-    except Exception as e:  # noqa: BLE001 - print the reason, not a traceback
-        print(f"vgf map: {e}", file=sys.stderr)
-        return 2
-    return {"get": _get, "watch": _watch, "prior": _prior, "goal": _goal}[args.cmd](args)
+    """``vgf map get|watch|prior|goal ...``: one typed config per sub-command."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in COMMANDS:
+        asked = bool(argv) and argv[0] in ("-h", "--help")
+        print(f"usage: vgf map {{{','.join(COMMANDS)}}} DRONE ... [--help]\n\n{__doc__.strip()}")
+        return 0 if asked else 2
+    cls, run = COMMANDS[argv[0]]
+    doc = (cls.__doc__ or "").split("\n")[0]
+    return run(parse_config(cls, argv[1:], prog=f"vgf map {argv[0]}", description=doc))
 
 
 if __name__ == "__main__":
