@@ -42,7 +42,7 @@ from services.slam.core import SlamCore
 from sim import city as simcity
 from sim import render
 
-log = logging.getLogger("vgf.slam.annotate")
+log = logging.getLogger("vgf.pipeline.annotate")
 
 DEFAULT_SLAM_SIZE = (224, 224)
 """SLAM image size of the annotation: the mapper's own image, which every live frame carries (the node's

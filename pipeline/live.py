@@ -54,7 +54,7 @@ from services.launcher import Launcher, LauncherConfig, LaunchError
 from services.mapper.fusion import FusionParams
 from services.maptools import query_map
 
-log = logging.getLogger("vgf.sim.live")
+log = logging.getLogger("vgf.pipeline.live")
 
 LIVE_METHODS = ("vgf_rgb", "vgf_rgbd", "prior")
 """Methods of :data:`pipeline.methods.METHODS` that fly live: the shipped RGB and RGB-D models, and

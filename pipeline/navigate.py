@@ -69,7 +69,7 @@ from services.mapper.fusion import FusionParams
 from services.planner.costmap import CostmapConfig
 from sim import city as simcity
 
-log = logging.getLogger("vgf.sim.navigate")
+log = logging.getLogger("vgf.pipeline.navigate")
 
 OUTDOOR_ALTITUDES = (10.0, 20.0, 30.0)
 INDOOR_ALTITUDE = 0.5

@@ -4,7 +4,7 @@ A multirotor moves at a set speed in the horizontal plane at a fixed flight alti
 step (``speed / fps`` metres); it turns towards the next waypoint at a bounded yaw rate and turns on
 the spot while the heading error is large, so that the camera (mounted on the body, looking along
 the heading, pitched down) sees where the drone is going. The navigation episodes
-(:mod:`pipeline.episodes`) and the live client (:mod:`pipeline.drone`) use the same code.
+(:mod:`pipeline.runner`) and the live client (:mod:`pipeline.drone`) use the same code.
 
 Path following: the planner's waypoints are cell centres of an 8-connected path without corner
 cutting, the drone's cell first. The drone flies straight from where it is to the next waypoint's

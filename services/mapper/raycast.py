@@ -1,6 +1,6 @@
 """Rays through a 2.5D grid: the surface each ray hit and the free space it passed through.
 
-Two users: the depth-projection baselines of the navigation episodes (:mod:`pipeline.episodes`, one ray per
+Two users: the depth-projection baselines of the navigation episodes (:mod:`pipeline.methods`, one ray per
 depth pixel) and the mapper's free-space carving (:func:`keypoint_carve`, one ray per SLAM keypoint,
 from the camera centre to the point).
 
