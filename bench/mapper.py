@@ -46,7 +46,8 @@ if str(REPO) not in sys.path:  # run as a script from anywhere: python bench/map
 from common.window import WindowSpec  # noqa: E402
 from proto import Frame, HeightMap, HeightMapTile, Intrinsics, Keypoints, decode, encode, encode_image, keys  # noqa: E402
 from services.mapper.backends import Backend, OrtBackend, TorchBackend  # noqa: E402
-from services.mapper.fusion import Fuser, FusionParams, GridMap  # noqa: E402
+from services.mapper.fusion import Fuser, FusionParams  # noqa: E402
+from services.mapper.gridmap import GridMap  # noqa: E402
 from services.mapper.model_config import ModelConfig, make_config  # noqa: E402
 from services.mapper.raycast import CameraView  # noqa: E402
 from sim.render import camera_intrinsics, camera_pose  # noqa: E402

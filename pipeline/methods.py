@@ -31,7 +31,8 @@ import numpy as np
 from common.window import WindowSpec
 from pipeline.episodes import Episode, Observation, rng_for
 from services.mapper.backends import Backend, OrtBackend
-from services.mapper.fusion import Fuser, FusionParams, GridMap
+from services.mapper.fusion import Fuser, FusionParams
+from services.mapper.gridmap import GridMap
 from services.mapper.raycast import CameraView, FreeSpace, ray_bounds
 
 log = logging.getLogger("vgf.pipeline.methods")

@@ -27,7 +27,8 @@ import numpy as np
 
 from proto.keys import validate_drone_id
 from services.mapper.backends import Backend
-from services.mapper.fusion import Fuser, FusionParams, GridMap, StepResult
+from services.mapper.fusion import Fuser, FusionParams, StepResult
+from services.mapper.gridmap import GridMap
 from services.mapper.raycast import CameraView
 
 log = logging.getLogger("vgf.mapper")

@@ -1,7 +1,7 @@
 """Global height-map fusion for one drone: cut the window, build the model inputs, write back.
 
-(Longer than 600 lines on purpose: the map, its tiles and the fuser's step are one concept, the
-write-back rules documented here; the geometry lives in ``common.window``, the rays in ``raycast``.)
+(The map type and its tiles are :mod:`services.mapper.gridmap`, the model's inputs
+:mod:`services.mapper.inputs`, the window geometry ``common.window``, the rays ``raycast``.)
 
 One mapping moment (:meth:`Fuser.step`):
 
@@ -67,12 +67,10 @@ it, which a real wall never lets them do.
 
 from __future__ import annotations
 
-import hashlib
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
 from common.window import (
@@ -82,7 +80,9 @@ from common.window import (
     window_sampled_cells,
     world_to_window,
 )
-from services.mapper.backends import IMAGE_SIZE, Backend
+from services.mapper.backends import Backend
+from services.mapper.gridmap import GridMap, Tile
+from services.mapper.inputs import prepare_depth, prepare_image, select_keypoints
 from services.mapper.raycast import CameraView, FreeSpace
 
 BlendRule = Callable[[np.ndarray, np.ndarray, np.ndarray, np.float32], np.ndarray]
@@ -171,181 +171,6 @@ class FusionParams:
             )
 
 
-def heights_digest(heights: np.ndarray, origin: tuple[float, float], res: float) -> str:
-    """Short content hash of a prior (to recognise a prior that is sent again after a restart)."""
-    h = hashlib.blake2b(digest_size=12)
-    h.update(np.ascontiguousarray(heights, dtype=np.float32).tobytes())
-    h.update(np.asarray([origin[0], origin[1], res], dtype=np.float64).tobytes())
-    h.update(str(heights.shape).encode())
-    return h.hexdigest()
-
-
-@dataclass
-class GridMap:
-    """One drone's global height map.
-
-    Attributes:
-        heights: float32 (H, W) metres above ground; NaN where unknown.
-        weight: float32 (H, W) blending weight (see the module docstring); 0 where unknown.
-        count: int32 (H, W) number of model observations written into each cell.
-        origin: (x0, y0) metres, the world position of the grid's corner (cell (0, 0) spans
-            ``[x0, x0 + res) x [y0, y0 + res)``).
-        res: cell size, metres.
-        version: bumped at every change (prior set, write-back).
-        prior_digest: :func:`heights_digest` of the prior this map started from ("" for none).
-    """
-
-    heights: np.ndarray
-    weight: np.ndarray
-    count: np.ndarray
-    origin: tuple[float, float]
-    res: float
-    version: int = 0
-    prior_digest: str = ""
-
-    def __post_init__(self) -> None:
-        self.heights = np.ascontiguousarray(self.heights, dtype=np.float32)
-        if self.heights.ndim != 2 or min(self.heights.shape) < 1:
-            raise ValueError(f"GridMap.heights must be a non-empty 2-D array, got shape {self.heights.shape}")
-        self.weight = np.ascontiguousarray(self.weight, dtype=np.float32)
-        self.count = np.ascontiguousarray(self.count, dtype=np.int32)
-        for name in ("weight", "count"):
-            if getattr(self, name).shape != self.heights.shape:
-                raise ValueError(
-                    f"GridMap.{name} shape {getattr(self, name).shape} != heights {self.heights.shape}"
-                )
-        if not (np.isfinite(self.res) and self.res > 0):
-            raise ValueError(f"GridMap.res must be a positive finite number, got {self.res}")
-        self.origin = (float(self.origin[0]), float(self.origin[1]))
-        if not all(np.isfinite(self.origin)):
-            raise ValueError(f"GridMap.origin must be finite, got {self.origin}")
-        self.res = float(self.res)
-        self.version = int(self.version)
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return self.heights.shape  # type: ignore[return-value]
-
-    @classmethod
-    def empty(cls, shape: tuple[int, int], origin: tuple[float, float], res: float) -> GridMap:
-        """All cells unknown."""
-        shape = (int(shape[0]), int(shape[1]))
-        return cls(
-            heights=np.full(shape, np.nan, np.float32),
-            weight=np.zeros(shape, np.float32),
-            count=np.zeros(shape, np.int32),
-            origin=origin,
-            res=res,
-        )
-
-    @classmethod
-    def from_prior(
-        cls,
-        heights: np.ndarray,
-        origin: tuple[float, float],
-        res: float,
-        prior_weight: float = 1.0,
-        confidence: np.ndarray | None = None,
-        version: int = 0,
-    ) -> GridMap:
-        """A map that starts from a prior.
-
-        Args:
-            heights: float (H, W) metres, NaN where the prior knows nothing.
-            confidence: optional float (H, W) in [0, 1]; a known cell's weight is
-                ``prior_weight * confidence`` (``prior_weight`` where not given).
-        """
-        h = np.array(heights, dtype=np.float32)
-        known = np.isfinite(h)
-        w = np.where(known, np.float32(prior_weight), np.float32(0))
-        if confidence is not None:
-            conf = np.asarray(confidence, dtype=np.float32)
-            if conf.shape != h.shape:
-                raise ValueError(f"prior confidence shape {conf.shape} != heights {h.shape}")
-            w = w * np.clip(np.nan_to_num(conf, nan=0.0), 0.0, 1.0)
-        # A known cell with zero weight is still known: it is replaced by the first observation.
-        return cls(
-            heights=h,
-            weight=w.astype(np.float32),
-            count=np.zeros(h.shape, np.int32),
-            origin=origin,
-            res=res,
-            version=version,
-            prior_digest=heights_digest(h, origin, res),
-        )
-
-    def confidence(self, weight_cap: float) -> np.ndarray:
-        """float32 (H, W) in [0, 1]: ``weight / weight_cap``."""
-        return np.clip(self.weight / np.float32(weight_cap), 0.0, 1.0).astype(np.float32)
-
-    def copy(self) -> GridMap:
-        return GridMap(
-            self.heights.copy(),
-            self.weight.copy(),
-            self.count.copy(),
-            self.origin,
-            self.res,
-            self.version,
-            self.prior_digest,
-        )
-
-    def crop(self, r0: int, r1: int, c0: int, c1: int) -> GridMap:
-        """Rows ``r0:r1``, cols ``c0:c1`` as their own map (copies; origin moved to the crop's corner)."""
-        H, W = self.shape
-        if not (0 <= r0 < r1 <= H and 0 <= c0 < c1 <= W):
-            raise ValueError(f"crop rows {r0}:{r1} cols {c0}:{c1} outside the map {H}x{W}")
-        return GridMap(
-            self.heights[r0:r1, c0:c1].copy(),
-            self.weight[r0:r1, c0:c1].copy(),
-            self.count[r0:r1, c0:c1].copy(),
-            (self.origin[0] + c0 * self.res, self.origin[1] + r0 * self.res),
-            self.res,
-            self.version,
-            self.prior_digest,
-        )
-
-    def cells_of_bounds(self, x0: float, y0: float, x1: float, y1: float) -> tuple[int, int, int, int]:
-        """Rows/cols ``(r0, r1, c0, c1)`` of the cells overlapping the world box, clipped to the map."""
-        if not all(np.isfinite([x0, y0, x1, y1])) or x1 <= x0 or y1 <= y0:
-            raise ValueError(f"bad world bounds x {x0}..{x1}, y {y0}..{y1}")
-        H, W = self.shape
-        c0 = max(int(np.floor((x0 - self.origin[0]) / self.res)), 0)
-        c1 = min(int(np.ceil((x1 - self.origin[0]) / self.res)), W)
-        r0 = max(int(np.floor((y0 - self.origin[1]) / self.res)), 0)
-        r1 = min(int(np.ceil((y1 - self.origin[1]) / self.res)), H)
-        if r0 >= r1 or c0 >= c1:
-            raise ValueError(f"world bounds x {x0}..{x1}, y {y0}..{y1} do not overlap the map")
-        return r0, r1, c0, c1
-
-
-@dataclass
-class Tile:
-    """The changed part of a map after one moment: rows ``r0:r0+h``, cols ``c0:c0+w``.
-
-    Attributes:
-        r0, c0: top-left cell of the tile in the global grid.
-        heights: float32 (h, w) metres (NaN unknown).
-        confidence: float32 (h, w) in [0, 1].
-        version: map version after the change.
-        origin, res, map_shape: the global grid the tile belongs to.
-    """
-
-    r0: int
-    c0: int
-    heights: np.ndarray
-    confidence: np.ndarray
-    version: int
-    origin: tuple[float, float]
-    res: float
-    map_shape: tuple[int, int]
-
-    @property
-    def box(self) -> tuple[int, int, int, int]:
-        """``(r0, r1, c0, c1)`` of the tile in the global grid."""
-        h, w = self.heights.shape
-        return self.r0, self.r0 + h, self.c0, self.c0 + w
-
-
 @dataclass
 class StepResult:
     """What one mapping moment produced (timings in milliseconds)."""
@@ -385,48 +210,6 @@ def _union(
     return min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3])
 
 
-def prepare_image(image: np.ndarray) -> np.ndarray:
-    """Camera image to the model's ``image`` input.
-
-    Args:
-        image: uint8 (H, W, 3) RGB, or float (H, W, 3) RGB in [0, 1]; a (H, W) grey image is repeated.
-
-    Returns:
-        float32 (1, 3, 224, 224) RGB in [0, 1].
-    """
-    img = np.asarray(image)
-    if img.ndim == 2:
-        img = np.repeat(img[:, :, None], 3, axis=2)
-    if img.ndim != 3 or img.shape[2] not in (3, 4):
-        raise ValueError(f"image must be (H, W, 3) RGB, got shape {img.shape}")
-    img = img[:, :, :3]
-    if img.shape[0] != IMAGE_SIZE or img.shape[1] != IMAGE_SIZE:
-        shrink = img.shape[0] > IMAGE_SIZE or img.shape[1] > IMAGE_SIZE
-        interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
-        img = cv2.resize(np.ascontiguousarray(img), (IMAGE_SIZE, IMAGE_SIZE), interpolation=interp)
-    if img.dtype == np.uint8:
-        out = img.astype(np.float32) * np.float32(1.0 / 255.0)
-    else:
-        out = np.clip(img.astype(np.float32), 0.0, 1.0)
-    return np.ascontiguousarray(out.transpose(2, 0, 1)[None])
-
-
-def prepare_depth(depth: np.ndarray) -> np.ndarray:
-    """Depth image float (H, W) metres to the ``depth`` input float32 (1, 1, 224, 224).
-
-    +inf (no return, sky) is kept: the model clips depth to its ``depth_max``; NaN becomes +inf too.
-    """
-    d = np.asarray(depth, dtype=np.float32)
-    if d.ndim == 3 and d.shape[2] == 1:
-        d = d[:, :, 0]
-    if d.ndim != 2:
-        raise ValueError(f"depth must be (H, W), got shape {d.shape}")
-    d = np.where(np.isnan(d), np.float32(np.inf), d)
-    if d.shape != (IMAGE_SIZE, IMAGE_SIZE):
-        d = cv2.resize(d, (IMAGE_SIZE, IMAGE_SIZE), interpolation=cv2.INTER_NEAREST)
-    return np.ascontiguousarray(d[None, None])
-
-
 def grid_keypoint_floor(
     pts: np.ndarray,
     sigma: np.ndarray | None,
@@ -456,55 +239,6 @@ def grid_keypoint_floor(
     floor = np.full((int(r.max()) + 1 - r0, int(c.max()) + 1 - c0), -np.inf)
     np.maximum.at(floor, (r - r0, c - c0), lb)
     return (r0, r0 + floor.shape[0], c0, c0 + floor.shape[1]), floor
-
-
-def select_keypoints(
-    uvh: np.ndarray, n: int, window: int, sigma: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """Keypoints in window coordinates to the model's fixed-size ``keypoints`` / ``kp_valid``.
-
-    Keeps the finite points inside the window (``0 <= u, v < W``), the most precise (smallest
-    ``sigma``) first when sigmas are given, else in the given order; truncates to ``n``; pads with zeros.
-
-    Args:
-        uvh: float (M, 3) window coordinates (u, v, h).
-        n: N, the model's keypoint count.
-        window: W.
-        sigma: optional float (M,) position uncertainty, metres.
-
-    Returns:
-        ``keypoints`` float32 (1, n, 3), ``kp_valid`` float32 (1, n), and the number of real keypoints.
-    """
-    p = np.asarray(uvh, dtype=np.float64).reshape(-1, 3)
-    ok = np.isfinite(p).all(axis=1)
-    ok &= (p[:, 0] >= 0) & (p[:, 0] < window) & (p[:, 1] >= 0) & (p[:, 1] < window)
-    idx = np.flatnonzero(ok)
-    if sigma is not None and idx.size > n:
-        s = np.asarray(sigma, dtype=np.float64).reshape(-1)
-        if s.shape[0] == p.shape[0]:
-            s = np.where(np.isfinite(s), s, np.inf)
-            idx = idx[np.argsort(s[idx], kind="stable")]
-    idx = idx[:n]
-    kp = np.zeros((1, n, 3), np.float32)
-    valid = np.zeros((1, n), np.float32)
-    kp[0, : idx.size] = p[idx]
-    valid[0, : idx.size] = 1.0
-    return kp, valid, int(idx.size)
-
-
-def pose_from_camera(world_T_camera: np.ndarray) -> tuple[float, float, float]:
-    """Drone pose ``(x, y, yaw)`` on the map from a camera pose when no body pose is given.
-
-    ``x, y`` is the camera centre; ``yaw`` the heading of the optical axis projected on the ground, or,
-    for a camera looking nearly straight down, of the image's up direction (camera ``-y``).
-    """
-    T = np.asarray(world_T_camera, dtype=np.float64)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise ValueError(f"world_T_camera must be a finite 4x4 matrix, got shape {T.shape}")
-    z = T[:3, 2]
-    if np.hypot(z[0], z[1]) < 0.2:
-        z = -T[:3, 1]
-    return float(T[0, 3]), float(T[1, 3]), float(np.arctan2(z[1], z[0]))
 
 
 class Fuser:

@@ -44,7 +44,8 @@ import numpy as np
 from proto import Frame, HeightMap, HeightMapTile, Keypoints, MapInfo, Message, ProtoError, decode_image, keys
 from services.mapper.backends import Backend
 from services.mapper.core import DroneState, MapperCore, Moment, parse_query_params, parse_region
-from services.mapper.fusion import GridMap, Tile, pose_from_camera
+from services.mapper.gridmap import GridMap, Tile
+from services.mapper.inputs import pose_from_camera
 from services.mapper.persist import MapStore, load_map, load_prior_file
 from services.mapper.raycast import CameraView
 from services.runtime.bus import BaseBus, Outputs

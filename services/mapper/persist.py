@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from common.geotiff import read_geotiff
-from services.mapper.fusion import GridMap
+from services.mapper.gridmap import GridMap
 
 log = logging.getLogger(__name__)
 

@@ -26,7 +26,7 @@ from proto import Frame, HeightMap, Intrinsics, Status, encode, keys
 from proto.image import encode_image
 from proto.limits import TRANSPORT_MAX_MESSAGE_BYTES
 from proto.messages import Image
-from services.mapper.fusion import GridMap
+from services.mapper.gridmap import GridMap
 from services.mapper.persist import MapStore, load_map
 from services.maptools import query_map
 from services.runtime.config import open_session

@@ -197,7 +197,8 @@ def test_real_lite_model_ort_matches_torch(real_lite):
 def test_real_lite_model_through_a_mapping_moment(real_lite):
     """The whole moment (cut, model, write-back) gives the same map with either engine."""
     from common.window import WindowSpec
-    from services.mapper.fusion import Fuser, FusionParams, GridMap
+    from services.mapper.fusion import Fuser, FusionParams
+    from services.mapper.gridmap import GridMap
 
     m, path = real_lite
     rng = np.random.default_rng(3)

@@ -17,7 +17,8 @@ from services.mapper.core import (
     parse_query_params,
     parse_region,
 )
-from services.mapper.fusion import FusionParams, GridMap
+from services.mapper.fusion import FusionParams
+from services.mapper.gridmap import GridMap
 from tests.mapper.test_fusion import ConstBackend
 
 SPEC = WindowSpec(size=8, cell=2.0)

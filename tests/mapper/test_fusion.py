@@ -14,17 +14,9 @@ from common.window import (
     world_to_window,
 )
 from services.mapper.backends import Backend
-from services.mapper.fusion import (
-    Fuser,
-    FusionParams,
-    GridMap,
-    heights_digest,
-    pose_from_camera,
-    prepare_depth,
-    prepare_image,
-    select_keypoints,
-    visible_only,
-)
+from services.mapper.fusion import Fuser, FusionParams, visible_only
+from services.mapper.gridmap import GridMap, heights_digest
+from services.mapper.inputs import pose_from_camera, prepare_depth, prepare_image, select_keypoints
 from services.mapper.raycast import CameraView
 
 SPEC = WindowSpec(size=8, cell=2.0)

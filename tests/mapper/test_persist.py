@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import services.mapper.persist as persist
-from services.mapper.fusion import GridMap
+from services.mapper.gridmap import GridMap
 from services.mapper.persist import MapStore, load_map, load_prior_file, save_map
 
 

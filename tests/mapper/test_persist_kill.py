@@ -25,7 +25,8 @@ import zenoh
 from common.window import WindowSpec
 from proto import HeightMap, HeightMapTile, decode, encode, keys
 from services.mapper.backends import OrtBackend
-from services.mapper.fusion import Fuser, FusionParams, GridMap
+from services.mapper.fusion import Fuser, FusionParams
+from services.mapper.gridmap import GridMap
 from services.mapper.node import moment_of
 from services.mapper.persist import load_map
 from tests.mapper.test_node import frame, kps, prior_msg
