@@ -1,5 +1,8 @@
 """The message types of the wire contract (see ``proto/README.md`` for the wire spec).
 
+(Over 600 lines on purpose: every message of the wire in one file, so that a client author in any
+language reads one place; ``proto/spec.py`` generates the README's tables from it.)
+
 Every class is a frozen, keyword-only dataclass that validates itself on construction and raises
 :class:`proto.errors.ProtoError` (message type, field, reason) on any bad value. Arrays are converted
 to the declared dtype on construction (``points=[[0, 0, 1]]`` becomes float32); decoded arrays are

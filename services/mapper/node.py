@@ -1,5 +1,8 @@
 """The mapper node: wires :class:`services.mapper.core.MapperCore` to a bus (Zenoh or the FakeBus).
 
+(A little over 600 lines: the handlers of its six streams, its queries and its persistence hooks share
+one drone state and its lock, and read best together; the logic is in ``core`` and ``fusion``.)
+
 Subscriptions (every drone at once; the runtime's per-drone dispatcher,
 :class:`services.runtime.drones.Drones`, takes the drone id from the key, validated there by
 ``proto.keys``, and hands the message to the drone's state in the core):
