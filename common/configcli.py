@@ -30,6 +30,7 @@ import sys
 import tomllib
 import types
 import typing
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -279,3 +280,24 @@ def parse_config(
         sys.stdout.write("\n")
         raise SystemExit(0)
     return cfg
+
+
+def run_command(
+    commands: dict[str, tuple[type, Callable[[Any], int | None]]],
+    argv: list[str] | None,
+    prog: str,
+    doc: str,
+) -> int:
+    """A command of sub-commands, each one typed config: ``argv[0]`` names the sub-command, the rest is
+    parsed into its config class with :func:`parse_config` and handed to its function, whose status is
+    returned. No or an unknown sub-command prints the usage and ``doc`` (status 2; ``--help``: 0)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in commands:
+        asked = bool(argv) and argv[0] in ("-h", "--help")
+        print(f"usage: {prog} {{{','.join(commands)}}} [--help] [OPTIONS]\n\n{doc.strip()}")
+        if argv and not asked:
+            print(f"{prog}: unknown command {argv[0]!r}", file=sys.stderr)
+        return 0 if asked else 2
+    cls, run = commands[argv[0]]
+    summary = (inspect.getdoc(cls) or "").split("\n")[0]
+    return int(run(parse_config(cls, argv[1:], prog=f"{prog} {argv[0]}", description=summary)) or 0)

@@ -15,12 +15,11 @@ them): ``city`` :class:`CityCommand`, ``preview`` :class:`PreviewCommand`, ``dat
 from __future__ import annotations
 
 import json
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from common.configcli import parse_config
+from common.configcli import run_command
 from pipeline.dataset import DatasetConfig, build
 from sim.city import STYLES, generate, height_stats
 from sim.preview import preview
@@ -87,18 +86,7 @@ COMMANDS: dict[str, tuple[type, Callable]] = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] not in COMMANDS:
-        asked = bool(argv) and argv[0] in ("-h", "--help")
-        print(f"usage: vgf-sim {{{','.join(COMMANDS)}}} [--help] [OPTIONS]\n\n{__doc__.strip()}")
-        if argv and not asked:
-            print(f"vgf-sim: unknown command {argv[0]!r}", file=sys.stderr)
-        raise SystemExit(0 if asked else 2)
-    cls, run = COMMANDS[argv[0]]
-    cfg = parse_config(
-        cls, argv[1:], prog=f"vgf-sim {argv[0]}", description=(cls.__doc__ or "").split("\n")[0]
-    )
-    return int(run(cfg) or 0)
+    return run_command(COMMANDS, argv, "vgf-sim", __doc__ or "")
 
 
 if __name__ == "__main__":

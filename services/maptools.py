@@ -30,7 +30,7 @@ import matplotlib
 import numpy as np
 import zenoh
 
-from common.configcli import parse_config
+from common.configcli import run_command
 from common.geotiff import write_geotiff
 from proto import Goal, HeightMap, HeightMapTile, MapInfo, ProtoError, decode, encode, keys
 from proto import Path as PathMsg
@@ -345,14 +345,7 @@ COMMANDS: dict[str, tuple[type[MapCommand], Callable[[Any], int]]] = {
 
 def main_map(argv: list[str] | None = None) -> int:
     """``vgf map get|watch|prior|goal ...``: one typed config per sub-command."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] not in COMMANDS:
-        asked = bool(argv) and argv[0] in ("-h", "--help")
-        print(f"usage: vgf map {{{','.join(COMMANDS)}}} DRONE ... [--help]\n\n{__doc__.strip()}")
-        return 0 if asked else 2
-    cls, run = COMMANDS[argv[0]]
-    doc = (cls.__doc__ or "").split("\n")[0]
-    return run(parse_config(cls, argv[1:], prog=f"vgf map {argv[0]}", description=doc))
+    return run_command(COMMANDS, argv, "vgf map", __doc__ or "")
 
 
 if __name__ == "__main__":

@@ -63,9 +63,12 @@ def test_every_vgf_verb_has_a_help(verb, capsys):
 def test_every_vgf_sim_subcommand_has_a_help(verb, capsys):
     from pipeline import cli as sim_cli
 
-    with pytest.raises(SystemExit) as info:
-        sim_cli.main([*verb, "--help"])
-    assert info.value.code == 0
+    if verb:
+        with pytest.raises(SystemExit) as info:  # argparse's --help of the sub-command's config
+            sim_cli.main([*verb, "--help"])
+        assert info.value.code == 0
+    else:
+        assert sim_cli.main(["--help"]) == 0 and sim_cli.main([]) == 2
     assert "usage: vgf-sim" in capsys.readouterr().out
 
 
