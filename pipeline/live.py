@@ -30,7 +30,6 @@ failed (the reason says what; such an episode counts as flown and not successful
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import json
@@ -45,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.configcli import run_command
 from pipeline.demo import stand_in_model
 from pipeline.drone import LiveDrone, LiveDroneConfig, drone_runtime
 from pipeline.episodes import Episode
@@ -505,18 +505,18 @@ def read_rows(path: str | Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m pipeline.live compare INPROC LIVE``: the per-altitude comparison of two navigate runs
-    (``episodes.csv`` or ``episodes.live.jsonl`` each), and the episodes whose outcomes differ.
+@dataclass
+class CompareCommand:
+    """``python -m pipeline.live compare INPROC LIVE``: in-process against live successes on the same
+    episodes (the per-altitude table of two navigate runs, and the episodes whose outcomes differ)."""
 
-    A subcommand with two positional files, which :func:`common.configcli.parse_config` does not express:
-    a plain argparse parser."""
-    p = argparse.ArgumentParser(prog="python -m pipeline.live", description=main.__doc__.split("\n")[0])
-    sub = p.add_subparsers(dest="cmd", required=True)
-    c = sub.add_parser("compare", help="in-process against live successes on the same episodes")
-    c.add_argument("inproc", help="episodes.csv of the in-process run")
-    c.add_argument("live", help="episodes.csv or episodes.live.jsonl of the live run")
-    args = p.parse_args(argv)
+    inproc: str = field(metadata={"positional": True})
+    """episodes.csv of the in-process run."""
+    live: str = field(metadata={"positional": True})
+    """episodes.csv or episodes.live.jsonl of the live run."""
+
+
+def compare_runs(args: CompareCommand) -> int:
     live_names = {live_name(m) for m in LIVE_METHODS}
     inproc = [r for r in read_rows(args.inproc) if r["method"] not in live_names]
     live = [r for r in read_rows(args.live) if r["method"] in live_names]
@@ -531,6 +531,13 @@ def main(argv: list[str] | None = None) -> int:
     if res["unpaired"]:
         print(f"{len(res['unpaired'])} live episodes have no in-process row")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m pipeline.live compare INPROC LIVE`` (:class:`CompareCommand`)."""
+    return run_command(
+        {"compare": (CompareCommand, compare_runs)}, argv, "python -m pipeline.live", __doc__ or ""
+    )
 
 
 if __name__ == "__main__":
