@@ -30,7 +30,7 @@ reported; one whose token stays away ``ready_timeout_s`` with the router up (a s
 reconnect) is killed, and restarted as above. SIGINT / SIGTERM stop everything cleanly: each service
 gets SIGTERM, then SIGKILL after ``stop_timeout_s``; the router goes last.
 
-:class:`Launcher` is the same machinery as a Python object (tests, ``pipeline.demo``, ``bench/pipeline.py``):
+:class:`Launcher` is the same machinery as a Python object (tests, ``pipeline.demo``, ``bench/loop.py``):
 :meth:`Launcher.start` starts the supervisor thread once everything is alive, :meth:`Launcher.stop`
 ends it before stopping the processes, and :attr:`Launcher.failure` says why it gave up.
 """

@@ -1,6 +1,6 @@
 """Pipeline benchmark: every frame measured, with every service as its own process, frames at 10 Hz.
 
-    python bench/pipeline.py [--quick] [--json PATH] [--plot PNG] [--frames N (240)] [--rate-hz 10]
+    python bench/loop.py [--quick] [--json PATH] [--plot PNG] [--frames N (240)] [--rate-hz 10]
         [--model PATH] [--slam OPTION ...]
 
 The launcher starts a Zenoh router, SLAM, the mapper (``models/vgfnet_lite.onnx``, or a pass-through
@@ -264,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=None)
     ap.add_argument("--rate-hz", type=float, default=10.0)
     ap.add_argument("--model", default=str(ROOT / "models" / "vgfnet_lite.onnx"))
-    ap.add_argument("--log-dir", default="runs/bench_pipeline")
+    ap.add_argument("--log-dir", default="runs/bench_loop")
     ap.add_argument("--json", default=None)
     ap.add_argument("--slam", nargs="*", default=[], help="extra options for vgf slam")
     ap.add_argument("--plot", default=None, help="write a PNG of every frame's latencies here")
