@@ -16,6 +16,13 @@ would lower the share (undoing an earlier one, e.g. deleting a created building)
 the share grows monotonically and shares up to 80% are reachable. A cell is
 *wrong* when ``|prior - true| > tol`` (``WRONG_TOL_M`` = 1 m) over the whole map. The achieved share
 is returned; it overshoots the target by at most one manipulation's footprint.
+
+Scale (``scale``): ``"paper"`` (the default) is the paper's fixed rule above, whatever the city.
+``"city"`` draws the new heights from the city itself, so that a low-rise city gets low-rise errors
+rather than 10-60 m phantom towers: a created building takes the footprint size of a random existing
+building and the top height of another (above the ground), and a raised building's top becomes a
+height drawn from the city's own building tops above its current one (none higher: left as it is).
+The other manipulations are the same in both. A city without buildings falls back to the paper's rule.
 """
 
 from __future__ import annotations
@@ -32,6 +39,8 @@ STEP_M = 10.0
 KINDS = ("translate", "height_up", "height_down", "dilate", "contract", "create", "delete")
 """The seven draws; height_up/down and dilate/contract are the two directions of two of the five kinds."""
 _KIND_P = np.array([2, 1, 1, 1, 1, 2, 2], dtype=float)  # each of the five manipulations equally likely
+SCALES = ("paper", "city")
+"""How added and raised buildings are sized (module docstring)."""
 
 
 @dataclass
@@ -61,6 +70,7 @@ def disturb(
     step_m: float = STEP_M,
     tol: float = WRONG_TOL_M,
     max_ops: int = 100000,
+    scale: str = "paper",
 ) -> Disturbance:
     """Disturb ``true`` (float32 (H, W) metres) until ``target`` (0..0.8) of its cells are wrong.
 
@@ -70,9 +80,13 @@ def disturb(
         seed: makes the result deterministic.
         res: metres per cell (the 10 m steps are converted to cells with it).
         ground: heights without buildings (what a deleted or moved building leaves behind); default 0.
+        scale: ``"paper"`` (fixed 10 m steps) or ``"city"`` (heights and sizes from the city; module
+            docstring).
     """
     if not 0.0 <= target <= 0.95:
         raise ValueError(f"target share must be in [0, 0.95], got {target}")
+    if scale not in SCALES:
+        raise ValueError(f"scale must be one of {SCALES}, got {scale!r}")
     true = np.asarray(true, dtype=np.float32)
     H, W = true.shape
     ground = np.zeros_like(true) if ground is None else np.asarray(ground, dtype=np.float32)
@@ -92,6 +106,7 @@ def disturb(
     n_ops = 0
     p = _KIND_P / _KIND_P.sum()
     pad = step_c + grow_c + 1
+    tops, sizes = _city_scale(true, ground, inst, boxes) if scale == "city" else (None, None)
 
     def region(sl):
         r0 = max(sl[0].start - pad, 0)
@@ -106,15 +121,22 @@ def disturb(
         if kind != "create" and not ids:
             kind = "create"
         if kind == "create":
-            w = int(rng.integers(max(int(step_m / res), 1), max(int(4 * step_m / res), 2) + 1))
-            d = int(rng.integers(max(int(step_m / res), 1), max(int(4 * step_m / res), 2) + 1))
+            if sizes is not None:
+                d, w = (int(v) for v in sizes[int(rng.integers(len(sizes)))])
+            else:
+                w = int(rng.integers(max(int(step_m / res), 1), max(int(4 * step_m / res), 2) + 1))
+                d = int(rng.integers(max(int(step_m / res), 1), max(int(4 * step_m / res), 2) + 1))
             r0 = int(rng.integers(0, max(H - d, 1)))
             c0 = int(rng.integers(0, max(W - w, 1)))
             sl = (slice(r0, min(r0 + d, H)), slice(c0, min(c0 + w, W)))
             reg = region(sl)
             before = int(wrong[reg].sum())
             snap = (reg, prior[reg].copy(), inst[reg].copy(), next_id, None)
-            h = float(step_m * rng.integers(1, 7))
+            h = (
+                float(tops[int(rng.integers(len(tops)))])
+                if tops is not None
+                else float(step_m * rng.integers(1, 7))
+            )
             prior[sl] = np.maximum(prior[sl], ground[sl] + h)
             inst[sl] = next_id
             boxes[next_id] = sl
@@ -143,6 +165,13 @@ def disturb(
                 sub_i[m] = 0
                 sub_p[m2] = np.maximum(v2[m2], sub_g[m2])
                 sub_i[m2] = k
+            elif kind == "height_up" and tops is not None:
+                now = float((sub_p[m] - sub_g[m]).max())
+                higher = tops[tops > now + tol]
+                if len(higher):
+                    sub_p[m] = np.maximum(
+                        sub_p[m] + float(higher[int(rng.integers(len(higher)))]) - now, sub_g[m]
+                    )
             elif kind in ("height_up", "height_down"):
                 dh = step_m if kind == "height_up" else -step_m
                 sub_p[m] = np.maximum(sub_p[m] + dh, sub_g[m])
@@ -190,6 +219,25 @@ def disturb(
         n_wrong += after - before
         counts[kind] += 1
     return Disturbance(prior=prior, share=n_wrong / n_total, target=float(target), n_ops=n_ops, counts=counts)
+
+
+def _city_scale(
+    true: np.ndarray, ground: np.ndarray, inst: np.ndarray, boxes: dict
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The city's own building tops above the ground (metres, one per instance) and footprint sizes
+    (rows, cols of each instance's box), or ``(None, None)`` for a city without buildings."""
+    if not boxes:
+        return None, None
+    ids = np.array(sorted(boxes), dtype=np.int64)
+    above = np.asarray(true, np.float64) - np.asarray(ground, np.float64)
+    tops = ndimage.maximum(above, labels=inst, index=ids)
+    sizes = np.array(
+        [[boxes[k][0].stop - boxes[k][0].start, boxes[k][1].stop - boxes[k][1].start] for k in ids]
+    )
+    keep = np.asarray(tops) > 0
+    if not keep.any():
+        return None, None
+    return np.asarray(tops, np.float64)[keep], sizes[keep]
 
 
 INDOOR_STEP_M = 0.5
