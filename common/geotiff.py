@@ -1,24 +1,27 @@
-"""Real priors: read a GeoTIFF DSM or height-above-ground raster into a height map, and make it a City.
+"""Real priors: read a GeoTIFF DSM or height-above-ground raster into a height map, and write one.
 
-Reading uses tifffile only. Georeferencing comes from the GeoTIFF tags ``ModelPixelScaleTag``
-(33550: metres per pixel) and ``ModelTiepointTag`` (33922: raster point ``(i, j)`` <-> model point
-``(X, Y)``), the raster type from the GeoKey ``GTRasterTypeGeoKey`` (1025: 1 = pixel is area, 2 = pixel
-is point) and no-data from ``GDAL_NODATA`` (42113). Rotated rasters (``ModelTransformationTag``) are
-not supported.
+Reading and writing use rasterio (GDAL): the georeference is the raster's affine transform, its CRS
+and no-data value as GDAL reads them (a "pixel is point" raster is shifted to pixel-is-area by GDAL).
+Rotated or sheared rasters and non-square pixels are not supported.
 
-A GeoTIFF's first row is its northern edge; the returned map follows the project's grid convention
-(docs/CONTRACTS.md): rows grow with y (north), cell ``(r, c)`` centred at
-``(x0 + (c + 0.5) * res, y0 + (r + 0.5) * res)``, so the rows are flipped and ``origin`` is the
-south-west corner in the raster's projected coordinates (e.g. UTM metres). No-data becomes NaN.
+A GeoTIFF's first row is usually its northern edge; the returned map follows the project's grid
+convention (docs/CONTRACTS.md): rows grow with y (north), cell ``(r, c)`` centred at
+``(x0 + (c + 0.5) * res, y0 + (r + 0.5) * res)``, so a north-up raster's rows are flipped and
+``origin`` is the south-west corner in the raster's projected coordinates (e.g. UTM metres). No-data
+becomes NaN.
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import tifffile
+import rasterio
+from rasterio.crs import CRS
+from rasterio.errors import NotGeoreferencedWarning
+from rasterio.transform import Affine
 
 
 @dataclass
@@ -30,70 +33,88 @@ class GeoHeightMap:
     res: float
     """Metres per cell (square cells)."""
     crs: str = ""
-    """The GeoTIFF's citation (e.g. 'NAD83 / UTM zone 18N'), empty if absent."""
+    """The raster's CRS as ``EPSG:<code>`` when it has one, else its WKT; empty if absent."""
     nodata: float | None = None
+
+
+def crs_string(crs: CRS | None) -> str:
+    """``EPSG:<code>`` for a CRS with an EPSG code, else its WKT; empty for none."""
+    if crs is None:
+        return ""
+    epsg = crs.to_epsg()
+    return f"EPSG:{epsg}" if epsg is not None else crs.to_wkt()
+
+
+def grid_of(
+    transform: Affine, n_rows: int, path: str | Path = "raster"
+) -> tuple[tuple[float, float], float, bool]:
+    """``(origin, res, flip)`` of a raster with ``transform`` and ``n_rows`` rows in the project's grid
+    convention: ``origin`` the south-west corner, ``flip`` whether the rows must be reversed (a
+    north-up raster). Raises ValueError for rotated/sheared transforms and non-square pixels."""
+    if transform.b != 0 or transform.d != 0:
+        raise ValueError(
+            f"{path}: rotated or sheared rasters are not supported (transform {tuple(transform)[:6]})"
+        )
+    sx, sy = float(transform.a), float(transform.e)
+    if sx <= 0:
+        raise ValueError(f"{path}: columns must grow east (pixel width {sx})")
+    if abs(sx - abs(sy)) > 1e-9 * sx:
+        raise ValueError(f"{path}: non-square pixels ({sx} x {abs(sy)}) are not supported")
+    x0 = float(transform.c)
+    if sy < 0:  # north-up: the first row is the northern edge
+        return (x0, float(transform.f) + n_rows * sy), sx, True
+    return (x0, float(transform.f)), sx, False
 
 
 def read_geotiff(path: str, subtract_min: bool = False) -> GeoHeightMap:
     """Read band 1 of a GeoTIFF as a height map (see the module doc for the conventions).
 
     ``subtract_min`` shifts heights so that the lowest valid cell is 0 (for a DSM without a DTM).
+    Raises ValueError for a TIFF without a georeference.
     """
-    with tifffile.TiffFile(path) as tif:
-        page = tif.pages[0]
-        data = page.asarray()
-        tags = page.tags
-        scale = tags.get("ModelPixelScaleTag")
-        tie = tags.get("ModelTiepointTag")
-        if scale is None or tie is None:
-            raise ValueError(f"{path}: not a GeoTIFF (no ModelPixelScaleTag / ModelTiepointTag)")
-        if tags.get("ModelTransformationTag") is not None:
-            raise ValueError(f"{path}: rotated rasters (ModelTransformationTag) are not supported")
-        sx, sy = float(scale.value[0]), float(scale.value[1])
-        i, j, _, X, Y, _ = (float(v) for v in tie.value[:6])
-        nd_tag = tags.get("GDAL_NODATA")
-        nodata = float(str(nd_tag.value).strip("\x00 ")) if nd_tag is not None else None
-        raster_type = 1
-        gk = tags.get("GeoKeyDirectoryTag")
-        if gk is not None:
-            v = list(gk.value)
-            for k in range(4, len(v) - 3, 4):
-                if v[k] == 1025 and v[k + 1] == 0:
-                    raster_type = int(v[k + 3])
-        crs = ""
-        ga = tags.get("GeoAsciiParamsTag")
-        if ga is not None:
-            crs = str(ga.value).split("|")[0]
-    if abs(sx - sy) > 1e-9 * max(sx, sy):
-        raise ValueError(f"{path}: non-square pixels ({sx} x {sy}) are not supported")
-    if data.ndim == 3:
-        data = data[..., 0] if data.shape[-1] < data.shape[0] else data[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NotGeoreferencedWarning)
+        with rasterio.open(path) as ds:
+            transform, crs, nodata = ds.transform, ds.crs, ds.nodata
+            if transform.is_identity and crs is None and not ds.gcps[0]:
+                raise ValueError(f"{path}: not a GeoTIFF (no georeference: no transform, CRS or tie points)")
+            data = ds.read(1, masked=False)
+    origin, res, flip = grid_of(transform, data.shape[0], path)
     h = data.astype(np.float32)
-    if nodata is not None:
-        h[h == np.float32(nodata)] = np.nan
+    if nodata is not None and np.isfinite(nodata):
+        h[data == nodata] = np.nan
     h[~np.isfinite(h)] = np.nan
-    if raster_type == 2:  # pixel is point: the tiepoint is a pixel centre
-        i, j = i - 0.5, j - 0.5
-    n_rows = h.shape[0]
-    x0 = X - i * sx
-    y_top = Y + j * sy
-    y0 = y_top - n_rows * sy
-    h = np.ascontiguousarray(h[::-1])
+    if flip:
+        h = h[::-1]
+    h = np.ascontiguousarray(h)
     if subtract_min and np.isfinite(h).any():
         h = h - np.nanmin(h)
-    return GeoHeightMap(heights=h, origin=(float(x0), float(y0)), res=sx, crs=crs, nodata=nodata)
+    return GeoHeightMap(heights=h, origin=origin, res=res, crs=crs_string(crs), nodata=nodata)
 
 
-def write_geotiff(path: str | Path, heights: np.ndarray, origin: tuple[float, float], res: float) -> None:
-    """Write a height map (rows growing north, ``origin`` its south-west corner) as a float32 GeoTIFF
-    that :func:`read_geotiff` reads back: north-up (rows flipped), ModelPixelScale and ModelTiepoint
-    tags, NaN no-data."""
+def write_geotiff(
+    path: str | Path, heights: np.ndarray, origin: tuple[float, float], res: float, crs: str | None = None
+) -> None:
+    """Write a height map (rows growing north, ``origin`` its south-west corner) as a float32 north-up
+    GeoTIFF with NaN no-data that :func:`read_geotiff` reads back; ``crs`` (``EPSG:<code>``, WKT or
+    anything rasterio's ``CRS.from_user_input`` takes) is written when given."""
     h = np.asarray(heights)
+    if h.ndim != 2:
+        raise ValueError(f"heights must be 2D, got shape {h.shape}")
     img = np.ascontiguousarray(h[::-1], dtype=np.float32)
     top = origin[1] + h.shape[0] * res
-    extratags = [
-        (33550, "d", 3, (res, res, 0.0), False),  # ModelPixelScaleTag
-        (33922, "d", 6, (0.0, 0.0, 0.0, origin[0], top, 0.0), False),  # ModelTiepointTag
-        (42113, "s", 0, "nan", False),  # GDAL_NODATA
-    ]
-    tifffile.imwrite(str(path), img, extratags=extratags)
+    transform = Affine(float(res), 0.0, float(origin[0]), 0.0, -float(res), float(top))
+    profile = dict(
+        driver="GTiff",
+        height=img.shape[0],
+        width=img.shape[1],
+        count=1,
+        dtype="float32",
+        transform=transform,
+        nodata=float("nan"),
+        crs=CRS.from_user_input(crs) if crs else None,
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NotGeoreferencedWarning)
+        with rasterio.open(str(path), "w", **profile) as ds:
+            ds.write(img, 1)

@@ -2,7 +2,9 @@ import os
 
 import numpy as np
 import pytest
+import rasterio
 import tifffile
+from rasterio.transform import Affine
 
 from common import geotiff as G
 
@@ -20,7 +22,7 @@ def test_alexandria_hag():
     assert g.heights.shape == raw.shape == (259, 283)
     assert g.res == 2.0
     assert g.origin == (321498.0, 4298018.0 - 259 * 2.0)  # tiepoint is the north-west corner
-    assert "UTM zone 18N" in g.crs
+    assert g.crs == "EPSG:26918"  # NAD83 / UTM zone 18N
     np.testing.assert_array_equal(g.heights[::-1][raw != -9999], raw[raw != -9999])  # rows flipped
     assert 30 < np.nanmax(g.heights) < 80 and np.nanmin(g.heights) >= 0
 
@@ -56,3 +58,30 @@ def test_written_geotiff_reads_back_with_its_georeference(tmp_path):
     g = G.read_geotiff(str(path))
     assert g.res == 2.5 and g.origin == (500.0, -30.0)
     np.testing.assert_array_equal(g.heights, h)  # NaN in the same cell; rows grow north both ways
+
+
+def test_written_geotiff_keeps_its_crs(tmp_path):
+    path = tmp_path / "c.tif"
+    G.write_geotiff(path, np.ones((2, 3), np.float32), (770500.0, 6277500.0), 0.5, crs="EPSG:2154")
+    g = G.read_geotiff(str(path))
+    assert g.crs == "EPSG:2154" and g.origin == (770500.0, 6277500.0) and g.res == 0.5
+    G.write_geotiff(path, np.ones((2, 3), np.float32), (0.0, 0.0), 1.0)
+    assert G.read_geotiff(str(path)).crs == ""
+
+
+def test_rotated_raster_is_refused(tmp_path):
+    path = tmp_path / "rot.tif"
+    with rasterio.open(
+        path,
+        "w",
+        driver="GTiff",
+        height=2,
+        width=2,
+        count=1,
+        dtype="float32",
+        transform=Affine(1.0, 0.2, 0.0, 0.2, -1.0, 10.0),
+        crs="EPSG:2154",
+    ) as ds:
+        ds.write(np.zeros((2, 2), np.float32), 1)
+    with pytest.raises(ValueError, match="rotated"):
+        G.read_geotiff(str(path))
