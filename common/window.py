@@ -42,6 +42,43 @@ DEFAULT_WINDOW = WindowSpec()
 (``models/vgfnet_lite.onnx.json``: ``config.window``) and of the mapper's default ``--cell``. SLAM selects
 its keypoints in it, so they fall in the window the mapper cuts."""
 
+MAP_RES_RANGE: tuple[float, float] = (0.5, 5.0)
+"""Map cell sizes (metres) a window of another cell size is cut from and written back to
+(:func:`cut_window_any`, :func:`window_to_map`): from 4 map cells per 2 m window cell side to 2.5 window
+cells per map cell side. Any ratio in the range is handled (the geometry is per cell centre, not per
+integer block); outside it a 2 m window either averages away most of the map (a 0.1 m map has 400 cells
+under each window cell) or samples one map cell with dozens of window cells. A map whose cell equals
+the window's is always taken (the nearest-cell cut and its exact inverse)."""
+
+SAME_RES_RTOL = 1e-6
+"""A map cell within this relative tolerance of the window cell is "the same": the nearest-cell
+:func:`cut_window` and its exact inverse :func:`window_sampled_cells`, bit for bit as before."""
+
+
+class UnsupportedResolution(ValueError):
+    """A map resolution the window is not cut from (outside :data:`MAP_RES_RANGE`, not finite)."""
+
+
+def check_map_res(res: float, spec: WindowSpec = DEFAULT_WINDOW) -> float:
+    """``res`` (metres) as a float when the window ``spec`` can be cut from a map of that cell size:
+    the window's own cell, or any cell in :data:`MAP_RES_RANGE`; else :class:`UnsupportedResolution`
+    naming the supported range."""
+    try:
+        r = float(res)
+    except (TypeError, ValueError):
+        r = float("nan")
+    if np.isfinite(r) and (_same_res(r, spec) or MAP_RES_RANGE[0] <= r <= MAP_RES_RANGE[1]):
+        return r
+    lo, hi = MAP_RES_RANGE
+    raise UnsupportedResolution(
+        f"map resolution {res!r} m is not supported: the model's window ({spec.size} x {spec.cell:g} m "
+        f"cells) is cut from and written back to maps of {lo:g}-{hi:g} m cells (or {spec.cell:g} m)"
+    )
+
+
+def _same_res(res: float, spec: WindowSpec) -> bool:
+    return abs(res - spec.cell) <= SAME_RES_RTOL * spec.cell
+
 
 def _axes(yaw: float) -> tuple[np.ndarray, np.ndarray]:
     fwd = np.array([np.cos(yaw), np.sin(yaw)])
@@ -132,7 +169,7 @@ def window_footprint(
     H, Wg = shape
     corners = window_cell_centers(xy, yaw, spec)
     rc = world_to_grid(corners, origin, res)
-    pad = 1
+    pad = 1 + int(np.ceil(spec.cell / (2 * res)))  # half a window cell beyond the outer centres
     r0 = max(int(np.floor(rc[..., 0].min())) - pad, 0)
     r1 = min(int(np.ceil(rc[..., 0].max())) + pad + 1, H)
     c0 = max(int(np.floor(rc[..., 1].min())) - pad, 0)
@@ -212,3 +249,89 @@ def carry_index(
     ok = (i >= 0) & (i < spec.size) & (j >= 0) & (j < spec.size)
     idx = np.where(ok, i * spec.size + j, -1).astype(np.int32)
     return idx.reshape(spec.size, spec.size)
+
+
+def cut_window_any(
+    heights: np.ndarray,
+    origin: tuple[float, float],
+    res: float,
+    xy: tuple[float, float] | np.ndarray,
+    yaw: float,
+    spec: WindowSpec,
+    fill: float = np.nan,
+) -> np.ndarray:
+    """The window cut from a map of any supported cell size ``res`` (:func:`check_map_res`): float32
+    ``(W, W)`` metres, NaN (or ``fill`` off the map) unknown.
+
+    * map cell = window cell: :func:`cut_window` (nearest cell), unchanged;
+    * map cell coarser: :func:`cut_window` too: each window cell takes the map cell its centre falls
+      in, the height of that spot as the map knows it;
+    * map cell finer: each window cell takes the **max** of the known map cells whose centre lies in
+      it (:func:`window_footprint`), unknown only when all of them are; a window cell no map centre
+      falls in (none at these ratios unless it is off the map) takes the nearest cell. The max, not
+      the mean: the window's heights decide what blocks the drone, and a 2 m cell half roof, half
+      street is a wall to a planner (the mean would put it at half the roof, a height it may fly
+      over), as the simulator's navigation maps take the highest surface of each cell.
+    """
+    res = check_map_res(res, spec)
+    out = cut_window(heights, origin, res, xy, yaw, spec, fill)
+    if _same_res(res, spec) or res > spec.cell:
+        return out
+    rows, cols, i, j = window_footprint(heights.shape, origin, res, xy, yaw, spec)
+    flat = i * spec.size + j
+    n = spec.size * spec.size
+    top = np.full(n, np.nan, dtype=np.float32)
+    np.fmax.at(top, flat, heights[rows, cols].astype(np.float32))
+    under = np.bincount(flat, minlength=n) > 0
+    return np.where(under.reshape(spec.size, spec.size), top.reshape(spec.size, spec.size), out)
+
+
+def window_to_map(
+    shape: tuple[int, int],
+    origin: tuple[float, float],
+    res: float,
+    xy: tuple[float, float] | np.ndarray,
+    yaw: float,
+    spec: WindowSpec,
+    window: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where a window (float (W, W) metres; non-finite cells are not written) goes back into a map of
+    ``shape`` cells of ``res`` metres: ``(rows, cols, values)``, int64, int64 and float32 ``(M,)``, one
+    entry per map cell, only finite values. The inverse of :func:`cut_window_any`:
+
+    * map cell = window cell: :func:`window_sampled_cells` (each window cell into the map cell it was
+      cut from), unchanged;
+    * map cell finer: every map cell whose centre lies in the window (:func:`window_footprint`) takes
+      the window cell over its centre: all of the ``(W cell / res)^2`` map cells under each window cell;
+    * map cell coarser: a map cell holding window cell centres takes the **max** of those that are
+      finite (the reverse of the finer cut: an obstacle seen in part of the cell blocks it); a map cell
+      whose centre lies in the window but which holds no window centre (ratios under sqrt 2) takes the
+      window cell over its centre.
+    """
+    res = check_map_res(res, spec)
+    win = np.asarray(window, dtype=np.float32).reshape(spec.size, spec.size)
+    if _same_res(res, spec):
+        rows, cols, i, j = window_sampled_cells(shape, origin, res, xy, yaw, spec)
+        vals = win[i, j]
+    elif res < spec.cell:
+        rows, cols, i, j = window_footprint(shape, origin, res, xy, yaw, spec)
+        vals = win[i, j]
+    else:
+        H, Wg = shape
+        rc = world_to_grid(window_cell_centers(xy, yaw, spec), origin, res).reshape(-1, 2)
+        r = np.floor(rc[:, 0]).astype(np.int64)
+        c = np.floor(rc[:, 1]).astype(np.int64)
+        ok = (r >= 0) & (r < H) & (c >= 0) & (c < Wg)
+        cell_of = r[ok] * Wg + c[ok]
+        held, inv = np.unique(cell_of, return_inverse=True)
+        top = np.full(held.size, np.nan, dtype=np.float32)
+        np.fmax.at(top, inv, win.reshape(-1)[ok])
+        fr, fc, fi, fj = window_footprint(shape, origin, res, xy, yaw, spec)
+        rest = ~np.isin(fr * Wg + fc, held)
+        rows = np.concatenate([held // Wg, fr[rest]])
+        cols = np.concatenate([held % Wg, fc[rest]])
+        vals = np.concatenate([top, win[fi[rest], fj[rest]]])
+    good = np.isfinite(vals)
+    if not good.all():
+        rows, cols, vals = rows[good], cols[good], vals[good]
+    return rows, cols, vals

@@ -6,7 +6,9 @@
 One mapping moment (:meth:`Fuser.step`):
 
 1. cut the rotated ``W x W`` window ahead of the drone out of the global map
-   (:func:`common.window.cut_window`); unknown cells become ``height_map = 0, known = 0``;
+   (:func:`common.window.cut_window_any`: the nearest cell on a map of the window's cell size, the
+   max of the map cells under each window cell on a finer map); unknown cells become
+   ``height_map = 0, known = 0``. The window keeps the model's cell (2 m) whatever the map's;
 2. project the SLAM keypoints (world ``x, y, z``) into the window
    (:func:`common.window.world_to_window`), keep those inside it, most precise first,
    pad / truncate to the model's ``N`` with ``kp_valid``;
@@ -14,9 +16,10 @@ One mapping moment (:meth:`Fuser.step`):
 4. run the backend with ``offset_in`` = the ``offset_out`` of this drone's previous moment (the
    state the paper carries; the map memory ``M^r_t`` is the global map itself, read back in 1.);
 5. write each window cell of ``height_out`` that the camera saw (``view_mask``, :func:`visible_only`)
-   back into the global cell it was cut from (:func:`common.window.window_sampled_cells`,
-   the exact inverse of step 1, so a rotated window does not move building edges) with the blending
-   rule below, bump the map version;
+   back with the blending rule below (:func:`common.window.window_to_map`): on a map of the window's
+   cell size into the global cell it was cut from (the exact inverse of step 1, so a rotated window
+   does not move building edges); on a finer map into every map cell whose centre it covers; on a
+   coarser one each map cell takes the max of the window cells in it; bump the map version;
 6. carve free space (below);
 7. raise the cells holding keypoints to their keypoint floor (below) and return the tile (bounding
    box of the changed cells).
@@ -75,9 +78,9 @@ import numpy as np
 
 from common.window import (
     WindowSpec,
-    cut_window,
+    cut_window_any,
     window_cell_centers,
-    window_sampled_cells,
+    window_to_map,
     world_to_window,
 )
 from services.mapper.backends import Backend
@@ -297,7 +300,7 @@ class Fuser:
             raise ValueError(f"drone pose must be finite, got {pose}")
         spec = self.params.window
         m = self.map
-        win = cut_window(m.heights, m.origin, m.res, (x, y), yaw, spec)
+        win = cut_window_any(m.heights, m.origin, m.res, (x, y), yaw, spec)
         known = np.isfinite(win)
         if kp_world is not None and len(kp_world):
             uvh = world_to_window(np.asarray(kp_world, dtype=np.float64).reshape(-1, 3), (x, y), yaw, spec)
@@ -337,15 +340,9 @@ class Fuser:
             off = np.asarray(offset_out, dtype=np.float32).reshape(-1)[:3]
             self.offset = off.copy() if np.isfinite(off).all() else np.zeros(3, np.float32)
         self.moments += 1
-        rows, cols, i, j = window_sampled_cells(m.shape, m.origin, m.res, pose[:2], float(pose[2]), spec)
+        rows, cols, obs = window_to_map(m.shape, m.origin, m.res, pose[:2], float(pose[2]), spec, out)
         if rows.size == 0:
             return None
-        obs = out[i, j]
-        good = np.isfinite(obs)
-        if not good.all():
-            rows, cols, obs = rows[good], cols[good], obs[good]
-            if rows.size == 0:
-                return None
         h = m.heights[rows, cols]
         w = m.weight[rows, cols]
         a = np.float32(p.obs_weight)

@@ -488,3 +488,38 @@ def test_a_carved_cell_raised_again_by_the_model_is_carved_again():
     # without the view nothing is masked or carved: the raise stands
     f.step(ConstBackend(20.0, w=20), pose, IMG, None)
     assert np.all(m.heights[lowered] == 20.0)
+
+
+@pytest.mark.parametrize(("res", "n_cells"), [(1.0, 1600), (0.5, 6400), (4.0, 100)])
+def test_a_prior_of_another_resolution_is_cut_and_written_back_whole(res, n_cells):
+    """A 20 x 2 m window on a 1 m prior writes all ~1,600 map cells under it, not ~400 (one in four);
+    the window keeps its 2 m cells, the model sees the max of the map cells under each."""
+    spec = WindowSpec(size=20, cell=2.0)
+    n = int(round(160.0 / res))
+    h = np.full((n, n), 5.0, np.float32)
+    h[int(round(100.0 / res)), int(round(100.0 / res))] = 30.0  # a 30 m mast 20 m ahead (yaw pi/2)
+    m = GridMap.from_prior(h, (0.0, 0.0), res)
+    pose = (100.0, 80.0, np.pi / 2)
+    backend = ConstBackend(12.5, w=spec.size)
+    f = Fuser(m, FusionParams(window=spec, kp_floor=0.0, blend="replace"), n_keypoints=N)
+    f.step(backend, pose, IMG, None)
+    seen = backend.seen[0]["height_map"][0, 0]
+    assert seen.shape == (20, 20) and seen.max() == 30.0  # the mast's window cell, at any map cell
+    assert np.count_nonzero(seen == 30.0) == max(1, round(res / 2.0) ** 2)  # a 4 m cell: 2 x 2 window cells
+    rows, cols, _, _ = window_footprint(m.shape, m.origin, res, pose[:2], pose[2], spec)
+    assert rows.size == n_cells
+    assert np.all(m.heights[rows, cols] == 12.5) and np.all(m.count[rows, cols] == 1)
+    written = int(np.count_nonzero(m.count))
+    assert written == n_cells if res <= 2.0 else n_cells <= written <= n_cells + 2 * 20
+    assert np.all(m.heights[m.count == 0] == h[m.count == 0])  # the rest is the prior
+
+
+def test_a_flat_one_metre_prior_cut_and_written_back_unchanged_is_unchanged():
+    h = np.full((160, 160), 7.25, np.float32)
+    m = GridMap.from_prior(h.copy(), (0.0, 0.0), 1.0)
+    f = Fuser(m, FusionParams(window=WindowSpec(20, 2.0), kp_floor=0.0), n_keypoints=N)
+    for yaw in (0.0, 0.6, np.pi / 4, -2.0):
+        _, win, _ = f.prepare((80.0, 80.0, yaw), IMG, None)
+        f.write_back((80.0, 80.0, yaw), win)
+    np.testing.assert_array_equal(m.heights, h)
+    assert np.count_nonzero(m.count) > 0.9 * 40 * 40 * 2  # four windows, overlapping
