@@ -1,8 +1,11 @@
-"""Real cities: a renderable :class:`~sim.scene.City` from a height raster (common.geotiff reads it).
+"""Real cities: a renderable :class:`~sim.scene.City` from a user's city.
 
-Smooth high cells are buildings (connected parts are instances the disturbances can move), rough
-ones trees, the rest paved ground; there is no street graph (:mod:`sim.flight` falls back to a
-lattice of free points).
+* :func:`city_from_raster`: a :class:`common.cityio.CityRaster` (any file :func:`common.cityio.load_city`
+  reads: LAS/LAZ, CityJSON, CityGML, GeoTIFF) with its own labels and building instances;
+* :func:`city_from_height_map`: a plain height raster without labels, classified by a rule (smooth
+  high cells are buildings, connected parts the instances; rough ones trees; the rest paved ground).
+
+There is no street graph (:mod:`sim.flight` falls back to a lattice of free points).
 """
 
 from __future__ import annotations
@@ -10,13 +13,17 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from common.geotiff import read_geotiff
-from sim.scene import BUILDING, FACADE_PALETTES, PLAZA, ROAD, TREE, City
+from common import cityio
+from common.cityio.load import load_city
+from common.geotiff import GeoHeightMap, read_geotiff
+from sim.scene import BUILDING, FACADE_PALETTES, PLAZA, ROAD, TREE, WATER, City
 
 BUILDING_MIN_M = 2.5
 """Cells of an imported map at least this high (and smooth) are buildings (connected parts = instances)."""
 ROUGH_MAX_M = 1.2
 """Local (3x3) standard deviation of heights above which a high cell is vegetation, not a roof."""
+OPEN_GROUND_M = 6.0
+"""Ground cells farther than this from every building render as road, the others as paved plaza."""
 
 
 def city_from_height_map(
@@ -39,22 +46,38 @@ def city_from_height_map(
     """
     h = np.nan_to_num(np.asarray(heights, dtype=np.float32), nan=0.0)
     h = np.maximum(h, 0.0)
-    render_res = res / 4 if render_res is None else float(render_res)
-    k = int(round(res / render_res))
-    if k < 1 or abs(k * render_res - res) > 1e-6 * res:
-        raise ValueError(f"render_res must divide res={res}, got {render_res}")
-    rng = np.random.default_rng(seed)
+    k, render_res = _render_factor(res, render_res)
     # Buildings are high and locally flat; trees are rough. Opening removes thin bridges between parts.
     mean = ndimage.uniform_filter(h, 3)
     rough = np.sqrt(np.maximum(ndimage.uniform_filter(h * h, 3) - mean * mean, 0.0))
     bld = ndimage.binary_opening((h >= BUILDING_MIN_M) & (rough < ROUGH_MAX_M), iterations=1)
     lab, n = ndimage.label(bld)
     veg = (h > 0.3) & ~bld
-    open_ground = ndimage.distance_transform_edt(~bld) * res > 6.0
+    open_ground = ndimage.distance_transform_edt(~bld) * res > OPEN_GROUND_M
     sem = np.full(h.shape, PLAZA, dtype=np.uint8)
     sem[open_ground & ~veg] = ROAD
     sem[veg] = TREE
     sem[bld] = BUILDING
+    o = (0.0, 0.0) if local_origin else (float(origin[0]), float(origin[1]))
+    return _assemble(h, sem, lab.astype(np.int32), n, o, res, k, render_res, seed, style)
+
+
+def _assemble(
+    h: np.ndarray,
+    sem: np.ndarray,
+    lab: np.ndarray,
+    n: int,
+    origin: tuple[float, float],
+    res: float,
+    k: int,
+    render_res: float,
+    seed: int,
+    style: str,
+) -> City:
+    """The :class:`City` of heights ``h`` (H, W) metres, semantic classes ``sem`` and instances ``lab``
+    (1..n) at ``res``, repeated ``k`` times onto ``render_res``; a seeded facade colour and material per
+    building."""
+    rng = np.random.default_rng(seed)
     colors = [np.zeros(3, dtype=np.uint8)]
     mats = [0]
     for _ in range(n):
@@ -65,14 +88,12 @@ def city_from_height_map(
         )
         mats.append(m)
     up = lambda a: np.repeat(np.repeat(a, k, axis=0), k, axis=1)  # noqa: E731
-    o = (0.0, 0.0) if local_origin else (float(origin[0]), float(origin[1]))
-    H, W = h.shape
     # street graph: none; flights fall back to a lattice of free points (sim.flight)
     return City(
         style=style,
         seed=int(seed),
         res=render_res,
-        origin=o,
+        origin=origin,
         heights=np.ascontiguousarray(up(h)),
         semantic=up(sem),
         instance=up(lab.astype(np.int32)),
@@ -83,11 +104,87 @@ def city_from_height_map(
     )
 
 
+def _render_factor(res: float, render_res: float | None) -> tuple[int, float]:
+    """``(k, render_res)``: fine cells per map cell (``render_res`` default ``res / 4``, must divide it)."""
+    render_res = res / 4 if render_res is None else float(render_res)
+    k = int(round(res / render_res))
+    if k < 1 or abs(k * render_res - res) > 1e-6 * res:
+        raise ValueError(f"render_res must divide res={res}, got {render_res}")
+    return k, render_res
+
+
+def city_from_raster(
+    r: cityio.CityRaster, render_res: float | None = None, seed: int = 0, style: str = "real"
+) -> City:
+    """A renderable :class:`~sim.city.City` from an imported city, with its own labels and buildings.
+
+    ``r.hag`` float32 (H, W) metres (NaN -> 0 m, negative -> 0) at ``r.res`` becomes the navigation
+    map; ``BUILDING`` cells render as buildings, one instance per ``r.building_id`` (building cells
+    without an id: one instance per connected part), each with a seeded facade colour and material;
+    ``VEGETATION`` as trees, ``WATER`` as water, ``GROUND`` as paved ground (road-grey farther than
+    :data:`OPEN_GROUND_M` from buildings), as :func:`city_from_height_map` does. The south-west corner
+    is (0, 0) (the source's origin and CRS stay in ``r``). ``render_res`` (default ``r.res / 4``) must
+    divide ``r.res``; ``style`` names the city (flights and disturbances are seeded with it).
+    """
+    k, render_res = _render_factor(r.res, render_res)
+    h = np.maximum(np.nan_to_num(r.hag, nan=0.0), 0.0).astype(np.float32)
+    bld = r.labels == cityio.BUILDING
+    ids = np.where(bld, r.building_id, 0)
+    # instances 1..n in the order of the source's ids; unnamed building parts get their own
+    uniq = np.unique(ids[ids > 0])
+    lab = np.zeros(h.shape, np.int32)
+    lab[ids > 0] = np.searchsorted(uniq, ids[ids > 0]) + 1
+    parts, n_parts = ndimage.label(bld & (ids == 0))
+    lab[parts > 0] = parts[parts > 0] + len(uniq)
+    n = len(uniq) + n_parts
+    veg = r.labels == cityio.VEGETATION
+    water = r.labels == cityio.WATER
+    open_ground = ndimage.distance_transform_edt(~bld) * r.res > OPEN_GROUND_M
+    sem = np.full(h.shape, PLAZA, dtype=np.uint8)
+    sem[open_ground] = ROAD
+    sem[veg] = TREE
+    sem[water] = WATER
+    sem[bld] = BUILDING
+    return _assemble(h, sem, lab, n, (0.0, 0.0), r.res, k, render_res, seed, style)
+
+
+def read_city(
+    path: str,
+    *,
+    res: float | None = None,
+    dtm: str | None = None,
+    footprints: str | None = None,
+    allow_no_crs: bool = False,
+) -> cityio.CityRaster | GeoHeightMap:
+    """The city in ``path`` (:func:`common.cityio.load_city`, options as there); a GeoTIFF that the
+    importer does not read (and that comes without ``dtm`` or ``footprints``) is read as a plain height
+    raster (:func:`read_geotiff`) for :func:`city_from_height_map`."""
+    try:
+        return load_city(path, res=res, dtm=dtm, footprints=footprints, allow_no_crs=allow_no_crs)
+    except cityio.CityImportError:
+        if cityio.kind_of(path) != "raster" or dtm or footprints or res:
+            raise
+        return read_geotiff(path)
+
+
+def city_of(
+    src: cityio.CityRaster | GeoHeightMap, render_res: float | None = None, seed: int = 0, style: str = "real"
+) -> City:
+    """:func:`city_from_raster` of a :class:`~common.cityio.CityRaster`, :func:`city_from_height_map`
+    of a plain raster (what :func:`read_city` returns)."""
+    if isinstance(src, cityio.CityRaster):
+        return city_from_raster(src, render_res=render_res, seed=seed, style=style)
+    return city_from_height_map(
+        src.heights, src.origin, src.res, render_res=render_res, seed=seed, style=style
+    )
+
+
 def city_from_geotiff(path: str, render_res: float | None = None, seed: int = 0, style: str = "real") -> City:
-    """:func:`read_geotiff` then :func:`city_from_height_map` (for a height-above-ground raster).
+    """The city of a height-above-ground GeoTIFF: :func:`common.cityio.load_city` then
+    :func:`city_from_raster` when the importer reads it, else :func:`read_geotiff` then
+    :func:`city_from_height_map` (:func:`read_city`; a source without a CRS is accepted).
 
     No-data cells become ground (0 m): the true map is NaN-free and renders as paved ground there.
     ``style`` names the city (flights and disturbances are seeded with it).
     """
-    g = read_geotiff(path)
-    return city_from_height_map(g.heights, g.origin, g.res, render_res=render_res, seed=seed, style=style)
+    return city_of(read_city(path, allow_no_crs=True), render_res=render_res, seed=seed, style=style)

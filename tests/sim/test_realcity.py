@@ -1,15 +1,79 @@
-"""A renderable city from a real height raster (``sim.city.city_from_geotiff``)."""
+"""A renderable city from a user's city (``sim.realcity.city_from_raster``) or a plain height raster
+(``city_from_height_map``), and GeoTIFFs through common.cityio (``city_from_geotiff``)."""
 
 import os
 
 import numpy as np
 import pytest
 
+from common import cityio
 from common import geotiff as G
 from sim import city as C
 from sim import flight as F
 from sim import render as R
 from tests.common.test_geotiff import HAG
+
+
+def labelled_raster(res: float = 2.0) -> cityio.CityRaster:
+    """100 x 100 cells: two buildings with ids 7 and 3, one building part without an id, a wood, a river
+    row and a no-data corner."""
+    h = np.zeros((100, 100), np.float32)
+    lab = np.zeros((100, 100), np.uint8)
+    bid = np.zeros((100, 100), np.int32)
+    for r, c, s, z, i in [(10, 10, 20, 25.0, 7), (60, 60, 15, 12.0, 3), (40, 70, 8, 9.0, 0)]:
+        h[r : r + s, c : c + s] = z
+        lab[r : r + s, c : c + s] = cityio.BUILDING
+        bid[r : r + s, c : c + s] = i
+    h[70:90, 10:25] = 6.0
+    lab[70:90, 10:25] = cityio.VEGETATION
+    lab[0:3, :] = cityio.WATER
+    h[95:, 95:] = np.nan
+    return cityio.CityRaster(h, lab, bid, (500000.0, 4000000.0), res, "EPSG:32633", ["synthetic"])
+
+
+def test_city_from_raster_keeps_the_sources_labels_and_buildings():
+    r = labelled_raster()
+    c = C.city_from_raster(r, seed=1, style="mytown")
+    assert c.style == "mytown" and c.nav_res == 2.0 and c.res == 0.5 and c.origin == (0.0, 0.0)
+    assert c.size_m == (200.0, 200.0)
+    hm = c.height_map()
+    assert hm.shape == (100, 100)
+    np.testing.assert_array_equal(hm, np.nan_to_num(r.hag))  # no-data -> 0 m, heights kept
+    k = 4  # fine cells per map cell
+    sem = c.semantic[::k, ::k]
+    inst = c.instance[::k, ::k]
+    assert (sem[r.labels == cityio.BUILDING] == C.BUILDING).all()
+    assert (sem[r.labels == cityio.VEGETATION] == C.TREE).all()
+    assert (sem[r.labels == cityio.WATER] == C.WATER).all()
+    assert set(np.unique(sem[r.labels == cityio.GROUND])) <= {C.ROAD, C.PLAZA}
+    # three buildings: ids 3 and 7 in order, the part without an id its own instance
+    assert c.instance.max() == 3 and len(c.colors) == 4 and len(c.material) == 4
+    assert inst[60, 60] == 1 and inst[10, 10] == 2 and inst[40, 70] == 3
+    assert (inst[r.labels != cityio.BUILDING] == 0).all()
+    with pytest.raises(ValueError, match="render_res"):
+        C.city_from_raster(r, render_res=0.3)
+
+
+def test_city_from_raster_is_seeded_only_in_its_colours():
+    a = C.city_from_raster(labelled_raster(), seed=0)
+    b = C.city_from_raster(labelled_raster(), seed=0)
+    d = C.city_from_raster(labelled_raster(), seed=5)
+    np.testing.assert_array_equal(a.colors, b.colors)
+    np.testing.assert_array_equal(a.heights, d.heights)
+    assert not np.array_equal(a.colors, d.colors)
+
+
+def test_a_geotiff_goes_through_cityio(tmp_path):
+    h = np.zeros((60, 80), np.float32)
+    h[10:30, 10:30] = 20.0
+    h[35:50, 45:70] = 12.0
+    path = tmp_path / "hag.tif"
+    G.write_geotiff(path, h, (300000.0, 5000000.0), 2.0, "EPSG:32632")
+    c = C.city_from_geotiff(str(path), style="t")
+    assert c.height_map().shape == (60, 80) and c.nav_res == 2.0
+    np.testing.assert_allclose(c.height_map(), h, atol=1e-6)
+    assert c.instance.max() == 2  # two flat blocks: two buildings
+    assert (c.semantic[::4, ::4][h > 0] == C.BUILDING).all()
 
 
 @pytest.mark.skipif(not os.path.exists(HAG), reason="shared Alexandria data not present")
