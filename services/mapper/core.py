@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from common.window import UnsupportedResolution, check_map_res
 from proto.keys import validate_drone_id
 from services.mapper.backends import Backend
 from services.mapper.fusion import Fuser, FusionParams, StepResult
@@ -369,13 +370,27 @@ class MapperCore:
     def _make_fuser(self, gmap: GridMap) -> Fuser:
         return Fuser(gmap, self.params, self.n_keypoints, self.uses_depth)
 
+    def _refuses_res(self, st: DroneState, gmap: GridMap) -> bool:
+        """True (counted ``priors_rejected``, logged, ``last_error``) when the model's window cannot be
+        cut from a map of ``gmap``'s cell size (:func:`common.window.check_map_res`: 0.5-5 m, or the
+        window's own cell); the drone keeps the map it has."""
+        try:
+            check_map_res(gmap.res, self.params.window)
+        except UnsupportedResolution as e:
+            st.counters["priors_rejected"] += 1
+            self.last_error = f"{st.drone_id}: {e}"
+            log.warning("map for %s refused (the map it has is kept): %s", st.drone_id, e)
+            return True
+        return False
+
     def set_map(self, drone_id: str, gmap: GridMap, is_prior: bool = True) -> bool:
         """Install a map for a drone (a received prior, a prior file or a saved map).
 
         A prior identical to the one the current map started from (same digest: the same ``prior_id``
         when the client gives one, else the same content; a client that sends its prior again after a
         mapper restart) is ignored, so the fused map survives. Any other prior replaces the map
-        (``priors_replaced``), with a version above the old one, and resets the carried state.
+        (``priors_replaced``), with a version above the old one, and resets the carried state. A map of a
+        cell size the model's window is not cut from (outside 0.5-5 m) is refused (``priors_rejected``).
 
         Returns:
             True when the map was installed.
@@ -387,9 +402,11 @@ class MapperCore:
             old = st.map
             if is_prior:
                 st.counters["priors"] += 1
-                if old is not None and gmap.prior_digest and old.prior_digest == gmap.prior_digest:
-                    st.counters["priors_ignored_same"] += 1
-                    return False
+            if self._refuses_res(st, gmap):
+                return False
+            if is_prior and old is not None and gmap.prior_digest and old.prior_digest == gmap.prior_digest:
+                st.counters["priors_ignored_same"] += 1
+                return False
             if old is not None:
                 gmap.version = max(gmap.version, old.version + 1)
                 if is_prior:
@@ -459,7 +476,7 @@ class MapperCore:
         gmap = self.map_factory(st.drone_id, (pose[0], pose[1])) if self.map_factory is not None else None
         if gmap is None and self.empty_map is not None:
             gmap = self.empty_map.build((pose[0], pose[1]))
-        if gmap is None:
+        if gmap is None or self._refuses_res(st, gmap):
             st.counters["no_map"] += 1
             return False
         st.fuser = self._make_fuser(gmap)

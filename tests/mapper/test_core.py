@@ -199,6 +199,31 @@ def test_a_new_prior_replaces_the_map_the_same_prior_does_not():
     np.testing.assert_array_equal(st.fuser.offset, 0.0)
 
 
+def test_a_prior_of_an_unsupported_resolution_is_refused_and_counted():
+    """A 0.1 m prior (400 map cells per 2 m window cell) is refused, counted, and the map kept; a 1 m
+    prior is taken and a moment writes every map cell under the 8 x 2 m window (256, not 64)."""
+    core = _core()
+    assert core.set_map("a", _prior(5.0))
+    st = core.drone("a")
+    fine = GridMap.from_prior(np.full((800, 800), 9.0, np.float32), (0.0, 0.0), 0.1)
+    assert not core.set_map("a", fine)
+    assert st.counters["priors"] == 2 and st.counters["priors_rejected"] == 1
+    assert st.counters["priors_replaced"] == 0 and st.map.res == 2.0 and np.nanmax(st.map.heights) == 5.0
+    assert "0.1" in core.last_error and "0.5-5 m" in core.last_error
+    assert core.counters()["priors_rejected"] == 1
+    # the service keeps running: a moment on the kept map, then a supported 1 m prior
+    assert core.run(st, Moment(seq=1, pose=(40.0, 40.0, 0.0), image=IMG), ConstBackend(3.0)) is not None
+    assert core.set_map("a", GridMap.from_prior(np.full((80, 80), 5.0, np.float32), (0.0, 0.0), 1.0))
+    assert st.map.res == 1.0 and st.counters["priors_rejected"] == 1
+    assert core.run(st, Moment(seq=2, pose=(40.0, 40.0, 0.0), image=IMG), ConstBackend(3.0)) is not None
+    assert int(np.count_nonzero(st.map.count)) == (8 * 2) ** 2
+    # a map factory's map of 0.1 m is refused the same way: no map
+    core2 = _core(map_factory=lambda d, xy: GridMap.empty((100, 100), (0.0, 0.0), 0.1))
+    st2 = core2.drone("b")
+    assert core2.run(st2, Moment(seq=1, pose=(5.0, 5.0, 0.0), image=IMG), ConstBackend()) is None
+    assert st2.counters["priors_rejected"] == 1 and st2.counters["no_map"] == 1
+
+
 def test_step_errors_are_counted_and_leave_the_map():
     class Broken(ConstBackend):
         def _run(self, inputs):
