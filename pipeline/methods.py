@@ -28,7 +28,7 @@ from typing import Any, ClassVar
 import cv2
 import numpy as np
 
-from common.window import WindowSpec
+from common.window import DEFAULT_WINDOW, UnsupportedResolution, WindowSpec, check_map_res
 from pipeline.episodes import Episode, Observation, rng_for
 from services.mapper.backends import Backend, OrtBackend
 from services.mapper.fusion import Fuser, FusionParams
@@ -340,8 +340,12 @@ class VgfMethod(MappingMethod):
     Args:
         onnx_path: the exported model, run with onnxruntime (loaded once, reused across episodes);
         backend: or any :class:`services.mapper.backends.Backend` (tests, the torch fallback);
-        cell: window cell size in metres (default: the map resolution); the window has the model's
-            ``W`` cells (20 when the backend does not say).
+        cell: window cell size in metres (default: the model's, :data:`common.window.DEFAULT_WINDOW`'s
+            2 m, whatever the episode's map resolution); the window has the model's ``W`` cells (20 when
+            the backend does not say). The window is cut from and written back to a map of another cell
+            size (:func:`common.window.cut_window_any`); an episode whose map resolution the window
+            cannot be cut from (:data:`common.window.MAP_RES_RANGE`) is refused in :meth:`reset`
+            (:class:`common.window.UnsupportedResolution`).
     """
 
     learned = True
@@ -380,7 +384,13 @@ class VgfMethod(MappingMethod):
         return cls(path, threads=opts.threads, name=name, fusion=opts.fusion)
 
     def reset(self, episode: Episode) -> None:
-        spec = WindowSpec(size=self.backend.window or 20, cell=self.cell or episode.res)
+        spec = WindowSpec(
+            size=self.backend.window or DEFAULT_WINDOW.size, cell=self.cell or DEFAULT_WINDOW.cell
+        )
+        try:
+            check_map_res(episode.res, spec)
+        except UnsupportedResolution as e:
+            raise UnsupportedResolution(f"{self.name} refuses the episode's map: {e}") from e
         gmap = GridMap.from_prior(episode.prior, episode.origin, episode.res)
         self.fuser = Fuser(
             gmap,

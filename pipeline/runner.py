@@ -14,6 +14,12 @@ Outcomes, counted apart:
 * ``no_path``: the planner found no path on the belief for ``no_path_patience`` moments in a row (the
   drone hovers and turns on the spot meanwhile, so a mapping method may still find a way).
 
+A method that refuses the episode's map resolution (a learned one on a map its window cannot be cut
+from: :class:`common.window.UnsupportedResolution`, outside :data:`common.window.MAP_RES_RANGE`) is not
+flown: its result is ``skipped`` with the refusal as the reason (left out of the tables, as episodes
+that could not be made are). The window the keypoints are drawn in and the map error is measured over
+is the method's (the model's) or else :data:`common.window.DEFAULT_WINDOW`, whatever the map's cell.
+
 Moments come every ``sub`` frames (4 m at 5 m/s and 10 Hz, as in the training data) and also whenever
 the heading turned by more than ``turn_moment_deg`` since the last one; the drone turns on the spot
 before it flies off at a sharp corner (:class:`sim.kinematics.Kinematics`), so it never flies into a
@@ -31,7 +37,7 @@ from typing import Literal
 import numpy as np
 from scipy import ndimage
 
-from common.window import WindowSpec
+from common.window import DEFAULT_WINDOW, UnsupportedResolution
 from pipeline.episodes import Episode, Observation, map_msg, map_tile
 from pipeline.keypoints import Sensor
 from pipeline.methods import MappingMethod
@@ -178,6 +184,25 @@ def first_blocked(
     return None
 
 
+def _refused(episode: Episode, method: MappingMethod, reason: str, t_start: float) -> EpisodeResult:
+    """The ``skipped`` result of a method that refused the episode (not flown, no map error)."""
+    return EpisodeResult(
+        method=method.name,
+        style=episode.style,
+        altitude=episode.altitude,
+        seed=episode.seed,
+        outcome="skipped",
+        reason=reason,
+        frames=0,
+        moments=0,
+        flown_m=0.0,
+        shortest_m=episode.shortest_m,
+        map_l1_m=float("nan"),
+        prior_l1_m=float("nan"),
+        wall_s=time.perf_counter() - t_start,
+    )
+
+
 def run_episode(
     city: simcity.City,
     episode: Episode,
@@ -192,9 +217,12 @@ def run_episode(
         pitch = cfg.pitch_deg if cfg.pitch_deg is not None else (5.0 if episode.indoor else 30.0)
         kin = (Kinematics.indoor if episode.indoor else Kinematics.outdoor)(pitch=math.radians(pitch))
     res, (x0, y0) = episode.res, episode.origin
-    method.reset(episode)
+    try:
+        method.reset(episode)
+    except UnsupportedResolution as e:
+        return _refused(episode, method, str(e), t_start)
     spec = getattr(getattr(method, "fuser", None), "params", None)
-    spec = spec.window if spec is not None else WindowSpec(20, res)
+    spec = spec.window if spec is not None else DEFAULT_WINDOW
     sensor = Sensor(city, episode, spec, cfg.image_size, cfg.hfov_deg, cfg.keypoints)
     needs = frozenset(method.needs)
     planner = PlannerCore(episode.costmap)

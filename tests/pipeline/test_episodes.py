@@ -355,3 +355,41 @@ def test_plan_tasks_city_seed_base_moves_every_city():
     assert [t[1] for t in a] == [9000, 9001, 9000, 9001] * 2
     assert [t[1] for t in b] == [9100, 9101, 9100, 9101] * 2
     assert [(t[0], t[2], t[3]) for t in a] == [(t[0], t[2], t[3]) for t in b]
+
+
+def _at_res(ep: E.Episode, k: int) -> E.Episode:
+    """``ep`` on a map of cells ``k`` times finer (each 2 m cell split in k x k, same world)."""
+
+    def fine(a: np.ndarray) -> np.ndarray:
+        return np.repeat(np.repeat(a, k, axis=0), k, axis=1)
+
+    return dataclasses.replace(ep, res=ep.res / k, true_map=fine(ep.true_map), prior=fine(ep.prior))
+
+
+def test_vgf_method_keeps_the_models_2m_window_on_a_1m_map():
+    """On a 1 m map the model still gets 20 x 2 m cells (not 20 x 1 m), and every 1 m cell under the
+    window is written back (the identity model leaves the map as it was, up to rotated edges)."""
+    city, ep2 = wall_episode(prior_kind="true")
+    ep = _at_res(ep2, 2)
+    fake = IdentityBackend()
+    m = M.VgfMethod(backend=fake)
+    r = R.run_episode(city, ep, m)
+    assert r.outcome == "success", r.reason
+    assert m.fuser.params.window == WindowSpec(20, 2.0) and m.fuser.map.res == 1.0
+    assert fake.calls[0]["height_map"].shape == (1, 1, 20, 20)
+    assert max(c["height_map"].max() for c in fake.calls) == ep.true_map.max()  # the wall, seen
+    # the moments wrote whole footprints: 48% of the 1 m map (7,376 cells), as on the 2 m map (47%);
+    # one 1 m cell per window cell would have reached a quarter of it
+    assert np.count_nonzero(m.fuser.map.count) > 0.4 * m.fuser.map.count.size
+    assert np.mean(np.abs(m.belief - ep.true_map) > 0.5) < 0.03
+
+
+def test_an_episode_on_a_map_the_window_is_not_cut_from_is_refused():
+    city, ep2 = wall_episode(prior_kind="true")
+    ep = _at_res(ep2, 8)  # 0.25 m (the indoor maps): under the supported 0.5-5 m
+    m = M.VgfMethod(backend=IdentityBackend())
+    r = R.run_episode(city, ep, m)
+    assert r.outcome == "skipped" and r.moments == 0 and r.frames == 0
+    assert "vgf_rgb" in r.reason and "0.25" in r.reason and "0.5-5 m" in r.reason
+    with pytest.raises(ValueError, match=r"0\.5-5 m"):
+        m.reset(ep)
