@@ -19,6 +19,10 @@ Writes ``OUT/table2.md``, ``OUT/table2.csv`` and, with ``--json PATH``, ``{"rows
 "config": {...}}`` (every row: method, style, samples = window cells, sequences, moments).
 With ``--sensitivity`` also ``OUT/sensitivity.csv`` / ``.png``: L1 against the share of disturbed
 cells (0-80 %), the priors being re-disturbed (see :func:`redisturb_sequence`).
+
+ONNX models and the baselines need no torch (the runtime install of ``make demo`` evaluates them): the
+shards are read and rolled out in NumPy (:mod:`pipeline.shardinputs`) and the models run in
+onnxruntime; only ``--model`` (a torch checkpoint) imports torch, the optional ``train`` extra.
 """
 
 from __future__ import annotations
@@ -32,18 +36,14 @@ from pathlib import Path
 
 import matplotlib
 import numpy as np
-import onnx
-import torch
+import onnxruntime as ort
 from scipy import ndimage
 
 from common import shards
 from common.configcli import parse_config
 from common.window import WindowSpec, cut_window, window_cell_centers, window_footprint
-from pipeline import data as D
+from pipeline import shardinputs as D
 from pipeline.dataset import register_from_manifest
-from pipeline.export import onnx_session
-from pipeline.train import carry_memory
-from services.mapper.model import input_names, load_model
 from services.mapper.model_config import PAPER_ROW, ModelConfig
 from sim import city as C
 from sim.disturb import disturb_city
@@ -57,49 +57,66 @@ WRONG_CELL_M = 1.0
 
 
 # ------------------------------------------------------------------------------------------------
-# step functions: one moment of a model, torch or onnxruntime
+# step functions: one moment of a model (NumPy contract inputs in, ``(height_out, offset_out)`` out),
+# torch or onnxruntime
 
 
 class TorchStep:
-    def __init__(self, path: str | Path) -> None:
+    """A ``vgf-train`` checkpoint in torch (the optional ``train`` extra)."""
+
+    def __init__(self, path: str | Path, threads: int | None = None) -> None:
+        import torch  # deferred: torch is the train extra (only --model checkpoints need it)
+
+        from services.mapper.model import load_model  # deferred: torch is the train extra (it is torch)
+
+        self.torch = torch
+        if threads is not None:
+            torch.set_num_threads(threads)
         self.model, self.cfg = load_model(path)
 
-    @torch.no_grad()
-    def __call__(self, x: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        ho, _, off = self.model(
-            x["image"],
-            x["height_map"],
-            x["known"],
-            x["keypoints"],
-            x["kp_valid"],
-            x["offset_in"],
-            depth=x.get("depth"),
-        )
-        return ho, off
+    def __call__(self, x: dict) -> tuple[np.ndarray, np.ndarray]:
+        t = self.torch
+        with t.no_grad():
+            ho, _, off = self.model(
+                *(
+                    t.from_numpy(x[k])
+                    for k in ("image", "height_map", "known", "keypoints", "kp_valid", "offset_in")
+                ),
+                depth=t.from_numpy(x["depth"]) if "depth" in x else None,
+            )
+        return ho.numpy(), off.numpy()
 
 
 class OnnxStep:
-    def __init__(self, path: str | Path) -> None:
-        meta = {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
+    """An exported model (``vgf-export``) in onnxruntime; its config comes from the file's ``vgf_config``
+    metadata."""
+
+    def __init__(self, path: str | Path, threads: int = 1) -> None:
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
+        self.sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        meta = self.sess.get_modelmeta().custom_metadata_map
+        if "vgf_config" not in meta:
+            raise ValueError(f"{path}: no vgf_config metadata (not written by vgf-export)")
         self.cfg = ModelConfig.from_dict(json.loads(meta["vgf_config"]))
-        self.sess = onnx_session(path)
-        self.names = input_names(self.cfg)
+        self.names = [i.name for i in self.sess.get_inputs()]
 
-    def __call__(self, x: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        ho, _, off = self.sess.run(None, {n: x[n].numpy().astype(np.float32) for n in self.names})
-        return torch.from_numpy(ho), torch.from_numpy(off)
+    def __call__(self, x: dict) -> tuple[np.ndarray, np.ndarray]:
+        ho, _, off = self.sess.run(None, {n: np.asarray(x[n], np.float32) for n in self.names})
+        return ho, off
 
 
-def rollout(step, batch: dict) -> torch.Tensor:
+def rollout(step, batch: dict) -> np.ndarray:
     """All ``T`` moments with memory carried (``carry_idx``) and offsets fed back: ``(B, T, 1, W, W)``."""
     cfg = step.cfg
     B, T = batch["image"].shape[:2]
-    offset = torch.zeros(B, 3)
+    offset = np.zeros((B, 3), np.float32)
     prev, outs = None, []
     for t in range(T):
         hm, kn = batch["prior"][:, t], batch["known"][:, t]
         if cfg.memory and prev is not None:
-            hm, kn = carry_memory(prev, batch["carry_idx"][:, t], hm, kn)
+            hm, kn = D.carry_memory(prev, batch["carry_idx"][:, t], hm, kn)
         x = {
             "image": batch["image"][:, t],
             "height_map": hm,
@@ -112,19 +129,18 @@ def rollout(step, batch: dict) -> torch.Tensor:
             x["depth"] = batch["depth"][:, t]
         prev, offset = step(x)
         outs.append(prev)
-    return torch.stack(outs, 1)
+    return np.stack(outs, 1)
 
 
-def keypoint_raster(prior: torch.Tensor, keypoints: torch.Tensor, kp_valid: torch.Tensor) -> torch.Tensor:
+def keypoint_raster(prior: np.ndarray, keypoints: np.ndarray, kp_valid: np.ndarray) -> np.ndarray:
     """Non-learned fusion: cells with keypoints get their median keypoint height (>= 0), others the prior.
 
-    prior ``(..., 1, W, W)``; keypoints ``(..., N, 3)`` window (u, v, h); kp_valid ``(..., N)``.
+    prior ``(..., 1, W, W)`` metres; keypoints ``(..., N, 3)`` window (u, v, h); kp_valid ``(..., N)``.
     """
     W = prior.shape[-1]
-    out = prior.clone().reshape(-1, W, W)
-    kp = keypoints.reshape(-1, keypoints.shape[-2], 3).numpy()
-    ok = kp_valid.reshape(-1, kp_valid.shape[-1]).numpy() > 0.5
-    o = out.numpy()
+    o = np.array(prior, np.float32).reshape(-1, W, W)
+    kp = np.asarray(keypoints).reshape(-1, keypoints.shape[-2], 3)
+    ok = np.asarray(kp_valid).reshape(-1, kp_valid.shape[-1]) > 0.5
     for b in range(o.shape[0]):
         k = kp[b][ok[b]]
         j, i = np.floor(k[:, 0]).astype(int), np.floor(k[:, 1]).astype(int)
@@ -134,7 +150,7 @@ def keypoint_raster(prior: torch.Tensor, keypoints: torch.Tensor, kp_valid: torc
             cells[(ii, jj)].append(hh)
         for (ii, jj), hs in cells.items():
             o[b, ii, jj] = max(float(np.median(hs)), 0.0)
-    return out.reshape(prior.shape)
+    return o.reshape(prior.shape)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -290,12 +306,12 @@ class Acc:
     def __init__(self) -> None:
         self.d: dict = defaultdict(lambda: np.zeros(4 + len(THRESHOLDS)))
 
-    def add(self, pred: torch.Tensor, batch: dict) -> None:
-        err = (pred - batch["gt"]).abs()
+    def add(self, pred: np.ndarray, batch: dict) -> None:
+        err = np.abs(pred - batch["gt"])
         ok = batch["gt_valid"]
         T = pred.shape[1]
         for b, style in enumerate(batch["style"]):
-            e, v = err[b].numpy(), ok[b].numpy() > 0.5
+            e, v = err[b], ok[b] > 0.5
             ev = e[v]
             row = [ev.sum(), v.sum(), 1, T] + [(ev <= th).sum() for th in THRESHOLDS]
             for key in (style, "all"):
@@ -339,14 +355,17 @@ def evaluate(
     split: str = "test",
     baselines: bool = True,
     prior_override: dict | None = None,
+    threads: int = 1,
 ) -> tuple[list[dict], dict]:
-    """Table 2 rows for every model and the baselines; ``prior_override[(shard, s)] = (T, W, W)``."""
-    paths = D.list_shards(data, split)
+    """Table 2 rows for every model and the baselines; ``prior_override[(shard, s)] = (T, W, W)``.
+
+    ``models``: ``(name, path, kind)`` with kind ``onnx`` (onnxruntime) or ``torch`` (imports torch)."""
+    paths = shards.list_shards(data, split)
     if not paths:
         raise FileNotFoundError(f"no shards in {data}/{split}")
     steps = []
     for name, path, kind in models:
-        step = OnnxStep(path) if kind == "onnx" else TorchStep(path)
+        step = OnnxStep(path, threads) if kind == "onnx" else TorchStep(path, threads)
         steps.append((name, step))
     n_kp = max([s.cfg.n_keypoints for _, s in steps] + [50])
     with_depth = any(s.cfg.depth for _, s in steps)
@@ -365,10 +384,10 @@ def evaluate(
             idx = list(range(b0, min(b0 + batch_size, S)))
             if max_seqs:
                 idx = idx[: max_seqs - done]
-            batch = D.sequence_tensors(shard, idx, with_depth)
+            batch = D.sequence_arrays(shard, idx, with_depth)
             if prior_override is not None:
-                pr = torch.from_numpy(np.stack([prior_override[(pi, s)] for s in idx]))[:, :, None]
-                batch["prior"], batch["known"] = pr, torch.ones_like(pr)
+                pr = np.stack([prior_override[(pi, s)] for s in idx]).astype(np.float32)[:, :, None]
+                batch["prior"], batch["known"] = pr, np.ones_like(pr)
             done += len(idx)
             for name, step in steps:
                 accs[name].add(rollout(step, batch), batch)
@@ -406,13 +425,14 @@ def sensitivity(
     batch_size: int,
     seed: int,
     use_sim: bool = True,
+    threads: int = 1,
 ) -> tuple[list[dict], str]:
     """L1 (all styles) against the share of disturbed cells, for every model and the baselines.
 
     Returns the rows and the disturber used (``sim.disturb`` or ``mapper-fallback``).
     """
-    paths = D.list_shards(data, "test")
-    manifest = D.read_manifest(data)
+    paths = shards.list_shards(data, "test")
+    manifest = shards.read_manifest(data)
     size_m = manifest.get("config", {}).get("size_m")
     if use_sim:
         _register_external_styles(data)
@@ -425,7 +445,7 @@ def sensitivity(
             shard = shards.load_shard(p, ("drone_pose", "gt_window", "style"), optional=("city_seed",))
             S = shard["gt_window"].shape[0]
             seqs = list(range(S if not max_seqs else min(S, max_seqs - done)))
-            spec = D.window_spec_from_manifest(manifest, shard["gt_window"].shape[-1])
+            spec = shards.window_spec_from_manifest(manifest, shard["gt_window"].shape[-1])
             pri = (
                 sim_priors(shard, share, seed, spec, size_m, seqs)
                 if use_sim and "city_seed" in shard
@@ -438,7 +458,7 @@ def sensitivity(
                     pri[s] if pri is not None else redisturb_sequence(shard, s, share, seed, spec)
                 )
             done += len(seqs)
-        res, _ = evaluate(data, models, keypoints, max_seqs, batch_size, "test", True, override)
+        res, _ = evaluate(data, models, keypoints, max_seqs, batch_size, "test", True, override, threads)
         for r in res:
             if r["style"] == "all":
                 rows.append(
@@ -544,11 +564,12 @@ class EvalConfig:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_config(EvalConfig, argv, prog="vgf-eval", description=__doc__.split("\n")[0])
-    torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     models = _parse_models(args.model, "torch") + _parse_models(args.onnx, "onnx")
-    rows, info = evaluate(args.data, models, args.keypoints, args.max_seqs, args.batch_size, args.split)
+    rows, info = evaluate(
+        args.data, models, args.keypoints, args.max_seqs, args.batch_size, args.split, threads=args.threads
+    )
     print(write_table(rows, out))
     config = {
         "data": args.data,
@@ -570,6 +591,7 @@ def main(argv: list[str] | None = None) -> int:
             args.batch_size,
             args.seed,
             args.sim_disturb,
+            args.threads,
         )
         with (out / "sensitivity.csv").open("w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=["share", "method", "l1_m", "acc_3m", "samples"])

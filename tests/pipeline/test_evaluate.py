@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +17,7 @@ from pipeline.evaluate import disturb_grid, keypoint_raster, main, redisturb_seq
 from pipeline.export import export_onnx
 from services.mapper.model import build_model
 from services.mapper.model_config import make_config
+from tests.conftest import ROOT
 
 torch.set_num_threads(1)
 
@@ -25,11 +28,12 @@ def synth(tmp_path_factory):
 
 
 def test_keypoint_raster_median_per_cell() -> None:
-    prior = torch.zeros(1, 1, 4, 4)
-    kp = torch.tensor(
-        [[[0.5, 0.5, 10.0], [0.7, 0.2, 12.0], [0.1, 0.9, 30.0], [3.5, 2.5, -3.0], [9.0, 9.0, 50.0]]]
+    prior = np.zeros((1, 1, 4, 4), np.float32)
+    kp = np.array(
+        [[[0.5, 0.5, 10.0], [0.7, 0.2, 12.0], [0.1, 0.9, 30.0], [3.5, 2.5, -3.0], [9.0, 9.0, 50.0]]],
+        np.float32,
     )
-    valid = torch.tensor([[1.0, 1.0, 1.0, 1.0, 1.0]])
+    valid = np.ones((1, 5), np.float32)
     out = keypoint_raster(prior, kp, valid)
     assert float(out[0, 0, 0, 0]) == 12.0  # median of 10, 12, 30
     assert float(out[0, 0, 2, 3]) == 0.0  # below ground clipped
@@ -108,6 +112,49 @@ def test_eval_cli_table_json_and_sensitivity(synth, tmp_path) -> None:
     prior_l1 = {r["share"]: r["l1_m"] for r in sens["rows"] if r["method"] == "prior"}
     assert prior_l1[0.4] > prior_l1[0.0]
     assert (out / "sensitivity.png").stat().st_size > 1000 and (out / "table2.md").exists()
+
+
+NO_TORCH = """
+import sys
+sys.modules["torch"] = None  # `import torch` raises ImportError, like the runtime-only install
+sys.modules["onnx"] = None  # onnx is the train extra too
+from pipeline.evaluate import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_onnx_evaluation_needs_no_torch(synth, tmp_path) -> None:
+    """``vgf-eval --onnx`` in a process where torch (and onnx) cannot be imported gives the same rows."""
+    torch.manual_seed(1)
+    onnx_path = export_onnx(build_model(make_config("lite", "full")), tmp_path / "m.onnx")
+    rows = {}
+    for how in ("no-torch", "in-process"):
+        out = tmp_path / how
+        argv = [
+            "--data",
+            str(synth),
+            "--onnx",
+            f"m={onnx_path}",
+            "--out",
+            str(out),
+            "--json",
+            str(out / "t.json"),
+        ]
+        if how == "no-torch":
+            p = subprocess.run(
+                [sys.executable, "-c", NO_TORCH, *argv], cwd=ROOT, capture_output=True, text=True, timeout=300
+            )
+            assert p.returncode == 0, p.stderr[-3000:]
+        else:
+            assert main(argv) == 0
+        doc = json.loads((out / "t.json").read_text())
+        rows[how] = {(r["method"], r["style"]): r for r in doc["rows"]}
+    got, want = rows["no-torch"], rows["in-process"]
+    assert set(got) == set(want) and ("m", "all") in got
+    assert got[("m", "all")]["samples"] == 3 * 3 * 400  # 3 sequences x 3 moments x 20 x 20 cells
+    for k, r in want.items():
+        assert got[k]["l1_m"] == pytest.approx(r["l1_m"], abs=1e-6)
+        assert got[k]["acc_3m"] == pytest.approx(r["acc_3m"], abs=1e-9)
 
 
 SHIPPED = Path(__file__).resolve().parents[2] / "models" / "vgfnet_lite.onnx"
