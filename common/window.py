@@ -46,8 +46,8 @@ MAP_RES_RANGE: tuple[float, float] = (0.5, 5.0)
 """Map cell sizes (metres) a window of another cell size is cut from and written back to
 (:func:`cut_window_any`, :func:`window_to_map`): from 4 map cells per 2 m window cell side to 2.5 window
 cells per map cell side. Any ratio in the range is handled (the geometry is per cell centre, not per
-integer block); outside it a 2 m window either averages away most of the map (a 0.1 m map has 400 cells
-under each window cell) or samples one map cell with dozens of window cells. A map whose cell equals
+integer block); outside it one 2 m window cell stands for hundreds of map cells (400 on a 0.1 m map) or
+one map cell for dozens of window cells. A map whose cell equals
 the window's is always taken (the nearest-cell cut and its exact inverse)."""
 
 SAME_RES_RTOL = 1e-6
@@ -70,8 +70,9 @@ def check_map_res(res: float, spec: WindowSpec = DEFAULT_WINDOW) -> float:
     if np.isfinite(r) and (_same_res(r, spec) or MAP_RES_RANGE[0] <= r <= MAP_RES_RANGE[1]):
         return r
     lo, hi = MAP_RES_RANGE
+    shown = f"{r:g}" if np.isfinite(r) else repr(res)
     raise UnsupportedResolution(
-        f"map resolution {res!r} m is not supported: the model's window ({spec.size} x {spec.cell:g} m "
+        f"map resolution {shown} m is not supported: the model's window ({spec.size} x {spec.cell:g} m "
         f"cells) is cut from and written back to maps of {lo:g}-{hi:g} m cells (or {spec.cell:g} m)"
     )
 
