@@ -18,7 +18,8 @@ A method that refuses the episode's map resolution (a learned one on a map its w
 from: :class:`common.window.UnsupportedResolution`, outside :data:`common.window.MAP_RES_RANGE`) is not
 flown: its result is ``skipped`` with the refusal as the reason (left out of the tables, as episodes
 that could not be made are). The window the keypoints are drawn in and the map error is measured over
-is the method's (the model's) or else :data:`common.window.DEFAULT_WINDOW`, whatever the map's cell.
+is the method's (the model's 2 m cells, whatever the map's cell) or else, for the non-learned methods,
+:data:`common.window.DEFAULT_WINDOW`'s size in the map's own cells.
 
 Moments come every ``sub`` frames (4 m at 5 m/s and 10 Hz, as in the training data) and also whenever
 the heading turned by more than ``turn_moment_deg`` since the last one; the drone turns on the spot
@@ -37,7 +38,7 @@ from typing import Literal
 import numpy as np
 from scipy import ndimage
 
-from common.window import DEFAULT_WINDOW, UnsupportedResolution
+from common.window import DEFAULT_WINDOW, UnsupportedResolution, WindowSpec
 from pipeline.episodes import Episode, Observation, map_msg, map_tile
 from pipeline.keypoints import Sensor
 from pipeline.methods import MappingMethod
@@ -222,7 +223,9 @@ def run_episode(
     except UnsupportedResolution as e:
         return _refused(episode, method, str(e), t_start)
     spec = getattr(getattr(method, "fuser", None), "params", None)
-    spec = spec.window if spec is not None else DEFAULT_WINDOW
+    # a learned method's window is the model's (2 m cells); the non-learned ones draw their keypoints
+    # and measure the map error over a window of the model's size in the map's own cells (5 m indoors)
+    spec = spec.window if spec is not None else WindowSpec(DEFAULT_WINDOW.size, res)
     sensor = Sensor(city, episode, spec, cfg.image_size, cfg.hfov_deg, cfg.keypoints)
     needs = frozenset(method.needs)
     planner = PlannerCore(episode.costmap)
