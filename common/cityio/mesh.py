@@ -342,8 +342,9 @@ def to_metric(
     x, y = (xyz[:, 1], xyz[:, 0]) if lat_first and horiz.is_geographic else (xyz[:, 0], xyz[:, 1])
     notes: list[str] = []
     if out is None:
-        if horiz.is_geographic:
-            lon_lat = np.column_stack([x, y])
+        metric = horiz.is_projected and all(a.unit_conversion_factor == 1.0 for a in horiz.axis_info[:2])
+        if horiz.is_geographic or metric:
+            lon_lat = np.column_stack([x, y])  # degrees; not used for a metric projected CRS
         else:
             lon, lat = Transformer.from_crs(horiz, horiz.geodetic_crs, always_xy=True).transform(x, y)
             lon_lat = np.column_stack([lon, lat])
