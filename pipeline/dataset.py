@@ -15,9 +15,13 @@ Writing is resumable: a shard is written to a temporary file and renamed, and sh
 are skipped. Everything needed to regenerate a sequence is stored: ``style``, ``city_seed``,
 ``flight_seed``, ``disturb_seed`` and ``disturb_target``.
 
-External styles (imported GeoTIFF height maps, ``DatasetConfig.external`` / ``vgf-sim dataset --geotiff
-NAME=PATH``) are recorded in the manifest (``external_styles``: name -> kind, path, path relative to the
-dataset, sha256); a consumer that regenerates cities calls :func:`register_from_manifest` first.
+External styles (the user's cities: any file :func:`common.cityio.load_city` reads, ``vgf-sim dataset
+--city NAME=PATH`` with ``--city-load.*``, ``--geotiff NAME=PATH``, or ``DatasetConfig.external``) are
+recorded in the manifest (``external_styles``: name -> kind (las, cityjson, citygml, raster), path, path
+relative to the dataset, sha256, import options, and the imported city's ``map_res``, shape, CRS,
+sources and notes); the manifest's ``map_res`` is the cities' own when every sequence is flown over
+them (one resolution), else the procedural 2 m. A consumer that regenerates cities calls
+:func:`register_from_manifest` first.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ from common import shards
 from common.shards import FORMAT_VERSION, MANIFEST_FORMAT, SPLITS
 from common.shards import load_shard as load_shard  # re-exported: all arrays of a shard, checked
 from common.window import WindowSpec, carry_index, cut_window
+from pipeline.cities import CityLoad, describe, parse_city
 from pipeline.missions import mission_flight
 from sim import city as C
 from sim.disturb import WRONG_TOL_M, disturb_city
@@ -86,12 +91,18 @@ class DatasetConfig:
     extra: dict = field(default_factory=dict)
     """Free metadata stored in the manifest (config files only)."""
     external: dict = field(default_factory=dict)
-    """External styles: name -> GeoTIFF path (or ``{"path", "sha256"}``), registered with
-    :func:`sim.city.register_external` so that the split styles may name them (config files only; on
-    the command line ``--geotiff``)."""
+    """External styles: name -> city file path (or ``{"path", "sha256", "options"}``, options as
+    :func:`sim.city.register_external` takes them), registered so that the split styles may name them
+    (config files only; on the command line ``--city``)."""
+    city: list[str] = field(default_factory=list)
+    """``NAME=PATH``: your own city as the external style NAME (repeatable): a LAS/LAZ point cloud, a
+    CityJSON or CityGML file (or folder), or a GeoTIFF, imported with --city-load.*; the named cities
+    become the test split's only styles (recorded in the manifest with kind, sha256 and resolution)."""
     geotiff: list[str] = field(default_factory=list)
-    """``NAME=PATH``: an imported height-above-ground GeoTIFF as the external style NAME (repeatable);
-    the named cities become the test split's only styles (recorded in the manifest with their sha256)."""
+    """``NAME=PATH``: the same as --city for a height-above-ground GeoTIFF (kept for old commands)."""
+    city_load: CityLoad = field(default_factory=CityLoad)
+    """How every --city / --geotiff file is imported (common.cityio.load_city): --city-load.res M,
+    --city-load.dtm DTM.tif (for a DSM), --city-load.footprints F.geojson, --city-load.allow-no-crs."""
 
     def __post_init__(self) -> None:
         if self.disturb:
@@ -101,13 +112,14 @@ class DatasetConfig:
             if len(v) not in (1, 2):
                 raise ValueError(f"DatasetConfig.{name} takes one share or lo hi, got {v}")
             setattr(self, name, (v[0], v[-1]))
-        if self.geotiff:
+        if self.geotiff or self.city:
             ext = dict(self.external)
-            for item in self.geotiff:
-                name, sep, path = item.partition("=")
-                if not sep or not name or not path:
-                    raise ValueError(f"DatasetConfig.geotiff wants NAME=PATH, got {item!r}")
-                ext[name] = path
+            for item in [*self.geotiff, *self.city]:
+                try:
+                    name, path = parse_city(item)
+                except ValueError as e:
+                    raise ValueError(f"DatasetConfig.city / geotiff: {e}") from None
+                ext[name] = {"path": path, "options": self.city_load.options()}
             self.external = ext
             self.test_styles = tuple(ext)  # the named external cities are the test split's styles
         for name in ("train_seqs", "val_seqs", "test_seqs"):
@@ -125,8 +137,10 @@ class DatasetConfig:
         ext = {}
         for name, e in dict(self.external).items():
             e = {"path": e} if isinstance(e, (str, os.PathLike)) else dict(e)
-            reg = C.register_external(name, e["path"], e.get("sha256"))
+            reg = C.register_external(name, e["path"], e.get("sha256"), **(e.get("options") or {}))
             ext[name] = {"path": reg["path"], "sha256": reg["sha256"]}
+            if any(reg["options"].values()):  # a city with default import options keeps the config it had
+                ext[name]["options"] = reg["options"]
         self.external = ext
         for name in ("train_styles", "val_styles", "test_styles"):
             styles = tuple(getattr(self, name))
@@ -268,7 +282,7 @@ def _register_external(cfg: DatasetConfig) -> None:
     """Register ``cfg.external`` in this process (a spawned worker does not inherit the registry)."""
     for name, e in cfg.external.items():
         if C.EXTERNAL_STYLES.get(name, {}).get("sha256") != e["sha256"]:
-            C.register_external(name, e["path"], e["sha256"])
+            C.register_external(name, e["path"], e["sha256"], **(e.get("options") or {}))
 
 
 def register_from_manifest(root: str) -> dict:
@@ -286,7 +300,7 @@ def register_from_manifest(root: str) -> dict:
         path = e["path"]
         if not os.path.isfile(path) and e.get("relpath"):
             path = os.path.normpath(os.path.join(root, e["relpath"]))
-        out[name] = C.register_external(name, path, e.get("sha256"))
+        out[name] = C.register_external(name, path, e.get("sha256"), **(e.get("options") or {}))
     return out
 
 
@@ -320,8 +334,8 @@ def _run_job(args) -> dict:
 
 def _config_json(cfg: DatasetConfig) -> dict:
     d = asdict(cfg)
-    for how_not_what in ("workers", "out", "progress", "disturb", "geotiff"):  # folded in or not content
-        d.pop(how_not_what)
+    for how_not_what in ("workers", "out", "progress", "disturb", "geotiff", "city", "city_load"):
+        d.pop(how_not_what)  # folded into external, or not content
     if not d["external"]:  # datasets without external styles keep the manifest they had
         d.pop("external")
     if not d["mission_share"]:  # so do street-only datasets
@@ -366,6 +380,12 @@ def build(cfg: DatasetConfig, progress: bool = True) -> dict:
 
 def _write_manifest(cfg: DatasetConfig, jobs: list[ShardJob], complete: bool) -> dict:
     """Write ``cfg.out/manifest.json`` (keys: :mod:`common.shards`); ``complete``: every shard is there."""
+    _register_external(cfg)
+    external = {}
+    for name in cfg.external:
+        d = describe(name)  # imports the city once per process (the workers fork with it)
+        d["relpath"] = os.path.relpath(d["path"], cfg.out)
+        external[name] = d
     splits = {}
     for split in SPLITS:
         sj = [j for j in jobs if j.split == split]
@@ -410,24 +430,26 @@ def _write_manifest(cfg: DatasetConfig, jobs: list[ShardJob], complete: bool) ->
             "intrinsics": camera_intrinsics(cfg.width, cfg.height, cfg.hfov_deg).tolist(),
         },
         "window": {"size": cfg.window_size, "cell": cfg.window_cell},
-        "map_res": C.OUTDOOR_NAV_RES,
+        "map_res": _map_res(cfg, external),
         "wrong_tol_m": WRONG_TOL_M,
         "styles": {"train": list(C.TRAIN_STYLES), "val": list(C.VAL_STYLES), "test": list(C.TEST_STYLES)},
         "splits": splits,
         "config": _config_json(cfg),
     }
-    if cfg.external:
-        man["external_styles"] = {
-            name: {
-                "kind": "geotiff",
-                "path": e["path"],
-                "relpath": os.path.relpath(e["path"], cfg.out),
-                "sha256": e["sha256"],
-            }
-            for name, e in cfg.external.items()
-        }
+    if external:
+        man["external_styles"] = external
     shards.write_manifest(cfg.out, man, indent=1)
     return man
+
+
+def _map_res(cfg: DatasetConfig, external: dict) -> float:
+    """The map resolution of the dataset's cities: the external cities' own when every sequence flies
+    over them and they share one, else the procedural outdoor 2 m (per city: ``external_styles``)."""
+    flown = {s for split in SPLITS if cfg.n_seqs(split) for s in cfg.styles(split)}
+    res = {external[s]["map_res"] for s in flown if s in external}
+    if flown and len(res) == 1 and all(s in external for s in flown):
+        return res.pop()
+    return C.OUTDOOR_NAV_RES
 
 
 def shard_paths(root: str, split: str) -> list[str]:

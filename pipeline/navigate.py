@@ -4,11 +4,13 @@
 
     python -m pipeline.navigate --out runs/table3 --json runs/table3/table3.json        # the full table
     python -m pipeline.navigate --quick --out runs/table3_quick                          # under a minute
+    python -m pipeline.navigate --city mytown=scan.laz --city-load.res 2 --out runs/table3_mytown
 
 For every test style (:data:`sim.city.TEST_STYLES`) at each outdoor flight altitude (10-30 m), and
-for the indoor style at 0.5 m, ``--episodes`` episodes (:mod:`pipeline.episodes`) are drawn over
-``--cities`` generated cities per style; every mapping method flies the *same* episodes (same city,
-prior, start and goal). Output, in ``--out``:
+for the indoor style at 0.5 m, or for the user's cities (``--city NAME=PATH``, any file
+:func:`common.cityio.load_city` reads; :mod:`pipeline.cities`), ``--episodes`` episodes
+(:mod:`pipeline.episodes`) are drawn over ``--cities`` generated cities per style; every mapping
+method flies the *same* episodes (same city, prior, start and goal). Output, in ``--out``:
 
 * ``table3.md``: success rate per method and style (outdoor altitudes pooled, then per altitude),
 * ``table3.csv``: one row per (method, style, altitude) with the counts,
@@ -62,6 +64,7 @@ from common.configcli import parse_config
 from common.window import WindowSpec
 from pipeline import live as L
 from pipeline import methods as M
+from pipeline.cities import CityLoad, describe, register_cities
 from pipeline.episodes import Episode, EpisodeError, costmap_for, make_episode
 from pipeline.live import LiveConfig
 from pipeline.runner import RunConfig, run_episode
@@ -99,9 +102,11 @@ _CITY: dict = {}
 _METHODS: dict = {}
 
 
-def _get_city(style: str, seed: int, size_m: float | None) -> simcity.City:
+def _get_city(style: str, seed: int, size_m: float | None, cfg: NavigateConfig | None = None) -> simcity.City:
     key = (style, seed, size_m)
     if key not in _CITY:
+        if cfg is not None:  # a spawned worker has no registry of the user's cities yet
+            register_cities(cfg.city, cfg.city_load)
         _CITY.clear()
         _CITY[key] = simcity.generate(style, seed, size_m=None if style in simcity.INDOOR_STYLES else size_m)
     return _CITY[key]
@@ -153,7 +158,7 @@ def _skipped(task: tuple[str, int, float, int], names: list[str], reason: str) -
 def run_task(task: tuple[str, int, float, int], methods: list[str], cfg: NavigateConfig) -> list[dict]:
     """Fly one episode with every method; returns one row per method (or one ``skipped`` row each)."""
     style, city_seed, alt, seed = task
-    city = _get_city(style, city_seed, cfg.size_m)
+    city = _get_city(style, city_seed, cfg.size_m, cfg)
     try:
         ep = _episode(city, task, cfg)
     except EpisodeError as e:
@@ -345,7 +350,13 @@ class NavigateConfig:
     """Navigation success rates (the paper's Table 3) on the held-out test styles."""
 
     styles: list[str] = field(default_factory=lambda: [*simcity.TEST_STYLES, "indoor"])
-    """City styles (sim.city.STYLES; default: the test styles and indoor)."""
+    """City styles (sim.city.STYLES or a --city NAME; default: the test styles and indoor, or the --city
+    cities alone when any is given)."""
+    city: list[str] = field(default_factory=list)
+    """NAME=PATH: your own city (LAS/LAZ, CityJSON, CityGML file or folder, HAG or DSM GeoTIFF) as the
+    style NAME (repeatable; pipeline.cities); the whole city is the scene (the seed picks colours only)."""
+    city_load: CityLoad = field(default_factory=CityLoad)
+    """How every --city file is imported: --city-load.res M, .dtm DTM.tif, .footprints F.geojson."""
     altitudes: list[float] = field(default_factory=lambda: list(OUTDOOR_ALTITUDES))
     """Outdoor flight altitudes in metres (10-30); indoor styles fly at 0.5 m."""
     episodes: int = 10
@@ -401,11 +412,14 @@ class NavigateConfig:
     """Python logging level."""
 
     def __post_init__(self) -> None:
-        bad = [s for s in self.styles if s not in simcity.STYLES]
+        names = list(register_cities(self.city, self.city_load))
+        if names and self.styles == [*simcity.TEST_STYLES, "indoor"]:
+            self.styles = list(names)
+        bad = [s for s in self.styles if not simcity.is_style(s)]
         if bad:
-            raise ValueError(f"styles: unknown {bad}; choose from {list(simcity.STYLES)}")
+            raise ValueError(f"styles: unknown {bad}; choose from {list(simcity.STYLES)} or a --city NAME")
         if self.quick:
-            self.styles = [simcity.TEST_STYLES[0], "indoor"]
+            self.styles = list(names) or [simcity.TEST_STYLES[0], "indoor"]
             self.altitudes = [20.0]
             self.episodes = min(self.episodes, 2)
             self.cities = 1
@@ -527,6 +541,11 @@ def main(argv: list[str] | None = None) -> int:
         "city_seed_base": cfg.city_seed_base,
         "disturb_share": cfg.disturb,
         "size_m": cfg.size_m,
+        **(
+            {"cities": {n: describe(n) for n in cfg.styles if n in simcity.EXTERNAL_STYLES}}
+            if cfg.city
+            else {}
+        ),
         "keypoints": cfg.keypoints,
         "fusion": cfg.fusion_fields(),
         "standoff_m": {

@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from common import shards
+from common.geotiff import write_geotiff
 from common.window import WindowSpec, carry_index, cut_window
 from pipeline import dataset as D
+from pipeline.cities import CityLoad
 from pipeline.cli import main
 from pipeline.missions import mission_flight
 from sim import city as C
@@ -181,3 +183,59 @@ def test_mission_share_writes_mission_flights(tmp_path):
 def test_street_only_manifest_has_no_mission_key(tiny):
     cfg, man = tiny
     assert "mission_share" not in man["config"]
+
+
+def _town(path, res: float, n: int) -> str:
+    """A height-above-ground GeoTIFF of ``n`` x ``n`` cells at ``res`` metres with a dozen buildings."""
+    rng = np.random.default_rng(3)
+    h = np.zeros((n, n), np.float32)
+    side = int(24 / res)
+    for _ in range(12):
+        r, c = rng.integers(2, n - side - 2, 2)
+        h[r : r + side, c : c + side] = rng.uniform(8.0, 40.0)
+    write_geotiff(path, h, (500000.0, 4000000.0), res, "EPSG:32633")
+    return str(path)
+
+
+def test_cli_city_and_preview_of_a_city_file(tmp_path, monkeypatch):
+    monkeypatch.setattr(C, "EXTERNAL_STYLES", {})
+    tif = _town(tmp_path / "my town.tif", 2.0, 200)  # 400 m x 400 m
+    out = str(tmp_path / "m.npz")
+    assert main(["city", "--file", tif, "--seed", "2", "--out", out]) == 0
+    z = np.load(out)
+    assert z["heights"].shape == (200, 200) and float(z["res"]) == 2.0 and str(z["style"]) == "my_town"
+    assert main(["city", "--file", tif, "--city-load.res", "4", "--out", out]) == 0
+    assert np.load(out)["heights"].shape == (100, 100) and float(np.load(out)["res"]) == 4.0
+    png = str(tmp_path / "p.png")
+    assert main(["preview", "--file", tif, "--frames", "2", "--out", png]) == 0
+    assert cv2.imread(png).shape[0] >= 256
+    for bad in (["city", "--out", out], ["city", "--style", "sprawl_blocks", "--file", tif, "--out", out]):
+        with pytest.raises(SystemExit):
+            main(bad)
+
+
+def test_manifest_records_the_citys_own_resolution_kind_and_sources(tmp_path, monkeypatch):
+    monkeypatch.setattr(C, "EXTERNAL_STYLES", {})
+    tif = _town(tmp_path / "town.tif", 1.0, 300)  # 300 m x 300 m at 1 m
+    out = tmp_path / "ds"
+    argv = ["dataset", "--out", str(out), "--train-seqs", "0", "--val-seqs", "0", "--test-seqs", "2"]
+    argv += ["--seqs-per-shard", "2", "--T", "2", "--sub", "2", "--width", "32", "--height", "32"]
+    argv += ["--city", f"town={tif}", "--workers", "1", "--no-progress"]
+    assert main(argv) == 0
+    man = json.loads((out / "manifest.json").read_text())
+    e = man["external_styles"]["town"]
+    assert man["map_res"] == e["map_res"] == 1.0  # the city's own cells, not the procedural 2 m
+    assert e["kind"] == "raster" and e["shape"] == [300, 300] and e["sources"] == [tif]
+    assert e["sha256"] == C.file_sha256(tif) and e["crs"] == "EPSG:32633"
+    assert man["splits"]["test"]["styles"] == ["town"]
+    assert man["config"]["external"]["town"] == {"path": tif, "sha256": e["sha256"]}  # default options
+    z = D.load_shard(D.shard_paths(str(out), "test")[0])
+    assert set(z["style"]) == {"town"}
+    # registered again from the manifest (what vgf-eval and the annotator do), with the options
+    monkeypatch.setattr(C, "EXTERNAL_STYLES", {})
+    assert D.register_from_manifest(str(out))["town"]["kind"] == "raster"
+    assert C.generate("town", int(z["city_seed"][0])).height_map().shape == (300, 300)
+    # import options are part of the dataset's content
+    cfg = D.DatasetConfig(out=str(tmp_path / "x"), city=[f"town={tif}"], city_load=CityLoad(res=2.0))
+    assert cfg.external["town"]["options"]["res"] == 2.0 and cfg.test_styles == ("town",)
+    assert D._config_json(cfg)["external"]["town"]["options"]["res"] == 2.0
