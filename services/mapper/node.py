@@ -405,9 +405,12 @@ class MapperNode:
             saved = self._saved_map(drone)
             if saved is not None and saved.prior_digest == gmap.prior_digest:
                 self.core.set_map(drone, saved, is_prior=False)
+        rejected_before = st.counters["priors_rejected"]
         installed = self.core.set_map(drone, gmap)
-        self._no_map_warned.pop(drone, None)
         self._sync_counters()
+        if st.counters["priors_rejected"] > rejected_before:
+            return None  # refused (its resolution; counted and logged by the core): no confirmation
+        self._no_map_warned.pop(drone, None)
         out: list[tuple[str, Message]] = []
         if not installed:
             log.info("prior for %s ignored (the current map already started from it)", drone)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -285,6 +287,19 @@ def test_an_all_nan_prior_is_refused_and_the_map_kept(caplog):
     np.testing.assert_array_equal(core.drones["d1"].map.heights, before)
     assert bus.status().counters["priors_rejected"] == 1
     assert "no cell has a finite height" in caplog.text
+
+
+def test_a_prior_of_an_unsupported_resolution_is_refused_unconfirmed_and_the_map_kept(caplog):
+    bus, core, node, _ = make()
+    bus.inject(keys.prior_key("d1"), prior_msg("d1", 5.0, prior_id=1))
+    before = core.drones["d1"].map.heights.copy()
+    infos = len(bus.messages(keys.info_key("d1"), MapInfo))
+    fine = dataclasses.replace(prior_msg("d1", 9.0, prior_id=2), res=0.1)
+    bus.inject(keys.prior_key("d1"), fine)
+    np.testing.assert_array_equal(core.drones["d1"].map.heights, before)
+    assert bus.status().counters["priors_rejected"] == 1
+    assert len(bus.messages(keys.info_key("d1"), MapInfo)) == infos  # not confirmed: the client re-sends
+    assert "0.5-5 m" in caplog.text and "ignored (the current map" not in caplog.text
 
 
 def test_every_moment_answers_with_a_tile_carrying_its_frame():
