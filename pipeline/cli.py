@@ -17,10 +17,12 @@ them): ``city`` :class:`CityCommand`, ``preview`` :class:`PreviewCommand`, ``dat
 from __future__ import annotations
 
 import json
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from common.cityio import CityImportError
 from common.configcli import run_command
 from pipeline.cities import CityLoad, register_cities, style_name
 from pipeline.dataset import DatasetConfig, build
@@ -110,7 +112,11 @@ COMMANDS: dict[str, tuple[type, Callable]] = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_command(COMMANDS, argv, "vgf-sim", __doc__ or "")
+    try:
+        return run_command(COMMANDS, argv, "vgf-sim", __doc__ or "")
+    except CityImportError as e:  # the user's city file: say what is wrong with it, no traceback
+        print(f"vgf-sim: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

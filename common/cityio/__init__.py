@@ -89,15 +89,24 @@ KINDS = {
     ".tif": "raster",
     ".tiff": "raster",
 }
-"""File suffix -> importer kind (a folder is read as CityGML files)."""
+"""File suffix -> importer kind (a folder: the kind of the files in it)."""
+
+FOLDER_KINDS = ("las", "citygml")
+"""Kinds read from a folder of files (LAS/LAZ tiles, CityGML tiles)."""
 
 
 def kind_of(path: str | Path) -> str:
-    """The importer kind of ``path`` (:data:`KINDS`; a folder is ``citygml``), or raise
-    :class:`CityImportError`."""
+    """The importer kind of ``path`` (:data:`KINDS`; a folder: that of its files, LAS/LAZ tiles or
+    CityGML ones, :data:`FOLDER_KINDS`), or raise :class:`CityImportError`."""
     p = Path(path)
     if p.is_dir():
-        return "citygml"
+        kinds = {KINDS.get(f.suffix.lower()) for f in p.iterdir() if f.is_file()} & set(FOLDER_KINDS)
+        if len(kinds) != 1:
+            found = "none" if not kinds else " and ".join(sorted(kinds))
+            raise CityImportError(
+                f"{p}: a folder must hold LAS/LAZ or CityGML tiles of one kind (found {found})"
+            )
+        return kinds.pop()
     kind = KINDS.get(p.suffix.lower())
     if kind is None:
         raise CityImportError(f"{p}: unknown city file kind {p.suffix!r}; known: {sorted(KINDS)} or a folder")
