@@ -68,9 +68,11 @@ Manifest (``manifest.json``, :func:`read_manifest` / :func:`write_manifest`): th
 ``moment_frame``, ``image`` (width, height, hfov_deg, intrinsics), ``window`` (``{"size", "cell"}``),
 ``map_res``, ``wrong_tol_m``, ``styles``, ``splits`` (per split: counts, styles, disturbance target and
 achieved share, and each shard's file, style, city seed and size) and ``config`` (the
-``DatasetConfig``). A dataset over an imported city (``vgf-sim dataset --geotiff NAME=PATH``) also holds
-``external_styles``: ``{NAME: {"kind": "geotiff", "path": absolute, "relpath": relative to the dataset
-folder, "sha256": hex}}``; ``style`` is then NAME, and a consumer that regenerates cities calls
+``DatasetConfig``). A dataset over an imported city (``vgf-sim dataset --city NAME=PATH``) also holds
+``external_styles``: ``{NAME: {"kind": "las" | "cityjson" | "citygml" | "raster", "path": absolute,
+"relpath": relative to the dataset folder, "sha256": hex, "options": the import options, and the
+imported city's "map_res", "shape", "crs", "sources", "notes"}}`` (``pipeline/dataset.py`` writes them);
+``style`` is then NAME, and a consumer that regenerates cities calls
 ``pipeline.dataset.register_from_manifest(root)`` first. A synthetic dataset's manifest holds only
 ``synthetic``, ``T`` and ``window``.
 
