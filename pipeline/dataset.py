@@ -42,7 +42,7 @@ from common.window import WindowSpec, carry_index, cut_window
 from pipeline.cities import CityLoad, describe, parse_city
 from pipeline.missions import mission_flight
 from sim import city as C
-from sim.disturb import WRONG_TOL_M, disturb_city
+from sim.disturb import SCALES, WRONG_TOL_M, disturb_city
 from sim.flight import SUB, sequence
 from sim.render import camera_intrinsics, render
 
@@ -69,6 +69,9 @@ class DatasetConfig:
     """The same for the test split."""
     disturb: tuple[float, ...] = ()
     """The share for every split (one value, or ``lo hi``); empty = the per-split shares above."""
+    disturb_scale: str = "paper"
+    """How added and raised buildings are sized: ``paper`` (10-60 m) or ``city`` (from the city's own
+    buildings; sim.disturb)."""
     width: int = 224
     height: int = 224
     hfov_deg: float = 90.0
@@ -132,6 +135,8 @@ class DatasetConfig:
             if not 0.0 <= lo <= hi <= 0.8:
                 raise ValueError(f"DatasetConfig.{name} must satisfy 0 <= lo <= hi <= 0.8, got {(lo, hi)}")
             setattr(self, name, (float(lo), float(hi)))
+        if self.disturb_scale not in SCALES:
+            raise ValueError(f"DatasetConfig.disturb_scale: one of {SCALES}, got {self.disturb_scale!r}")
         if not 0.0 <= self.mission_share <= 1.0:
             raise ValueError(f"DatasetConfig.mission_share must be in [0, 1], got {self.mission_share}")
         ext = {}
@@ -235,7 +240,7 @@ def make_sequence(
     prior)."""
     spec = cfg.window
     true = city.height_map()
-    dist = disturb_city(city, target, disturb_seed)
+    dist = disturb_city(city, target, disturb_seed, scale=cfg.disturb_scale)
     if kind == "mission":
         fl = mission_flight(city, dist.prior, flight_seed, cfg.T * cfg.sub, sub=cfg.sub)
     elif kind == "street":
@@ -340,6 +345,8 @@ def _config_json(cfg: DatasetConfig) -> dict:
         d.pop("external")
     if not d["mission_share"]:  # so do street-only datasets
         d.pop("mission_share")
+    if d["disturb_scale"] == "paper":  # and those disturbed by the paper's rule
+        d.pop("disturb_scale")
     return json.loads(json.dumps(d))
 
 

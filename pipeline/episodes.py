@@ -139,6 +139,7 @@ def make_episode(
     prior: np.ndarray | None = None,
     standoff_m: float | None = None,
     costmap: dict | None = None,
+    disturb_scale: str = "paper",
 ) -> Episode:
     """Draw a start and a goal in ``city`` (deterministic in ``(city, seed, altitude, disturb_share)``).
 
@@ -156,7 +157,7 @@ def make_episode(
     res = city.nav_res
     true = city.height_map()
     if prior is None:
-        dist = city_disturb(city, disturb_share, seed)
+        dist = city_disturb(city, disturb_share, seed, disturb_scale)
         prior, share = dist.prior, float(dist.share)
     else:
         prior = np.asarray(prior, np.float32)
@@ -223,8 +224,10 @@ def make_episode(
     raise EpisodeError(f"no connected start/goal at {altitude} m in {city.style} seed {city.seed}")
 
 
-def city_disturb(city: simcity.City, share: float, seed: int) -> simdisturb.Disturbance:
-    return simdisturb.disturb_city(city, share, seed=int(seed) * 7919 + 17)
+def city_disturb(city: simcity.City, share: float, seed: int, scale: str = "paper") -> simdisturb.Disturbance:
+    """The episode's prior: :func:`sim.disturb.disturb_city` (``scale``: the paper's fixed rule or one
+    scaled to the city, :data:`sim.disturb.SCALES`)."""
+    return simdisturb.disturb_city(city, share, seed=int(seed) * 7919 + 17, scale=scale)
 
 
 @dataclass

@@ -71,6 +71,7 @@ from pipeline.runner import RunConfig, run_episode
 from services.mapper.fusion import FusionParams
 from services.planner.costmap import CostmapConfig
 from sim import city as simcity
+from sim.disturb import SCALES
 
 log = logging.getLogger("vgf.pipeline.navigate")
 
@@ -128,6 +129,7 @@ def _episode(city, task: tuple[str, int, float, int], cfg: NavigateConfig) -> Ep
         seed,
         alt,
         disturb_share=cfg.disturb,
+        disturb_scale=cfg.disturb_scale,
         dist_m=tuple(cfg.dist_m) if cfg.dist_m else None,
         standoff_m=cfg.costmap.standoff_m,
         costmap=cfg.costmap_overrides(),
@@ -370,6 +372,9 @@ class NavigateConfig:
     """Mapping methods (pipeline.methods.METHODS), in table order."""
     disturb: float = 0.3
     """Target share of wrong prior cells."""
+    disturb_scale: str = "paper"
+    """How added and raised buildings are sized: ``paper`` (10-60 m, whatever the city) or ``city``
+    (drawn from the city's own buildings; sim.disturb)."""
     size_m: float | None = None
     """Side of the outdoor cities, metres (default 1024 m)."""
     dist_m: list[float] = field(default_factory=list)
@@ -412,6 +417,8 @@ class NavigateConfig:
     """Python logging level."""
 
     def __post_init__(self) -> None:
+        if self.disturb_scale not in SCALES:
+            raise ValueError(f"disturb_scale must be one of {SCALES}, got {self.disturb_scale!r}")
         names = list(register_cities(self.city, self.city_load))
         if names and self.styles == [*simcity.TEST_STYLES, "indoor"]:
             self.styles = list(names)
@@ -540,6 +547,7 @@ def main(argv: list[str] | None = None) -> int:
         "cities_per_style": cfg.cities,
         "city_seed_base": cfg.city_seed_base,
         "disturb_share": cfg.disturb,
+        "disturb_scale": cfg.disturb_scale,
         "size_m": cfg.size_m,
         **(
             {"cities": {n: describe(n) for n in cfg.styles if n in simcity.EXTERNAL_STYLES}}

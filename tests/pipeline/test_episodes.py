@@ -393,3 +393,12 @@ def test_an_episode_on_a_map_the_window_is_not_cut_from_is_refused():
     assert "vgf_rgb" in r.reason and "0.25" in r.reason and "0.5-5 m" in r.reason
     with pytest.raises(ValueError, match=r"0\.5-5 m"):
         m.reset(ep)
+
+
+def test_an_episode_prior_scaled_to_the_city_adds_no_towers_above_it():
+    city = simcity.generate("sprawl_blocks", 9001, size_m=256.0)
+    true = city.height_map()
+    paper = E.make_episode(city, 5, 20.0, dist_m=(60.0, 80.0))
+    scaled = E.make_episode(city, 5, 20.0, dist_m=(60.0, 80.0), disturb_scale="city")
+    assert abs(scaled.prior_share - 0.3) < 0.05 and abs(paper.prior_share - 0.3) < 0.05
+    assert scaled.prior.max() <= true.max() + 1e-3 < paper.prior.max()
