@@ -4,7 +4,8 @@ Every service declares one config dataclass with a docstring under each field (o
 ``field(metadata={"help": ...})``); ``parse_config`` turns it into ``--help`` text and options, and
 reads ``--config FILE`` (``.json`` or ``.toml``) with the same field names. Precedence: defaults <
 config file < command line. Nested dataclass fields become dotted options (``--runtime.drone-id``) and
-nested tables in the file; a ``dict`` field is a table of config files only. A top-level field with
+nested tables in the file; a ``dict`` field is a table of config files only. A field with
+``metadata={"cli": False}`` is not an option (config files only). A top-level field with
 ``field(metadata={"positional": True})`` is a positional argument (``vgf-annotate DATASET``), also
 settable from the file.
 ``--print-config`` prints the resolved config as JSON and exits.
@@ -174,7 +175,7 @@ def _add_options(parser: argparse.ArgumentParser, cls: type, prefix: str, defaul
     docs = field_docs(cls)
     group = parser.add_argument_group(prefix.rstrip(".") or None) if prefix else parser
     for f in dataclasses.fields(cls):
-        if not f.init:
+        if not f.init or f.metadata.get("cli") is False:  # cli=False: config files only
             continue
         tp = hints[f.name]
         inner, optional = _unwrap_optional(tp)

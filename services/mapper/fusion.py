@@ -125,7 +125,7 @@ BLENDS = tuple(BLEND_RULES)
 class FusionParams:
     """How model windows are blended into the global map."""
 
-    window: WindowSpec = field(default_factory=WindowSpec)
+    window: WindowSpec = field(default_factory=WindowSpec, metadata={"cli": False})
     """The model's window (size W in cells, cell size in metres)."""
     prior_weight: float = 1.0
     """Weight of a known prior cell, in observations (times the prior's own confidence when it has one)."""

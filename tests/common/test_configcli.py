@@ -110,3 +110,24 @@ def test_a_positional_field_is_an_argument_or_comes_from_the_file(tmp_path, caps
     assert "DATASET" in build_parser(WithPositional, prog="x").format_help()
     with pytest.raises(SystemExit):
         parse_config(WithPositional, [])  # required, given nowhere
+
+
+@dataclass
+class Inner:
+    size: int = 20
+
+
+@dataclass
+class WithHidden:
+    window: Inner = field(default_factory=Inner, metadata={"cli": False})
+    """Set from files only."""
+    cell: float = 2.0
+
+
+def test_a_field_marked_cli_false_is_no_option_but_a_file_may_set_it(tmp_path):
+    assert "--window" not in build_parser(WithHidden, prog="x").format_help()
+    with pytest.raises(SystemExit):
+        parse_config(WithHidden, ["--window.size", "30"])
+    jf = tmp_path / "c.json"
+    jf.write_text(json.dumps({"window": {"size": 30}}))
+    assert parse_config(WithHidden, ["--config", str(jf)]).window.size == 30
