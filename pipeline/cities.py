@@ -13,9 +13,6 @@ import os
 import re
 from dataclasses import dataclass
 
-import numpy as np
-
-from common.cityio import CityRaster
 from sim import city as simcity
 
 
@@ -98,8 +95,8 @@ def describe(name: str) -> dict:
         "sha256": e["sha256"],
         "options": dict(e["options"]),
         "map_res": float(src.res),
-        "shape": list(np.shape(src.hag if isinstance(src, CityRaster) else src.heights)),
+        "shape": list(src.shape),
         "crs": src.crs,
-        "sources": list(getattr(src, "sources", None) or [e["path"]]),
-        "notes": list(getattr(src, "notes", [])),
+        "sources": list(src.sources or [e["path"]]),
+        "notes": list(src.notes),
     }

@@ -38,7 +38,7 @@ from tqdm import tqdm
 from common import shards
 from common.shards import FORMAT_VERSION, MANIFEST_FORMAT, SPLITS
 from common.shards import load_shard as load_shard  # re-exported: all arrays of a shard, checked
-from common.window import WindowSpec, carry_index, cut_window
+from common.window import WindowSpec, carry_index, cut_window_any
 from pipeline.cities import CityLoad, describe, parse_city
 from pipeline.missions import mission_flight
 from sim import city as C
@@ -275,8 +275,9 @@ def make_sequence(
             out["depths"][t] = depth.astype(np.float16)
         out["world_T_camera"][t] = pose
         out["drone_pose"][t] = (x, y, yaw)
-        out["gt_window"][t] = cut_window(true, city.origin, res, (x, y), yaw, spec)
-        out["prior_window"][t] = cut_window(dist.prior, city.origin, res, (x, y), yaw, spec)
+        # the mapper's cut (common.window.cut_window_any: the max of finer map cells; on 2 m maps cut_window)
+        out["gt_window"][t] = cut_window_any(true, city.origin, res, (x, y), yaw, spec)
+        out["prior_window"][t] = cut_window_any(dist.prior, city.origin, res, (x, y), yaw, spec)
         if prev is not None:
             out["carry_idx"][t] = carry_index(prev[:2], prev[2], (x, y), yaw, spec)
         prev = (x, y, yaw)

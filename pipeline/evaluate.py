@@ -41,7 +41,7 @@ from scipy import ndimage
 
 from common import shards
 from common.configcli import parse_config
-from common.window import WindowSpec, cut_window, window_cell_centers, window_footprint
+from common.window import WindowSpec, cut_window, cut_window_any, window_cell_centers, window_footprint
 from pipeline import shardinputs as D
 from pipeline.dataset import register_from_manifest
 from services.mapper.model_config import PAPER_ROW, ModelConfig
@@ -278,7 +278,7 @@ def sim_priors(
             ent[share] = disturb_city(city, share, seed).prior if share > 0 else city.height_map()
         for t in range(T):
             x, y, yaw = (float(v) for v in shard["drone_pose"][si, t])
-            out[si, t] = cut_window(ent[share], city.origin, city.nav_res, (x, y), yaw, spec)
+            out[si, t] = cut_window_any(ent[share], city.origin, city.nav_res, (x, y), yaw, spec)
     return out
 
 

@@ -24,16 +24,12 @@ import os
 import re
 
 from common.cityio import CityRaster, kind_of
-from common.geotiff import GeoHeightMap
 from sim.indoor import generate_indoor
 from sim.outdoor import generate_outdoor
 from sim.realcity import (
-    BUILDING_MIN_M,
-    ROUGH_MAX_M,
     city_from_geotiff,
     city_from_height_map,
     city_from_raster,
-    city_of,
     read_city,
 )
 from sim.scene import (
@@ -84,7 +80,6 @@ __all__ = [
     "BLOCK",
     "BRICK",
     "BUILDING",
-    "BUILDING_MIN_M",
     "CONCRETE",
     "EXTERNAL_STYLES",
     "FACADE_PALETTES",
@@ -108,7 +103,6 @@ __all__ = [
     "PLASTER",
     "PLAZA",
     "ROAD",
-    "ROUGH_MAX_M",
     "SEMANTIC_NAMES",
     "SIDEWALK",
     "STYLES",
@@ -139,13 +133,13 @@ EXTERNAL_STYLES: dict[str, dict] = {}
 absolute path, "sha256": hex, "options": {"res", "dtm", "footprints", "allow_no_crs"}}`` (the
 :func:`common.cityio.load_city` options; ``dtm`` / ``footprints`` absolute paths or None).
 
-:func:`generate` builds them with :func:`sim.realcity.read_city` and :func:`sim.realcity.city_of`
+:func:`generate` builds them with :func:`sim.realcity.read_city` and :func:`sim.realcity.city_from_raster`
 (the seed only picks facade colours; ``size_m`` is ignored: the scene is the whole city). Register
 with :func:`register_external`, or from a dataset's manifest with
 :func:`pipeline.dataset.register_from_manifest`."""
 
 _EXTERNAL_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-_LOADED: dict[tuple, CityRaster | GeoHeightMap] = {}
+_LOADED: dict[tuple, CityRaster] = {}
 """Imported cities of this process, by (path, sha256, options): importing a LAZ takes a while."""
 
 
@@ -214,7 +208,7 @@ def register_external(
     return {**entry, "options": dict(options)}
 
 
-def external_source(name: str) -> CityRaster | GeoHeightMap:
+def external_source(name: str) -> CityRaster:
     """The imported city of the external style ``name`` (:func:`sim.realcity.read_city`; imported once
     per process and options)."""
     e = EXTERNAL_STYLES[name]
@@ -239,7 +233,7 @@ def generate(style: str, seed: int, size_m: float | None = None, render_res: flo
     A registered external style (:func:`register_external`) is its whole city, whatever ``size_m``.
     """
     if style in EXTERNAL_STYLES:
-        return city_of(external_source(style), render_res=render_res, seed=seed, style=style)
+        return city_from_raster(external_source(style), render_res=render_res, seed=seed, style=style)
     if style not in STYLES:
         raise ValueError(f"unknown style {style!r}; choose one of {STYLES} or register an external one")
     if style in INDOOR_STYLES:

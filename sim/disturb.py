@@ -107,6 +107,7 @@ def disturb(
     p = _KIND_P / _KIND_P.sum()
     pad = step_c + grow_c + 1
     tops, sizes = _city_scale(true, ground, inst, boxes) if scale == "city" else (None, None)
+    noop = False
 
     def region(sl):
         r0 = max(sl[0].start - pad, 0)
@@ -168,7 +169,8 @@ def disturb(
             elif kind == "height_up" and tops is not None:
                 now = float((sub_p[m] - sub_g[m]).max())
                 higher = tops[tops > now + tol]
-                if len(higher):
+                noop = not len(higher)  # the city's tallest already: nothing to raise it to
+                if not noop:
                     sub_p[m] = np.maximum(
                         sub_p[m] + float(higher[int(rng.integers(len(higher)))]) - now, sub_g[m]
                     )
@@ -203,6 +205,9 @@ def disturb(
                     slice(reg[1].start + b0, reg[1].start + b1 + 1),
                 )
         n_ops += 1
+        if noop:  # drawn but changed nothing: not counted as a manipulation
+            noop = False
+            continue
         after_mask = np.abs(prior[reg] - true[reg]) > tol
         after = int(after_mask.sum())
         if after < before:  # an undo of an earlier manipulation: revert it, keep the share growing

@@ -2,8 +2,8 @@
 
 * :func:`city_from_raster`: a :class:`common.cityio.CityRaster` (any file :func:`common.cityio.load_city`
   reads: LAS/LAZ, CityJSON, CityGML, GeoTIFF) with its own labels and building instances;
-* :func:`city_from_height_map`: a plain height raster without labels, classified by a rule (smooth
-  high cells are buildings, connected parts the instances; rough ones trees; the rest paved ground).
+* :func:`city_from_height_map`: a plain height raster without labels, labelled by
+  :func:`common.cityio.labels.label_heights` first.
 
 There is no street graph (:mod:`sim.flight` falls back to a lattice of free points).
 """
@@ -14,14 +14,10 @@ import numpy as np
 from scipy import ndimage
 
 from common import cityio
+from common.cityio.labels import label_heights
 from common.cityio.load import load_city
-from common.geotiff import GeoHeightMap, read_geotiff
 from sim.scene import BUILDING, FACADE_PALETTES, PLAZA, ROAD, TREE, WATER, City
 
-BUILDING_MIN_M = 2.5
-"""Cells of an imported map at least this high (and smooth) are buildings (connected parts = instances)."""
-ROUGH_MAX_M = 1.2
-"""Local (3x3) standard deviation of heights above which a high cell is vegetation, not a roof."""
 OPEN_GROUND_M = 6.0
 """Ground cells farther than this from every building render as road, the others as paved plaza."""
 
@@ -33,33 +29,18 @@ def city_from_height_map(
     render_res: float | None = None,
     seed: int = 0,
     style: str = "real",
-    local_origin: bool = True,
 ) -> City:
-    """A renderable :class:`~sim.city.City` from a height map (NaN -> 0).
-
-    Colours follow a simple rule: cells at least :data:`BUILDING_MIN_M` high whose 3x3 neighbourhood
-    is smooth (std below :data:`ROUGH_MAX_M`) are buildings (each connected part one instance with a
-    seeded facade colour and material); other cells above 0.3 m are trees; the rest is paved ground,
-    road-grey where the open ground is wide.
-    ``render_res`` (default ``res / 4``) must divide ``res``; heights are repeated (nearest) onto it.
-    ``local_origin`` puts the south-west corner at (0, 0) (recommended: UTM numbers are large).
-    """
-    h = np.nan_to_num(np.asarray(heights, dtype=np.float32), nan=0.0)
-    h = np.maximum(h, 0.0)
-    k, render_res = _render_factor(res, render_res)
-    # Buildings are high and locally flat; trees are rough. Opening removes thin bridges between parts.
-    mean = ndimage.uniform_filter(h, 3)
-    rough = np.sqrt(np.maximum(ndimage.uniform_filter(h * h, 3) - mean * mean, 0.0))
-    bld = ndimage.binary_opening((h >= BUILDING_MIN_M) & (rough < ROUGH_MAX_M), iterations=1)
-    lab, n = ndimage.label(bld)
-    veg = (h > 0.3) & ~bld
-    open_ground = ndimage.distance_transform_edt(~bld) * res > OPEN_GROUND_M
-    sem = np.full(h.shape, PLAZA, dtype=np.uint8)
-    sem[open_ground & ~veg] = ROAD
-    sem[veg] = TREE
-    sem[bld] = BUILDING
-    o = (0.0, 0.0) if local_origin else (float(origin[0]), float(origin[1]))
-    return _assemble(h, sem, lab.astype(np.int32), n, o, res, k, render_res, seed, style)
+    """A renderable :class:`~sim.city.City` from a plain height-above-ground map without labels (NaN ->
+    0): the cells are labelled by :func:`common.cityio.labels.label_heights` (walls stay buildings),
+    then :func:`city_from_raster`."""
+    h = np.asarray(heights, dtype=np.float32)
+    labels, ids = label_heights(h, res)
+    return city_from_raster(
+        cityio.CityRaster(hag=h, labels=labels, building_id=ids, origin=origin, res=res),
+        render_res=render_res,
+        seed=seed,
+        style=style,
+    )
 
 
 def _assemble(
@@ -155,36 +136,18 @@ def read_city(
     dtm: str | None = None,
     footprints: str | None = None,
     allow_no_crs: bool = False,
-) -> cityio.CityRaster | GeoHeightMap:
-    """The city in ``path`` (:func:`common.cityio.load_city`, options as there); a GeoTIFF that the
-    importer does not read (and that comes without ``dtm`` or ``footprints``) is read as a plain height
-    raster (:func:`read_geotiff`) for :func:`city_from_height_map`."""
-    try:
-        return load_city(path, res=res, dtm=dtm, footprints=footprints, allow_no_crs=allow_no_crs)
-    except cityio.CityImportError:
-        if cityio.kind_of(path) != "raster" or dtm or footprints or res:
-            raise
-        return read_geotiff(path)
-
-
-def city_of(
-    src: cityio.CityRaster | GeoHeightMap, render_res: float | None = None, seed: int = 0, style: str = "real"
-) -> City:
-    """:func:`city_from_raster` of a :class:`~common.cityio.CityRaster`, :func:`city_from_height_map`
-    of a plain raster (what :func:`read_city` returns)."""
-    if isinstance(src, cityio.CityRaster):
-        return city_from_raster(src, render_res=render_res, seed=seed, style=style)
-    return city_from_height_map(
-        src.heights, src.origin, src.res, render_res=render_res, seed=seed, style=style
-    )
+) -> cityio.CityRaster:
+    """The city in ``path`` (:func:`common.cityio.load_city`, options as there). What the importer
+    refuses (a DSM given as a height above ground, a CRS in feet or none) is refused here too: a
+    refusal is the user's to read, not to be papered over with a plain raster read."""
+    return load_city(path, res=res, dtm=dtm, footprints=footprints, allow_no_crs=allow_no_crs)
 
 
 def city_from_geotiff(path: str, render_res: float | None = None, seed: int = 0, style: str = "real") -> City:
-    """The city of a height-above-ground GeoTIFF: :func:`common.cityio.load_city` then
-    :func:`city_from_raster` when the importer reads it, else :func:`read_geotiff` then
-    :func:`city_from_height_map` (:func:`read_city`; a source without a CRS is accepted).
+    """The city of a height-above-ground GeoTIFF: :func:`read_city` (a source without a CRS is
+    accepted) then :func:`city_from_raster`.
 
     No-data cells become ground (0 m): the true map is NaN-free and renders as paved ground there.
     ``style`` names the city (flights and disturbances are seeded with it).
     """
-    return city_of(read_city(path, allow_no_crs=True), render_res=render_res, seed=seed, style=style)
+    return city_from_raster(read_city(path, allow_no_crs=True), render_res=render_res, seed=seed, style=style)

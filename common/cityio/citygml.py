@@ -46,7 +46,7 @@ LABEL_OF_ELEMENT = {
     "TINRelief": GROUND,
 }
 """Local name of a CityGML top-level feature -> label."""
-OWNERS = ("Building", "BuildingPart")
+OWNERS = ("Building", "BuildingPart", "BuildingInstallation")
 """Elements that choose their own LoD (a part may be modelled at another LoD than its building)."""
 LOD_ELEMENT = re.compile(
     r"^lod([0-4])(Solid|MultiSolid|MultiSurface|CompositeSurface|Geometry|FootPrint|RoofEdge)$"

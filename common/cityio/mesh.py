@@ -352,9 +352,13 @@ def to_metric(
     z = xyz[:, 2]
     if crs.is_compound and len(crs.sub_crs_list) > 1:
         factor = crs.sub_crs_list[1].axis_info[0].unit_conversion_factor
-        if factor != 1.0:
-            z = z * factor
-            notes.append(f"heights converted to metres (x {factor})")
+    elif horiz.is_projected:  # no vertical CRS: heights in the horizontal unit (as las.py takes them)
+        factor = horiz.axis_info[0].unit_conversion_factor
+    else:
+        factor = 1.0
+    if factor != 1.0:
+        z = z * factor
+        notes.append(f"heights converted to metres (x {factor})")
     if not horiz.equals(out):
         x, y = Transformer.from_crs(horiz, out, always_xy=True).transform(x, y)
     return np.column_stack([x, y, z]), out, notes

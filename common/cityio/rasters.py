@@ -146,7 +146,7 @@ def load_raster(
         else:
             t = _warp(t, t_transform, t_crs or crs, h.shape, transform, crs or t_crs, Resampling.bilinear)
             notes.append(f"DTM {Path(dtm).name} resampled (bilinear) onto the DSM grid")
-        h = h - t
+        h = np.maximum(h - t, 0.0)  # below the terrain model: ground (NaN stays NaN)
         if not np.isfinite(h).any():
             raise CityImportError(f"{p}: the DSM and DTM {dtm} do not overlap")
     else:

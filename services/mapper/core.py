@@ -289,6 +289,8 @@ class MapperCore:
         self.uses_depth = uses_depth
         self.validate_id = validate_id or default_validate_id
         self.cache_capacity = cache_capacity
+        if empty_map is not None:  # refused once, at start, not at every moment
+            check_map_res(empty_map.res, self.params.window)
         self.empty_map = empty_map
         self.unpaired_after_s = unpaired_after_s
         self.max_drones = max_drones

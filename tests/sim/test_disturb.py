@@ -68,6 +68,8 @@ def test_city_scale_draws_errors_from_the_city_itself(target):
     paper = D.disturb(true, inst, target, seed=3, ground=ground)
     assert target <= city.share <= target + 0.03 and target <= paper.share <= target + 0.03
     assert city.counts["create"] > 0 and city.counts["height_up"] > 0
+    raised = (city.prior > true + 1e-3) & (inst > 0)  # some house really grew (to a taller one's top)
+    assert raised.any() and city.prior[raised].max() <= true.max() + 1e-4
     # city scale: nothing above the city's own tallest house; the paper's rule adds 10-60 m towers
     assert city.prior.max() <= true.max() + 1e-4
     assert paper.prior.max() >= true.max() + D.STEP_M - 1e-3

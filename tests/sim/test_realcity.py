@@ -63,12 +63,22 @@ def test_city_from_raster_is_seeded_only_in_its_colours():
     assert not np.array_equal(a.colors, d.colors)
 
 
+def _dsm_like(tmp_path, h):
+    """``h`` lifted 30 m (no cell near the ground: a DSM, not a height above ground)."""
+    path = tmp_path / "dsm.tif"
+    G.write_geotiff(path, h + 30.0, (300000.0, 5000000.0), 2.0, "EPSG:32632")
+    return path
+
+
 def test_a_geotiff_goes_through_cityio(tmp_path):
     h = np.zeros((60, 80), np.float32)
     h[10:30, 10:30] = 20.0
     h[35:50, 45:70] = 12.0
     path = tmp_path / "hag.tif"
     G.write_geotiff(path, h, (300000.0, 5000000.0), 2.0, "EPSG:32632")
+    assert isinstance(C.read_city(str(path)), cityio.CityRaster)  # the importer, not a plain raster read
+    with pytest.raises(cityio.CityImportError, match="DSM"):  # a DSM given as a HAG: refused
+        C.read_city(str(_dsm_like(tmp_path, h)))
     c = C.city_from_geotiff(str(path), style="t")
     assert c.height_map().shape == (60, 80) and c.nav_res == 2.0
     np.testing.assert_allclose(c.height_map(), h, atol=1e-6)
