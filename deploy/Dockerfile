@@ -15,8 +15,10 @@ WORKDIR /opt/vgf
 # Dependencies first (cached while only the sources change).
 COPY pyproject.toml README.md ./
 COPY proto proto
+COPY common common
 COPY services services
 COPY sim sim
+COPY pipeline pipeline
 RUN pip install -e .
 
 COPY models models

@@ -49,5 +49,5 @@ cp "$RUNS/full/args.json" models/vgfnet_lite.train_args.json
   --model full="$RUNS/full/final.pt" \
   --onnx shipped=models/vgfnet_lite.onnx \
   --out "$RUNS/eval" --json "$RUNS/eval/table2.json" --sensitivity --sens-seqs 30
-cp "$RUNS/eval/table2.md" "$RUNS/eval/table2.csv" "$RUNS/eval/table2.json" "$RUNS/eval/sensitivity.csv" "$RUNS/eval/sensitivity.png" models/
-echo "$(date -u +%FT%TZ) done: models/vgfnet_lite.onnx, models/table2.md"
+cp "$RUNS/eval/table2.md" "$RUNS/eval/table2.csv" "$RUNS/eval/table2.json" "$RUNS/eval/sensitivity.csv" "$RUNS/eval/sensitivity.png" docs/results/
+echo "$(date -u +%FT%TZ) done: models/vgfnet_lite.onnx, docs/results/table2.md"

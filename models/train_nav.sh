@@ -55,5 +55,5 @@ L=$(dirname "$(dirname "$BASE")")   # the train_lite.sh run folder (its ablation
   --model fusion_memory=$L/fusion_memory/final.pt --model fusion_memory_exchange=$L/fusion_memory_exchange/final.pt \
   --model full=$L/full/final.pt --onnx shipped=models/vgfnet_lite.onnx --onnx shipped_rgbd=models/vgfnet_lite_rgbd.onnx \
   --out "$RUNS/eval" --json "$RUNS/eval/table2.json"
-cp "$RUNS/eval/table2.md" "$RUNS/eval/table2.csv" "$RUNS/eval/table2.json" models/
+cp "$RUNS/eval/table2.md" "$RUNS/eval/table2.csv" "$RUNS/eval/table2.json" docs/results/
 echo "$(date -u +%FT%TZ) done: models/vgfnet_lite.onnx, models/vgfnet_lite_rgbd.onnx"

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import re
+import tomllib
 
 import pytest
 
@@ -115,6 +116,13 @@ def test_dockerfile_installs_the_vgf_command_and_ships_the_configs():
     assert "pip install -e ." in text  # the console script `vgf` and the repo-relative model path
     assert "/etc/vgf/zenoh" in text and "COPY models models" in text
     assert "WORKDIR /opt/vgf" in text
+    # every package the project installs is copied in before `pip install -e .`
+    packages = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]
+    install = text.index("pip install -e .")
+    for pattern in packages["include"]:
+        name = pattern.rstrip("*")
+        at = text.find(f"COPY {name} {name}")
+        assert 0 <= at < install, f"the image does not copy {name}/ before installing"
 
 
 @pytest.mark.parametrize(
