@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import rasterio
+from pyproj import CRS as PyprojCRS
 from rasterio.crs import CRS
 from rasterio.errors import NotGeoreferencedWarning
 from rasterio.transform import Affine
@@ -37,8 +38,8 @@ class GeoHeightMap:
     nodata: float | None = None
 
 
-def crs_string(crs: CRS | None) -> str:
-    """``EPSG:<code>`` for a CRS with an EPSG code, else its WKT; empty for none."""
+def crs_string(crs: CRS | PyprojCRS | None) -> str:
+    """``EPSG:<code>`` for a CRS (rasterio's or pyproj's) with an EPSG code, else its WKT; empty for none."""
     if crs is None:
         return ""
     epsg = crs.to_epsg()

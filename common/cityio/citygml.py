@@ -28,7 +28,8 @@ from lxml import etree
 from pyproj import CRS
 
 from common.cityio import BUILDING, GROUND, VEGETATION, WATER, CityImportError, CityRaster
-from common.cityio.mesh import Model3D, Surface, build_city, crs_string, parse_crs, to_metric
+from common.cityio.mesh import Model3D, Surface, build_city, parse_crs, to_metric
+from common.geotiff import crs_string
 
 SUFFIXES = (".gml", ".xml")
 """Files of a folder that are read."""

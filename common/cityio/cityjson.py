@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 
 from common.cityio import BUILDING, GROUND, VEGETATION, WATER, CityImportError, CityRaster
-from common.cityio.mesh import Model3D, Surface, build_city, crs_string, parse_crs, to_metric
+from common.cityio.mesh import Model3D, Surface, build_city, parse_crs, to_metric
+from common.geotiff import crs_string
 
 LABEL_OF_TYPE = {
     "WaterBody": WATER,

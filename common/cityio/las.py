@@ -31,6 +31,7 @@ from scipy.interpolate import griddata
 from common.cityio import BUILDING, GROUND, VEGETATION, WATER, CityImportError, CityRaster
 from common.cityio.labels import VEGETATION_MIN_M, label_heights
 from common.cityio.rasters import footprint_ids
+from common.geotiff import crs_string
 
 GROUND_CLASS = 2
 NOISE_CLASSES = (7, 18)
@@ -150,15 +151,14 @@ def load_las(
                 f"{paths[0]}: CRS {crs.name} is not projected (reproject the points to metres)"
             )
         fh, fv, unit = _units(crs)
-        epsg = crs.to_epsg()
-        crs_str = f"EPSG:{epsg}" if epsg is not None else crs.to_wkt()
+        crs_str = crs_string(crs)
         if fh != 1.0 or fv != 1.0:
             notes.append(
                 f"coordinates converted from {unit} to metres (x, y x{fh:g}, z x{fv:g}"
                 + ("" if crs.is_compound else ": no vertical CRS, z taken in the horizontal unit")
                 + f"); origin and res are metres, crs is the source's (in {unit})"
             )
-        if epsg is None:
+        if crs.to_epsg() is None:
             notes.append(f"the CRS has no EPSG code: kept as WKT ({crs.name})")
     keep = ~np.isin(cls, NOISE_CLASSES)
     xyz, cls = xyz[keep] * np.array([fh, fh, fv]), cls[keep]

@@ -32,6 +32,7 @@ from pyproj.database import query_utm_crs_info
 from pyproj.exceptions import CRSError
 
 from common.cityio import BUILDING, GROUND, VEGETATION, WATER, CityImportError, CityRaster
+from common.geotiff import crs_string
 
 MARGIN_M = 10.0
 """Metres of grid kept around the objects' bounding box, so a building is never cut by the border."""
@@ -299,12 +300,6 @@ def parse_crs(text: str, where: str) -> CRS:
         return CRS.from_user_input(text.strip())
     except CRSError as e:
         raise CityImportError(f"{where}: unknown CRS {text!r}: {e}") from e
-
-
-def crs_string(crs: CRS) -> str:
-    """``EPSG:<code>`` when ``crs`` has one, else its WKT."""
-    code = crs.to_epsg()
-    return f"EPSG:{code}" if code else crs.to_wkt()
 
 
 def metric_crs(crs: CRS, lon_lat: np.ndarray) -> tuple[CRS, list[str]]:
