@@ -39,8 +39,6 @@ from proto.schema import field_docs
 
 T = TypeVar("T")
 
-_SCALARS = (str, int, float)
-
 
 class ConfigError(ValueError):
     """A config file or option names an unknown field or holds a value of the wrong type."""

@@ -10,8 +10,8 @@
   what training and evaluation use; with ``rank/world`` it splits shards between DDP processes.
 * :func:`write_synthetic_dataset` writes a tiny fake dataset of the same format (random boxes, fake
   images) for tests and smoke runs, through :func:`common.shards.write_shard`; it needs no simulator.
-* :func:`list_shards`, :func:`read_manifest` and :func:`window_spec_from_manifest` are
-  :mod:`common.shards`'s, re-exported here for the trainer and the evaluator.
+* :func:`load_shard` and :data:`KP_SOURCES` are :mod:`pipeline.shardinputs`' (the torch-free reader the
+  evaluator uses), :func:`list_shards` :mod:`common.shards`', re-exported here for the trainer.
 
 Windows of NaN prior become ``height_map = 0, known = 0``; NaN ground truth is masked in the loss.
 """
@@ -26,53 +26,19 @@ import torch
 from torch.utils.data import Dataset
 
 from common import shards
-from common.shards import list_shards as list_shards  # re-exported (trainer, evaluator)
-from common.shards import read_manifest as read_manifest  # re-exported
-from common.shards import window_spec_from_manifest as window_spec_from_manifest  # re-exported
+from common.shards import list_shards as list_shards  # re-exported (the trainer)
 from common.window import WindowSpec, carry_index, cut_window
 
 # re-exported: the torch-free shard reader (vgf-eval evaluates ONNX models without torch)
-from pipeline.shardinputs import DEPTH_MAX as DEPTH_MAX
 from pipeline.shardinputs import KP_SOURCES as KP_SOURCES
-from pipeline.shardinputs import SIM_NOISE_BASE as SIM_NOISE_BASE
-from pipeline.shardinputs import SIM_NOISE_PER_M as SIM_NOISE_PER_M
-from pipeline.shardinputs import depth_sim_keypoints as depth_sim_keypoints
 from pipeline.shardinputs import load_shard as load_shard
+from pipeline.shardinputs import sequence_arrays
 
 
 def sequence_tensors(shard: dict, idx: np.ndarray | list[int], with_depth: bool = False) -> dict:
-    """Batch of sequences from a loaded shard as torch tensors, time-major inside each item.
-
-    Returns: ``image`` (B, T, 3, 224, 224) float [0, 1]; ``depth`` (B, T, 1, 224, 224) (if asked);
-    ``prior`` / ``known`` / ``gt`` / ``gt_valid`` (B, T, 1, W, W); ``carry_idx`` (B, T, W, W) int64;
-    ``keypoints`` (B, T, N, 3); ``kp_valid`` (B, T, N); ``style`` list of str.
-    """
-    idx = np.asarray(idx)
-    img = torch.from_numpy(np.ascontiguousarray(shard["images"][idx])).permute(0, 1, 4, 2, 3)
-    prior = shard["prior_window"][idx].astype(np.float32)
-    gt = shard["gt_window"][idx].astype(np.float32)
-    out = {
-        "image": img.float().div_(255.0),
-        "prior": torch.from_numpy(np.nan_to_num(prior, nan=0.0))[:, :, None],
-        "known": torch.from_numpy(np.isfinite(prior).astype(np.float32))[:, :, None],
-        "gt": torch.from_numpy(np.nan_to_num(gt, nan=0.0))[:, :, None],
-        "gt_valid": torch.from_numpy(np.isfinite(gt).astype(np.float32))[:, :, None],
-        "carry_idx": torch.from_numpy(shard["carry_idx"][idx].astype(np.int64)),
-        "keypoints": torch.from_numpy(shard["kp_window"][idx].astype(np.float32)),
-        "kp_valid": torch.from_numpy(shard["kp_valid"][idx].astype(np.float32)),
-        "style": [str(s) for s in shard["style"][idx]],
-    }
-    if with_depth:
-        dep = shard["depths"][idx].astype(np.float32)
-        dep = np.where(np.isfinite(dep), np.minimum(dep, DEPTH_MAX), DEPTH_MAX)
-        out["depth"] = torch.from_numpy(dep)[:, :, None]
-    return out
-
-
-def collate(items: list[dict]) -> dict:
-    out = {k: torch.stack([it[k] for it in items]) for k in items[0] if k != "style"}
-    out["style"] = [it["style"] for it in items]
-    return out
+    """:func:`pipeline.shardinputs.sequence_arrays` as torch tensors (``style`` stays a list of str)."""
+    arrays = sequence_arrays(shard, idx, with_depth)
+    return {k: v if k == "style" else torch.from_numpy(v) for k, v in arrays.items()}
 
 
 class ShardDataset(Dataset):

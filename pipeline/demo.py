@@ -39,12 +39,12 @@ from pipeline.episodes import Episode, EpisodeError, make_episode
 from pipeline.methods import PriorMethod, TrueMapMethod
 from pipeline.runner import run_episode, track_l1
 from services.launcher import Launcher, LauncherConfig, LaunchError
+from services.mapper.config import DEFAULT_MODEL
 from services.maptools import query_map
 from sim import city as simcity
 
 log = logging.getLogger("vgf.demo")
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_MODEL = ROOT / "models" / "vgfnet_lite.onnx"
 
 EXIT_HELP = (
     "exit status: 0 the drone reached the goal; 1 it did not, or the refined map could not be queried; "

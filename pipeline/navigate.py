@@ -69,14 +69,13 @@ from pipeline.episodes import Episode, EpisodeError, costmap_for, make_episode
 from pipeline.live import LiveConfig
 from pipeline.runner import RunConfig, run_episode
 from services.mapper.fusion import FusionParams
-from services.planner.costmap import CostmapConfig
+from services.planner.costmap import INDOOR_ALTITUDE, CostmapConfig
 from sim import city as simcity
 from sim.disturb import SCALES
 
 log = logging.getLogger("vgf.pipeline.navigate")
 
 OUTDOOR_ALTITUDES = (10.0, 20.0, 30.0)
-INDOOR_ALTITUDE = 0.5
 CITY_SEED_BASE = 9000
 """Seeds of the evaluation cities (the dataset's training cities use other styles, and other seeds)."""
 ROW_KEYS = ("method", "style", "altitude", "episodes", "success", "collisions", "timeouts", "no_path")

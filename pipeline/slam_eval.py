@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import cv2
@@ -19,7 +18,6 @@ import numpy as np
 from services.slam import geometry as geo
 from services.slam.config import TrackerConfig
 from services.slam.core import KeypointSet, SlamCore
-from sim import render
 
 
 def load_kitti(folder: str | Path, max_frames: int | None = None):
@@ -112,61 +110,3 @@ def summarize(errors: np.ndarray) -> dict:
         "n": int(f.size),
         "n_inf": int(e.size - f.size),
     }
-
-
-def street_flight(
-    city,
-    altitude: float,
-    n_frames: int,
-    step_m: float = 1.0,
-    pitch_deg: float = 45.0,
-    edge: int | None = None,
-) -> list[np.ndarray]:
-    """Camera poses of a straight flight along a street of ``city`` (its longest graph edge by default).
-
-    The drone flies at ``altitude`` metres, ``step_m`` metres per frame, camera pitched ``pitch_deg``
-    down and looking along the street.
-    """
-    nodes, edges = city.graph_nodes, city.graph_edges
-    if len(edges) == 0:
-        raise ValueError("city has no street graph")
-    lengths = np.linalg.norm(nodes[edges[:, 1]] - nodes[edges[:, 0]], axis=1)
-    e = edges[int(np.argmax(lengths)) if edge is None else edge]
-    a, b = nodes[e[0]], nodes[e[1]]
-    d = (b - a) / np.linalg.norm(b - a)
-    yaw = float(np.arctan2(d[1], d[0]))
-    return [
-        render.camera_pose(*(a + i * step_m * d), altitude, yaw, np.radians(pitch_deg))
-        for i in range(n_frames)
-    ]
-
-
-def measure_city_keypoints(
-    city, poses, size=(224, 224), config: TrackerConfig | None = None, warmup: int = 4, truth_size=(224, 224)
-):
-    """Run the core along ``poses`` over ``city`` and measure the published keypoints.
-
-    Frames are rendered at ``size`` for SLAM; the error is measured against the exact depth of a
-    ``truth_size`` render of the same pose (the mapper's 224x224 view, where the keypoints are used).
-
-    Returns ``(errors (n,), sigmas (n,), seconds spent in the core, frames)`` over frames after ``warmup``.
-    """
-    core = SlamCore(config or TrackerConfig())
-    intr = render.camera_intrinsics(*size)
-    intr_t = render.camera_intrinsics(*truth_size)
-    errs, sigs, spent = [], [], 0.0
-    for i, pose in enumerate(poses):
-        rgb, depth = render.render(city, pose, intr, *size)
-        t0 = time.perf_counter()
-        out = core.process(rgb, intr, pose)
-        spent += time.perf_counter() - t0
-        if i < warmup:
-            continue
-        if tuple(truth_size) != tuple(size):
-            _, depth = render.render(city, pose, intr_t, *truth_size)
-            e = keypoint_errors(out, depth, intr_t, pose)
-        else:
-            e = keypoint_errors(out, depth, intr, pose)
-        errs.append(e)
-        sigs.append(out.sigma[out.valid].astype(np.float64))
-    return np.concatenate(errs), np.concatenate(sigs), spent, len(poses)

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from common.window import WindowSpec
+from common.window import DEFAULT_WINDOW, WindowSpec
 from services.mapper.fusion import FusionParams
 from services.runtime.config import RuntimeConfig
 
@@ -29,7 +29,7 @@ class MapperConfig:
     """Inference engine: auto (onnxruntime when it imports, else torch), ort or torch."""
     threads: int = 1
     """Compute threads of the inference engine."""
-    cell: float = 2.0
+    cell: float = DEFAULT_WINDOW.cell
     """Window cell size, metres (the window side W comes from the model)."""
     window: int = 0
     """Window side W in cells; 0 = read it from the model (must match the model when set)."""

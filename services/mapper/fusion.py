@@ -117,9 +117,6 @@ BLEND_RULES: dict[str, BlendRule] = {
 }
 """The blending rules of :attr:`FusionParams.blend` by name: the one place a rule is added."""
 
-BLENDS = tuple(BLEND_RULES)
-"""The names of :data:`BLEND_RULES`."""
-
 
 @dataclass(frozen=True)
 class FusionParams:

@@ -31,11 +31,11 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from services.mapper import vg
+from services.mapper.backends import OUTPUT_NAMES as OUTPUT_NAMES  # the contract's (re-exported)
 from services.mapper.model_config import ModelConfig
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-OUTPUT_NAMES = ("height_out", "height_coarse", "offset_out")
 
 
 def input_names(cfg: ModelConfig) -> list[str]:

@@ -21,6 +21,8 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
+from common.window import DEFAULT_WINDOW
+
 VARIANTS = ("visual_only", "fusion", "fusion_memory", "fusion_memory_exchange", "full")
 SIZES = ("lite", "paper")
 PAPER_ROW = {
@@ -40,7 +42,7 @@ class ModelConfig:
     """``lite`` (small CNN, CPU) or ``paper`` (ResNet-18 image and map encoders)."""
     variant: str = "full"
     """Fusion strategy, one of :data:`VARIANTS`."""
-    window: int = 20
+    window: int = DEFAULT_WINDOW.size
     """W: window cells per side."""
     n_keypoints: int = 50
     """N: keypoints per moment (padded with ``kp_valid = 0``)."""
