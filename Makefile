@@ -12,7 +12,7 @@ $(VENV)/.stamp-base: pyproject.toml
 	touch $@
 
 $(VENV)/.stamp-full: pyproject.toml $(VENV)/.stamp-base
-	$(PY) -m pip install -q -e '.[train,dev]'
+	$(PY) -m pip install -q -e '.[train,dev,ros2,view]'
 	touch $@
 
 demo: $(VENV)/.stamp-base

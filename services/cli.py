@@ -4,6 +4,9 @@ vgf router [--listen tcp/127.0.0.1:7447] [--connect ...] [--zenoh-config FILE]
 vgf status [SERVICE [INSTANCE]] [--connect tcp/127.0.0.1:7447] [--json]
 vgf up [--config deploy/vgf.toml] [--no-restart]   (router + SLAM + mapper + planner, supervised)
 vgf map get|watch|prior|goal DRONE ... (query or follow a map, send a prior or goal; services.maptools)
+vgf ros2 ...                         (the ROS 2 bridge over rmw_zenoh: services.ros2)
+vgf replay LOG ... / vgf record OUT ... (ROS 2 bags in, MCAP out: services.logtools)
+vgf view DRONE ...                   (the live 3D view in Rerun: services.view)
 vgf echo ...                         (services.runtime.echo)
 vgf slam|mapper|planner ...          (services.<name>.__main__:main(argv))
 """
@@ -46,6 +49,12 @@ def _planner(argv: list[str]) -> int:
     return main(argv)
 
 
+def _ros2(argv: list[str]) -> int:
+    from services.ros2.__main__ import main  # deferred: see above
+
+    return main(argv)
+
+
 def _echo(argv: list[str]) -> int:
     from services.runtime.echo import main  # deferred: see above
 
@@ -64,14 +73,39 @@ def _map(argv: list[str]) -> int:
     return main_map(argv)
 
 
+def _replay(argv: list[str]) -> int:
+    from services.logtools import main_replay  # deferred: see above (rosbags)
+
+    return main_replay(argv)
+
+
+def _record(argv: list[str]) -> int:
+    from services.logtools import main_record  # deferred: see above (mcap)
+
+    return main_record(argv)
+
+
+def _view(argv: list[str]) -> int:
+    from services.view import main_view  # deferred: see above (rerun-sdk)
+
+    return main_view(argv)
+
+
 SERVICE_COMMANDS: dict[str, Callable[[list[str]], int]] = {
     "slam": _slam,
     "mapper": _mapper,
     "planner": _planner,
+    "ros2": _ros2,
     "echo": _echo,
 }
 # Tools that live beside the services: command -> function taking argv.
-TOOL_COMMANDS: dict[str, Callable[[list[str]], int]] = {"up": _up, "map": _map}
+TOOL_COMMANDS: dict[str, Callable[[list[str]], int]] = {
+    "up": _up,
+    "map": _map,
+    "replay": _replay,
+    "record": _record,
+    "view": _view,
+}
 
 
 @dataclass
