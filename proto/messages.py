@@ -25,6 +25,7 @@ from proto.schema import (
     Arr,
     Bad,
     Bytes,
+    Crs,
     Dict,
     DroneId,
     Enum,
@@ -63,6 +64,8 @@ MIN_HEIGHT_M = -1000.0
 """Lowest height a map cell may hold, metres above ground (a DSM minus terrain can dip below 0)."""
 MAX_HEIGHT_M = 10000.0
 """Highest height a map cell may hold, metres above ground."""
+MAX_CRS_CHARS = 8192
+"""Longest ``crs`` text, characters: a WKT2 of a projected CRS with a vertical CRS is 2-5 KB."""
 
 _SESSION = Opt(Int(0))
 """A drone session id: any int the client picks once per start (e.g. its start time in ms). A new
@@ -294,6 +297,7 @@ _HEIGHTS = Arr("float32", (None, None), nan=True, lo=MIN_HEIGHT_M, hi=MAX_HEIGHT
 _RES = Float(MIN_RES_M, MAX_RES_M)
 _CORNER = Float(-MAX_ABS_COORD_M, MAX_ABS_COORD_M)
 _EPOCH = Int(0)
+_CRS = Opt(Crs(MAX_CRS_CHARS))
 
 
 def _check_grid(heights: np.ndarray, confidence: np.ndarray) -> None:
@@ -335,6 +339,10 @@ class HeightMap(Message):
     epoch: int | None = None
     """In a mapper reply: the mapper's epoch (grows at every mapper start); with ``version`` it orders
     maps across mapper restarts. Absent in a client's prior."""
+    crs: str | None = None
+    """Optional CRS of ``x0, y0, res`` (``"EPSG:32633"`` or WKT; absent or ``""`` = none): the grid's
+    corner and cell size are then coordinates of that (projected, metre) CRS. In a mapper reply: the
+    CRS of the prior the map started from."""
 
     SCHEMA: ClassVar[dict[str, Spec]] = {
         "drone_id": _DRONE,
@@ -347,6 +355,7 @@ class HeightMap(Message):
         "confidence": _CONF,
         "prior_id": Opt(Int(0)),
         "epoch": Opt(_EPOCH),
+        "crs": _CRS,
     }
 
     def _check(self) -> None:
@@ -401,6 +410,8 @@ class HeightMapTile(Message):
     """``stamp`` of that Frame."""
     prior_id: int | None = None
     """``prior_id`` of the prior the map started from (when the client gave one)."""
+    crs: str | None = None
+    """CRS of ``x0, y0, res`` (as in HeightMap): the prior's, when it had one."""
 
     SCHEMA: ClassVar[dict[str, Spec]] = {
         "drone_id": _DRONE,
@@ -419,6 +430,7 @@ class HeightMapTile(Message):
         "frame_seq": Opt(_SEQ),
         "frame_stamp": Opt(_STAMP),
         "prior_id": Opt(Int(0)),
+        "crs": _CRS,
     }
 
     def _check(self) -> None:
@@ -552,6 +564,8 @@ class MapInfo(Message):
     """World y of the map corner, metres."""
     last_frame_seq: int | None = None
     """``seq`` of the newest frame a mapping moment used."""
+    crs: str | None = None
+    """CRS of ``x0, y0, res`` (as in HeightMap): the prior's, when it had one."""
     stamp: float = field(default_factory=_stamp)
     """Time, seconds since the Unix epoch."""
 
@@ -568,6 +582,7 @@ class MapInfo(Message):
         "x0": _CORNER,
         "y0": _CORNER,
         "last_frame_seq": Opt(_SEQ),
+        "crs": _CRS,
     }
 
 
@@ -613,6 +628,7 @@ class Status(Message):
 __all__ = [
     "IMAGE_ENCODINGS",
     "MAP_STATES",
+    "MAX_CRS_CHARS",
     "PATH_STATUSES",
     "SERVICE_STATES",
     "Frame",

@@ -17,6 +17,7 @@ import ast
 import dataclasses
 import inspect
 import math
+import re
 import textwrap
 from collections.abc import Mapping
 from typing import Any, ClassVar
@@ -117,6 +118,78 @@ class DroneId(Str):
 
     def wire_doc(self) -> str:
         return "drone id string"
+
+
+WKT_CRS_KEYWORDS = (
+    "PROJCS", "GEOGCS", "GEOCCS", "VERT_CS", "COMPD_CS", "LOCAL_CS", "FITTED_CS",  # WKT1 (OGC 01-009)
+    "PROJCRS", "PROJECTEDCRS", "GEOGCRS", "GEOGRAPHICCRS", "GEODCRS", "GEODETICCRS", "VERTCRS",
+    "VERTICALCRS", "COMPOUNDCRS", "ENGCRS", "ENGINEERINGCRS", "BOUNDCRS", "DERIVEDPROJCRS",
+)  # fmt: skip
+"""The keywords a WKT CRS (WKT1, or WKT2 of ISO 19162) starts with."""
+
+_AUTH_CODE_RE = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,31}:[A-Za-z0-9_.-]{1,32}")
+_WKT_HEAD_RE = re.compile(r"([A-Z_12]+)\s*[\[(]")
+
+
+class Crs(Spec):
+    """A coordinate reference system as text: ``AUTHORITY:CODE`` (``EPSG:32633``, ``OGC:CRS84``) or a
+    WKT string (WKT1 or WKT2), at most ``max_len`` characters; ``""`` means none (coerced to None).
+
+    Checked here without a projection library: the form of an authority code, or a WKT that starts
+    with a CRS keyword, ends with its closing bracket and whose brackets and quotes balance; no control
+    characters but whitespace. Whether the authority knows the code is for the receiver (pyproj)."""
+
+    def __init__(self, max_len: int) -> None:
+        self.max_len = max_len
+
+    def coerce(self, v: Any) -> str | None:
+        if not isinstance(v, str):
+            raise Bad("", f"expected str, got {type(v).__name__}")
+        if not v:
+            return None
+        if len(v) > self.max_len:
+            raise Bad("", f"longer than {self.max_len} characters")
+        if v != v.strip():
+            raise Bad("", "leading or trailing whitespace")
+        if any(ord(ch) < 32 and ch not in "\t\n\r" or ord(ch) == 127 for ch in v):
+            raise Bad("", "control characters are not allowed")
+        if _AUTH_CODE_RE.fullmatch(v):
+            return v
+        head = _WKT_HEAD_RE.match(v)
+        if head is None or head.group(1) not in WKT_CRS_KEYWORDS:
+            raise Bad("", f"{v[:40]!r} is neither AUTHORITY:CODE (e.g. EPSG:32633) nor a WKT CRS")
+        _check_wkt_brackets(v)
+        return v
+
+    def from_wire(self, w: Any, limits: Limits) -> Any:
+        if isinstance(w, str) and len(w) > self.max_len:
+            raise Bad("", f"string longer than {self.max_len} characters")
+        return w
+
+    def wire_doc(self) -> str:
+        return f'CRS string, "AUTH:CODE" or WKT, <= {self.max_len} characters'
+
+
+def _check_wkt_brackets(v: str) -> None:
+    """Brackets ``[ ]`` / ``( )`` balance outside double-quoted text (``""`` escapes a quote) and the
+    first one closes at the end of the string."""
+    depth = 0
+    quoted = False
+    for i, ch in enumerate(v):
+        if ch == '"':
+            quoted = not quoted  # "" inside a quoted text toggles twice: still quoted
+        elif quoted:
+            continue
+        elif ch in "[(":
+            depth += 1
+        elif ch in "])":
+            depth -= 1
+            if depth == 0 and v[i + 1 :].strip():  # (so depth never goes below 0)
+                raise Bad("", f"WKT: text after the closing bracket at character {i}")
+    if quoted:
+        raise Bad("", "WKT: unterminated quoted text")
+    if depth:
+        raise Bad("", "WKT: unbalanced brackets")
 
 
 class Int(Spec):

@@ -1,5 +1,5 @@
 """One drone's global height map (:class:`GridMap`: heights, weights, counts, version, the prior's
-digest) and the changed part of it a moment publishes (:class:`Tile`).
+digest and CRS) and the changed part of it a moment publishes (:class:`Tile`).
 
 Grid convention (docs/CONTRACTS.md, "Units and frames"): cell ``(r, c)`` has its centre at
 ``(x0 + (c + 0.5) * res, y0 + (r + 0.5) * res)``; rows grow with y; unknown heights are NaN.
@@ -13,12 +13,15 @@ from dataclasses import dataclass
 import numpy as np
 
 
-def heights_digest(heights: np.ndarray, origin: tuple[float, float], res: float) -> str:
-    """Short content hash of a prior (to recognise a prior that is sent again after a restart)."""
+def heights_digest(heights: np.ndarray, origin: tuple[float, float], res: float, crs: str = "") -> str:
+    """Short content hash of a prior (to recognise a prior that is sent again after a restart); a CRS
+    is part of it (the same grid in another CRS is another place), no CRS leaves it as it always was."""
     h = hashlib.blake2b(digest_size=12)
     h.update(np.ascontiguousarray(heights, dtype=np.float32).tobytes())
     h.update(np.asarray([origin[0], origin[1], res], dtype=np.float64).tobytes())
     h.update(str(heights.shape).encode())
+    if crs:
+        h.update(b"crs:" + crs.encode())
     return h.hexdigest()
 
 
@@ -35,6 +38,8 @@ class GridMap:
         res: cell size, metres.
         version: bumped at every change (prior set, write-back).
         prior_digest: :func:`heights_digest` of the prior this map started from ("" for none).
+        crs: the CRS ``origin`` and ``res`` are coordinates of (``EPSG:<code>`` or WKT, the prior's;
+            "" for none: the local frame). Carried, never interpreted, by the mapper.
     """
 
     heights: np.ndarray
@@ -44,6 +49,7 @@ class GridMap:
     res: float
     version: int = 0
     prior_digest: str = ""
+    crs: str = ""
 
     def __post_init__(self) -> None:
         self.heights = np.ascontiguousarray(self.heights, dtype=np.float32)
@@ -63,13 +69,14 @@ class GridMap:
             raise ValueError(f"GridMap.origin must be finite, got {self.origin}")
         self.res = float(self.res)
         self.version = int(self.version)
+        self.crs = str(self.crs or "")
 
     @property
     def shape(self) -> tuple[int, int]:
         return self.heights.shape  # type: ignore[return-value]
 
     @classmethod
-    def empty(cls, shape: tuple[int, int], origin: tuple[float, float], res: float) -> GridMap:
+    def empty(cls, shape: tuple[int, int], origin: tuple[float, float], res: float, crs: str = "") -> GridMap:
         """All cells unknown."""
         shape = (int(shape[0]), int(shape[1]))
         return cls(
@@ -78,6 +85,7 @@ class GridMap:
             count=np.zeros(shape, np.int32),
             origin=origin,
             res=res,
+            crs=crs,
         )
 
     @classmethod
@@ -89,6 +97,7 @@ class GridMap:
         prior_weight: float = 1.0,
         confidence: np.ndarray | None = None,
         version: int = 0,
+        crs: str = "",
     ) -> GridMap:
         """A map that starts from a prior.
 
@@ -96,6 +105,7 @@ class GridMap:
             heights: float (H, W) metres, NaN where the prior knows nothing.
             confidence: optional float (H, W) in [0, 1]; a known cell's weight is
                 ``prior_weight * confidence`` (``prior_weight`` where not given).
+            crs: the prior's CRS ("" for none), kept with the map and part of its digest.
         """
         h = np.array(heights, dtype=np.float32)
         known = np.isfinite(h)
@@ -113,7 +123,8 @@ class GridMap:
             origin=origin,
             res=res,
             version=version,
-            prior_digest=heights_digest(h, origin, res),
+            prior_digest=heights_digest(h, origin, res, crs),
+            crs=crs,
         )
 
     def confidence(self, weight_cap: float) -> np.ndarray:
@@ -129,6 +140,7 @@ class GridMap:
             self.res,
             self.version,
             self.prior_digest,
+            self.crs,
         )
 
     def crop(self, r0: int, r1: int, c0: int, c1: int) -> GridMap:
@@ -144,6 +156,7 @@ class GridMap:
             self.res,
             self.version,
             self.prior_digest,
+            self.crs,
         )
 
     def cells_of_bounds(self, x0: float, y0: float, x1: float, y1: float) -> tuple[int, int, int, int]:

@@ -11,7 +11,8 @@ Subscriptions (every drone at once; the runtime's per-drone dispatcher,
 * ``vgf/*/map/prior`` (HeightMap): replaces the drone's map (unless it is the prior the map already
   started from: the same ``prior_id``, or the same content when the client gives no id), then the whole
   new map is published as one tile. A prior without one finite height is refused (``priors_rejected``).
-  Every prior taken (installed or ignored as the same) is confirmed with a ``MapInfo``.
+  Every prior taken (installed or ignored as the same) is confirmed with a ``MapInfo``. The prior's
+  ``crs`` stays with the drone's map (saved with it) and is put on every tile, reply and MapInfo of it.
 
 Frames go through the runtime's epoch rule (:mod:`services.runtime.epochs`): a restarted drone or a seq
 jump opens a new epoch and clears the drone's pairing cache; stale frames are dropped (``dropped_stale``).
@@ -106,6 +107,11 @@ def prior_id_of(gmap: GridMap | None) -> int | None:
         return None
 
 
+def crs_of(gmap: GridMap | None) -> str:
+    """The CRS a map's origin and cell size are in (its prior's; "" for none)."""
+    return gmap.crs if gmap is not None else ""
+
+
 def _is_service_key(key: str) -> bool:
     """``vgf/status/**`` and ``vgf/alive/**`` also match ``vgf/*/map/...``: not a query for maps."""
     parts = key.split("/")
@@ -118,10 +124,13 @@ def tile_message(
     epoch: int = 0,
     frame: tuple[int, float] | None = None,
     prior_id: int | None = None,
+    crs: str = "",
 ) -> HeightMapTile:
-    """A fusion tile as the wire message (``frame``: the seq and stamp of the frame behind it)."""
+    """A fusion tile as the wire message (``frame``: the seq and stamp of the frame behind it; ``crs``:
+    the map's)."""
     return HeightMapTile(
         drone_id=drone_id,
+        crs=crs or None,
         version=tile.version,
         epoch=epoch,
         frame_seq=frame[0] if frame is not None else None,
@@ -174,6 +183,7 @@ def map_message(drone_id: str, gmap: GridMap, weight_cap: float, epoch: int = 0)
         version=gmap.version,
         epoch=epoch,
         prior_id=prior_id_of(gmap),
+        crs=gmap.crs or None,
         x0=gmap.origin[0],
         y0=gmap.origin[1],
         res=gmap.res,
@@ -397,7 +407,9 @@ class MapperNode:
             self._sync_counters()
             return None
         p = self.core.params
-        gmap = GridMap.from_prior(msg.heights, (msg.x0, msg.y0), msg.res, p.prior_weight, msg.confidence)
+        gmap = GridMap.from_prior(
+            msg.heights, (msg.x0, msg.y0), msg.res, p.prior_weight, msg.confidence, crs=msg.crs or ""
+        )
         gmap.version = msg.version
         if msg.prior_id is not None:
             gmap.prior_digest = f"id:{msg.prior_id}"
@@ -418,15 +430,17 @@ class MapperNode:
             with st.lock:
                 tile = full_tile(st.map, p.weight_cap)
                 pid = prior_id_of(st.map)
+                crs = crs_of(st.map)
             log.info(
-                "prior %s for %s installed: %dx%d at res %.2f, version %d",
+                "prior %s for %s installed: %dx%d at res %.2f, version %d, CRS %s",
                 msg.prior_id if msg.prior_id is not None else "(no id)",
                 drone,
                 *gmap.shape,
                 gmap.res,
                 tile.version,
+                (crs[:40] + "...") if len(crs) > 40 else (crs or "none"),
             )
-            out.append((keys.update_key(drone), tile_message(drone, tile, self.epoch, prior_id=pid)))
+            out.append((keys.update_key(drone), tile_message(drone, tile, self.epoch, prior_id=pid, crs=crs)))
         out.append((keys.info_key(drone), self.map_info(drone)))
         return out
 
@@ -455,6 +469,7 @@ class MapperNode:
                 x0=gmap.origin[0],
                 y0=gmap.origin[1],
                 last_frame_seq=self._last_frame.get(drone),
+                crs=gmap.crs or None,
             )
 
     def on_info_query(self, key: str, params: dict[str, str]):
@@ -548,10 +563,11 @@ class MapperNode:
                 st.counters["moments_unchanged"] += 1
                 tile = empty_tile(st.map)
             pid = prior_id_of(st.map)
+            crs = crs_of(st.map)
         try:
             self.bus.publish(
                 keys.update_key(st.drone_id),
-                tile_message(st.drone_id, tile, self.epoch, (seq, moment.stamp), pid),
+                tile_message(st.drone_id, tile, self.epoch, (seq, moment.stamp), pid, crs),
             )
         except Exception as e:  # closed session at shutdown, or an encode limit
             if not self._stop.is_set():

@@ -15,6 +15,8 @@ key             dtype, shape      meaning
 ``res``         float64 ()        cell size, metres
 ``version``     int64 ()          map version
 ``prior_digest`` str ()           digest of the prior the map started from
+``crs``         str ()            the map's CRS (``EPSG:<code>`` or WKT; "" none). Optional: maps
+                                  saved before it existed load with no CRS
 =============== ================= ===========================================================
 
 The folder holds at most :attr:`MapStore.max_maps` maps: saving one more deletes the oldest (by file
@@ -26,8 +28,8 @@ Writes are atomic: the file is written beside its target under a temporary name,
 leaves either the previous save or the new one, never a torn file.
 
 Prior files (:func:`load_prior_file`): an ``.npz`` with ``heights`` (float (H, W), NaN unknown),
-``origin`` (x0, y0) or ``x0``/``y0``, ``res`` and optionally ``confidence``; or a GeoTIFF read
-with :func:`common.geotiff.read_geotiff`.
+``origin`` (x0, y0) or ``x0``/``y0``, ``res`` and optionally ``confidence`` and ``crs`` (str); or a
+GeoTIFF read with :func:`common.geotiff.read_geotiff`, whose CRS the map keeps.
 """
 
 from __future__ import annotations
@@ -75,6 +77,7 @@ def save_map(path: str | Path, gmap: GridMap, drone_id: str = "", weight_cap: fl
                 res=np.float64(gmap.res),
                 version=np.int64(gmap.version),
                 prior_digest=np.array(gmap.prior_digest),
+                crs=np.array(gmap.crs),
             )
             fh.flush()
             os.fsync(fh.fileno())
@@ -122,6 +125,7 @@ def load_map(path: str | Path) -> tuple[str, GridMap]:
                 res=float(z["res"]),
                 version=int(z["version"]),
                 prior_digest=str(z["prior_digest"]),
+                crs=str(z["crs"]) if "crs" in z.files else "",
             )
             return str(z["drone_id"]), gmap
     except (KeyError, OSError, EOFError, ValueError) as e:
@@ -249,9 +253,10 @@ def load_prior_file(path: str | Path, prior_weight: float = 1.0) -> GridMap:
         if "res" not in z:
             raise ValueError(f"{path}: prior npz needs 'res'")
         conf = z["confidence"] if "confidence" in z else None
-        return GridMap.from_prior(z["heights"], origin, float(z["res"]), prior_weight, conf)
+        crs = str(z["crs"]) if "crs" in z else ""
+        return GridMap.from_prior(z["heights"], origin, float(z["res"]), prior_weight, conf, crs=crs)
 
 
 def _load_geotiff(path: Path, prior_weight: float) -> GridMap:
     g = read_geotiff(str(path))
-    return GridMap.from_prior(g.heights, g.origin, g.res, prior_weight)
+    return GridMap.from_prior(g.heights, g.origin, g.res, prior_weight, crs=g.crs)

@@ -463,3 +463,30 @@ def test_an_evicted_drone_gets_its_saved_map_back(tmp_path):
     assert "a" not in core.drones and bus.status().counters["drones_evicted"] == 1
     bus.inject(keys.prior_key("a"), prior_msg("a", 5.0, prior_id=3))  # "a" comes back, same prior
     np.testing.assert_array_equal(core.drones["a"].map.heights, refined)
+
+
+def test_the_priors_crs_stays_with_the_map_on_tiles_replies_info_and_saves(tmp_path):
+    store = MapStore(tmp_path, PARAMS.weight_cap)
+    bus, core, node, _ = make(store=store)
+    bus.inject(keys.prior_key("d1"), prior_msg("d1", prior_id=3).replace(crs="EPSG:32633"))
+    bus.inject(keys.prior_key("d2"), prior_msg("d2", prior_id=4))  # no CRS: none anywhere
+    bus.inject(keys.frame_key("d1"), frame("d1", 1))
+    bus.inject(keys.keypoints_key("d1"), kps("d1", 1))
+    assert node.process_pending() == 1
+    tiles = bus.messages(keys.update_key("d1"), HeightMapTile)
+    assert len(tiles) == 2 and tiles[1].frame_seq == 1  # the prior's full tile, then the moment's
+    assert [t.crs for t in tiles] == ["EPSG:32633"] * 2
+    assert [i.crs for i in bus.messages(keys.info_key("d1"), MapInfo)] == ["EPSG:32633"]
+    assert bus.query(keys.height_key("d1"), HeightMap)[0].crs == "EPSG:32633"
+    assert bus.query(keys.height_key("d1") + "?r0=4;c0=6;h=3;w=5", HeightMap)[0].crs == "EPSG:32633"
+    assert node.map_info("d1").crs == "EPSG:32633"
+    assert bus.messages(keys.update_key("d2"), HeightMapTile)[0].crs is None
+    assert bus.query(keys.height_key("d2"), HeightMap)[0].crs is None and node.map_info("d2").crs is None
+    assert node.save_all() == 2
+
+    bus2, core2, node2, _ = make(store=store)  # a restarted mapper: the saved map keeps its CRS
+    assert node2.restore() == 2
+    assert bus2.query(keys.height_key("d1"), HeightMap)[0].crs == "EPSG:32633"
+    assert node2.map_info("d2").crs is None
+    bus2.inject(keys.prior_key("d1"), prior_msg("d1", 7.0, prior_id=5).replace(crs="EPSG:32634"))
+    assert bus2.messages(keys.update_key("d1"), HeightMapTile)[0].crs == "EPSG:32634"  # a new prior's

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 import services.mapper.persist as persist
-from services.mapper.gridmap import GridMap
+from common.geotiff import write_geotiff
+from services.mapper.gridmap import GridMap, heights_digest
 from services.mapper.persist import MapStore, load_map, load_prior_file, save_map
 
 
@@ -200,3 +201,41 @@ def test_eviction_spares_busy_and_dirty_drones(tmp_path):
         release.set()
         t.join(5)
     assert core.drone("w") is not None and core.service_counters["drones_evicted"] == 4
+
+
+# --- the map's CRS ---------------------------------------------------------------------------------
+
+
+def test_the_crs_is_saved_and_an_old_save_without_it_loads(tmp_path):
+    m = GridMap.from_prior(np.ones((4, 5), np.float32), (500000.0, 5500000.0), 2.0, crs="EPSG:32633")
+    save_map(tmp_path / "d1.npz", m, "d1")
+    _, back = load_map(tmp_path / "d1.npz")
+    assert back.crs == "EPSG:32633" and back.prior_digest == m.prior_digest
+    assert back.copy().crs == "EPSG:32633" and back.crop(0, 2, 1, 3).crs == "EPSG:32633"
+    with np.load(tmp_path / "d1.npz") as z:  # a save written before the CRS existed: no "crs" key
+        old = {k: z[k] for k in z.files if k != "crs"}
+    np.savez(tmp_path / "d2.npz", **old)
+    drone, legacy = load_map(tmp_path / "d2.npz")
+    assert drone == "d1" and legacy.crs == ""
+    np.testing.assert_array_equal(legacy.heights, m.heights)
+
+
+def test_the_crs_is_part_of_the_prior_digest_only_when_given():
+    h = np.ones((4, 5), np.float32)
+    plain = GridMap.from_prior(h, (0.0, 0.0), 2.0)
+    assert plain.crs == "" and plain.prior_digest == heights_digest(h, (0.0, 0.0), 2.0)  # as before
+    utm33 = GridMap.from_prior(h, (0.0, 0.0), 2.0, crs="EPSG:32633")
+    utm34 = GridMap.from_prior(h, (0.0, 0.0), 2.0, crs="EPSG:32634")
+    assert len({plain.prior_digest, utm33.prior_digest, utm34.prior_digest}) == 3
+
+
+def test_prior_files_carry_their_crs(tmp_path):
+    h = np.arange(12, dtype=np.float32).reshape(3, 4)
+    write_geotiff(tmp_path / "p.tif", h, (500000.0, 5500000.0), 2.0, crs="EPSG:32633")
+    g = load_prior_file(tmp_path / "p.tif")
+    assert g.crs == "EPSG:32633" and g.origin == (500000.0, 5500000.0)
+    np.testing.assert_array_equal(g.heights, h)
+    np.savez(tmp_path / "p.npz", heights=h, origin=[1.0, 2.0], res=2.0, crs="EPSG:25832")
+    assert load_prior_file(tmp_path / "p.npz").crs == "EPSG:25832"
+    np.savez(tmp_path / "q.npz", heights=h, origin=[1.0, 2.0], res=2.0)
+    assert load_prior_file(tmp_path / "q.npz").crs == ""

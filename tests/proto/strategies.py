@@ -34,6 +34,15 @@ coords = st.floats(-1e6, 1e6, allow_nan=False)
 pos = st.floats(1e-3, 1e4, allow_nan=False)
 resolutions = st.floats(0.01, 1000.0, allow_nan=False)
 sessions = st.none() | st.integers(0, 2**63 - 1)
+crss = (
+    st.none()
+    | st.builds(lambda code: f"EPSG:{code}", st.integers(2000, 32767))
+    | st.builds(
+        lambda name: f'LOCAL_CS["{name}",UNIT["metre",1]]',
+        st.text(st.characters(exclude_categories=("Cc", "Cs"), exclude_characters='"'), max_size=30),
+    )
+)
+"""Optional CRS texts: an authority code or a small WKT with any (unquoted-quote-free) name."""
 
 
 def f32(shape, nan: bool = False, lo: float = -1e4, hi: float = 1e4):
@@ -128,6 +137,7 @@ def height_maps(draw) -> HeightMap:
         confidence=draw(f32((h, w), lo=0.0, hi=1.0)),
         prior_id=draw(sessions),
         epoch=draw(st.none() | seqs),
+        crs=draw(crss),
     )
 
 
@@ -152,6 +162,7 @@ def tiles(draw) -> HeightMapTile:
         frame_seq=draw(st.none() | seqs),
         frame_stamp=draw(st.none() | stamps),
         prior_id=draw(sessions),
+        crs=draw(crss),
     )
 
 
