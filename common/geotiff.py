@@ -9,6 +9,10 @@ convention (docs/CONTRACTS.md): rows grow with y (north), cell ``(r, c)`` centre
 ``(x0 + (c + 0.5) * res, y0 + (r + 0.5) * res)``, so a north-up raster's rows are flipped and
 ``origin`` is the south-west corner in the raster's projected coordinates (e.g. UTM metres). No-data
 becomes NaN.
+
+The CRS travels with the map as text (:func:`crs_string`: ``EPSG:<code>``, else WKT), the form the
+wire's ``crs`` field takes (proto/README.md, "Georeferenced maps"); :func:`check_metric_crs` refuses a
+CRS whose horizontal axes are not metres (the grid's cell size is metres).
 """
 
 from __future__ import annotations
@@ -44,6 +48,27 @@ def crs_string(crs: CRS | PyprojCRS | None) -> str:
         return ""
     epsg = crs.to_epsg()
     return f"EPSG:{epsg}" if epsg is not None else crs.to_wkt()
+
+
+def check_metric_crs(crs: str) -> None:
+    """Raise ValueError unless ``crs`` (``EPSG:<code>``, WKT, ...; "" = none, accepted) is a CRS whose
+    horizontal axes are metres: a projected CRS such as UTM, not a geographic (degrees) or foot one."""
+    if not crs:
+        return
+    try:
+        c = PyprojCRS.from_user_input(crs)
+    except Exception as e:  # pyproj.exceptions.CRSError, and whatever PROJ raises on odd input
+        raise ValueError(f"CRS {crs[:60]!r} is not understood: {e}") from None
+    horizontal = c.sub_crs_list[0] if c.is_compound and c.sub_crs_list else c
+    name = horizontal.name or crs[:60]
+    if horizontal.is_geographic:
+        raise ValueError(
+            f"CRS {name!r} is geographic (degrees); the map grid is in metres: reproject to a projected "
+            "CRS first (e.g. gdalwarp -t_srs EPSG:326<zone>)"
+        )
+    units = {a.unit_name for a in horizontal.axis_info if a.direction.lower() in ("east", "north")}
+    if not units or not units <= {"metre", "meter"}:
+        raise ValueError(f"CRS {name!r} has horizontal units {sorted(units)}, not metres: reproject it first")
 
 
 def grid_of(
@@ -94,22 +119,39 @@ def read_geotiff(path: str, subtract_min: bool = False) -> GeoHeightMap:
 
 
 def write_geotiff(
-    path: str | Path, heights: np.ndarray, origin: tuple[float, float], res: float, crs: str | None = None
+    path: str | Path,
+    heights: np.ndarray,
+    origin: tuple[float, float],
+    res: float,
+    crs: str | None = None,
+    confidence: np.ndarray | None = None,
 ) -> None:
     """Write a height map (rows growing north, ``origin`` its south-west corner) as a float32 north-up
     GeoTIFF with NaN no-data that :func:`read_geotiff` reads back; ``crs`` (``EPSG:<code>``, WKT or
-    anything rasterio's ``CRS.from_user_input`` takes) is written when given."""
+    anything rasterio's ``CRS.from_user_input`` takes) is written when given.
+
+    Band 1 is ``heights`` (metres, described ``height``); with ``confidence`` (float (H, W) in [0, 1],
+    same shape) band 2 holds it (described ``confidence``). Bounds: ``origin`` to
+    ``origin + (W, H) * res``."""
     h = np.asarray(heights)
     if h.ndim != 2:
         raise ValueError(f"heights must be 2D, got shape {h.shape}")
-    img = np.ascontiguousarray(h[::-1], dtype=np.float32)
+    bands = [np.ascontiguousarray(h[::-1], dtype=np.float32)]
+    names = ["height"]
+    if confidence is not None:
+        conf = np.asarray(confidence)
+        if conf.shape != h.shape:
+            raise ValueError(f"confidence shape {conf.shape} != heights {h.shape}")
+        bands.append(np.ascontiguousarray(conf[::-1], dtype=np.float32))
+        names.append("confidence")
+    img = bands[0]
     top = origin[1] + h.shape[0] * res
     transform = Affine(float(res), 0.0, float(origin[0]), 0.0, -float(res), float(top))
     profile = dict(
         driver="GTiff",
         height=img.shape[0],
         width=img.shape[1],
-        count=1,
+        count=len(bands),
         dtype="float32",
         transform=transform,
         nodata=float("nan"),
@@ -118,4 +160,6 @@ def write_geotiff(
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", NotGeoreferencedWarning)
         with rasterio.open(str(path), "w", **profile) as ds:
-            ds.write(img, 1)
+            for i, (band, name) in enumerate(zip(bands, names), start=1):
+                ds.write(band, i)
+                ds.set_band_description(i, name)

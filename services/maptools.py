@@ -3,10 +3,12 @@
 ::
 
     vgf map get d1 --png map.png              # query the whole map (vgf/d1/map/height), save a picture
-    vgf map get d1 --npz map.npz --tif map.tif  # ... or the numbers (npz: heights, confidence, origin, res)
+    vgf map get d1 --npz map.npz --tif map.tif  # ... or the numbers (npz: heights, confidence, origin, res,
+                                              # crs; GeoTIFF: band 1 height, band 2 confidence, its CRS)
     vgf map get d1 --region "r0=10;c0=0;h=50;w=40" --png part.png   # cells; or "x0=..;y0=..;x1=..;y1=.."
     vgf map watch d1                          # live summary of the tiles on vgf/d1/map/update
-    vgf map prior d1 prior.npz [--prior-id 7] # send a prior (.npz or GeoTIFF), re-sent until confirmed
+    vgf map prior d1 city.tif [--prior-id 7]  # send a prior (GeoTIFF with its CRS, or .npz), re-sent until
+                                              # confirmed
     vgf map goal d1 120 -40 20 [--goal-id 2]  # send a goal (x y z metres), re-sent until a Path names it
 
 ``prior`` and ``goal`` put reliably and re-send every ``--resend-s`` until the mapper's ``map/info``
@@ -31,7 +33,7 @@ import numpy as np
 import zenoh
 
 from common.configcli import run_command
-from common.geotiff import write_geotiff
+from common.geotiff import check_metric_crs, write_geotiff
 from proto import Goal, HeightMap, HeightMapTile, MapInfo, ProtoError, decode, encode, keys
 from proto import Path as PathMsg
 from proto.keys import validate_drone_id
@@ -80,7 +82,8 @@ def save_png(hm, path: str | Path, title: str = "") -> None:
 
 
 def save_npz(hm, path: str | Path) -> None:
-    """Save ``heights``, ``confidence`` (float32 (H, W)), ``origin``, ``res``, ``version``, ``drone_id``."""
+    """Save ``heights``, ``confidence`` (float32 (H, W)), ``origin``, ``res``, ``version``, ``drone_id``
+    and ``crs`` ("" for none): a file ``vgf map prior`` takes back."""
     np.savez_compressed(
         path,
         heights=hm.heights,
@@ -89,12 +92,15 @@ def save_npz(hm, path: str | Path) -> None:
         res=np.float64(hm.res),
         version=np.int64(hm.version),
         drone_id=np.array(hm.drone_id),
+        crs=np.array(hm.crs or ""),
     )
 
 
 def save_geotiff(hm, path: str | Path) -> None:
-    """The map's heights as a GeoTIFF (:func:`common.geotiff.write_geotiff`)."""
-    write_geotiff(path, hm.heights, (hm.x0, hm.y0), hm.res)
+    """The map as a north-up float32 GeoTIFF (:func:`common.geotiff.write_geotiff`): band 1 the heights
+    (NaN unknown), band 2 the confidence, bounds ``x0, y0`` to ``x0 + W * res, y0 + H * res`` in the
+    map's CRS (written when the map has one)."""
+    write_geotiff(path, hm.heights, (hm.x0, hm.y0), hm.res, crs=hm.crs, confidence=hm.confidence)
 
 
 def _get(args) -> int:
@@ -112,6 +118,7 @@ def _get(args) -> int:
     print(
         f"{args.drone}: version {hm.version}, {rows}x{cols} cells of {hm.res} m at ({hm.x0}, {hm.y0}); "
         f"{known.mean():.0%} known, max {top:.1f} m, mean confidence {float(hm.confidence.mean()):.2f}"
+        + (f", CRS {hm.crs if len(hm.crs) <= 40 else hm.crs[:40] + '...'}" if hm.crs else "")
     )
     wrote = []
     if args.png:
@@ -218,6 +225,7 @@ def _send_until_confirmed(args, key: str, data: bytes, confirm_key: str, msg_typ
 def _prior(args) -> int:
     try:
         gmap = load_prior_file(args.file)
+        check_metric_crs(gmap.crs)
         heights = gmap.heights.astype(np.float32)
         msg = HeightMap(
             drone_id=args.drone,
@@ -228,6 +236,7 @@ def _prior(args) -> int:
             heights=heights,
             confidence=np.isfinite(heights).astype(np.float32),
             prior_id=args.prior_id if args.prior_id is not None else int(time.time() * 1000),
+            crs=gmap.crs or None,
         )
         data = encode(msg)
     except (OSError, ValueError) as e:  # ProtoError is a ValueError: say which field
@@ -236,8 +245,9 @@ def _prior(args) -> int:
 
     def confirmed(info: MapInfo) -> str:
         if info.state == "mapping" and info.prior_id == msg.prior_id:
+            crs = f", CRS {msg.crs if len(msg.crs) <= 40 else 'WKT'}" if msg.crs else ""
             return (f"prior {msg.prior_id} held by the mapper: {info.grid_rows}x{info.grid_cols} at "
-                    f"{info.res:g} m, epoch {info.epoch}, version {info.version}")  # fmt: skip
+                    f"{info.res:g} m, epoch {info.epoch}, version {info.version}{crs}")  # fmt: skip
         return ""
 
     return _send_until_confirmed(
@@ -285,9 +295,9 @@ class GetCommand(MapCommand):
     png: str = ""
     """Picture of heights and confidence."""
     npz: str = ""
-    """Numbers: heights, confidence, origin, res, version."""
+    """Numbers: heights, confidence, origin, res, version, crs."""
     tif: str = ""
-    """float32 GeoTIFF (north-up, NaN nodata)."""
+    """float32 GeoTIFF (north-up, NaN nodata): band 1 height, band 2 confidence, the map's CRS."""
     region: str = ""
     """Query parameters, e.g. "r0=0;c0=0;h=50;w=50" or "x0=..;y0=..;x1=..;y1=.."."""
     timeout: float = 5.0
@@ -317,7 +327,8 @@ class PriorCommand(SendCommand):
     """``vgf map prior``: send a prior map (.npz or GeoTIFF) until the mapper confirms it."""
 
     file: str = field(metadata={"positional": True})
-    """The prior: .npz (heights, origin or x0/y0, res) or GeoTIFF."""
+    """The prior: a GeoTIFF (its CRS is sent; it must be in metres) or .npz (heights, origin or x0/y0,
+    res, optional confidence and crs)."""
     prior_id: int | None = None
     """The prior's id (default: now in ms)."""
 
