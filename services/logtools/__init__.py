@@ -9,6 +9,7 @@
 See ``docs/LOGS.md``.
 """
 
+from services.logtools.record import main_record
 from services.logtools.replay import main_replay
 
-__all__ = ["main_replay"]
+__all__ = ["main_record", "main_replay"]

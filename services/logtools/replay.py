@@ -40,7 +40,7 @@ import zenoh
 from tqdm import tqdm
 
 from common.configcli import parse_config
-from common.geotiff import read_geotiff
+from common.geotiff import check_metric_crs, read_geotiff
 from proto import (
     Frame,
     Goal,
@@ -202,15 +202,17 @@ class ReplayConfig:
 
 def load_prior(path: str | Path, drone: str, prior_id: int | None = None) -> HeightMap:
     """A prior ``HeightMap`` from a GeoTIFF or an ``.npz`` (``heights``, ``origin`` or ``x0``/``y0``,
-    ``res``, optional ``confidence``; the format ``vgf map get --npz`` writes). ``prior_id`` defaults to
-    a hash of the heights (the same file always gets the same id)."""
+    ``res``, optional ``confidence`` and ``crs``; the format ``vgf map get --npz`` writes), with the
+    file's CRS (refused unless in metres, :func:`common.geotiff.check_metric_crs`). ``prior_id``
+    defaults to a hash of the heights (the same file always gets the same id)."""
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"prior file not found: {p}")
     conf = None
+    crs = ""
     if p.suffix.lower() in (".tif", ".tiff"):
         g = read_geotiff(str(p))
-        heights, origin, res = g.heights, g.origin, g.res
+        heights, origin, res, crs = g.heights, g.origin, g.res, g.crs
     else:
         with np.load(p, allow_pickle=False) as z:
             if "heights" not in z or "res" not in z:
@@ -225,6 +227,8 @@ def load_prior(path: str | Path, drone: str, prior_id: int | None = None) -> Hei
                 raise ValueError(f"{p}: a prior npz needs 'origin' or 'x0'/'y0'")
             res = float(z["res"])
             conf = z["confidence"] if "confidence" in z else None
+            crs = str(z["crs"]) if "crs" in z else ""
+    check_metric_crs(crs)
     h = np.asarray(heights, dtype=np.float32)
     if conf is None:
         conf = np.isfinite(h).astype(np.float32)
@@ -240,6 +244,7 @@ def load_prior(path: str | Path, drone: str, prior_id: int | None = None) -> Hei
         heights=h,
         confidence=np.asarray(conf, dtype=np.float32),
         prior_id=prior_id,
+        crs=crs or None,
     )
 
 

@@ -167,13 +167,17 @@ def test_intrinsics_option_without_camera_info(tmp_path, city_episode, flight):
 def test_load_prior_npz_and_geotiff(tmp_path, city_episode):
     _, ep = city_episode
     np.savez(tmp_path / "p.npz", heights=ep.prior, origin=np.array(ep.origin), res=ep.res)
-    write_geotiff(tmp_path / "p.tif", ep.prior, ep.origin, ep.res)
+    write_geotiff(tmp_path / "p.tif", ep.prior, ep.origin, ep.res, crs="EPSG:32633")
+    write_geotiff(tmp_path / "deg.tif", ep.prior, ep.origin, ep.res, crs="EPSG:4326")
     a = load_prior(tmp_path / "p.npz", "d1")
     b = load_prior(tmp_path / "p.tif", "d1")
     for m in (a, b):
         np.testing.assert_array_equal(m.heights, ep.prior)
         assert (m.x0, m.y0, m.res) == (ep.origin[0], ep.origin[1], ep.res)
     assert a.prior_id == b.prior_id  # the same heights, the same id
+    assert a.crs is None and b.crs == "EPSG:32633"
+    with pytest.raises(ValueError, match="degree|geographic"):
+        load_prior(tmp_path / "deg.tif", "d1")
     assert load_prior(tmp_path / "p.npz", "d1", prior_id=5).prior_id == 5
     with pytest.raises(FileNotFoundError):
         load_prior(tmp_path / "none.tif", "d1")
