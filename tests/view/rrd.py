@@ -1,0 +1,34 @@
+"""Reading an ``.rrd`` back in tests: rows and component values per entity (rerun's chunk API)."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+from rerun.chunk import RrdReader
+
+
+def read_rrd(path: str | Path) -> dict[str, list[dict[str, Any]]]:
+    """``{entity path: [row, ...]}`` of the file's recording, each row a dict of its columns (component
+    columns as Python values, e.g. ``row["Points3D:positions"]`` a list of [x, y, z]; timelines as
+    ints, ``time`` in nanoseconds); rows of one entity ordered by ``time`` (static rows first)."""
+    rows: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for chunk in RrdReader(str(path)).stream():
+        batch = chunk.to_record_batch()
+        table = {  # timestamps (ns) as ints: datetime has no nanoseconds
+            name: (col.cast(pa.int64()) if pa.types.is_timestamp(col.type) else col).to_pylist()
+            for name, col in zip(batch.schema.names, batch.columns)
+        }
+        n = batch.num_rows
+        for i in range(n):
+            rows[chunk.entity_path].append({name: table[name][i] for name in table})
+    for entity, rs in rows.items():
+        rs.sort(key=lambda r: (r.get("time") is not None, r.get("time") or 0))
+    return dict(rows)
+
+
+def with_column(rows: list[dict[str, Any]], column: str) -> list[dict[str, Any]]:
+    """The rows that hold ``column`` (a partial update holds only the fields it sets)."""
+    return [r for r in rows if r.get(column) is not None]
