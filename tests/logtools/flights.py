@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -142,7 +143,7 @@ def write_bag(
         )
         pose_type = "nav_msgs/msg/Odometry" if pose == "odom" else "geometry_msgs/msg/PoseStamped"
         c_pose = wr.add_connection("/drone/pose" if pose != "odom" else "/odom", pose_type, typestore=TS)
-        msgs: list[tuple[float, object, object, str]] = []
+        msgs: list[tuple[float, Any, Any, str]] = []
         if tf:
             c_tf = wr.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=TS)
             cp, sp = math.cos(flight.pitch), math.sin(flight.pitch)
