@@ -52,6 +52,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (after choosing the headless backend)
 
 THRESHOLDS = (3.0, 5.0, 10.0)
+KEEP_TOL_M = 3.0
+"""``kept_3m``: of the cells whose prior was within this of the truth, the share the method keeps within
+it (the harm a refinement does where there was nothing to repair)."""
 WRONG_CELL_M = 1.0
 """A prior cell counts as disturbed when it differs from the truth by more than this (metres)."""
 
@@ -304,16 +307,19 @@ class Acc:
     """Accumulates L1 and accuracies per style."""
 
     def __init__(self) -> None:
-        self.d: dict = defaultdict(lambda: np.zeros(4 + len(THRESHOLDS)))
+        self.d: dict = defaultdict(lambda: np.zeros(6 + len(THRESHOLDS)))
 
     def add(self, pred: np.ndarray, batch: dict) -> None:
         err = np.abs(pred - batch["gt"])
+        right = np.abs(batch["prior"] - batch["gt"]) <= KEEP_TOL_M  # the prior's cells that were right
         ok = batch["gt_valid"]
         T = pred.shape[1]
         for b, style in enumerate(batch["style"]):
             e, v = err[b], ok[b] > 0.5
             ev = e[v]
-            row = [ev.sum(), v.sum(), 1, T] + [(ev <= th).sum() for th in THRESHOLDS]
+            rv = right[b][v]
+            row = [ev.sum(), v.sum(), 1, T, rv.sum(), (rv & (ev <= KEEP_TOL_M)).sum()]
+            row += [(ev <= th).sum() for th in THRESHOLDS]
             for key in (style, "all"):
                 self.d[key] += np.array(row, dtype=np.float64)
 
@@ -329,8 +335,9 @@ class Acc:
                 "sequences": int(a[2]),
                 "moments": int(a[3]),
                 "l1_m": a[0] / n,
+                "kept_3m": a[5] / max(a[4], 1.0),
             }
-            for th, c in zip(THRESHOLDS, a[4:]):
+            for th, c in zip(THRESHOLDS, a[6:]):
                 r[f"acc_{int(th)}m"] = c / n
             out.append(r)
         return out
@@ -485,20 +492,21 @@ def write_table(rows: list[dict], out: Path) -> str:
         "acc_3m",
         "acc_5m",
         "acc_10m",
+        "kept_3m",
     ]
     with (out / "table2.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
     lines = [
-        "| method | paper row | style | seqs | cells | L1 (m) | <3 m | <5 m | <10 m |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|",
+        "| method | paper row | style | seqs | cells | L1 (m) | <3 m | <5 m | <10 m | right kept |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
             f"| {r['method']} | {r['paper_row']} | {r['style']} | {r['sequences']} | {r['samples']} | "
             f"{r['l1_m']:.2f} | {100 * r['acc_3m']:.1f}% | {100 * r['acc_5m']:.1f}% | "
-            f"{100 * r['acc_10m']:.1f}% |"
+            f"{100 * r['acc_10m']:.1f}% | {100 * r['kept_3m']:.1f}% |"
         )
     md = "\n".join(lines) + "\n"
     (out / "table2.md").write_text(md)

@@ -70,7 +70,7 @@ def export_onnx(model: VGFNet, path: str | Path, batch: int = 2) -> Path:
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter (no onnxscript here)
         torch.onnx.export(
-            OnnxWrapper(model),
+            OnnxWrapper(model).eval(),  # the exporter restores the wrapper's mode: eval, as the model is
             args,
             str(path),
             input_names=names,

@@ -60,8 +60,10 @@ class TrainConfig:
     (``--extra-train A B``); validation stays on --data; with --keypoints auto each shard uses its SLAM
     sidecar if it has one."""
     init: str = ""
-    """Start from the weights of this checkpoint (fine-tuning; the optimiser starts afresh); ignored when
-    --resume finds OUT/last.pt; empty = fresh weights."""
+    """Start from the weights of this checkpoint (fine-tuning; the optimiser starts afresh), or of an
+    exported model (``.onnx``, e.g. the shipped ``models/vgfnet_lite.onnx``: its weights are read back by
+    ``pipeline.fromonnx`` and --freeze-bn is implied); ignored when --resume finds OUT/last.pt; empty =
+    fresh weights."""
     size: str = "lite"
     """Model size preset: ``lite`` or ``paper`` (``services.mapper.model_config.SIZES``)."""
     variant: str = "full"
@@ -70,7 +72,8 @@ class TrainConfig:
     depth: bool = False
     """RGB-D model (depth as a 4th image channel)."""
     model_config: str = ""
-    """Model config JSON (overrides --size / --variant / --depth); empty = the size preset."""
+    """Model config JSON (overrides --size / --variant / --depth); empty = the size preset, or the
+    config of an ``.onnx`` --init."""
     keypoints: str = "auto"
     """Keypoint source (``pipeline.data.KP_SOURCES``): slam (the SLAM sidecar), depth-sim (simulated from
     depth) or auto (the sidecar if present)."""
@@ -97,6 +100,9 @@ class TrainConfig:
     under_weight: float = 1.0
     """Weight of a cell predicted below its true height in the L1 (1 = the paper's L1; 3 trains the 0.75
     quantile: a map that errs on the side of obstacles, for navigation)."""
+    freeze_bn: bool = False
+    """Keep every BatchNorm in eval mode (fixed statistics, trained scale and shift): fine-tuning on a
+    small dataset, and always when --init is an ``.onnx`` model (its statistics were folded away)."""
     seed: int = 0
     """Seed of the weights, the shard order and the batches."""
     threads: int = 1
@@ -130,6 +136,8 @@ class TrainConfig:
         for name in ("max_train_seqs", "max_val_seqs", "ckpt_every", "spawn"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.init.endswith(".onnx"):
+            self.freeze_bn = True
 
 
 def parse_args(argv: list[str] | None = None) -> TrainConfig:
@@ -288,13 +296,28 @@ def validate(
         err += float(e.sum())
         acc3 += float(((e <= 3.0) * batch["gt_valid"]).sum())
         n += float(batch["gt_valid"].sum())
-    model.train()
+    train_mode(model, config.freeze_bn)
     return {"val_l1": err / max(n, 1.0), "val_acc3": acc3 / max(n, 1.0)}
+
+
+def train_mode(model: nn.Module, freeze_bn: bool) -> None:
+    """``model.train()``, with every BatchNorm back in eval mode when ``freeze_bn``."""
+    model.train()
+    if freeze_bn:
+        for m in model.modules():
+            if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                m.eval()
 
 
 def _model_config(config: TrainConfig) -> ModelConfig:
     if config.model_config:
         return ModelConfig.load(config.model_config)
+    if config.init.endswith(".onnx"):  # fine-tuning an exported model: its own config
+        from pipeline.fromonnx import (
+            config_of,
+        )  # deferred: pipeline.fromonnx imports pipeline.export, which imports this module
+
+        return config_of(config.init)
     return make_config(config.size, config.variant, depth=config.depth)
 
 
@@ -387,10 +410,19 @@ def train(config: TrainConfig, rank: int = 0, world: int = 1) -> dict:
     ck_path = out / "last.pt"
     init = config.init
     if init and not (config.resume and ck_path.exists()):
-        state, src_cfg = read_checkpoint(init, map_location=device)
+        if str(init).endswith(".onnx"):
+            from pipeline.fromonnx import (
+                state_from_onnx,
+            )  # deferred: pipeline.fromonnx imports pipeline.export, which imports this module
+
+            state, src_cfg, parity = state_from_onnx(init)
+            note = f" (weights read back from ONNX, max |torch - onnxruntime| {parity:.1e})"
+        else:
+            state, src_cfg = read_checkpoint(init, map_location=device)
+            note = ""
         init_weights(model, src_cfg, state, str(init))
         if main_proc:
-            print(f"initialised from {init}", flush=True)
+            print(f"initialised from {init}{note}", flush=True)
     if config.resume and ck_path.exists():
         ck = torch.load(ck_path, map_location=device, weights_only=False)
         model.load_state_dict(ck["model"])
@@ -398,6 +430,7 @@ def train(config: TrainConfig, rank: int = 0, world: int = 1) -> dict:
         start_epoch, step, skip = ck["epoch"], ck["step"], ck["batch_in_epoch"]
         if main_proc:
             print(f"resumed from {ck_path}: epoch {start_epoch}, step {step}, batch {skip}", flush=True)
+    train_mode(model, config.freeze_bn)
     runner: nn.Module = Rollout(model)
     if world > 1:
         runner = nn.parallel.DistributedDataParallel(

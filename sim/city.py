@@ -27,6 +27,7 @@ from common.cityio import CityRaster, kind_of
 from sim.indoor import generate_indoor
 from sim.outdoor import generate_outdoor
 from sim.realcity import (
+    MIN_SIDE_M,
     city_from_geotiff,
     city_from_height_map,
     city_from_raster,
@@ -230,10 +231,13 @@ def generate(style: str, seed: int, size_m: float | None = None, render_res: flo
     ``size_m`` is the side of the square scene (default 1024 m outdoors, 32 m indoors) and
     ``render_res`` the fine cell size (default 0.5 m outdoors, 0.05 m indoors). The side is rounded
     to a whole number of navigation cells (2 m outdoors, 0.25 m indoors).
-    A registered external style (:func:`register_external`) is its whole city, whatever ``size_m``.
+    A registered external style (:func:`register_external`) is its whole city, whatever ``size_m``, set
+    in open ground up to :data:`sim.realcity.MIN_SIDE_M` a side when it is smaller.
     """
     if style in EXTERNAL_STYLES:
-        return city_from_raster(external_source(style), render_res=render_res, seed=seed, style=style)
+        return city_from_raster(
+            external_source(style), render_res=render_res, seed=seed, style=style, min_side_m=MIN_SIDE_M
+        )
     if style not in STYLES:
         raise ValueError(f"unknown style {style!r}; choose one of {STYLES} or register an external one")
     if style in INDOOR_STYLES:

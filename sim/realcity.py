@@ -21,6 +21,12 @@ from sim.scene import BUILDING, FACADE_PALETTES, PLAZA, ROAD, TREE, WATER, City
 OPEN_GROUND_M = 6.0
 """Ground cells farther than this from every building render as road, the others as paved plaza."""
 
+MIN_SIDE_M = 240.0
+"""An imported city narrower than this is set in open ground (flat, 0 m) up to this side, centred, so
+that flights keep their 60 m border margin (:func:`sim.flight.fly`) with room for a 64-frame route on
+the 40 m lattice inside it (200 m was measured too small: no flight over a 100 m tile); the 100-150 m
+LiDAR and 3D-model tiles users often have would host no flight otherwise."""
+
 
 def city_from_height_map(
     heights: np.ndarray,
@@ -94,8 +100,37 @@ def _render_factor(res: float, render_res: float | None) -> tuple[int, float]:
     return k, render_res
 
 
+def pad_to_side(r: cityio.CityRaster, min_side_m: float) -> cityio.CityRaster:
+    """``r`` set in open ground up to ``min_side_m`` metres a side (centred; unchanged if it is as large
+    already): heights 0, :data:`common.cityio.GROUND`, no building, the origin moved south-west so that
+    the source's cells keep their coordinates."""
+    H, W = r.hag.shape
+    need = int(np.ceil(min_side_m / r.res - 1e-9))
+    ph, pw = max(0, need - H), max(0, need - W)
+    if ph == 0 and pw == 0:
+        return r
+    pad = ((ph // 2, ph - ph // 2), (pw // 2, pw - pw // 2))
+    return cityio.CityRaster(
+        hag=np.pad(np.nan_to_num(r.hag, nan=0.0), pad),
+        labels=np.pad(r.labels, pad, constant_values=cityio.GROUND),
+        building_id=np.pad(r.building_id, pad),
+        origin=(r.origin[0] - pad[1][0] * r.res, r.origin[1] - pad[0][0] * r.res),
+        res=r.res,
+        crs=r.crs,
+        sources=list(r.sources),
+        notes=[
+            *r.notes,
+            f"set in open ground from {W * r.res:.0f} x {H * r.res:.0f} m to {need * r.res:.0f} m a side",
+        ],
+    )
+
+
 def city_from_raster(
-    r: cityio.CityRaster, render_res: float | None = None, seed: int = 0, style: str = "real"
+    r: cityio.CityRaster,
+    render_res: float | None = None,
+    seed: int = 0,
+    style: str = "real",
+    min_side_m: float = 0.0,
 ) -> City:
     """A renderable :class:`~sim.city.City` from an imported city, with its own labels and buildings.
 
@@ -105,8 +140,10 @@ def city_from_raster(
     ``VEGETATION`` as trees, ``WATER`` as water, ``GROUND`` as paved ground (road-grey farther than
     :data:`OPEN_GROUND_M` from buildings), as :func:`city_from_height_map` does. The south-west corner
     is (0, 0) (the source's origin and CRS stay in ``r``). ``render_res`` (default ``r.res / 4``) must
-    divide ``r.res``; ``style`` names the city (flights and disturbances are seeded with it).
+    divide ``r.res``; ``style`` names the city (flights and disturbances are seeded with it). A city
+    narrower than ``min_side_m`` is first set in open ground (:func:`pad_to_side`).
     """
+    r = pad_to_side(r, min_side_m)
     k, render_res = _render_factor(r.res, render_res)
     h = np.maximum(np.nan_to_num(r.hag, nan=0.0), 0.0).astype(np.float32)
     bld = r.labels == cityio.BUILDING

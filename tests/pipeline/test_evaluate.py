@@ -106,6 +106,10 @@ def test_eval_cli_table_json_and_sensitivity(synth, tmp_path) -> None:
         <= by[("prior", "all")]["acc_5m"]
         <= by[("prior", "all")]["acc_10m"]
     )
+    # the prior keeps every cell it had right; a model keeps at most its own within-3 m cells of them
+    assert by[("prior", "all")]["kept_3m"] == 1.0
+    assert 0.0 <= by[("full", "all")]["kept_3m"] <= 1.0
+    assert by[("onnx", "all")]["kept_3m"] == pytest.approx(by[("full", "all")]["kept_3m"], abs=2e-3)
     assert doc["config"]["kp_source"] == ["slam"]
     sens = doc["config"]["sensitivity"]
     assert sens["disturber"] == "mapper-fallback"  # synthetic styles: the simulator cannot regenerate them

@@ -58,7 +58,8 @@ def test_every_kind_registers_with_its_options_and_is_imported_once(tmp_path, mo
         }
     for _ in range(2):
         city = C.generate("pc", seed=3)
-    assert city.style == "pc" and city.height_map().shape == (100, 100) and city.instance.max() == 3
+    # 100 x 100 cells of 2 m: set in open ground up to sim.realcity.MIN_SIDE_M (240 m) a side
+    assert city.style == "pc" and city.height_map().shape == (120, 120) and city.instance.max() == 3
     assert len(calls) == 1 and calls[0][1]["footprints"] == str(tmp_path / "fp.geojson")
     C.generate("gml", 0)
     assert len(calls) == 2  # another file: imported once more

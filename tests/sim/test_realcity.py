@@ -96,3 +96,28 @@ def test_alexandria_can_be_flown_and_rendered():
     assert F.is_free(c, fl)
     rgb, depth = R.render(c, fl.frame_poses[-1], width=64, height=64)
     assert np.isfinite(depth).mean() > 0.3 and rgb.std() > 10
+
+
+def test_a_small_city_is_set_in_open_ground_and_hosts_flights():
+    """A 100 m tile (50 x 50 cells of 2 m) would host no flight with its 60 m border margin: it is set
+    in flat ground to MIN_SIDE_M a side, centred, its cells keeping their coordinates and heights."""
+    from sim.realcity import MIN_SIDE_M, pad_to_side
+
+    r = labelled_raster()
+    small = cityio.CityRaster(
+        r.hag[:50, :50], r.labels[:50, :50], r.building_id[:50, :50], r.origin, r.res, r.crs
+    )
+    big = pad_to_side(small, MIN_SIDE_M)
+    n = int(MIN_SIDE_M / r.res)
+    assert big.hag.shape == (n, n) and pad_to_side(big, MIN_SIDE_M) is big
+    p = (n - 50) // 2
+    assert big.origin == (r.origin[0] - p * r.res, r.origin[1] - p * r.res)
+    np.testing.assert_array_equal(big.hag[p : p + 50, p : p + 50], np.nan_to_num(small.hag))
+    assert np.all(big.hag[:p] == 0) and np.all(big.labels[:p] == cityio.GROUND)
+    assert int((big.building_id == 7).sum()) == int((small.building_id == 7).sum()) == 400
+    city = C.city_from_raster(small, seed=1, style="tile", min_side_m=MIN_SIDE_M)
+    assert city.size_m == (MIN_SIDE_M, MIN_SIDE_M)
+    flights = [F.sequence(city, s) for s in range(3)]
+    assert all(F.is_free(city, f, v_margin=2.0) for f in flights)
+    with pytest.raises(F.FlightError):
+        F.sequence(C.city_from_raster(small, seed=1, style="tile"), 0)
