@@ -145,7 +145,7 @@ class ViewCore:
         self._map_logged_at = -np.inf
         self._frames = 0
         self._geo: Transformer | None = None
-        self._geo_crs = ""
+        self._geo_crs: str | None = None
         self._ratelog = RateLimitedLog(log, period_s=2.0)
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 

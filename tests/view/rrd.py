@@ -24,7 +24,7 @@ def read_rrd(path: str | Path) -> dict[str, list[dict[str, Any]]]:
         n = batch.num_rows
         for i in range(n):
             rows[chunk.entity_path].append({name: table[name][i] for name in table})
-    for entity, rs in rows.items():
+    for rs in rows.values():
         rs.sort(key=lambda r: (r.get("time") is not None, r.get("time") or 0))
     return dict(rows)
 
