@@ -21,7 +21,7 @@ from rosbags.typesys import Stores, get_typestore
 from services.logtools.frames import PoseTrack, StaticTransforms, pose_matrix
 
 IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
-"""Camera image types, the preferred one first when a bag has both for one camera."""
+"""Camera image types (a camera's compressed twin is preferred to its raw topic)."""
 INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 POSE_TYPES = (
     "geometry_msgs/msg/PoseStamped",
@@ -83,7 +83,8 @@ def _info_beside(image: str, found: list[tuple[str, str]]) -> tuple[str, str]:
 
 def select_topics(available: dict[str, str], image: str = "", info: str = "", pose: str = "") -> Topics:
     """The topics to replay from ``available`` (topic -> message type): the ones named, else found by
-    type (module constants). A camera's CameraInfo is looked for beside its image topic."""
+    type (module constants): the only camera (a raw topic with a ``<topic>/compressed`` twin counts as
+    that twin), its CameraInfo beside it, the only pose topic of the first pose type present."""
 
     def named(topic: str, kind: str, types: tuple[str, ...]) -> tuple[str, str]:
         if topic not in available:
@@ -94,7 +95,18 @@ def select_topics(available: dict[str, str], image: str = "", info: str = "", po
         return topic, available[topic]
 
     items = sorted(available.items())
-    img, img_t = named(image, "image", IMAGE_TYPES) if image else _pick("image", items, IMAGE_TYPES)
+    if image:
+        img, img_t = named(image, "image", IMAGE_TYPES)
+    else:  # a raw camera with its compressed twin (image_transport's <topic>/compressed) is one camera
+        cams = [
+            (t, m)
+            for t, m in items
+            if m in IMAGE_TYPES and available.get(t + "/compressed") != IMAGE_TYPES[0]
+        ]
+        if len(cams) > 1:
+            names = ", ".join(t for t, _ in cams)
+            raise BagError(f"several image topics ({names}): choose one with --image-topic")
+        img, img_t = cams[0] if cams else ("", "")
     if not img:
         raise BagError("the bag has no sensor_msgs/Image or CompressedImage topic")
     inf = named(info, "info", (INFO_TYPE,))[0] if info else _info_beside(img, items)[0]

@@ -388,7 +388,7 @@ class Acks:
     and the newest map; thread-safe (filled from Zenoh callbacks)."""
 
     def __init__(self) -> None:
-        self.cond = threading.Condition()
+        self.lock = threading.Lock()
         self.sent: dict[int, float] = {}
         """seq -> stamp of every frame sent."""
         self.named: dict[str, set[int]] = {"tile": set(), "keypoints": set()}
@@ -400,21 +400,9 @@ class Acks:
         self.no_map = False
 
     def note(self, stream: str, seq: int | None, stamp: float | None) -> None:
-        with self.cond:
+        with self.lock:
             if seq is not None and self.sent.get(seq) == stamp:
                 self.named[stream].add(seq)
-                self.cond.notify_all()
-
-    def wait(self, stream: str, seq: int, timeout: float) -> bool:
-        """Until ``stream`` names frame ``seq`` (True) or ``timeout`` seconds pass (False)."""
-        deadline = time.monotonic() + timeout
-        with self.cond:
-            while seq not in self.named[stream]:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                self.cond.wait(min(left, 0.1))
-            return True
 
 
 class Replayer:
@@ -459,7 +447,7 @@ class Replayer:
         t = self._decoded(sample, HeightMapTile)
         if t is None:
             return
-        with self.acks.cond:
+        with self.acks.lock:
             self.acks.tiles += 1
             self.acks.map_version = max(self.acks.map_version, t.version)
         self.acks.note("tile", t.frame_seq, t.frame_stamp)
@@ -468,7 +456,7 @@ class Replayer:
         k = self._decoded(sample, Keypoints)
         if k is None:
             return
-        with self.acks.cond:
+        with self.acks.lock:
             self.acks.keypoints += 1
         self.acks.note("keypoints", k.frame_seq, k.stamp)
 
@@ -489,7 +477,7 @@ class Replayer:
         p = self._decoded(sample, PathMsg)
         if p is None:
             return
-        with self.acks.cond:
+        with self.acks.lock:
             self.acks.paths += 1
             self.acks.last_path = p
         if self.goal is not None and p.goal_id == self.goal.goal_id and self.pending.confirm("goal"):
@@ -523,6 +511,16 @@ class Replayer:
     def _alive(self, service: str) -> bool:
         replies = self.session.liveliness().get(f"vgf/alive/{service}/**", timeout=1.0)
         return any(r.ok is not None for r in replies)
+
+    def _acked(self, stream: str, seq: int) -> bool:
+        """Frame ``seq`` named by ``stream`` (by SLAM's keypoints instead while the mapper, chosen by
+        ``--ack auto``, says it has no map for the drone)."""
+        with self.acks.lock:
+            named = self.acks.named
+            if seq in named[stream]:
+                return True
+            fallback = stream == "tile" and self.cfg.ack == "auto" and self.acks.no_map
+            return fallback and seq in named["keypoints"]
 
     def ack_stream(self) -> str:
         """The stream that acknowledges frames (``--ack``)."""
@@ -571,21 +569,18 @@ class Replayer:
                     continue
                 seq += 1
                 frame, pose = made
-                with self.acks.cond:
+                with self.acks.lock:
                     self.acks.sent[seq] = frame.stamp
                 self.pub_frame.put(encode(frame))
                 self.pub_pose.put(encode(pose))
                 n_sent += 1
                 self.tick()
                 if cfg.as_fast_as_possible:
-                    stream = (
-                        "keypoints" if ack == "tile" and self.acks.no_map and self.cfg.ack == "auto" else ack
-                    )
-                    got = self._wait(lambda s=stream, q=seq: q in self.acks.named[s], cfg.ack_timeout_s)  # type: ignore[misc]
+                    got = self._wait(lambda q=seq: self._acked(ack, q), cfg.ack_timeout_s)  # type: ignore[misc]
                     n_acked += int(got)
                     if not got:
                         log.warning(
-                            "frame %d not acknowledged (%s) within %.1f s", seq, stream, cfg.ack_timeout_s
+                            "frame %d not acknowledged (%s) within %.1f s", seq, ack, cfg.ack_timeout_s
                         )
                 bar.set_postfix(sent=n_sent, map_v=self.acks.map_version, refresh=False)
         finally:
@@ -600,7 +595,7 @@ class Replayer:
             ),
             cfg.linger_s,
         )
-        with self.acks.cond:
+        with self.acks.lock:
             a = self.acks
             named_tile, named_kp = len(a.named["tile"]), len(a.named["keypoints"])
             result.update(

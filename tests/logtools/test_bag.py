@@ -15,6 +15,7 @@ import pytest
 from common.geotiff import write_geotiff
 from proto import decode, decode_image, encode
 from proto.messages import Frame
+from services.logtools import main_replay
 from services.logtools.bag import Bag, BagError, select_topics
 from services.logtools.replay import CameraConfig, FrameMaker, ReplayConfig, WorldConfig, load_prior
 from sim import render
@@ -147,6 +148,10 @@ def test_topics_found_by_type_or_named(tmp_path, city_episode, flight):
     )
     with pytest.raises(BagError, match="no sensor_msgs/Image"):
         select_topics({"/odom": "nav_msgs/msg/Odometry"})
+    with pytest.raises(BagError, match=r"several image topics \(/a/image_raw/compressed, /c/image\)"):
+        select_topics({**avail, "/c/image": "sensor_msgs/msg/Image"})  # two cameras, not twins
+    with pytest.raises(BagError, match="several pose topics"):
+        select_topics({**avail, "/pose2": "geometry_msgs/msg/PoseStamped"})
 
 
 def test_intrinsics_option_without_camera_info(tmp_path, city_episode, flight):
@@ -181,3 +186,17 @@ def test_load_prior_npz_and_geotiff(tmp_path, city_episode):
     assert load_prior(tmp_path / "p.npz", "d1", prior_id=5).prior_id == 5
     with pytest.raises(FileNotFoundError):
         load_prior(tmp_path / "none.tif", "d1")
+
+
+def test_vgf_replay_refuses_a_bag_it_cannot_use(tmp_path, city_episode, flight, capsys):
+    assert main_replay([str(tmp_path / "none.mcap")]) == 2
+    assert "no bag at" in capsys.readouterr().err
+    city, _ = city_episode
+    bag = write_bag(
+        tmp_path / "two", city, dataclasses.replace(flight, duration_s=0.2), extra_image_topic=True
+    )
+    assert main_replay([str(bag), "--connect", "tcp/127.0.0.1:1"]) == 2
+    assert "several image topics" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # a bad option: argparse's status 2
+        main_replay([str(bag), "--rate", "0"])
+    assert e.value.code == 2 and "rate must be > 0" in capsys.readouterr().err

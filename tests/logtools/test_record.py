@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -175,8 +176,6 @@ def test_recorder_writes_foxglove_readable_ros2_messages(tmp_path):
         quat_to_matrix(o.x, o.y, o.z, o.w)[:, 0], [0.0, 1.0, 0.0], atol=1e-9
     )  # facing north
     # the camera: the JPEG as sent, the rgb8 frame as a lossless PNG; its pose the optical frame's
-    import cv2  # deferred: only this test decodes the recorded images
-
     jpg, png = (m[1] for m in msgs[p + "camera/image/compressed"])
     assert jpg.format == "jpeg" and png.format == "png"
     dec = cv2.imdecode(np.frombuffer(bytes(png.data), np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1]
