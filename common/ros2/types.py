@@ -107,8 +107,9 @@ def type_hash(typename: str) -> str:
 @cache
 def msg_definition(typename: str) -> str:
     """The concatenated ``.msg`` definition (the type, then ``MSG: pkg/Type`` blocks of every type it
-    uses), as MCAP's ``ros2msg`` schema encoding and rosbag2 store it."""
-    text, _ = TYPESTORE.generate_msgdef(typename)
+    uses) with ROS 2 names (``builtin_interfaces/Time stamp`` in a Header), as MCAP's ``ros2msg``
+    schema encoding and rosbag2 store it."""
+    text, _ = TYPESTORE.generate_msgdef(typename, ros_version=2)
     return str(text)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from mcap_ros2._dynamic import generate_dynamic
 
 from common.ros2 import types as T
 from tests.ros2 import schemas
@@ -87,7 +88,7 @@ def test_garbage_is_refused_with_value_error():
         T.from_cdr(np.zeros(3, np.uint8).tobytes(), "nav_msgs/msg/Path")
 
 
-def test_msg_definition_names_every_dependency():
+def test_msg_definition_names_every_dependency_and_decodes_with_mcap_ros2():
     text = T.msg_definition("grid_map_msgs/msg/GridMap")
     for dep in (
         "MSG: grid_map_msgs/GridMapInfo",
@@ -95,3 +96,11 @@ def test_msg_definition_names_every_dependency():
         "MSG: geometry_msgs/Pose",
     ):
         assert dep in text
+    assert "builtin_interfaces/Time stamp" in text  # ROS 2 names, not ROS 1's "time stamp"
+    Header, Time = T.ros_class("std_msgs/msg/Header"), T.ros_class("builtin_interfaces/msg/Time")
+    path = T.ros_class("nav_msgs/msg/Path")(
+        header=Header(stamp=Time(sec=3, nanosec=4), frame_id="map"), poses=[]
+    )
+    decoder = generate_dynamic("nav_msgs/Path", T.msg_definition("nav_msgs/msg/Path"))["nav_msgs/Path"]
+    decoded = decoder(T.to_cdr(path, "nav_msgs/msg/Path"))
+    assert (decoded.header.stamp.sec, decoded.header.stamp.nanosec, decoded.header.frame_id) == (3, 4, "map")
