@@ -58,6 +58,9 @@ class CameraConfig:
     """With pose-frame base: the camera looks forward, pitched down by this many degrees."""
     offset: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """With pose-frame base: the camera's position in the body frame (x forward, y left, z up), metres."""
+    max_side: int = 1024
+    """Images with a longer side than this many pixels are shrunk to it (intrinsics scaled) before they
+    become Frames, which keeps a Frame far below the 8 MiB message limit; 0 = as they come."""
     max_pose_dt_s: float = 0.2
     """An image is paired with the pose nearest its stamp when they are at most this far apart (seconds);
     else it waits for a newer pose (up to the pose buffer) or is refused (``frames_without_pose``)."""
@@ -69,6 +72,8 @@ class CameraConfig:
             raise ValueError(f"camera.pitch_deg must be in [-90, 90], got {self.pitch_deg!r}")
         if len(self.offset) != 3 or not all(math.isfinite(float(v)) for v in self.offset):
             raise ValueError(f"camera.offset must be 3 finite numbers, got {self.offset!r}")
+        if not isinstance(self.max_side, int) or self.max_side < 0 or 0 < self.max_side < 16:
+            raise ValueError(f"camera.max_side must be 0 or an int >= 16, got {self.max_side!r}")
         if not (math.isfinite(self.max_pose_dt_s) and self.max_pose_dt_s > 0):
             raise ValueError(f"camera.max_pose_dt_s must be > 0, got {self.max_pose_dt_s!r}")
 

@@ -8,7 +8,8 @@ In (ROS -> project, each returns ``[(vgf key, Message)]``):
 * a pose (``PoseStamped`` / ``Odometry`` in the map frame): kept in a buffer of the last
   :data:`POSE_BUFFER` poses for pairing with images, and published as the drone's ``Pose`` (body x, y,
   z, yaw; with a camera pose, the camera's position and the heading of its forward axis).
-* an image (``Image`` / ``CompressedImage``): paired with the buffered pose nearest its stamp (at most
+* an image (``Image`` / ``CompressedImage``), shrunk to ``camera.max_side`` (:func:`downscale_frame`):
+  paired with the buffered pose nearest its stamp (at most
   ``camera.max_pose_dt_s`` apart) and the newest CameraInfo, and published as a ``Frame``. An image
   newer than every pose waits (up to :data:`PENDING_IMAGES` of them) for the pose after it.
 * a goal (``PoseStamped`` in the map frame): a ``Goal`` with a new ``goal_id``; re-sent by the node
@@ -34,10 +35,25 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 
 from common.ros2 import msgs as rm
-from proto import Goal, HeightMap, HeightMapTile, Keypoints, Message, Path, Pose, keys
+from proto import (
+    Frame,
+    Goal,
+    HeightMap,
+    HeightMapTile,
+    Image,
+    Intrinsics,
+    Keypoints,
+    Message,
+    Path,
+    Pose,
+    decode_image,
+    encode_image,
+    keys,
+)
 from services.ros2.config import Ros2Config
 
 POSE_BUFFER = 256
@@ -58,6 +74,32 @@ T_ODOMETRY = "nav_msgs/msg/Odometry"
 RosOut = tuple[str, str, Any]
 """(fully qualified ROS topic, ROS type name, rosbags message)."""
 ProjectOut = list[tuple[str, Message]]
+
+
+def downscale_frame(frame: Frame, max_side: int) -> Frame:
+    """``frame`` with its image shrunk (area interpolation) so that its longer side is ``max_side``
+    pixels, intrinsics scaled to match (pixel centres: ``c' = (c + 0.5) s - 0.5``); unchanged when it
+    is not larger. A shrunk JPEG stays JPEG (quality 90), anything else becomes rgb8."""
+    img = frame.image
+    side = max(img.width, img.height)
+    if max_side <= 0 or side <= max_side:
+        return frame
+    w, h = max(1, round(img.width * max_side / side)), max(1, round(img.height * max_side / side))
+    sx, sy = w / img.width, h / img.height
+    rgb = cv2.resize(decode_image(img), (w, h), interpolation=cv2.INTER_AREA)
+    small: Image = encode_image(rgb, "jpeg" if img.encoding == "jpeg" else "rgb8")
+    k = frame.intrinsics
+    intr = Intrinsics(fx=k.fx * sx, fy=k.fy * sy, cx=(k.cx + 0.5) * sx - 0.5, cy=(k.cy + 0.5) * sy - 0.5)
+    return Frame(
+        drone_id=frame.drone_id,
+        seq=frame.seq,
+        image=small,
+        intrinsics=intr,
+        world_T_camera=frame.world_T_camera,
+        stamp=frame.stamp,
+        drone_pose=frame.drone_pose,
+        session=frame.session,
+    )
 
 
 class Refused(Exception):
@@ -200,7 +242,7 @@ class BridgeCore:
             session=self.session,
         )
         self.frame_seq += 1
-        return [(keys.frame_key(self.drone), frame)]
+        return [(keys.frame_key(self.drone), downscale_frame(frame, self.cfg.camera.max_side))]
 
     def on_goal(self, msg: Any) -> ProjectOut:
         """A ``Goal`` with a new id at the flight altitude (z of the message when above 0)."""
@@ -290,4 +332,4 @@ class BridgeCore:
         return [(self.cfg.resolve(self.cfg.topics.keypoints), T_POINTS, pc)]
 
 
-__all__ = ["PENDING_IMAGES", "POSE_BUFFER", "BridgeCore", "Refused", "RosOut"]
+__all__ = ["PENDING_IMAGES", "POSE_BUFFER", "BridgeCore", "Refused", "RosOut", "downscale_frame"]

@@ -10,9 +10,20 @@ import numpy as np
 import pytest
 
 from common.ros2 import types as T
-from proto import Frame, Goal, HeightMapTile, Keypoints, Path, Pose, keys
+from proto import (
+    Frame,
+    Goal,
+    HeightMapTile,
+    Intrinsics,
+    Keypoints,
+    Path,
+    Pose,
+    decode_image,
+    encode_image,
+    keys,
+)
 from services.ros2.config import CameraConfig, Ros2Config
-from services.ros2.core import PENDING_IMAGES, BridgeCore, Refused
+from services.ros2.core import PENDING_IMAGES, BridgeCore, Refused, downscale_frame
 from services.runtime.config import RuntimeConfig
 from sim import render
 from tests.ros2 import schemas as S
@@ -182,3 +193,24 @@ def test_config_refuses_bad_names_and_resolves_relative_topics():
         Ros2Config(runtime=RuntimeConfig(service="ros2", instance="t", drone_id="d1"), domain_id=500)
     with pytest.raises(ValueError):
         Ros2Config(runtime=RuntimeConfig(service="ros2", instance="t"))
+
+
+def test_large_images_are_shrunk_with_their_intrinsics():
+    rgb = np.zeros((1000, 2000, 3), np.uint8)
+    rgb[:, :1000] = (255, 0, 0)  # left half red
+    big = Frame(
+        drone_id="d1", seq=1, image=encode_image(rgb, "rgb8"),
+        intrinsics=Intrinsics(fx=1000.0, fy=1000.0, cx=999.5, cy=499.5), world_T_camera=np.eye(4),
+    )  # fmt: skip
+    small = downscale_frame(big, 500)
+    assert (small.image.width, small.image.height, small.image.encoding) == (500, 250, "rgb8")
+    k = small.intrinsics
+    assert (k.fx, k.fy, k.cx, k.cy) == (250.0, 250.0, 249.5, 124.5)  # the principal point stays central
+    # a ray through original pixel u hits the small image at (u + 0.5) / 4 - 0.5
+    X = np.array([0.3, -0.1, 1.0])
+    u_big = big.intrinsics.fx * X[0] / X[2] + big.intrinsics.cx
+    u_small = k.fx * X[0] / X[2] + k.cx
+    assert u_small == pytest.approx((u_big + 0.5) / 4 - 0.5)
+    px = decode_image(small.image)
+    assert px[:, :249].tolist() == [[[255, 0, 0]] * 249] * 250 and px[:, 251:].max() == 0
+    assert downscale_frame(small, 500) is small and downscale_frame(big, 0) is big
