@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -10,12 +11,18 @@ import pyarrow as pa
 from rerun.chunk import RrdReader
 
 
-def read_rrd(path: str | Path) -> dict[str, list[dict[str, Any]]]:
+def read_rrd(path: str | Path, complete: bool = True) -> dict[str, list[dict[str, Any]]]:
     """``{entity path: [row, ...]}`` of the file's recording, each row a dict of its columns (component
     columns as Python values, e.g. ``row["Points3D:positions"]`` a list of [x, y, z]; timelines as
-    ints, ``time`` in nanoseconds); rows of one entity ordered by ``time`` (static rows first)."""
+    ints, ``time`` in nanoseconds); rows of one entity ordered by ``time`` (static rows first).
+
+    ``complete``: the file must be finished (rerun's "no footer" warning fails); False reads a file
+    still being written, up to its last complete message."""
     rows: dict[str, list[dict[str, Any]]] = defaultdict(list)
-    for chunk in RrdReader(str(path)).stream():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error" if complete else "ignore")
+        reader = RrdReader(str(path))
+    for chunk in reader.stream():
         batch = chunk.to_record_batch()
         table = {  # timestamps (ns) as ints: datetime has no nanoseconds
             name: (col.cast(pa.int64()) if pa.types.is_timestamp(col.type) else col).to_pylist()
