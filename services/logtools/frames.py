@@ -12,7 +12,11 @@ to world coordinates. ROS (REP 103 / REP 105):
 Logs of PX4-style systems use a NED world (x north, y east, z down) and an FRD body (x forward, y right,
 z down); :func:`ned_to_enu` turns such a pose into an ENU / FLU one.
 
-All transforms are float64 (4, 4) rigid matrices; ``a_T_b`` maps b coordinates to a coordinates.
+All transforms are float64 (4, 4) rigid matrices; ``a_T_b`` maps b coordinates to a coordinates. A
+forward camera pitched down on an FLU body is :func:`common.ros2.msgs.mount_transform` (re-exported
+here with :data:`~common.ros2.msgs.LINK_T_OPTICAL`): flying level with yaw ``psi``,
+``world_T_body @ mount_transform(p)`` is ``sim.render.camera_pose``'s camera of heading ``psi`` and pitch
+``p``.
 """
 
 from __future__ import annotations
@@ -21,17 +25,14 @@ import math
 
 import numpy as np
 
+from common.ros2.msgs import LINK_T_OPTICAL, mount_transform
+
 ENU_T_NED = np.array(
     [[0.0, 1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
 )
 """World NED -> ENU: x_enu = y_ned (east), y_enu = x_ned (north), z_enu = -z_ned."""
 FRD_T_FLU = np.diag([1.0, -1.0, -1.0, 1.0])
 """Body FLU -> FRD coordinates (a half turn about x; its own inverse)."""
-FLU_T_OPTICAL = np.array(
-    [[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
-)
-"""A camera looking along the body's x axis: its optical frame (x right, y down, z forward) in the
-FLU body frame (REP 103's ``camera_link`` -> ``camera_optical_frame``)."""
 
 
 def quat_to_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
@@ -97,17 +98,6 @@ def invert(T: np.ndarray) -> np.ndarray:
 def ned_to_enu(world_T_body_frd: np.ndarray) -> np.ndarray:
     """A body pose in a NED world with an FRD body as the pose of its FLU body in the ENU world."""
     return ENU_T_NED @ np.asarray(world_T_body_frd, dtype=np.float64) @ FRD_T_FLU
-
-
-def pitched_mount(pitch: float, xyz=(0.0, 0.0, 0.0)) -> np.ndarray:  # type: ignore[no-untyped-def]
-    """``body_T_camera`` of a camera on an FLU body at ``xyz`` (metres), looking along the body's x axis
-    tilted ``pitch`` radians below it (positive = down), its image x to the body's right.
-
-    Flying level with yaw ``psi``, ``world_T_body @ pitched_mount(p)`` is ``sim.render.camera_pose``'s
-    camera of heading ``psi`` and pitch ``p``."""
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    pitch_down = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])  # about the body's y (left)
-    return rigid(pitch_down @ FLU_T_OPTICAL[:3, :3], xyz)
 
 
 def heading(R: np.ndarray, axis: int = 0) -> float:
@@ -208,3 +198,21 @@ class StaticTransforms:
 
     def __len__(self) -> int:
         return len(self.parent)
+
+
+__all__ = [
+    "ENU_T_NED",
+    "FRD_T_FLU",
+    "LINK_T_OPTICAL",
+    "PoseTrack",
+    "StaticTransforms",
+    "heading",
+    "invert",
+    "matrix_to_quat",
+    "mount_transform",
+    "ned_to_enu",
+    "pose_matrix",
+    "quat_to_matrix",
+    "rigid",
+    "slerp",
+]

@@ -60,7 +60,7 @@ from proto import (
 from proto import Path as PathMsg
 from proto.keys import validate_drone_id
 from services.logtools.bag import Bag, BagError, BagImage, CameraModel
-from services.logtools.frames import ENU_T_NED, heading, ned_to_enu, pitched_mount
+from services.logtools.frames import ENU_T_NED, heading, mount_transform, ned_to_enu
 from services.runtime.config import DEFAULT_ROUTER, RuntimeConfig, open_session
 from services.runtime.delivery import Unconfirmed, declare_publisher
 
@@ -288,7 +288,7 @@ class FrameMaker:
         if how == "pose":
             T = np.eye(4)
         elif how == "pitch":
-            T = pitched_mount(math.radians(c.pitch_deg), c.xyz)
+            T = mount_transform(math.radians(c.pitch_deg), (c.xyz[0], c.xyz[1], c.xyz[2]))
         assert T is not None
         log.info(
             "camera %r on body %r: mount %s, body_T_camera %s", image_frame, body, how, T.round(3).tolist()

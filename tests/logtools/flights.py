@@ -17,7 +17,14 @@ import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from services.logtools.frames import ENU_T_NED, FLU_T_OPTICAL, FRD_T_FLU, matrix_to_quat, pitched_mount, rigid
+from services.logtools.frames import (
+    ENU_T_NED,
+    FRD_T_FLU,
+    LINK_T_OPTICAL,
+    matrix_to_quat,
+    mount_transform,
+    rigid,
+)
 from sim import render
 
 TS = get_typestore(Stores.ROS2_HUMBLE)
@@ -59,7 +66,7 @@ class Flight:
         )
 
     def mount(self) -> np.ndarray:
-        return pitched_mount(self.pitch, self.camera_xyz)
+        return mount_transform(self.pitch, self.camera_xyz)
 
     def camera(self, t: float) -> np.ndarray:
         """The true world_T_camera (optical) in the project's world (ground at 0)."""
@@ -150,7 +157,7 @@ def write_bag(
             link = rigid(np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]]), flight.camera_xyz)
             tfs = [
                 _transform("base_link", "camera_link", link, T0),
-                _transform("camera_link", "camera_optical_frame", FLU_T_OPTICAL, T0),
+                _transform("camera_link", "camera_optical_frame", LINK_T_OPTICAL, T0),
             ]
             msgs.append(
                 (T0 - 0.5, c_tf, P["tf2_msgs/msg/TFMessage"](transforms=tfs), "tf2_msgs/msg/TFMessage")

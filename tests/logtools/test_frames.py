@@ -14,8 +14,8 @@ from services.logtools.frames import (
     heading,
     invert,
     matrix_to_quat,
+    mount_transform,
     ned_to_enu,
-    pitched_mount,
     quat_to_matrix,
     rigid,
 )
@@ -45,15 +45,15 @@ def test_quaternion_round_trip_and_known_rotation():
 
 @pytest.mark.parametrize("yaw", [0.0, 0.7, -2.5])
 @pytest.mark.parametrize("pitch_deg", [0.0, 30.0, 90.0])
-def test_pitched_mount_on_a_level_body_is_the_simulators_camera(yaw, pitch_deg):
+def test_mount_transform_on_a_level_body_is_the_simulators_camera(yaw, pitch_deg):
     pitch = math.radians(pitch_deg)
     body = rigid(rot_z(yaw), (3.0, -4.0, 20.0))
     np.testing.assert_allclose(
-        body @ pitched_mount(pitch), camera_pose(3.0, -4.0, 20.0, yaw, pitch), atol=1e-12
+        body @ mount_transform(pitch), camera_pose(3.0, -4.0, 20.0, yaw, pitch), atol=1e-12
     )
     assert heading(body[:3, :3]) == pytest.approx(yaw)
     if pitch_deg < 90:  # the optical axis points where the body heads
-        assert heading((body @ pitched_mount(pitch))[:3, :3], axis=2) == pytest.approx(yaw)
+        assert heading((body @ mount_transform(pitch))[:3, :3], axis=2) == pytest.approx(yaw)
 
 
 def test_ned_pose_is_the_same_flight_in_enu():

@@ -15,7 +15,7 @@ from common.ros2.msgs import heightmap_layers_from_gridmap
 from proto import HeightMap, HeightMapTile, Keypoints, Pose, encode_image
 from proto import Path as PathMsg
 from proto.messages import Frame, Intrinsics
-from services.logtools.frames import pitched_mount, quat_to_matrix, rigid
+from services.logtools.frames import mount_transform, quat_to_matrix, rigid
 from services.logtools.record import MapKeeper, McapLog, RecordConfig, Recorder
 
 
@@ -118,7 +118,7 @@ def test_recorder_writes_foxglove_readable_ros2_messages(tmp_path):
         rec.handle(
             Pose(drone_id="d1", seq=4, x=101.0, y=-19.0, z=20.0, yaw=math.pi / 2, stamp=1999.5), 2000.8
         )
-        T = rigid(np.eye(3), (101.0, -19.0, 20.0)) @ pitched_mount(math.radians(30))
+        T = rigid(np.eye(3), (101.0, -19.0, 20.0)) @ mount_transform(math.radians(30))
         rgb = np.zeros((24, 32, 3), np.uint8)
         rgb[:, :, 0] = 200
         for enc in ("jpeg", "rgb8"):

@@ -27,7 +27,7 @@ from common.ros2.msgs import heightmap_layers_from_gridmap, occupancy_values
 from proto import decode_image
 from services.launcher import Launcher, LauncherConfig
 from services.logtools.bag import Bag
-from services.logtools.frames import pitched_mount
+from services.logtools.frames import mount_transform
 from services.logtools.replay import FrameMaker, ReplayConfig
 from services.slam.config import SlamNodeConfig
 from services.slam.core import SlamCore
@@ -194,7 +194,7 @@ def test_replay_mcap_bag_as_fast_as_possible_and_record(stack, tmp_path, city_ep
     # not those of the camera mount the replay assumes without /tf_static (30 degrees, not 35)
     got = [np.frombuffer(bytes(m.data), "<f4").reshape(-1, 3) for m in msgs[p + "slam/keypoints"]]
     true_pts = slam_points(bag, lambda t: flight.camera(t))
-    wrong = pitched_mount(math.radians(30.0), flight.camera_xyz)
+    wrong = mount_transform(math.radians(30.0), flight.camera_xyz)
     wrong_pts = slam_points(bag, lambda t: flight.body(t) @ wrong)
     d_true, d_wrong = cloud_distance(got, true_pts), cloud_distance(got, wrong_pts)
     n = sum(len(g) for g in got)
@@ -264,3 +264,36 @@ def test_replay_sqlite3_bag_at_twice_the_rate_and_record_frames(stack, tmp_path,
     assert (first.position.x, first.position.y, first.position.z) == pytest.approx(
         tuple(want[:3, 3]), abs=1e-6
     )
+
+
+def test_record_started_late_asks_the_mapper_for_the_whole_map(stack, tmp_path, city_episode, flight):
+    city, ep = city_episode
+    bag = write_bag(tmp_path / "flight", city, dataclasses.replace(flight, duration_s=0.5))
+    prior = tmp_path / "prior.npz"
+    np.savez(prior, heights=ep.prior, origin=np.array(ep.origin), res=ep.res)
+    res = run_replay(stack, str(bag), "--prior", str(prior), "--as-fast-as-possible")
+    assert res["frames"] == 5 and res["prior_confirmed"] is True and res["frames_mapped"] == 5
+    # nothing flows now: the map the recorder writes can only come from its map/height query
+    out = tmp_path / "late.mcap"
+    rec = subprocess.Popen(
+        vgf("record", str(out), "d1", "--connect", stack.cfg.endpoint, "--json"),
+        cwd=ROOT,
+        env=child_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert rec.stdout is not None and rec.stdout.readline().startswith("recording d1 to ")
+        time.sleep(3.0)
+    finally:
+        rec.terminate()  # SIGTERM: the file is finished too
+        stdout, stderr = rec.communicate(timeout=20)
+    assert rec.returncode == 0, stderr[-3000:]
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    msgs = read_mcap(out)
+    grids = msgs["/vgf/d1/map/grid_map"]
+    assert len(grids) == 1 and summary["map_version"] >= res["map_version"] >= 1
+    layers = heightmap_layers_from_gridmap(grids[0])
+    np.testing.assert_allclose(layers.layers["elevation"], ep.prior, atol=1e-4)
+    assert (layers.x0, layers.y0, layers.res) == (ep.origin[0], ep.origin[1], ep.res)
