@@ -182,6 +182,8 @@ class Ros2Node:
         self.core = C.BridgeCore(cfg)
         self.drone = self.core.drone
         self._lock = threading.Lock()
+        self._flush_lock = threading.Lock()
+        """Held from taking a map to putting it, so that an older map is never put after a newer one."""
         self._last_map_put = -math.inf
         self._warned_distortion = False
         self._reported: dict[str, int] = {}
@@ -251,11 +253,12 @@ class Ros2Node:
 
     def flush_maps(self) -> None:
         """Publish the GridMap and OccupancyGrid if the map changed since the last time."""
-        with self._lock:
-            outs = self.core.map_outputs()
-        if outs:
-            self._last_map_put = time.monotonic()
-            self._put_ros(outs)
+        with self._flush_lock:
+            with self._lock:
+                outs = self.core.map_outputs()
+            if outs:
+                self._last_map_put = time.monotonic()
+                self._put_ros(outs)
 
     def query_map(self) -> None:
         """While there is no map, ask the mapper for the whole current one."""
