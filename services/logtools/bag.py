@@ -7,6 +7,7 @@ the bag carries, falling back to the ROS 2 Humble type store for bags without th
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -29,6 +30,8 @@ POSE_TYPES = (
     "geometry_msgs/msg/PoseWithCovarianceStamped",
 )
 """Pose types, the preferred one first."""
+log = logging.getLogger("vgf.replay")
+
 TF_STATIC = "/tf_static"
 TF_TYPE = "tf2_msgs/msg/TFMessage"
 
@@ -293,6 +296,9 @@ class Bag:
         self.poses: PoseLog | None = None
         self.camera: CameraModel | None = None
         self.static = StaticTransforms()
+        self.bad_images = 0
+        """Images :meth:`images` skipped: an unknown encoding, data too short, a compressed one that does
+        not decode."""
 
     def __enter__(self) -> Bag:
         return self
@@ -349,7 +355,8 @@ class Bag:
             self.poses = PoseLog(PoseTrack(times, np.array(poses).reshape(-1, 4, 4)), frame_id, child)
 
     def images(self, start_s: float = 0.0, end_s: float = math.inf) -> Iterator[BagImage]:
-        """The camera images in log order, ``start_s`` .. ``end_s`` seconds after the bag's start."""
+        """The camera images in log order, ``start_s`` .. ``end_s`` seconds after the bag's start (one that
+        cannot be read is logged and counted in ``bad_images``)."""
         t0 = int(self.reader.start_time)
         kw: dict[str, int] = {}
         if start_s > 0:
@@ -359,8 +366,14 @@ class Bag:
         for conn, log_ns, raw in self.reader.messages(connections=self._conns(self.topics.image), **kw):
             msg: Any = self.reader.deserialize(raw, conn.msgtype)
             t = stamp_s(msg.header, log_ns)
-            if conn.msgtype == "sensor_msgs/msg/CompressedImage":
-                yield compressed(msg, t, log_ns)
-            else:
+            try:
+                if conn.msgtype == "sensor_msgs/msg/CompressedImage":
+                    yield compressed(msg, t, log_ns)
+                    continue
                 rgb = raw_rgb(msg)
-                yield BagImage(t, log_ns, str(msg.header.frame_id), rgb.shape[1], rgb.shape[0], rgb=rgb)
+            except BagError as e:
+                self.bad_images += 1
+                if self.bad_images <= 5:
+                    log.warning("image at %.3f s skipped: %s", t, e)
+                continue
+            yield BagImage(t, log_ns, str(msg.header.frame_id), rgb.shape[1], rgb.shape[0], rgb=rgb)

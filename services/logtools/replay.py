@@ -543,7 +543,7 @@ class Replayer:
             log.warning("the mapper has not confirmed the prior within %.0f s: replaying anyway", cfg.wait_s)
         ack = self.ack_stream() if cfg.as_fast_as_possible else "none"
         result["ack"] = ack
-        n_sent = n_acked = no_pose = 0
+        n_sent = n_acked = no_pose = bad = 0
         seq = 0
         first_log: float | None = None
         wall0 = time.monotonic()
@@ -563,7 +563,13 @@ class Replayer:
                         self.tick()
                         time.sleep(min(left, 0.02))
                 stamp = time.time() if cfg.stamps == "now" else img.t
-                made = maker.make(img, seq + 1, stamp, self.session_id)
+                try:
+                    made = maker.make(img, seq + 1, stamp, self.session_id)
+                except (BagError, ValueError, cv2.error) as e:  # ProtoError is a ValueError
+                    bad += 1
+                    if bad <= 5:
+                        log.warning("image at %.3f s skipped: %s", img.t, e)
+                    continue
                 if made is None:
                     no_pose += 1
                     continue
@@ -602,6 +608,7 @@ class Replayer:
                 frames=n_sent,
                 acked=n_acked if cfg.as_fast_as_possible else None,
                 skipped_no_pose=no_pose,
+                skipped_bad_image=bad + bag.bad_images,
                 frames_mapped=named_tile,
                 frames_with_keypoints=named_kp,
                 tiles=a.tiles,
@@ -629,7 +636,7 @@ class Replayer:
 
 def main_replay(argv: list[str] | None = None) -> int:
     """``vgf replay LOG [options]``; prints a summary (or ``--json``) and returns 0, 1 when no frame went
-    out, 2 on a bad bag or option."""
+    out (no service subscribed within ``--wait-s``, or no image had a pose), 2 on a bad bag or option."""
     cfg = parse_config(ReplayConfig, argv, prog="vgf replay", description=(__doc__ or "").split("\n")[0])
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     rc = RuntimeConfig(
@@ -654,7 +661,10 @@ def main_replay(argv: list[str] | None = None) -> int:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: stop.set())
             result = replayer.run(bag)
-    except (BagError, OSError, ValueError, TimeoutError) as e:
+    except TimeoutError as e:  # no service to send to
+        print(f"vgf replay: {e}", file=sys.stderr)
+        return 1
+    except (BagError, OSError, ValueError) as e:
         print(f"vgf replay: {e}", file=sys.stderr)
         return 2
     finally:

@@ -127,13 +127,15 @@ def write_bag(
     tf: bool = True,
     world: str = "enu",
     extra_image_topic: bool = False,
+    corrupt: tuple[int, ...] = (),
 ) -> Path:
     """Write the flight as a bag at ``path`` (a new folder); returns it.
 
     ``image``: "compressed" (JPEG CompressedImage) or "raw" (bgr8 Image); ``pose``: "pose" (PoseStamped
     of base_link, no child frame), "odom" (Odometry map -> base_link) or "camera" (PoseStamped of the
     optical frame: no /tf_static needed); ``tf``: base_link -> camera_link -> camera_optical_frame in
-    /tf_static; ``world``: "ned" writes the poses as a NED world with an FRD body."""
+    /tf_static; ``world``: "ned" writes the poses as a NED world with an FRD body; the images of index
+    ``corrupt`` are garbage (a truncated JPEG / a raw image of too few bytes)."""
     P = TS.types
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     w, h = flight.size
@@ -186,7 +188,7 @@ def write_bag(
             msgs.append((T0 + t, c_pose, msg, pose_type))
         intr = np.array([fx, fy, cx, cy], np.float32)
         frame_id = "camera_optical_frame"
-        for t in flight.image_times():
+        for k, t in enumerate(flight.image_times()):
             rgb, _ = render.render(city, flight.camera(t), intr, w, h)
             hdr = _header(T0 + t, frame_id)
             if image == "compressed":
@@ -194,9 +196,11 @@ def write_bag(
                     ".jpg", np.ascontiguousarray(rgb[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, 95]
                 )
                 assert ok
-                msg = P["sensor_msgs/msg/CompressedImage"](header=hdr, format="jpeg", data=jpg.reshape(-1))
+                data = jpg.reshape(-1)[:40] if k in corrupt else jpg.reshape(-1)
+                msg = P["sensor_msgs/msg/CompressedImage"](header=hdr, format="jpeg", data=data)
             else:
                 bgr = np.ascontiguousarray(rgb[:, :, ::-1]).reshape(-1)
+                bgr = bgr[:100] if k in corrupt else bgr
                 msg = P["sensor_msgs/msg/Image"](
                     header=hdr, height=h, width=w, encoding="bgr8", is_bigendian=0, step=w * 3, data=bgr
                 )

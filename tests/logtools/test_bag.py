@@ -200,3 +200,15 @@ def test_vgf_replay_refuses_a_bag_it_cannot_use(tmp_path, city_episode, flight, 
     with pytest.raises(SystemExit) as e:  # a bad option: argparse's status 2
         main_replay([str(bag), "--rate", "0"])
     assert e.value.code == 2 and "rate must be > 0" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("image", ["compressed", "raw"])
+def test_an_image_that_cannot_be_read_is_skipped_and_counted(tmp_path, city_episode, flight, image):
+    city, _ = city_episode
+    short = dataclasses.replace(flight, duration_s=0.6)
+    bag = write_bag(tmp_path / "b", city, short, image=image, corrupt=(2,))
+    with Bag(bag) as b:
+        b.load()
+        stamps = [round(img.t - T0, 3) for img in b.images()]
+        assert b.bad_images == 1 and len(stamps) == 5
+        assert round(short.image_times()[2], 3) not in stamps
