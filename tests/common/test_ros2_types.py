@@ -34,6 +34,20 @@ def test_type_hash_is_the_published_one(typename):
     assert T.type_hash(typename) == PUBLISHED[typename]
 
 
+@pytest.mark.parametrize(
+    "typename", sorted(set(PUBLISHED) - {"geometry_msgs/msg/Twist", "sensor_msgs/msg/Imu"})
+)
+def test_an_independent_rep_2011_hash_gives_the_published_values(typename):
+    """The test-side REP-2011 implementation (tests/ros2/schemas.py) is right where a value is published."""
+    assert schemas.rihs01(typename) == PUBLISHED[typename]
+
+
+def test_grid_map_hash_agrees_with_the_independent_rep_2011_hash():
+    """No GridMap hash is published; two implementations from the same .msg text agree."""
+    assert T.type_hash("grid_map_msgs/msg/GridMap") == schemas.rihs01("grid_map_msgs/msg/GridMap")
+    assert T.type_hash("grid_map_msgs/msg/GridMapInfo") == schemas.rihs01("grid_map_msgs/msg/GridMapInfo")
+
+
 def test_grid_map_types_are_registered_and_hashed_from_their_definition():
     h = T.type_hash("grid_map_msgs/msg/GridMap")
     assert h.startswith("RIHS01_") and len(h) == 7 + 64

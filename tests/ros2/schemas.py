@@ -1,12 +1,15 @@
 """A second, independent CDR implementation for the bridge's tests: mcap_ros2's dynamic decoder and
 encoder, driven by ``.msg`` definitions written out here from the ROS 2 Jazzy interface packages
-(common_interfaces, rcl_interfaces, ANYbotics/grid_map), not taken from rosbags.
+(common_interfaces, rcl_interfaces, ANYbotics/grid_map), not taken from rosbags; and a REP-2011 type
+hash of those definitions (:func:`rihs01`), independent of rosbags' one.
 
 ``decode(typename, payload)`` -> a ``SimpleNamespace`` tree; ``encode(typename, dict)`` -> CDR bytes.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 from functools import cache
 from types import SimpleNamespace
 from typing import Any
@@ -155,3 +158,67 @@ def pose_dict(T: Any) -> dict[str, Any]:
         "position": {"x": float(t[0]), "y": float(t[1]), "z": float(t[2])},
         "orientation": {"x": float(x), "y": float(y), "z": float(z), "w": float(w)},
     }
+
+
+# ------------------------------------------------------------- REP-2011 type hashes, independently
+DEFS["builtin_interfaces/Time"] = "int32 sec\nuint32 nanosec"
+DEFS["std_msgs/String"] = "string data"
+
+_PRIMITIVE_IDS = {
+    "int8": 2, "uint8": 3, "int16": 4, "uint16": 5, "int32": 6, "uint32": 7, "int64": 8, "uint64": 9,
+    "float32": 10, "float64": 11, "char": 13, "bool": 15, "byte": 16, "string": 17, "wstring": 18,
+}  # fmt: skip
+"""type_description_interfaces/msg/FieldType ids; an array adds 48, a bounded sequence 96, a sequence 144."""
+_NESTED = 1
+
+
+def _full(name: str, pkg: str) -> str:
+    """``Pose`` in ``geometry_msgs`` -> ``geometry_msgs/msg/Pose``; ``std_msgs/Header`` ->
+    ``std_msgs/msg/Header``."""
+    if "/" in name:
+        p, n = name.split("/")[0], name.split("/")[-1]
+        return f"{p}/msg/{n}"
+    return f"{pkg}/msg/{name}"
+
+
+def _fields(typename: str) -> list[dict[str, Any]]:
+    pkg = typename.split("/")[0]
+    out = []
+    for line in DEFS[short(typename)].splitlines():
+        line = line.split("#")[0].strip()
+        if not line or "=" in line.split()[1] or (len(line.split()) > 2 and line.split()[2] == "="):
+            continue  # a blank line or a constant (constants are not part of the hash)
+        ftype, fname = line.split()[:2]
+        base, capacity, offset = ftype, 0, 0
+        if ftype.endswith("[]"):
+            base, offset = ftype[:-2], 144
+        elif ftype.endswith("]"):
+            base, n = ftype[:-1].split("[")
+            capacity, offset = int(n), 48
+        if base in _PRIMITIVE_IDS:
+            tid, nested = _PRIMITIVE_IDS[base], ""
+        else:
+            tid, nested = _NESTED, _full(base, pkg)
+        out.append({"name": fname, "type": {"type_id": tid + offset, "capacity": capacity,
+                                              "string_capacity": 0, "nested_type_name": nested}})  # fmt: skip
+    return out
+
+
+def rihs01(typename: str) -> str:
+    """REP-2011 RIHS01 hash of ``typename`` from the .msg text of :data:`DEFS`, written out here
+    (rosidl_generator_type_description: the type and every type it references, sorted, as JSON with
+    ``", "`` / ``": "`` separators, default values and constants left out, SHA-256)."""
+    refs: dict[str, list[dict[str, Any]]] = {}
+    todo = [typename]
+    while todo:
+        for f in _fields(todo.pop()):
+            nested = f["type"]["nested_type_name"]
+            if nested and nested not in refs:
+                refs[nested] = _fields(nested)
+                todo.append(nested)
+    desc = {
+        "type_description": {"type_name": typename, "fields": _fields(typename)},
+        "referenced_type_descriptions": [{"type_name": n, "fields": refs[n]} for n in sorted(refs)],
+    }
+    text = json.dumps(desc, separators=(", ", ": "))
+    return "RIHS01_" + hashlib.sha256(text.encode()).hexdigest()
