@@ -8,7 +8,7 @@ declared on the same Zenoh session with the rmw_zenoh conventions (:mod:`common.
 * per output topic an ``MP`` token and a publisher on ``<domain>/<topic>/<type>/<hash>`` whose samples
   carry the rmw_zenoh attachment (sequence number, source timestamp, gid). The map topics are
   transient-local (``latched_maps``): a Zenoh advanced publisher keeps the last map for late
-  subscribers, as rmw_zenoh does;
+  subscribers and sends sporadic heartbeats for their sample-miss recovery, as rmw_zenoh does;
 * per input topic an ``MS`` token and a subscription on ``<domain>/<topic>/<type>/*`` (any type hash,
   so a publisher of another distro's hash is still heard).
 
@@ -47,6 +47,10 @@ LATCHED = rmw.Qos(durability="transient_local", depth=1)
 """QoS of the map topics with ``latched_maps`` (as nav2's map_server: transient local, depth 1)."""
 DEFAULT_QOS = rmw.Qos()
 """Reliable, volatile, keep last 10 (rclcpp's default)."""
+MISS_HEARTBEAT_S = 0.5
+"""Sporadic heartbeat of the transient-local publishers, seconds: rmw_zenoh gives a RELIABLE +
+TRANSIENT_LOCAL publisher sample-miss detection with a 500 ms sporadic heartbeat, which its
+subscribers' last-sample recovery expects (``rmw_publisher_data.cpp``)."""
 GOAL_RESEND_S = 1.0
 """A goal is put again this often until a Path names it."""
 
@@ -107,8 +111,11 @@ class RosSide:
         pub: Any
         if latched:
             pub = zenoh.ext.declare_advanced_publisher(
-                session, key, congestion_control=block, cache=zenoh.ext.CacheConfig(max_samples=1),
+                session, key, congestion_control=block, cache=zenoh.ext.CacheConfig(max_samples=qos.depth),
                 publisher_detection=True,
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(
+                    heartbeat=None, sporadic_heartbeat=MISS_HEARTBEAT_S
+                ),
             )  # fmt: skip
         else:
             pub = session.declare_publisher(key, congestion_control=block)

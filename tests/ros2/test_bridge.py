@@ -296,12 +296,15 @@ def test_project_map_path_and_keypoints_reach_ros(bridge):
         gids[topic] = {a.gid for a in atts}
     assert all(len(g) == 1 for g in gids.values()) and len(set().union(*gids.values())) == 4
 
-    # transient local: a subscriber that joins late still gets the last map (advanced publisher cache)
+    # transient local: a subscriber that joins late still gets the last map (advanced publisher cache),
+    # declared with the options rmw_zenoh gives a RELIABLE + TRANSIENT_LOCAL subscription
     late: list[bytes] = []
     adv = zenoh.ext.declare_advanced_subscriber(
         session, rmw.topic_key(0, "/vgf/grid_map", TYPES["/vgf/grid_map"]),
         lambda s: late.append(s.payload.to_bytes()),
-        history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
+        history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1),
+        recovery=zenoh.ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+        subscriber_detection=True,
     )  # fmt: skip
     assert wait_until(lambda: bool(late), timeout=10.0)
     assert S.decode(TYPES["/vgf/grid_map"], late[0]).info.length_x == 16.0
