@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 import time
 
+import cv2
 import numpy as np
 import pytest
 import zenoh
@@ -29,6 +30,7 @@ PITCH_DEG = 30.0
 ALTITUDE = 25.0
 TYPES = {
     "/camera/image_raw": "sensor_msgs/msg/Image",
+    "/camera/image_raw/compressed": "sensor_msgs/msg/CompressedImage",
     "/camera/camera_info": "sensor_msgs/msg/CameraInfo",
     "/pose": "geometry_msgs/msg/PoseStamped",
     "/goal_pose": "geometry_msgs/msg/PoseStamped",
@@ -214,6 +216,17 @@ def test_ros_camera_pose_and_goal_become_project_messages(bridge):
     ros.put("/camera/image_raw", image_cdr(t + 2.0, rgb))
     assert wait_until(lambda: len(frames) > n, timeout=10.0)
     assert frames[-1].world_T_camera[0, 3] == pytest.approx(11.0)
+
+    # a JPEG on the compressed topic travels as it is
+    ok, jpg = cv2.imencode(".jpg", np.ascontiguousarray(rgb[:, :, ::-1]))
+    n = len(frames)
+    ros.put("/pose", pose_cdr(body(12.0, 20.0, ALTITUDE, 0.5), t + 3.0))
+    ros.put("/camera/image_raw/compressed", S.encode(TYPES["/camera/image_raw/compressed"], {
+        "header": S.header_dict(t + 3.0, "camera_optical_frame"), "format": "jpeg", "data": jpg.tobytes(),
+    }))  # fmt: skip
+    assert wait_until(lambda: len(frames) > n, timeout=10.0)
+    assert (frames[-1].image.encoding, frames[-1].image.data) == ("jpeg", jpg.tobytes())
+    assert frames[-1].world_T_camera[0, 3] == pytest.approx(12.0)
     assert proc.popen.poll() is None
     for s in (s1, s2, s3):
         s.undeclare()
