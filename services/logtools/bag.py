@@ -30,10 +30,14 @@ POSE_TYPES = (
     "geometry_msgs/msg/PoseWithCovarianceStamped",
 )
 """Pose types, the preferred one first."""
-log = logging.getLogger("vgf.replay")
-
+TF = "/tf"
 TF_STATIC = "/tf_static"
 TF_TYPE = "tf2_msgs/msg/TFMessage"
+SLOW_EDGE_GAP_S = 5.0
+"""/tf poses: how far a transform above the body's own (``map -> odom``, often 1 Hz or slower) may be
+from the time it is wanted at, seconds."""
+
+log = logging.getLogger("vgf.replay")
 
 RAW_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8UC1": 1, "8UC3": 3}
 """``sensor_msgs/Image`` encodings replayed (8-bit colour or grey); others are refused."""
@@ -41,12 +45,6 @@ RAW_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8UC1"
 
 class BagError(ValueError):
     """The bag cannot be replayed as asked (no such topic, an ambiguous choice, an unknown encoding)."""
-
-
-def full_type(name: str) -> str:
-    """``sensor_msgs/Image`` or ``sensor_msgs/msg/Image`` -> ``sensor_msgs/msg/Image``."""
-    parts = name.strip().split("/")
-    return f"{parts[0]}/msg/{parts[1]}" if len(parts) == 2 else name.strip()
 
 
 @dataclass
@@ -57,6 +55,7 @@ class Topics:
     image_type: str
     info: str = ""
     pose: str = ""
+    """A pose topic, or ``/tf`` (the body's pose through the transform tree)."""
     pose_type: str = ""
     tf_static: bool = False
 
@@ -87,7 +86,8 @@ def _info_beside(image: str, found: list[tuple[str, str]]) -> tuple[str, str]:
 def select_topics(available: dict[str, str], image: str = "", info: str = "", pose: str = "") -> Topics:
     """The topics to replay from ``available`` (topic -> message type): the ones named, else found by
     type (module constants): the only camera (a raw topic with a ``<topic>/compressed`` twin counts as
-    that twin), its CameraInfo beside it, the only pose topic of the first pose type present."""
+    that twin), its CameraInfo beside it, the only pose topic of the first pose type present, else
+    ``/tf``."""
 
     def named(topic: str, kind: str, types: tuple[str, ...]) -> tuple[str, str]:
         if topic not in available:
@@ -113,7 +113,9 @@ def select_topics(available: dict[str, str], image: str = "", info: str = "", po
     if not img:
         raise BagError("the bag has no sensor_msgs/Image or CompressedImage topic")
     inf = named(info, "info", (INFO_TYPE,))[0] if info else _info_beside(img, items)[0]
-    pos, pos_t = named(pose, "pose", POSE_TYPES) if pose else _pick("pose", items, POSE_TYPES)
+    pos, pos_t = named(pose, "pose", (*POSE_TYPES, TF_TYPE)) if pose else _pick("pose", items, POSE_TYPES)
+    if not pos and available.get(TF) == TF_TYPE:
+        pos, pos_t = TF, TF_TYPE  # no pose topic: the body's pose from /tf
     return Topics(img, img_t, inf, pos, pos_t, available.get(TF_STATIC) == TF_TYPE)
 
 
@@ -277,6 +279,55 @@ class PoseLog:
     """What they are the pose of (Odometry's child frame; a PoseStamped names none: empty)."""
 
 
+def _transform_matrix(tr: Any) -> np.ndarray:
+    """float64 (4, 4) ``parent_T_child`` of a ``geometry_msgs/TransformStamped``."""
+    t, q = tr.transform.translation, tr.transform.rotation
+    return pose_matrix((t.x, t.y, t.z), (q.x, q.y, q.z, q.w))
+
+
+def tf_poses(
+    dynamic: dict[str, tuple[str, PoseTrack]], static: StaticTransforms, body: str, world: str = ""
+) -> PoseLog:
+    """The poses of ``body`` in ``world`` (empty: the root of its tree) through the ``/tf`` tree:
+    ``dynamic`` child -> (parent, track), with the static transforms, at every time of the body's
+    nearest moving transform (the edges above it interpolated, :data:`SLOW_EDGE_GAP_S`)."""
+    path: list[tuple[str, str]] = []  # (kind, child frame) from the body up
+    frame, seen = body, {body}
+    while frame != world:
+        if frame in dynamic:
+            path.append(("dynamic", frame))
+            parent = dynamic[frame][0]
+        elif frame in static.parent:
+            path.append(("static", frame))
+            parent = static.parent[frame][0]
+        elif not world:
+            break  # the root
+        else:
+            raise BagError(
+                f"/tf does not connect {body!r} to {world!r} (frames: {sorted({*dynamic, *static.parent})})"
+            )
+        if parent in seen:
+            raise BagError(f"/tf has a loop through {parent!r}")
+        seen.add(parent)
+        frame = parent
+    moving = [c for kind, c in path if kind == "dynamic"]
+    if not moving:
+        raise BagError(f"/tf has no moving transform above {body!r}: name the body with --camera.body-frame")
+    base = dynamic[moving[0]][1]
+    times, poses = [], []
+    for t in base.times:
+        T = np.eye(4)
+        for kind, c in reversed(path):  # world -> ... -> body
+            E = static.parent[c][1] if kind == "static" else dynamic[c][1].at(t, SLOW_EDGE_GAP_S)
+            if E is None:
+                break
+            T = T @ E
+        else:
+            times.append(t)
+            poses.append(T)
+    return PoseLog(PoseTrack(times, np.array(poses).reshape(-1, 4, 4)), frame, body)
+
+
 class Bag:
     """An open bag: ``topics``, and after :meth:`load` the ``poses``, ``camera`` and ``static``; then
     :meth:`images` streams the images. A context manager."""
@@ -320,16 +371,27 @@ class Bag:
     def duration_s(self) -> float:
         return 1e-9 * float(self.reader.duration)
 
-    def load(self) -> None:
-        """Read the poses, the first CameraInfo and ``/tf_static`` (everything but the images)."""
+    def load(self, body_frame: str = "base_link", world_frame: str = "") -> None:
+        """Read the poses, the first CameraInfo and ``/tf_static`` (everything but the images). Poses from
+        ``/tf`` are those of ``body_frame`` in ``world_frame`` (empty: the root of the body's tree)."""
         tp = self.topics
-        conns = self._conns(tp.pose) + self._conns(tp.info) + (self._conns(TF_STATIC) if tp.tf_static else [])
+        conns = self._conns(tp.pose) + self._conns(tp.info)
+        if tp.tf_static and tp.pose != TF_STATIC:
+            conns += self._conns(TF_STATIC)
         times: list[float] = []
         poses: list[np.ndarray] = []
+        dynamic: dict[str, tuple[str, list[float], list[np.ndarray]]] = {}
         frame_id = child = ""
         for conn, log_ns, raw in self.reader.messages(connections=conns):
             msg: Any = self.reader.deserialize(raw, conn.msgtype)
-            if conn.topic == tp.pose:
+            if conn.topic == tp.pose and tp.pose_type == TF_TYPE:
+                for tr in msg.transforms:
+                    edge = dynamic.setdefault(
+                        tr.child_frame_id.lstrip("/"), (tr.header.frame_id.lstrip("/"), [], [])
+                    )
+                    edge[1].append(stamp_s(tr.header, log_ns))
+                    edge[2].append(_transform_matrix(tr))
+            elif conn.topic == tp.pose:
                 p = msg.pose.pose if conn.msgtype != POSE_TYPES[0] else msg.pose
                 T = pose_matrix(
                     (p.position.x, p.position.y, p.position.z),
@@ -345,13 +407,14 @@ class Bag:
                 self.camera = CameraModel.from_msg(msg)
             elif conn.topic == TF_STATIC:
                 for tr in msg.transforms:
-                    t, q = tr.transform.translation, tr.transform.rotation
-                    self.static.add(
-                        tr.header.frame_id,
-                        tr.child_frame_id,
-                        pose_matrix((t.x, t.y, t.z), (q.x, q.y, q.z, q.w)),
-                    )
-        if tp.pose:
+                    self.static.add(tr.header.frame_id, tr.child_frame_id, _transform_matrix(tr))
+        if tp.pose_type == TF_TYPE:
+            tracks = {
+                c: (parent, PoseTrack(t, np.array(T).reshape(-1, 4, 4)))
+                for c, (parent, t, T) in dynamic.items()
+            }
+            self.poses = tf_poses(tracks, self.static, body_frame.lstrip("/"), world_frame.lstrip("/"))
+        elif tp.pose:
             self.poses = PoseLog(PoseTrack(times, np.array(poses).reshape(-1, 4, 4)), frame_id, child)
 
     def images(self, start_s: float = 0.0, end_s: float = math.inf) -> Iterator[BagImage]:

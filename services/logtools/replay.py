@@ -77,7 +77,8 @@ class CameraConfig:
     poses are those of the camera's optical frame itself; "auto" = tf when /tf_static connects the two
     frames, pose when the pose's child frame is the image's, else pitch."""
     body_frame: str = "base_link"
-    """The posed body's frame for "tf" when the pose topic names none (PoseStamped)."""
+    """The posed body's frame: for "tf" when the pose topic names none (PoseStamped), and the frame
+    whose pose /tf gives."""
     pitch_deg: float = 30.0
     """"pitch": the camera's tilt below the body's forward axis, degrees (the simulator flies 30)."""
     xyz: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
@@ -135,7 +136,11 @@ class ReplayConfig:
     info_topic: str = ""
     """CameraInfo topic; empty = the one beside the image topic."""
     pose_topic: str = ""
-    """Pose topic (PoseStamped, Odometry, PoseWithCovarianceStamped); empty = found by type."""
+    """Pose topic (PoseStamped, Odometry, PoseWithCovarianceStamped, or /tf); empty = found by type, else
+    /tf."""
+    tf_world_frame: str = ""
+    """Poses from /tf: the world frame the body (camera.body_frame) is posed in; empty = the root of the
+    body's transform tree (map, or odom without one)."""
     camera: CameraConfig = field(default_factory=CameraConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
     rate: float = 1.0
@@ -655,7 +660,7 @@ def main_replay(argv: list[str] | None = None) -> int:
     replayer = None
     try:
         with bag:
-            bag.load()
+            bag.load(cfg.camera.body_frame, cfg.tf_world_frame)
             replayer = Replayer(cfg, session)
             stop = replayer.stop
             for sig in (signal.SIGINT, signal.SIGTERM):

@@ -21,6 +21,7 @@ from services.logtools.frames import (
     ENU_T_NED,
     FRD_T_FLU,
     LINK_T_OPTICAL,
+    invert,
     matrix_to_quat,
     mount_transform,
     rigid,
@@ -28,6 +29,11 @@ from services.logtools.frames import (
 from sim import render
 
 TS = get_typestore(Stores.ROS2_HUMBLE)
+MAP_T_ODOM = rigid(
+    np.array([[math.cos(0.1), -math.sin(0.1), 0.0], [math.sin(0.1), math.cos(0.1), 0.0], [0.0, 0.0, 1.0]]),
+    (5.0, -3.0, 0.5),
+)
+"""``pose="tf"`` bags: where the odometry frame sits in the map."""
 T0 = 1_760_000_000.0
 """The flight's first stamp, seconds (Unix epoch)."""
 
@@ -133,7 +139,8 @@ def write_bag(
 
     ``image``: "compressed" (JPEG CompressedImage) or "raw" (bgr8 Image); ``pose``: "pose" (PoseStamped
     of base_link, no child frame), "odom" (Odometry map -> base_link) or "camera" (PoseStamped of the
-    optical frame: no /tf_static needed); ``tf``: base_link -> camera_link -> camera_optical_frame in
+    optical frame: no /tf_static needed) or "tf" (no pose topic: /tf holds odom -> base_link at the pose
+    rate and map -> odom at 1 Hz); ``tf``: base_link -> camera_link -> camera_optical_frame in
     /tf_static; ``world``: "ned" writes the poses as a NED world with an FRD body; the images of index
     ``corrupt`` are garbage (a truncated JPEG / a raw image of too few bytes)."""
     P = TS.types
@@ -150,8 +157,11 @@ def write_bag(
             if extra_image_topic
             else None
         )
-        pose_type = "nav_msgs/msg/Odometry" if pose == "odom" else "geometry_msgs/msg/PoseStamped"
-        c_pose = wr.add_connection("/drone/pose" if pose != "odom" else "/odom", pose_type, typestore=TS)
+        pose_type = {"odom": "nav_msgs/msg/Odometry", "tf": "tf2_msgs/msg/TFMessage"}.get(
+            pose, "geometry_msgs/msg/PoseStamped"
+        )
+        pose_topic = {"odom": "/odom", "tf": "/tf"}.get(pose, "/drone/pose")
+        c_pose = wr.add_connection(pose_topic, pose_type, typestore=TS)
         msgs: list[tuple[float, Any, Any, str]] = []
         if tf:
             c_tf = wr.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=TS)
@@ -171,7 +181,12 @@ def write_bag(
             if world == "ned":
                 T = ENU_T_NED @ T @ FRD_T_FLU  # ENU_T_NED is its own inverse
             hdr = _header(T0 + t, "map")
-            if pose == "odom":
+            if pose == "tf":  # odom -> base_link at the pose rate, map -> odom (a fixed offset) at 1 Hz
+                tfs = [_transform("odom", "base_link", invert(MAP_T_ODOM) @ T, T0 + t)]
+                if round(t * flight.pose_hz) % round(flight.pose_hz) == 0:
+                    tfs.append(_transform("map", "odom", MAP_T_ODOM, T0 + t))
+                msg = P["tf2_msgs/msg/TFMessage"](transforms=tfs)
+            elif pose == "odom":
                 cov = np.zeros(36)
                 twist = P["geometry_msgs/msg/Twist"](
                     linear=P["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0),

@@ -27,7 +27,7 @@ def frames_of(path, **cfg_kw):
     cfg = ReplayConfig(log=str(path), **cfg_kw)
     out = []
     with Bag(path, cfg.image_topic, cfg.info_topic, cfg.pose_topic) as bag:
-        bag.load()
+        bag.load(cfg.camera.body_frame, cfg.tf_world_frame)
         maker = FrameMaker(cfg, bag)
         for i, img in enumerate(bag.images()):
             made = maker.make(img, i + 1, img.t, 7)
@@ -113,6 +113,22 @@ def test_mount_pitch_pose_and_ned_world(tmp_path, city_episode, flight):
         frames_of(plain, camera=CameraConfig(mount="tf"))
 
 
+def test_poses_from_tf_through_map_odom_base_link(tmp_path, city_episode, flight):
+    city, _ = city_episode
+    short = dataclasses.replace(flight, duration_s=1.2)
+    bag = write_bag(tmp_path / "tf", city, short, pose="tf", storage="sqlite3")
+    frames, maker = frames_of(bag)  # no pose topic: /tf, the body in the root of its tree (map)
+    assert maker.poses.frame_id == "map" and maker.poses.child_frame_id == "base_link"
+    assert maker.mounts["camera_optical_frame"][0] == "tf" and pose_error(frames, short) < 1e-5
+    # in the odometry frame instead: the map -> odom offset is not applied
+    frames, maker = frames_of(bag, tf_world_frame="odom")
+    assert maker.poses.frame_id == "odom" and pose_error(frames, short) > 1.0
+    with pytest.raises(BagError, match="does not connect 'base_link' to 'world'"):
+        frames_of(bag, tf_world_frame="world")
+    with pytest.raises(BagError, match="no moving transform above 'camera_link'"):
+        frames_of(bag, camera=CameraConfig(body_frame="camera_link"), tf_world_frame="base_link")
+
+
 def test_topics_found_by_type_or_named(tmp_path, city_episode, flight):
     city, _ = city_episode
     short = dataclasses.replace(flight, duration_s=0.3)
@@ -146,6 +162,8 @@ def test_topics_found_by_type_or_named(tmp_path, city_episode, flight):
         "/pose",
         "geometry_msgs/msg/PoseStamped",
     )
+    only_tf = select_topics({"/a/image": "sensor_msgs/msg/Image", "/tf": "tf2_msgs/msg/TFMessage"})
+    assert (only_tf.pose, only_tf.info) == ("/tf", "")
     with pytest.raises(BagError, match="no sensor_msgs/Image"):
         select_topics({"/odom": "nav_msgs/msg/Odometry"})
     with pytest.raises(BagError, match=r"several image topics \(/a/image_raw/compressed, /c/image\)"):
