@@ -3,7 +3,7 @@
 ::
 
     python -m pipeline.demo                     # what `make demo` runs
-    python -m pipeline.demo --style midrise_trees --altitude 15 --out runs/demo2 [--rerun]
+    python -m pipeline.demo --style midrise_trees --altitude 15 --out runs/demo2 [--rerun FILE.rrd|spawn]
     python -m pipeline.demo --help                # every option (also from a file: --config demo.toml)
 
 Everything runs on this machine, nothing else is needed: the launcher (:mod:`services.launcher`) starts
@@ -14,7 +14,10 @@ chosen so that the prior alone would crash (flying on it blindly hits a building
 
 It prints whether the drone reached the goal and the map error near its track (prior and refined
 against the truth), and writes ``<out>/demo.png``: the prior, the refined map (queried from the mapper
-over ``vgf/<drone>/map/height``), the true map, and the planned and flown trajectories.
+over ``vgf/<drone>/map/height``), the true map, and the planned and flown trajectories. With
+``--rerun runs/demo/flight.rrd`` the flight is also logged live with ``vgf view`` (:mod:`services.view`:
+camera, keypoints, the map as it is refined, poses, paths; plus the true map), to the file or, with
+``--rerun spawn``, to a Rerun viewer (needs rerun-sdk: ``pip install -e '.[view]'``).
 
 Without the trained model the demo says so and runs the mapper with a pass-through stand-in model
 (the map stays the prior), so the rest of the loop can still be seen.
@@ -70,12 +73,15 @@ class DemoConfig:
     """Folder for demo.png, demo.json and the services' logs."""
     rate_hz: float = 10.0
     """Frames per second of the simulated drone."""
-    rerun: bool = False
-    """Also log to Rerun (needs rerun-sdk)."""
+    rerun: str = ""
+    """Log the flight live to Rerun with vgf view (services.view, needs rerun-sdk): an .rrd file to
+    write, or "spawn" to open a viewer; empty: none."""
     log_level: str = "WARNING"
     """Python logging level."""
 
     def __post_init__(self) -> None:
+        if self.rerun and self.rerun != "spawn" and not self.rerun.endswith(".rrd"):
+            raise ValueError(f"rerun: an .rrd file or 'spawn', got {self.rerun!r}")
         if self.style not in simcity.OUTDOOR_STYLES:
             raise ValueError(f"style: {self.style!r} is not one of {list(simcity.OUTDOOR_STYLES)}")
 
@@ -189,20 +195,37 @@ def draw(
     plt.close(fig)
 
 
-def rerun_log(ep: Episode, refined: np.ndarray, traj: np.ndarray, plans: list) -> bool:
+def start_view(cfg: DemoConfig, endpoint: str):
+    """``vgf view d1`` on the demo's router (:class:`services.view.LiveView`) for ``--rerun``, or None
+    (no ``--rerun``, no rerun-sdk, or a view that could not start: said, the demo goes on)."""
+    if not cfg.rerun:
+        return None
     try:
-        import rerun as rr  # deferred: optional (rerun-sdk), only with --rerun
-    except ImportError:
-        print("--rerun: rerun-sdk is not installed (pip install rerun-sdk); skipped")
-        return False
-    rr.init("vgf_demo", spawn=True)
-    rr.log("map/prior", rr.DepthImage(ep.prior[::-1]))
-    rr.log("map/refined", rr.DepthImage(np.nan_to_num(refined)[::-1]))
-    rr.log("map/true", rr.DepthImage(ep.true_map[::-1]))
-    rr.log("world/flown", rr.LineStrips3D([np.c_[traj[:, :2], np.full(len(traj), ep.altitude)]]))
-    if plans:
-        rr.log("world/planned", rr.LineStrips3D([np.asarray(p) for p in plans[-1:]]))
-    return True
+        from services.view import LiveView, ViewConfig  # deferred: rerun-sdk is optional, only with --rerun
+    except ImportError as e:
+        print(f"--rerun: {e} (pip install -e '.[view]'); the flight is not logged to Rerun")
+        return None
+    spawn = cfg.rerun == "spawn"
+    view = LiveView(ViewConfig(drone="d1", connect=endpoint, spawn=spawn, save="" if spawn else cfg.rerun))
+    try:
+        view.start()
+    except Exception as e:  # noqa: BLE001 - no viewer to spawn, an unwritable file: the demo goes on
+        print(f"--rerun: the view did not start ({type(e).__name__}: {e}); the flight is not logged")
+        view.stop()
+        return None
+    print(f"logging the flight to Rerun: {cfg.rerun}", flush=True)
+    return view
+
+
+def stop_view(view, ep: Episode, rerun: str) -> None:
+    """Add the true map (static, ``world/true_map``) for comparison, close the recording, say so."""
+    from services.view.live import summary  # deferred: rerun-sdk is optional, only with --rerun
+
+    try:
+        view.log_height_map("world/true_map", ep.true_map, ep.origin, ep.res)
+    except Exception as e:  # noqa: BLE001 - the recording is for the reader, not the verdict
+        print(f"--rerun: the true map was not logged: {type(e).__name__}: {e}")
+    print(summary("d1", view.stop(), "" if rerun == "spawn" else rerun), flush=True)
 
 
 EXIT_SUCCESS = 0
@@ -296,22 +319,27 @@ def fly_live(cfg: DemoConfig, city, ep: Episode, model: Path, out: Path, t0: flo
             runtime=drone_runtime("d1", endpoint), altitude=ep.altitude, rate_hz=cfg.rate_hz, send_depth=False
         )
         drone = None
+        view = start_view(cfg, endpoint)
         try:
-            with LiveDrone(dcfg, city=city, episode=ep) as drone:
-                try:
-                    result = drone.fly()
-                finally:
-                    traj = list(drone.trajectory)
-                    plans = list(drone.paths)
-        except Exception as e:  # noqa: BLE001 - a crash of the flight is an outcome, with its traceback
-            traceback.print_exc()
-            counters = dict(drone.counters) if drone is not None else {}
-            result = _no_flight("error", f"{type(e).__name__}: {e}")
-            result |= {"frames": counters.get("frames", 0), "counters": counters}
-        if result["outcome"] in SETUP_OUTCOMES:
-            map_error = None  # the loop never ran: the setup failure says it all
-        else:
-            refined, map_error = query_refined(launcher.session, ep)
+            try:
+                with LiveDrone(dcfg, city=city, episode=ep) as drone:
+                    try:
+                        result = drone.fly()
+                    finally:
+                        traj = list(drone.trajectory)
+                        plans = list(drone.paths)
+            except Exception as e:  # noqa: BLE001 - a crash of the flight is an outcome, with its traceback
+                traceback.print_exc()
+                counters = dict(drone.counters) if drone is not None else {}
+                result = _no_flight("error", f"{type(e).__name__}: {e}")
+                result |= {"frames": counters.get("frames", 0), "counters": counters}
+            if result["outcome"] in SETUP_OUTCOMES:
+                map_error = None  # the loop never ran: the setup failure says it all
+            else:
+                refined, map_error = query_refined(launcher.session, ep)
+        finally:
+            if view is not None:  # (also on Ctrl-C: the recording is closed complete)
+                stop_view(view, ep, cfg.rerun)
         try:
             status = launcher.status_table()
         except Exception as e:  # noqa: BLE001 - the status is for the reader, not the verdict
@@ -440,8 +468,6 @@ def main(argv: list[str] | None = None) -> int:
     }
     write_summary(out, summary)
     print(f"wrote {out / 'demo.png'} and {out / 'demo.json'}")
-    if cfg.rerun and refined is not None:
-        rerun_log(ep, refined, traj_a, plans)
     print(verdict(outcome, reason, map_error), file=sys.stdout if rc == EXIT_SUCCESS else sys.stderr)
     return rc
 
