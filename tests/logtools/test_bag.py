@@ -230,3 +230,12 @@ def test_an_image_that_cannot_be_read_is_skipped_and_counted(tmp_path, city_epis
         stamps = [round(img.t - T0, 3) for img in b.images()]
         assert b.bad_images == 1 and len(stamps) == 5
         assert round(short.image_times()[2], 3) not in stamps
+
+
+def test_images_of_a_part_of_the_bag(tmp_path, city_episode, flight):
+    city, _ = city_episode
+    bag = write_bag(tmp_path / "b", city, flight)
+    with Bag(bag) as b:
+        assert b.n_images == 30 and b.duration_s == pytest.approx(3.52, abs=0.01)  # /tf_static 0.5 s early
+        ts = [img.t - T0 for img in b.images(start_s=1.5, end_s=2.5)]  # from the bag's start (T0 - 0.5)
+    assert ts == pytest.approx([1.003 + 0.1 * k for k in range(10)], abs=1e-6)
