@@ -16,7 +16,7 @@ import zenoh.ext
 
 from common.ros2 import rmw
 from common.ros2 import types as T
-from proto import Frame, Goal, HeightMapTile, Keypoints, Path, Pose, Status, decode, encode, keys
+from proto import Frame, Goal, HeightMap, HeightMapTile, Keypoints, Path, Pose, Status, decode, encode, keys
 from services.runtime.delivery import declare_publisher
 from sim import render
 from tests.conftest import wait_until
@@ -322,3 +322,43 @@ def test_project_map_path_and_keypoints_reach_ros(bridge):
     assert wait_until(lambda: bool(late), timeout=10.0)
     assert S.decode(TYPES["/vgf/grid_map"], late[0]).info.length_x == 16.0
     adv.undeclare()
+
+
+def test_a_bridge_without_a_map_asks_the_mapper_for_it(zenoh_router, spawn):
+    """Started after the mapper, the bridge gets the whole map from ``map/height`` and publishes it."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", f'["{zenoh_router}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(conf)
+    heights = np.arange(12, dtype=np.float32).reshape(3, 4) * 10.0
+    hm = HeightMap(drone_id=D, version=9, epoch=2, x0=0.0, y0=0.0, res=5.0, heights=heights,
+                   confidence=np.ones((3, 4), np.float32), stamp=50.0)  # fmt: skip
+    asked: list[str] = []
+
+    def on_query(query: zenoh.Query) -> None:
+        asked.append(str(query.key_expr))
+        query.reply(keys.height_key(D), encode(hm))
+
+    queryable = session.declare_queryable(keys.height_key(D), on_query)
+    ros = RosPeer(session)
+    ros.listen("/vgf/occupancy")
+    try:
+        spawn(
+            ["-m", "services.cli", "ros2", "--runtime.connect", zenoh_router, "--runtime.drone-id", D,
+             "--runtime.instance", "b2", "--runtime.log-level", "WARNING", "--map-query-s", "0.5",
+             "--flight-altitude", "60", "--occupancy-margin", "5", "--no-latched-maps"],
+            ready="ready", timeout=60.0,
+        )  # fmt: skip
+        assert wait_until(lambda: bool(ros.got["/vgf/occupancy"]), timeout=20.0)
+        og = S.decode(TYPES["/vgf/occupancy"], ros.got["/vgf/occupancy"][0][0])
+        data = np.asarray(og.data).reshape(3, 4)
+        assert (og.info.resolution, og.info.width, og.info.height) == (5.0, 4, 3)
+        assert data.tolist() == [[0, 0, 0, 0], [0, 0, 100, 100], [100, 100, 100, 100]]  # above 55 m
+        assert asked and all(k == keys.height_key(D) for k in asked)
+        n = len(asked)
+        time.sleep(1.5)
+        assert len(asked) == n  # once it holds a map it stops asking
+    finally:
+        queryable.undeclare()
+        session.close()
