@@ -148,7 +148,8 @@ class BridgeCore:
         """(epoch, version) of the map held."""
         self.map_dirty = False
         self.counts: dict[str, int] = {}
-        """Counters the node adds to the Status (tiles_stale, frames_waiting, ...)."""
+        """Counters the node adds to the Status (``tiles_stale``, ``maps_stale``, ``frames_without_pose`` of
+        waiting images dropped, ``rejected`` / ``bad_messages`` of waiting images that fail later)."""
 
     def _count(self, name: str, n: int = 1) -> None:
         self.counts[name] = self.counts.get(name, 0) + n
@@ -189,11 +190,15 @@ class BridgeCore:
         self.pose_seq += 1
         out: ProjectOut = [(keys.pose_key(self.drone), pose)]
         waiting, self.pending = self.pending, deque()
-        for image in waiting:
+        for image in waiting:  # a waiting image that fails now must not cost this pose its output
             try:
                 out.extend(self.on_image(image))
             except Refused as e:
+                self._count("rejected")
                 self._count(e.counter)
+            except ValueError:  # RosConversionError and ProtoError are ValueErrors
+                self._count("rejected")
+                self._count("bad_messages")
         return out
 
     def _camera_pose(self, T: np.ndarray) -> np.ndarray:

@@ -214,3 +214,15 @@ def test_large_images_are_shrunk_with_their_intrinsics():
     px = decode_image(small.image)
     assert px[:, :249].tolist() == [[[255, 0, 0]] * 249] * 250 and px[:, 251:].max() == 0
     assert downscale_frame(small, 500) is small and downscale_frame(big, 0) is big
+
+
+def test_a_waiting_image_that_fails_later_costs_the_pose_nothing():
+    core = BridgeCore(config(pose_frame="optical", max_pose_dt_s=0.05))
+    core.on_camera_info(info_msg())
+    core.on_pose(pose_msg(render.camera_pose(0, 0, 20, 0, 0.3), 1.0))
+    bad = image_msg(1.5)
+    bad.encoding = "yuv422"
+    assert core.on_image(bad) == []  # waits for its pose; the encoding is only read then
+    out = core.on_pose(pose_msg(render.camera_pose(5, 0, 20, 0, 0.3), 1.5))
+    assert [type(m) for _, m in out] == [Pose]
+    assert (core.counts["rejected"], core.counts["bad_messages"]) == (1, 1)
