@@ -22,8 +22,11 @@ class LogOptions:
     the next one (0: one mesh per tile or full map)."""
     map_max_cells: int = 65536
     """Most mesh vertices: a larger map is drawn max-pooled over square blocks of cells."""
+    map_chunk: int = 64
+    """Vertices per side of one chunk of the map mesh (a tile re-sends only the chunks it touched)."""
     map_top_m: float = 0.0
-    """Height of the brightest map colour, metres (0: the map's highest cell at each update)."""
+    """Height of the brightest map colour, metres (0: a round height above the highest cell, raised
+    when a cell exceeds it)."""
     path_min_step_m: float = 0.5
     """The flown path takes a pose only when it is this far (metres) from the last point taken."""
     path_interval_s: float = 0.5
@@ -37,6 +40,8 @@ class LogOptions:
             raise ValueError(f"LogOptions.image_every must be >= 1, got {self.image_every}")
         if self.map_max_cells < 4:
             raise ValueError(f"LogOptions.map_max_cells must be >= 4, got {self.map_max_cells}")
+        if self.map_chunk < 1:
+            raise ValueError(f"LogOptions.map_chunk must be >= 1, got {self.map_chunk}")
         for name in ("map_interval_s", "map_top_m", "path_min_step_m", "path_interval_s"):
             if getattr(self, name) < 0:
                 raise ValueError(f"LogOptions.{name} must be >= 0, got {getattr(self, name)}")

@@ -9,8 +9,9 @@ entity               archetype         from
 world/camera         Transform3D       Frame ``world_T_camera`` (camera to world)
 world/camera/image   Pinhole + image   Frame ``intrinsics`` and ``image`` (JPEG/PNG as sent, rgb8 raw)
 world/keypoints      Points3D          Keypoints ``points`` (world), one log per message
-world/map            Mesh3D            the mapper's map: ``map/height`` replies and ``map/update``
-                                       tiles merged into it (:mod:`services.view.scene`)
+world/map/<i>_<j>    Mesh3D            the mapper's map, one mesh per square chunk: ``map/height``
+                                       replies and ``map/update`` tiles merged into it; a tile
+                                       re-sends the chunks it touched (:mod:`services.view.scene`)
 world/prior          Mesh3D            a prior put on ``map/prior`` (the client's map)
 world/drone          Points3D          Pose x, y, z (and world/drone/heading, Arrows3D, its yaw)
 world/path/flown     LineStrips3D      the poses so far (:class:`services.view.scene.FlownPath`)
@@ -36,7 +37,7 @@ import logging
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import rerun as rr
@@ -57,7 +58,7 @@ from proto import (
 )
 from services.runtime.log import RateLimitedLog
 from services.view.config import LogOptions
-from services.view.scene import FlownPath, height_mesh
+from services.view.scene import FlownPath, chunk_boxes, chunks_touching, grid_arrays, height_mesh
 
 log = logging.getLogger("vgf.view")
 
@@ -102,8 +103,25 @@ class HeldMap:
     """``stamp`` of the newest message merged (the time the next mesh is logged at)."""
     frame_seq: int | None = None
     dirty: bool = True
-    triangles: np.ndarray | None = None
-    """The triangles of the last mesh logged (they follow which cells are known; re-sent on a change)."""
+    """Something changed since the last mesh."""
+    dirty_box: tuple[int, int, int, int] | None = None
+    """Map cells ``(r0, r1, c0, c1)`` changed since the last mesh; None with ``dirty``: all of them."""
+    top: float = 0.0
+    """Height of the brightest colour of the chunks logged (auto: raised, all re-sent, when exceeded)."""
+    vertex_shape: tuple[int, int] | None = None
+    """Vertex grid of the chunks logged (None: none logged yet for this grid)."""
+    triangles: dict[tuple[int, int], np.ndarray] = field(default_factory=dict)
+    """The triangles last logged per chunk (they follow which cells are known; re-sent on a change)."""
+
+    def touch(self, r0: int, r1: int, c0: int, c1: int) -> None:
+        """Cells ``r0:r1, c0:c1`` changed."""
+        if self.dirty and self.dirty_box is None:
+            return  # all of it is to be sent already
+        b = self.dirty_box if self.dirty else None
+        self.dirty_box = (
+            (r0, r1, c0, c1) if b is None else (min(b[0], r0), max(b[1], r1), min(b[2], c0), max(b[3], c1))
+        )
+        self.dirty = True
 
     def same_grid(self, t: HeightMapTile) -> bool:
         return (self.x0, self.y0, self.res, self.heights.shape) == (
@@ -143,6 +161,7 @@ class ViewCore:
         self._flown_dirty = False
         self._flown_stamp = 0.0
         self._map_logged_at = -np.inf
+        self._map_entities: set[str] = set()
         self._frames = 0
         self._geo: Transformer | None = None
         self._geo_crs: str | None = None
@@ -260,7 +279,7 @@ class ViewCore:
         if h and w:
             m.heights[t.row0 : t.row0 + h, t.col0 : t.col0 + w] = t.heights
             m.frame_seq = t.frame_seq
-            m.dirty = True
+            m.touch(t.row0, t.row0 + h, t.col0, t.col0 + w)
             self.counters["tiles_merged"] += 1
         else:
             self.counters["tiles_empty"] += 1
@@ -318,27 +337,54 @@ class ViewCore:
 
     # ------------------------------------------------------------------------------ throttled logs
     def _log_map(self, m: HeldMap) -> None:
+        """The chunks of the held map that changed since the last mesh (all of them for a new grid or
+        a colour scale raised), each as a Mesh3D at ``world/map/<i>_<j>``."""
         self.rec.reset_time()
         self.rec.set_time("time", timestamp=m.stamp or time.time())
         if m.frame_seq is not None:
             self.rec.set_time("frame", sequence=m.frame_seq)
-        mesh = height_mesh(m.heights, m.x0, m.y0, m.res, self.opts.map_max_cells, self.opts.map_top_m)
-        if m.triangles is None or not np.array_equal(m.triangles, mesh.triangles):
-            archetype = rr.Mesh3D(
-                vertex_positions=mesh.positions,
-                triangle_indices=mesh.triangles,
-                vertex_normals=mesh.normals,
-                vertex_colors=mesh.colors,
-            )
-            m.triangles = mesh.triangles
-            self.counters["map_triangle_updates"] += 1
+        o = self.opts
+        top = o.map_top_m
+        if top <= 0:  # auto: a round height above the highest cell, raised (all re-sent) when exceeded
+            highest = float(np.nanmax(m.heights)) if np.isfinite(m.heights).any() else 0.0
+            if highest > m.top or m.top == 0.0:
+                m.top = max(10.0, 10.0 * np.ceil(highest / 10.0))
+                m.dirty_box = None
+            top = m.top
+        arrays = grid_arrays(m.heights, m.x0, m.y0, m.res, o.map_max_cells, top)
+        boxes = chunk_boxes(arrays.shape, o.map_chunk)
+        entities = {ij: f"{MAP_ENTITY}/{ij[0]}_{ij[1]}" for ij in boxes}
+        if m.dirty_box is None or arrays.shape != m.vertex_shape:
+            for gone in self._map_entities - set(entities.values()):  # a new grid: the old chunks go
+                self.rec.log(gone, rr.Clear(recursive=False))
+            self._map_entities = set(entities.values())
+            todo = list(boxes)
+            m.triangles.clear()
         else:
-            archetype = rr.Mesh3D.from_fields(
-                vertex_positions=mesh.positions, vertex_normals=mesh.normals, vertex_colors=mesh.colors
-            )
-        self.rec.log(MAP_ENTITY, archetype)
-        m.dirty = False
+            k = arrays.block
+            r0, r1, c0, c1 = m.dirty_box
+            todo = chunks_touching(boxes, (r0 // k, -(-r1 // k)), (c0 // k, -(-c1 // k)))
+        for ij in todo:
+            mesh = arrays.mesh(boxes[ij])
+            old = m.triangles.get(ij)
+            if old is None or not np.array_equal(old, mesh.triangles):
+                archetype = rr.Mesh3D(
+                    vertex_positions=mesh.positions,
+                    triangle_indices=mesh.triangles,
+                    vertex_normals=mesh.normals,
+                    vertex_colors=mesh.colors,
+                )
+                m.triangles[ij] = mesh.triangles
+                self.counters["map_triangle_updates"] += 1
+            else:
+                archetype = rr.Mesh3D.from_fields(
+                    vertex_positions=mesh.positions, vertex_normals=mesh.normals, vertex_colors=mesh.colors
+                )
+            self.rec.log(entities[ij], archetype)
+        m.vertex_shape = arrays.shape
+        m.dirty, m.dirty_box = False, None
         self.counters["map_updates"] += 1
+        self.counters["map_chunks_logged"] += len(todo)
 
     def _log_flown(self) -> None:
         self.rec.reset_time()

@@ -6,9 +6,12 @@ cell, at its height, two triangles per 2 x 2 block of known cells. Chosen over t
 because it is the one that reads as 3D terrain and buildings under the viewer's lighting and stays
 cheap to update: a depth image is flat in the 3D view, and ``Points3D`` per cell show no surfaces
 (streets between roofs are not seen as gaps). The vertices cover every cell (unknown ones at height
-0, in no triangle), so a map update re-sends only the vertex heights, colours and normals; the
-triangles are re-sent only when which cells are known changes. A map with more cells than
-``max_cells`` is shown max-pooled over square blocks (an obstacle never vanishes from the picture).
+0, in no triangle). A map with more cells than ``max_cells`` is shown max-pooled over square blocks
+(an obstacle never vanishes from the picture).
+
+The live map is cut into square chunks (:func:`chunk_boxes`, one mesh each, sharing their edge row
+and column so the surface has no gaps): a tile re-sends only the chunks it touched, and a chunk's
+triangles only when which of its cells are known changed.
 """
 
 from __future__ import annotations
@@ -85,33 +88,85 @@ class HeightMesh:
     block: int
 
 
-def height_mesh(
+@dataclass
+class GridArrays:
+    """Per-vertex arrays of a whole (pooled) map, sliced into chunk meshes by :meth:`mesh`.
+
+    Attributes:
+        positions, normals: float32 (h, w, 3); colors: uint8 (h, w, 3); known: bool (h, w).
+        block: map cells per side of one vertex.
+    """
+
+    positions: np.ndarray
+    normals: np.ndarray
+    colors: np.ndarray
+    known: np.ndarray
+    block: int
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.known.shape  # type: ignore[return-value]
+
+    def mesh(self, box: tuple[int, int, int, int] | None = None) -> HeightMesh:
+        """The mesh of vertex rows ``r0:r1``, columns ``c0:c1`` (None: all)."""
+        r0, r1, c0, c1 = box if box is not None else (0, self.shape[0], 0, self.shape[1])
+        return HeightMesh(
+            positions=self.positions[r0:r1, c0:c1].reshape(-1, 3),
+            normals=self.normals[r0:r1, c0:c1].reshape(-1, 3),
+            colors=self.colors[r0:r1, c0:c1].reshape(-1, 3),
+            triangles=grid_triangles(self.known[r0:r1, c0:c1]),
+            block=self.block,
+        )
+
+
+def grid_arrays(
     heights: np.ndarray, x0: float, y0: float, res: float, max_cells: int = 65536, top: float = 0.0
-) -> HeightMesh:
-    """The mesh of a height map (``heights`` float (H, W) metres, NaN unknown; rows grow north, cell
-    ``(r, c)`` centred at ``(x0 + (c + 0.5) res, y0 + (r + 0.5) res)``). ``top``: the height of the
-    brightest colour (0: the map's highest cell)."""
+) -> GridArrays:
+    """Vertices, normals and colours of a height map (``heights`` float (H, W) metres, NaN unknown;
+    rows grow north, cell ``(r, c)`` centred at ``(x0 + (c + 0.5) res, y0 + (r + 0.5) res)``), max-pooled
+    to at most ``max_cells`` vertices. ``top``: the height of the brightest colour (0: the highest cell)."""
     pooled, k = pool_max(np.asarray(heights, np.float32), max_cells)
     h, w = pooled.shape
     step = float(res) * k
-    xs = float(x0) + (np.arange(w) + 0.5) * step
-    ys = float(y0) + (np.arange(h) + 0.5) * step
     known = np.isfinite(pooled)
     z = np.where(known, pooled, 0.0).astype(np.float32)
-    gx, gy = np.meshgrid(xs, ys)
-    positions = np.stack([gx, gy, z], -1).reshape(-1, 3).astype(np.float32)
-    dzdy, dzdx = np.gradient(z, step) if min(h, w) > 1 else (np.zeros_like(z), np.zeros_like(z))
-    n = np.stack([-dzdx, -dzdy, np.ones_like(z)], -1).reshape(-1, 3)
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    gx, gy = np.meshgrid(float(x0) + (np.arange(w) + 0.5) * step, float(y0) + (np.arange(h) + 0.5) * step)
+    positions = np.stack([gx, gy, z], -1).astype(np.float32)
+    zero = np.zeros_like(z)
+    dzdy = np.gradient(z, step, axis=0) if h > 1 else zero
+    dzdx = np.gradient(z, step, axis=1) if w > 1 else zero
+    n = np.stack([-dzdx, -dzdy, np.ones_like(z)], -1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
     if top <= 0:
         top = float(np.nanmax(pooled)) if known.any() else 1.0
-    return HeightMesh(
-        positions=positions,
-        normals=n.astype(np.float32),
-        colors=height_colors(pooled, top).reshape(-1, 3),
-        triangles=grid_triangles(known),
-        block=k,
-    )
+    return GridArrays(positions, n.astype(np.float32), height_colors(pooled, top), known, k)
+
+
+def height_mesh(
+    heights: np.ndarray, x0: float, y0: float, res: float, max_cells: int = 65536, top: float = 0.0
+) -> HeightMesh:
+    """The whole map as one mesh (:func:`grid_arrays`)."""
+    return grid_arrays(heights, x0, y0, res, max_cells, top).mesh()
+
+
+def chunk_boxes(shape: tuple[int, int], chunk: int) -> dict[tuple[int, int], tuple[int, int, int, int]]:
+    """``{(i, j): (r0, r1, c0, c1)}``: the vertex boxes of the chunks of a (h, w) vertex grid, ``chunk``
+    vertices per side plus the first row and column of the next chunk (shared edges: no gaps)."""
+    h, w = shape
+    return {
+        (i, j): (i * chunk, min((i + 1) * chunk + 1, h), j * chunk, min((j + 1) * chunk + 1, w))
+        for i in range(max(1, math.ceil((h - 1) / chunk)))
+        for j in range(max(1, math.ceil((w - 1) / chunk)))
+    }
+
+
+def chunks_touching(
+    boxes: dict[tuple[int, int], tuple[int, int, int, int]], rows: tuple[int, int], cols: tuple[int, int]
+) -> list[tuple[int, int]]:
+    """The chunks whose vertex box meets vertex rows ``rows[0]:rows[1]`` and columns ``cols[0]:cols[1]``
+    grown by one (a vertex's normal depends on its neighbours)."""
+    r0, r1, c0, c1 = rows[0] - 1, rows[1] + 1, cols[0] - 1, cols[1] + 1
+    return [ij for ij, (a, b, c, d) in boxes.items() if a < r1 and r0 < b and c < c1 and c0 < d]
 
 
 class FlownPath:

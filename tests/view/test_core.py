@@ -24,7 +24,7 @@ from proto import (
 )
 from services.view.config import LogOptions
 from services.view.core import ViewCore
-from tests.view.rrd import read_rrd, with_column
+from tests.view.rrd import map_chunks, map_heights, map_updates, read_rrd, with_column
 
 D = "d1"
 EVERY = LogOptions(map_interval_s=0.0, path_interval_s=0.0)
@@ -147,26 +147,33 @@ def test_every_stream_lands_on_its_entity(recording):
     assert c["bad_messages"] == 0 and c["log_errors"] == 0
 
 
-def test_tiles_merge_into_the_held_map_and_each_change_is_one_mesh(recording):
-    r = recording()
-    full = np.full((6, 8), np.nan, np.float32)
-    full[:, :4] = 1.0
-    r.put(keys.update_key(D), tile(1, 0, 0, full))  # a prior's full tile: half the map known
-    r.put(keys.update_key(D), tile(2, 2, 1, np.full((2, 3), 9.0), frame_seq=11))  # a moment's tile
-    r.put(keys.update_key(D), tile(2, 0, 0, np.zeros((0, 0))))  # a moment that changed nothing
-    r.put(keys.update_key(D), tile(3, 0, 4, np.full((6, 4), 2.0), frame_seq=12))  # the rest known
+def test_tiles_merge_into_the_held_map_and_resend_only_the_chunks_they_touch(recording):
+    r = recording(opts=LogOptions(map_interval_s=0.0, path_interval_s=0.0, map_chunk=4))
+    grid = (12, 16)  # 3 x 4 chunks of 4 x 4 vertices (plus the shared edge row and column)
+    full = np.full(grid, np.nan, np.float32)
+    full[:, :8] = 1.0
+    r.put(keys.update_key(D), tile(1, 0, 0, full, grid=grid))  # a prior's full tile: the west half known
+    r.put(keys.update_key(D), tile(2, 1, 1, np.full((2, 2), 9.0), grid=grid, frame_seq=11))  # one chunk
+    r.put(keys.update_key(D), tile(2, 0, 0, np.zeros((0, 0)), grid=grid))  # a moment that changed nothing
+    r.put(keys.update_key(D), tile(3, 0, 8, np.full((12, 8), 2.0), grid=grid, frame_seq=12))  # the east half
     c = r.core.counters
+    assert c["map_updates"] == 3 and c["tiles_empty"] == 1  # the empty tile draws nothing
+    assert c["map_chunks_logged"] == 12 + 1 + 9  # all; the one under the tile; the 3 x 3 east of col 4
     rows = r.rows()
-    meshes = rows["/world/map"]
-    assert len(meshes) == 3 == c["map_updates"] and c["tiles_empty"] == 1  # the empty tile draws nothing
+    assert len(map_updates(rows)) == 3
     want = full.copy()
-    want[2:4, 1:4] = 9.0
-    want[:, 4:] = 2.0
-    np.testing.assert_allclose(mesh_z(meshes[-1], (6, 8)), want)
-    assert [row.get("frame") for row in meshes] == [None, 11, 12]
-    # the triangles are sent when the known cells change (first and last), not for the middle update
-    assert [row.get("Mesh3D:triangle_indices") is not None for row in meshes] == [True, False, True]
-    assert len(meshes[-1]["Mesh3D:triangle_indices"]) == 2 * 5 * 7
+    want[1:3, 1:3] = 9.0
+    want[:, 8:] = 2.0
+    np.testing.assert_allclose(map_heights(rows, 0.0, 0.0, 2.0, grid), want)
+    chunks = map_chunks(rows)
+    assert len(chunks) == 12 and len(chunks["/world/map/0_0"]) == 2 and len(chunks["/world/map/2_0"]) == 1
+    second = chunks["/world/map/0_0"][1]
+    assert second["frame"] == 11 and second.get("Mesh3D:triangle_indices") is None  # known cells unchanged
+    # the surface has no gap and no overlap: every 2 x 2 block of cells is two triangles of one chunk
+    newest = [
+        with_column(rs, "Mesh3D:triangle_indices")[-1]["Mesh3D:triangle_indices"] for rs in chunks.values()
+    ]
+    assert sum(len(t) for t in newest) == 2 * 11 * 15
 
 
 def test_the_map_mesh_is_throttled_and_merges_what_came_between(recording):
@@ -178,23 +185,28 @@ def test_the_map_mesh_is_throttled_and_merges_what_came_between(recording):
     r.core.flush()
     assert r.core.counters["map_updates"] == 2
     rows = r.rows()
-    z = mesh_z(rows["/world/map"][-1], (6, 8))
+    z = map_heights(rows, 0.0, 0.0, 2.0, (6, 8))
     np.testing.assert_allclose(z[:, 0], [6.0, 7.0, 8.0, 9.0, 10.0, 5.0])  # the newest tile of each row
 
 
 def test_stale_tiles_and_a_new_grid(recording):
-    r = recording()
-    h = np.full((6, 8), 3.0, np.float32)
+    r = recording(opts=LogOptions(map_interval_s=0.0, path_interval_s=0.0, map_chunk=4))
+    h = np.full((6, 8), 3.0, np.float32)  # 2 x 2 chunks
     r.put(keys.height_key(D), HeightMap(drone_id=D, version=5, epoch=7, x0=0.0, y0=0.0, res=2.0, heights=h,
                                         confidence=np.ones_like(h), stamp=1005.0))  # fmt: skip
     r.put(keys.update_key(D), tile(4, 0, 0, np.full((2, 2), 50.0)))  # older than the full map: dropped
-    r.put(keys.update_key(D), tile(10, 0, 0, np.full((4, 4), 8.0), epoch=9, grid=(4, 4)))  # a new mapper epoch
+    new_epoch = tile(10, 0, 0, np.full((4, 4), 8.0), epoch=9, grid=(4, 4))  # a restarted mapper, 1 chunk
+    r.put(keys.update_key(D), new_epoch)
     c = r.core.counters
-    assert (c["maps_taken"], c["tiles_stale"], c["tiles_merged"]) == (1, 1, 1)
+    assert (c["maps_taken"], c["tiles_stale"], c["tiles_merged"], c["map_updates"]) == (1, 1, 1, 2)
     rows = r.rows()
-    first, second = rows["/world/map"]
-    np.testing.assert_allclose(mesh_z(first, (6, 8)), h)
-    np.testing.assert_allclose(mesh_z(second, (4, 4)), np.full((4, 4), 8.0))
+    first, second = rows["/world/map/0_0"]
+    assert len(first["Mesh3D:vertex_positions"]) == 25 and len(second["Mesh3D:vertex_positions"]) == 16
+    for gone in ("0_1", "1_0", "1_1"):  # the old grid's other chunks are cleared
+        old, clear = rows[f"/world/map/{gone}"]
+        assert clear["time"] == second["time"] and clear.get("Mesh3D:vertex_positions") is None
+    np.testing.assert_allclose(map_heights(rows, 0.0, 0.0, 2.0, (6, 8))[:4, :4], np.full((4, 4), 8.0))
+    assert np.isnan(map_heights(rows, 0.0, 0.0, 2.0, (6, 8))[4:, 4:]).all()
 
 
 def test_paths_no_path_clears_and_unchanged_keeps_the_plan(recording):

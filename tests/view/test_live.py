@@ -13,7 +13,7 @@ from proto import Frame, Goal, HeightMap, HeightMapTile, Intrinsics, Keypoints, 
 from services.runtime.service import Service
 from services.view import main_view
 from tests.conftest import client_config, start_router, wait_until
-from tests.view.rrd import read_rrd, with_column
+from tests.view.rrd import map_chunks, map_heights, map_updates, read_rrd, with_column
 
 pytestmark = pytest.mark.integration
 
@@ -71,7 +71,7 @@ def counts(rows: dict) -> dict[str, int]:
         "frames": len(rows.get("/world/camera", [])),
         "images": len(with_column(rows.get("/world/camera/image", []), "EncodedImage:blob")),
         "keypoints": len(rows.get("/world/keypoints", [])),
-        "maps": len(rows.get("/world/map", [])),
+        "maps": len(map_updates(rows)),
         "poses": len(rows.get("/world/drone", [])),
         "paths": len(rows.get("/world/path/planned", [])),
         "goals": len(rows.get("/world/goal", [])),
@@ -109,9 +109,11 @@ def test_vgf_view_logs_a_played_flight_to_an_rrd_and_stops_on_sigterm(spawn, tmp
 
     rows = read_rrd(out)  # the finished file (with its footer: a truncated one fails here)
     assert counts(rows) == EXPECTED
-    z = np.asarray(rows["/world/map"][-1]["Mesh3D:vertex_positions"])[:, 2].reshape(GRID)
-    np.testing.assert_array_equal(z[:, 0], np.arange(1, N + 1))  # every tile merged into the queried map
-    assert [r["frame"] for r in rows["/world/map"][1:]] == list(range(1, N + 1))
+    z = map_heights(rows, 0.0, 0.0, 2.0, GRID)
+    np.testing.assert_array_equal(
+        z, np.repeat(np.arange(1, N + 1.0)[:, None], GRID[1], 1)
+    )  # every tile merged
+    assert [r["frame"] for r in rows["/world/map/0_0"][1:]] == list(range(1, N + 1))
     flown = rows["/world/path/flown"][-1]["LineStrips3D:strips"][0]
     np.testing.assert_allclose(np.asarray(flown)[:, 0], 3.0 * np.arange(1, N + 1))  # every pose, in order
     last_plan = rows["/world/path/planned"][-1]["LineStrips3D:strips"][0]
@@ -132,7 +134,7 @@ def test_vgf_view_stops_after_its_duration_with_a_complete_file(spawn, tmp_path)
     )  # fmt: skip
     assert view.popen.wait(30) == 0
     rows = read_rrd(out)
-    assert rows["/world"][0]["ViewCoordinates:xyz"] is not None and "/world/map" not in rows
+    assert rows["/world"][0]["ViewCoordinates:xyz"] is not None and not map_chunks(rows)
 
 
 @pytest.mark.parametrize(
