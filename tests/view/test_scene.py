@@ -8,6 +8,9 @@ import pytest
 from services.view.scene import (
     UNKNOWN_RGB,
     FlownPath,
+    chunk_boxes,
+    chunks_touching,
+    grid_arrays,
     grid_triangles,
     height_colors,
     height_mesh,
@@ -78,3 +81,18 @@ def test_flown_path_skips_hovering_and_stays_bounded():
     assert (np.diff(pts[:, 0]) > 0).all()  # still in flight order
     with pytest.raises(ValueError):
         FlownPath(min_step_m=-1)
+
+
+def test_chunks_share_their_edges_and_a_change_touches_its_neighbours_only():
+    boxes = chunk_boxes((12, 16), 4)
+    assert len(boxes) == 3 * 4
+    assert boxes[(0, 0)] == (0, 5, 0, 5) and boxes[(2, 3)] == (8, 12, 12, 16)  # one shared row, column
+    quads = sum((b - a - 1) * (d - c - 1) for a, b, c, d in boxes.values())
+    assert quads == 11 * 15  # every 2 x 2 block of vertices in exactly one chunk
+    assert chunks_touching(boxes, (1, 3), (1, 3)) == [(0, 0)]
+    assert sorted(chunks_touching(boxes, (4, 5), (4, 5))) == [(0, 0), (0, 1), (1, 0), (1, 1)]  # a corner
+    assert chunk_boxes((1, 1), 64) == {(0, 0): (0, 1, 0, 1)}
+    arrays = grid_arrays(np.arange(12 * 16, dtype=np.float32).reshape(12, 16), 0.0, 0.0, 1.0)
+    part = arrays.mesh(boxes[(1, 2)])
+    np.testing.assert_allclose(part.positions[0], [8.5, 4.5, 4 * 16 + 8])  # row 4, column 8
+    assert part.triangles.shape == (2 * 4 * 4, 3)
