@@ -313,9 +313,7 @@ def _model_config(config: TrainConfig) -> ModelConfig:
     if config.model_config:
         return ModelConfig.load(config.model_config)
     if config.init.endswith(".onnx"):  # fine-tuning an exported model: its own config
-        from pipeline.fromonnx import (
-            config_of,
-        )  # deferred: pipeline.fromonnx imports pipeline.export, which imports this module
+        from pipeline.fromonnx import config_of  # deferred: fromonnx -> export -> train
 
         return config_of(config.init)
     return make_config(config.size, config.variant, depth=config.depth)
@@ -411,9 +409,7 @@ def train(config: TrainConfig, rank: int = 0, world: int = 1) -> dict:
     init = config.init
     if init and not (config.resume and ck_path.exists()):
         if str(init).endswith(".onnx"):
-            from pipeline.fromonnx import (
-                state_from_onnx,
-            )  # deferred: pipeline.fromonnx imports pipeline.export, which imports this module
+            from pipeline.fromonnx import state_from_onnx  # deferred: fromonnx -> export -> train
 
             state, src_cfg, parity = state_from_onnx(init)
             note = f" (weights read back from ONNX, max |torch - onnxruntime| {parity:.1e})"
