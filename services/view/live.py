@@ -70,6 +70,8 @@ class LiveView:
         self._queue: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=cfg.queue)
         self._dropped = 0
         self._drop_lock = threading.Lock()
+        self._core_lock = threading.Lock()
+        """Held by the logging thread around the core's work, so :meth:`counters` reads a still copy."""
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._subs: list[Any] = []
@@ -119,7 +121,8 @@ class LiveView:
                 "no map of %s yet (%s): following its tiles", self.cfg.drone, "; ".join(errors) or "no reply"
             )
             return
-        self.core.handle_message("map", max(replies, key=lambda m: (m.epoch or 0, m.version)))
+        with self._core_lock:
+            self.core.handle_message("map", max(replies, key=lambda m: (m.epoch or 0, m.version)))
 
     def _loop(self) -> None:
         assert self.core is not None
@@ -129,16 +132,20 @@ class LiveView:
             try:
                 key, payload = self._queue.get(timeout=0.05)
             except queue.Empty:
-                self.core.flush()
+                with self._core_lock:
+                    self.core.flush()
                 continue
-            self.core.handle(key, payload)
+            with self._core_lock:
+                self.core.handle(key, payload)
         while True:  # what arrived before the stop is logged too
             try:
                 key, payload = self._queue.get_nowait()
             except queue.Empty:
                 break
-            self.core.handle(key, payload)
-        self.core.flush(force=True)
+            with self._core_lock:
+                self.core.handle(key, payload)
+        with self._core_lock:
+            self.core.flush(force=True)
 
     def log_height_map(
         self, entity: str, heights: np.ndarray, origin: tuple[float, float], res: float
@@ -161,7 +168,8 @@ class LiveView:
 
     def counters(self) -> Counter[str]:
         """What was received, logged, refused and dropped so far."""
-        out = Counter(self.core.counters) if self.core is not None else Counter()
+        with self._core_lock:
+            out = Counter(self.core.counters) if self.core is not None else Counter()
         with self._drop_lock:
             if self._dropped:
                 out["dropped_queue_full"] = self._dropped
