@@ -103,6 +103,9 @@ class TrainConfig:
     freeze_bn: bool = False
     """Keep every BatchNorm in eval mode (fixed statistics, trained scale and shift): fine-tuning on a
     small dataset, and always when --init is an ``.onnx`` model (its statistics were folded away)."""
+    keep_weight: float = 1.0
+    """Weight of a cell whose prior was right (within 3 m of the truth) in the L1 (1 = the paper's L1; >
+    1 trains a model that moves right prior cells less: the harm it does where nothing needs repair)."""
     seed: int = 0
     """Seed of the weights, the shard order and the batches."""
     threads: int = 1
@@ -136,6 +139,8 @@ class TrainConfig:
         for name in ("max_train_seqs", "max_val_seqs", "ckpt_every", "spawn"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not self.keep_weight > 0:
+            raise ValueError(f"TrainConfig.keep_weight must be > 0, got {self.keep_weight}")
         if self.init.endswith(".onnx"):
             self.freeze_bn = True
 
@@ -203,19 +208,34 @@ def masked_l1(
     a = err.abs()
     if under_weight != 1.0:
         a = torch.where(err < 0, a * under_weight, a)
-    return (a * valid).sum() / valid.sum().clamp(min=1.0)
+    return (a * valid).sum() / valid.sum().clamp(min=1.0)  # valid may carry weights (sequence_loss)
+
+
+KEEP_TOL_M = 3.0
+"""A prior cell within this of the truth counts as right (``--keep-weight``; ``vgf-eval``'s ``kept_3m``)."""
 
 
 def sequence_loss(
-    out: torch.Tensor, coarse: torch.Tensor, batch: dict, coarse_weight: float, under_weight: float = 1.0
+    out: torch.Tensor,
+    coarse: torch.Tensor,
+    batch: dict,
+    coarse_weight: float,
+    under_weight: float = 1.0,
+    keep_weight: float = 1.0,
 ) -> torch.Tensor:
     """Paper's loss: L1 of ``M^r`` summed over the T moments (mean over cells and sequences).
-    ``under_weight`` > 1 makes it asymmetric (:func:`masked_l1`; paper: 1)."""
+    ``under_weight`` > 1 makes it asymmetric (:func:`masked_l1`; paper: 1); ``keep_weight`` > 1 weighs
+    the cells whose prior was right (within :data:`KEEP_TOL_M` of the truth) that many times (paper: 1)."""
     T = out.shape[1]
     loss = out.new_zeros(())
     for t in range(T):
         gt, ok = batch["gt"][:, t], batch["gt_valid"][:, t]
-        loss = loss + masked_l1(out[:, t], gt, ok, under_weight)
+        w = ok
+        if keep_weight != 1.0:
+            right = ((batch["prior"][:, t] - gt).abs() <= KEEP_TOL_M) & (batch["known"][:, t] > 0.5)
+            w = ok * torch.where(right, keep_weight, 1.0)
+            w = w * ok.sum().clamp(min=1.0) / w.sum().clamp(min=1e-6)  # the same total weight
+        loss = loss + masked_l1(out[:, t], gt, w, under_weight)
         if coarse_weight > 0:
             loss = loss + coarse_weight * masked_l1(coarse[:, t], gt, ok)
     return loss
@@ -497,10 +517,11 @@ def train(config: TrainConfig, rank: int = 0, world: int = 1) -> dict:
             batch = to_device(batch, device)
             hout, hc, _ = runner(batch)
             T = hout.shape[1]
-            uw = float(config.under_weight)
-            loss = sequence_loss(hout, hc, batch, config.coarse_weight, uw)
+            uw, kw = float(config.under_weight), float(config.keep_weight)
+            loss = sequence_loss(hout, hc, batch, config.coarse_weight, uw, kw)
             with torch.no_grad():  # the logged train_l1 is the plain L1 whatever the training loss
-                l1 = loss if uw == 1.0 else sequence_loss(hout, hc, batch, config.coarse_weight)
+                plain = uw == 1.0 and kw == 1.0
+                l1 = loss if plain else sequence_loss(hout, hc, batch, config.coarse_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if config.grad_clip > 0:

@@ -190,6 +190,24 @@ def test_under_weight_makes_the_l1_asymmetric() -> None:
     assert 72.0 <= float(best) <= 76.0
 
 
+def test_keep_weight_weighs_the_cells_the_prior_had_right() -> None:
+    """Two cells: the prior was right on the first (0.5 m off) and 10 m off on the second; the model
+    is 4 m off on the first and 2 m on the second. keep_weight 3 gives the first 3/4 of the weight."""
+    gt = torch.zeros(1, 1, 1, 1, 2)
+    batch = {
+        "gt": gt,
+        "gt_valid": torch.ones_like(gt),
+        "prior": torch.tensor([0.5, 10.0]).reshape(1, 1, 1, 1, 2),
+        "known": torch.ones_like(gt),
+    }
+    out = torch.tensor([4.0, 2.0]).reshape(1, 1, 1, 1, 2)
+    assert float(sequence_loss(out, out, batch, 0.0)) == pytest.approx(3.0)
+    assert float(sequence_loss(out, out, batch, 0.0, keep_weight=1.0)) == pytest.approx(3.0)
+    assert float(sequence_loss(out, out, batch, 0.0, keep_weight=3.0)) == pytest.approx((3 * 4.0 + 2.0) / 4 * 2 / 2)
+    batch["known"] = torch.zeros_like(gt)  # an unknown prior cell is never "right"
+    assert float(sequence_loss(out, out, batch, 0.0, keep_weight=3.0)) == pytest.approx(3.0)
+
+
 def test_init_weights_starts_an_rgbd_model_as_its_rgb_checkpoint() -> None:
     import dataclasses
 
