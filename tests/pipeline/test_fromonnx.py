@@ -23,7 +23,7 @@ def _random_model(variant: str = "full"):
     torch.manual_seed(3)
     model = build_model(make_config("lite", variant))
     with torch.no_grad():
-        for name, p in model.named_parameters():
+        for p in model.parameters():
             p.add_(0.05 * torch.randn_like(p))
         for m in model.modules():
             if isinstance(m, torch.nn.BatchNorm2d):

@@ -203,7 +203,7 @@ def test_keep_weight_weighs_the_cells_the_prior_had_right() -> None:
     out = torch.tensor([4.0, 2.0]).reshape(1, 1, 1, 1, 2)
     assert float(sequence_loss(out, out, batch, 0.0)) == pytest.approx(3.0)
     assert float(sequence_loss(out, out, batch, 0.0, keep_weight=1.0)) == pytest.approx(3.0)
-    assert float(sequence_loss(out, out, batch, 0.0, keep_weight=3.0)) == pytest.approx((3 * 4.0 + 2.0) / 4 * 2 / 2)
+    assert float(sequence_loss(out, out, batch, 0.0, keep_weight=3.0)) == pytest.approx(3.5)
     batch["known"] = torch.zeros_like(gt)  # an unknown prior cell is never "right"
     assert float(sequence_loss(out, out, batch, 0.0, keep_weight=3.0)) == pytest.approx(3.0)
 
