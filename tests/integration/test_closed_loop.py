@@ -17,6 +17,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
+import rasterio
 import zenoh
 
 from pipeline.drone import LiveDrone, LiveDroneConfig, drone_runtime
@@ -98,9 +99,9 @@ def test_end_to_end_episode_and_the_map_tools(stack, short_episode, tmp_path, ca
     assert saved["heights"].shape == ep.prior.shape and float(saved["res"]) == ep.res
     # the oracle: the identity model and no keypoint floor (models.LOOP_MAPPER_ARGS) keep the prior exactly
     np.testing.assert_allclose(saved["heights"], ep.prior, atol=1e-4)
-    import tifffile
-
-    np.testing.assert_array_equal(tifffile.imread(tif)[::-1], saved["heights"])
+    with rasterio.open(tif) as g:  # band 1 the heights (north row first), band 2 the confidence
+        np.testing.assert_array_equal(g.read(1)[::-1], saved["heights"])
+        assert g.count == 2
     # vgf map watch: a new prior makes the mapper publish the whole map as one tile
     watch = subprocess.Popen(
         [
