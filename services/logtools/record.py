@@ -35,7 +35,6 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from functools import cache
 from pathlib import Path
 from typing import IO, Any, Literal
 
@@ -46,7 +45,7 @@ from mcap.writer import CompressionType, Writer
 
 from common.configcli import parse_config
 from common.ros2 import msgs as rosmsgs
-from common.ros2.types import TYPESTORE, ros_class, to_cdr
+from common.ros2.types import msg_definition, ros_class, to_cdr
 from proto import Frame, HeightMap, HeightMapTile, Keypoints, Message, Pose, ProtoError, decode, keys
 from proto import Path as PathMsg
 from proto.keys import validate_drone_id
@@ -122,17 +121,6 @@ class RecordConfig:
             raise ValueError(
                 f"altitude / margin must be finite, margin >= 0 (got {self.altitude}, {self.margin})"
             )
-
-
-@cache
-def ros2_msgdef(typename: str) -> str:
-    """The ``ros2msg`` schema text of ``typename`` (the type, then ``MSG: pkg/Type`` blocks of every type
-    it uses) with ROS 2 names: ``builtin_interfaces/Time stamp`` in a Header.
-
-    (``common.ros2.types.msg_definition`` writes rosbags' default, ROS 1 style ``time stamp``, which the
-    mcap_ros2 decoder, and so Foxglove, cannot parse.)"""
-    text, _ = TYPESTORE.generate_msgdef(typename, ros_version=2)
-    return str(text)
 
 
 def compressed_image_to_ros(frame: Frame, frame_id: str = CAMERA_FRAME) -> Any:
@@ -247,7 +235,7 @@ class McapLog:
     def write(self, topic: str, typename: str, msg: Any, log_ns: int, publish_ns: int) -> None:
         if typename not in self.schemas:
             self.schemas[typename] = self.writer.register_schema(
-                name=typename, encoding="ros2msg", data=ros2_msgdef(typename).encode()
+                name=typename, encoding="ros2msg", data=msg_definition(typename).encode()
             )
         if topic not in self.channels:
             self.channels[topic] = self.writer.register_channel(
