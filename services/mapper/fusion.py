@@ -150,6 +150,11 @@ class FusionParams:
     is carved once rays passed low over each of its sub-cells. On the 2 m navigation grid 0.5 m (4 x 4
     sub-cells) flew 62 of 80 validation episodes at 10 m against 57 with whole cells and their 3 x 3
     neighbourhood (README)."""
+    support_m: float = 0.0
+    """Keypoint support, metres; > 0: the model's window is written back only in the cells within this
+    distance of a keypoint it was given at that moment (the others keep the map's height): a change the
+    sparse geometry does not back is not taken. 0 = off (every seen cell). For terrain the model was not
+    trained on (``pipeline.navigate --fusion.support-m``)."""
     blend: str = "raise"
     """Blending rule, a name of :data:`BLEND_RULES`: ``raise`` (the default): a higher model output is
     taken at once, a lower one averaged in with the running weighted mean; ``mean``: running weighted
@@ -159,7 +164,15 @@ class FusionParams:
     def __post_init__(self) -> None:
         if self.blend not in BLEND_RULES:
             raise ValueError(f"FusionParams.blend must be one of {tuple(BLEND_RULES)}, got {self.blend!r}")
-        for name in ("prior_weight", "obs_weight", "weight_cap", "kp_floor", "carve_sigma", "carve_cell_m"):
+        for name in (
+            "prior_weight",
+            "obs_weight",
+            "weight_cap",
+            "kp_floor",
+            "carve_sigma",
+            "carve_cell_m",
+            "support_m",
+        ):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"FusionParams.{name} must be a finite number >= 0, got {v!r}")
@@ -198,6 +211,23 @@ def visible_only(
     top = np.nan_to_num(out.reshape(-1), nan=0.0, posinf=0.0, neginf=0.0)
     seen = view.sees(np.c_[c, np.zeros(len(c))]) | view.sees(np.c_[c, top])
     out[~seen.reshape(out.shape)] = np.nan
+    return out
+
+
+def supported_only(
+    window: np.ndarray, keypoints: np.ndarray, kp_valid: np.ndarray, radius_cells: float
+) -> np.ndarray:
+    """``window`` (W, W) with NaN in every cell whose centre is farther than ``radius_cells`` from each
+    valid keypoint (``keypoints`` (N, 3) window ``(u, v, h)``, ``kp_valid`` (N,)). A copy."""
+    out = np.array(window, dtype=np.float32, copy=True)
+    pts = np.asarray(keypoints, dtype=np.float64).reshape(-1, 3)[np.asarray(kp_valid).reshape(-1) > 0.5]
+    W = out.shape[0]
+    if len(pts) == 0:
+        out[:] = np.nan
+        return out
+    v, u = np.mgrid[0:W, 0:W] + 0.5
+    d2 = (u[..., None] - pts[:, 0]) ** 2 + (v[..., None] - pts[:, 1]) ** 2
+    out[d2.min(axis=-1) > radius_cells**2] = np.nan
     return out
 
 
@@ -448,6 +478,9 @@ class Fuser:
         refined = out["height_out"][0, 0]
         if self.params.view_mask and view is not None:
             refined = visible_only(refined, pose, view, self.params.window)
+        if self.params.support_m > 0:
+            r = self.params.support_m / self.params.window.cell
+            refined = supported_only(refined, inputs["keypoints"][0], inputs["kp_valid"][0], r)
         tile = self.write_back(pose, refined, out["offset_out"][0])
         if self.params.carve and view is not None:
             written = None if tile is None else tile.box

@@ -14,7 +14,7 @@ from common.window import (
     world_to_window,
 )
 from services.mapper.backends import Backend
-from services.mapper.fusion import Fuser, FusionParams, visible_only
+from services.mapper.fusion import Fuser, FusionParams, supported_only, visible_only
 from services.mapper.gridmap import GridMap, heights_digest
 from services.mapper.inputs import pose_from_camera, prepare_depth, prepare_image, select_keypoints
 from services.mapper.raycast import CameraView
@@ -410,6 +410,29 @@ def test_view_mask_writes_only_the_window_cells_the_camera_saw():
     seen = np.isfinite(vis[i, j])
     assert np.all(m.heights[rows, cols][seen & keep] == 20.0)
     assert np.all(m.heights[rows, cols][~seen & keep] == 0.0) and (~seen & keep).sum() > 10
+
+
+def test_keypoint_support_writes_only_the_cells_near_a_keypoint():
+    """support_m 4 on 2 m cells: a radius of 2 cells around each valid keypoint; without keypoints the
+    model writes nothing; the cells left out keep the prior's height."""
+    win = np.full((8, 8), 20.0, np.float32)
+    kp = np.array([[2.5, 3.5, 9.0], [7.5, 7.5, 0.0]])
+    out = supported_only(win, kp, np.array([1.0, 0.0]), 2.0)
+    v, u = np.mgrid[0:8, 0:8] + 0.5
+    near = (u - 2.5) ** 2 + (v - 3.5) ** 2 <= 4.0
+    assert near.sum() == 13 and np.all(out[near] == 20.0) and np.all(np.isnan(out[~near]))
+    assert np.all(np.isnan(supported_only(win, kp, np.zeros(2), 2.0)))
+    with pytest.raises(ValueError, match="support_m"):
+        FusionParams(support_m=-1.0)
+    # through the fuser: a keypoint 7 m ahead on the centre line, the model says 20 m everywhere
+    m = _prior(value=0.0)
+    pose = (20.0, 40.0, 0.0)
+    f = Fuser(m, FusionParams(window=SPEC, carve=False, kp_floor=0.0, support_m=4.0), n_keypoints=N)
+    f.step(ConstBackend(20.0), pose, IMG, np.array([[27.0, 40.0, 1.0]]))
+    raised = m.heights == 20.0
+    ys, xs = (np.nonzero(raised)[0] + 0.5) * 2.0, (np.nonzero(raised)[1] + 0.5) * 2.0
+    assert 4 <= raised.sum() <= 16 and np.all(np.hypot(xs - 27.0, ys - 40.0) <= 4.0 + 2.0 * np.sqrt(2))
+    assert np.nansum(m.heights[~raised]) == 0.0
 
 
 def test_carving_lowers_a_hallucinated_block_under_the_keypoint_rays():
