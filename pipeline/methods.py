@@ -313,14 +313,23 @@ def onnx_uses_depth(path: str | Path) -> bool:
     return any(i.name == "depth" for i in sess.get_inputs())
 
 
+DEFAULT_MODELS = {False: "vgfnet_lite.onnx", True: "vgfnet_lite_rgbd.onnx"}
+"""The shipped default model file names, RGB and RGB-D (other models in ``models/``, such as
+``vgfnet_lite_real.onnx``, are taken by path: ``--model-rgb``)."""
+
+
 def find_model(models_dir: str | Path = "models", depth: bool = False) -> Path | None:
     """The shipped ONNX model in ``models_dir`` taking depth (RGB-D) or not (RGB); None if absent.
 
-    Among several, the name that mentions ``rgbd`` (for depth) or not is preferred, then the newest.
+    The default models by name first (:data:`DEFAULT_MODELS`: what the mapper service runs by default);
+    else, among several, the name that mentions ``rgbd`` (for depth) or not, then the newest.
     """
     root = Path(models_dir)
     if not root.is_dir():
         return None
+    canonical = root / DEFAULT_MODELS[bool(depth)]
+    if canonical.is_file():
+        return canonical
     found = []
     for p in sorted(root.glob("*.onnx")):
         try:
