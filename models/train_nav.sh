@@ -43,17 +43,17 @@ EOF
   --init "$RUNS/rgb_1/final.pt" --lr 5e-4 --epochs 6 --seed 2 --out "$RUNS/rgbd" > "$RUNS/rgbd.log" 2>&1
 
 # 4. export both, Table 2 with the street-flight ablations of train_lite.sh and the two shipped models
-"$PY" -m pipeline.export --checkpoint "$RUNS/rgb/final.pt" --out models/vgfnet_lite.onnx --data data/ds_v1
+"$PY" -m pipeline.export --checkpoint "$RUNS/rgb/final.pt" --out models/vgfnet_lite_v1.onnx --data data/ds_v1
 "$PY" -m pipeline.export --checkpoint "$RUNS/rgbd/final.pt" --out models/vgfnet_lite_rgbd.onnx
-cp "$RUNS/rgb/config.json" models/vgfnet_lite.config.json
-cp "$RUNS/rgb/args.json" models/vgfnet_lite.train_args.json
+cp "$RUNS/rgb/config.json" models/vgfnet_lite_v1.config.json
+cp "$RUNS/rgb/args.json" models/vgfnet_lite_v1.train_args.json
 cp "$RUNS/rgbd/config.json" models/vgfnet_lite_rgbd.config.json
 cp "$RUNS/rgbd/args.json" models/vgfnet_lite_rgbd.train_args.json
 L=$(dirname "$(dirname "$BASE")")   # the train_lite.sh run folder (its ablations)
 "$PY" -m pipeline.evaluate --data data/ds_v1 --keypoints slam --threads 1 \
   --model visual_only=$L/visual_only/final.pt --model fusion=$L/fusion/final.pt \
   --model fusion_memory=$L/fusion_memory/final.pt --model fusion_memory_exchange=$L/fusion_memory_exchange/final.pt \
-  --model full=$L/full/final.pt --onnx shipped=models/vgfnet_lite.onnx --onnx shipped_rgbd=models/vgfnet_lite_rgbd.onnx \
+  --model full=$L/full/final.pt --onnx v1=models/vgfnet_lite_v1.onnx --onnx shipped_rgbd=models/vgfnet_lite_rgbd.onnx \
   --out "$RUNS/eval" --json "$RUNS/eval/table2.json"
 cp "$RUNS/eval/table2.md" "$RUNS/eval/table2.csv" "$RUNS/eval/table2.json" docs/results/
-echo "$(date -u +%FT%TZ) done: models/vgfnet_lite.onnx, models/vgfnet_lite_rgbd.onnx"
+echo "$(date -u +%FT%TZ) done: models/vgfnet_lite_v1.onnx, models/vgfnet_lite_rgbd.onnx"

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Real cities in training (issue 16): fine-tune the shipped RGB model on procedural flights plus five
+# Real cities in training (issue 16): the shipped RGB model models/vgfnet_lite.onnx. Fine-tunes the
+# first shipped model (models/vgfnet_lite_v1.onnx, models/train_nav.sh) on procedural flights plus five
 # real cities, always evaluating a city on a model that never saw it (two folds of held-out cities),
 # then train the same recipe on all five and evaluate everything.
 #
@@ -59,7 +60,7 @@ dataset val_proc --out data/val_proc --train-seqs 0 --val-seqs 20 --test-seqs 0 
   --workers 1 --seed 0 --no-progress
 "$PY" -m pipeline.annotate data/real_test           # skips shards that have their SLAM sidecar
 
-COMMON=(--data data/val_proc --init models/vgfnet_lite.onnx --optim adam --lr 3e-4 --lr-drop-at 0.75
+COMMON=(--data data/val_proc --init models/vgfnet_lite_v1.onnx --optim adam --lr 3e-4 --lr-drop-at 0.75
         --epochs "$EPOCHS" --keep-weight "$KEEP" --batch-size 4 --threads 1 --cache-shards --no-progress
         --seed 16 --max-val-seqs 20 --log-every 10 --resume)
 extra() { local out=(data/proc_train); for c in "$@"; do out+=("data/rt_$c"); done; echo "${out[@]}"; }
@@ -77,10 +78,14 @@ train all "${CITIES[@]}"
 for m in foldA foldB all; do
   "$PY" -m pipeline.export --checkpoint "$RUNS/$m/final.pt" --out "$RUNS/$m.onnx" --data data/real_test
 done
-ONNX=(--onnx shipped=models/vgfnet_lite.onnx --onnx foldA="$RUNS/foldA.onnx" --onnx foldB="$RUNS/foldB.onnx"
+cp "$RUNS/all.onnx" models/vgfnet_lite.onnx
+cp "$RUNS/all.onnx.json" models/vgfnet_lite.onnx.json
+cp "$RUNS/all/config.json" models/vgfnet_lite.config.json
+cp "$RUNS/all/args.json" models/vgfnet_lite.train_args.json
+ONNX=(--onnx v1=models/vgfnet_lite_v1.onnx --onnx foldA="$RUNS/foldA.onnx" --onnx foldB="$RUNS/foldB.onnx"
       --onnx all="$RUNS/all.onnx")
 "$PY" -m pipeline.evaluate --data data/real_test --keypoints slam "${ONNX[@]}" --out "$RUNS/eval_real" \
   --json "$RUNS/eval_real/table2.json"
 "$PY" -m pipeline.evaluate --data data/ds_v1 --keypoints slam "${ONNX[@]}" --out "$RUNS/eval_ds_v1" \
   --json "$RUNS/eval_ds_v1/table2.json"
-echo "$(date -u +%FT%TZ) done: $RUNS/all.onnx; held-out rows: foldA on alexandria, ingolstadt; foldB on tokyo, autzen, montpellier"
+echo "$(date -u +%FT%TZ) done: models/vgfnet_lite.onnx; held-out rows: foldA on alexandria, ingolstadt; foldB on tokyo, autzen, montpellier"
