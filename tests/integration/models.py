@@ -18,7 +18,11 @@ and SLAM's quality, measured by Table 3 and ``pipeline.live compare``, not the l
 ``test_demo`` flies the fusion as shipped."""
 
 
-def identity_vgf_onnx(path: Path, window: int = 20, n_keypoints: int = 50, depth: bool = False) -> Path:
+def identity_vgf_onnx(
+    path: Path, window: int = 20, n_keypoints: int = 50, depth: bool = False, raise_m: float = 0.0
+) -> Path:
+    """The stand-in model at ``path``; with ``raise_m`` != 0 it adds that many metres to every window it
+    sees (``height_out = height_coarse = height_map + raise_m``), so a mapped cell is told from the prior."""
     import onnx
     from onnx import TensorProto, helper
 
@@ -40,12 +44,20 @@ def identity_vgf_onnx(path: Path, window: int = 20, n_keypoints: int = 50, depth
         inp("height_coarse", 1, window, window),
         inp("offset_out", 3),
     ]
+    raise_by = helper.make_tensor("raise_by", TensorProto.FLOAT, [], [float(raise_m)])
+    maps = ["height_map", "raise_by"]
     nodes = [
-        helper.make_node("Identity", ["height_map"], ["height_out"]),
-        helper.make_node("Identity", ["height_map"], ["height_coarse"]),
+        helper.make_node("Add", maps, ["height_out"])
+        if raise_m
+        else helper.make_node("Identity", ["height_map"], ["height_out"]),
+        helper.make_node("Add", maps, ["height_coarse"])
+        if raise_m
+        else helper.make_node("Identity", ["height_map"], ["height_coarse"]),
         helper.make_node("Identity", ["offset_in"], ["offset_out"]),
     ]
-    graph = helper.make_graph(nodes, "vgf_identity", inputs, outputs)
+    graph = helper.make_graph(
+        nodes, "vgf_identity", inputs, outputs, initializer=[raise_by] if raise_m else []
+    )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
     onnx.checker.check_model(model)

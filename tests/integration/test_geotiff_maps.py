@@ -8,7 +8,6 @@ from __future__ import annotations
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +18,7 @@ from proto import Frame, HeightMapTile, Intrinsics, decode, encode, encode_image
 from services.launcher import Launcher, LauncherConfig
 from services.runtime.delivery import declare_publisher
 from tests.conftest import get_free_port
+from tests.integration.models import identity_vgf_onnx
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -36,46 +36,10 @@ FLIGHT_COLS = (10.0, 30.0)
 10 to each side) reaches columns 10-51 and rows 20-40; the rest of the map is never mapped."""
 
 
-def raising_vgf_onnx(path: Path, window: int = 20, n_keypoints: int = 50) -> Path:
-    """A stand-in VGF-Net ONNX with the contract's inputs and outputs: ``height_out = height_coarse =
-    height_map + RAISE_M``, ``offset_out = offset_in`` (so a mapped cell is told apart from the prior)."""
-    import onnx  # deferred: only the test's model needs it
-    from onnx import TensorProto, helper  # deferred: as above
-
-    def tensor(name, *shape):
-        return helper.make_tensor_value_info(name, TensorProto.FLOAT, ["B", *shape])
-
-    inputs = [
-        tensor("image", 3, 224, 224),
-        tensor("height_map", 1, window, window),
-        tensor("known", 1, window, window),
-        tensor("keypoints", n_keypoints, 3),
-        tensor("kp_valid", n_keypoints),
-        tensor("offset_in", 3),
-    ]
-    outputs = [
-        tensor("height_out", 1, window, window),
-        tensor("height_coarse", 1, window, window),
-        tensor("offset_out", 3),
-    ]
-    raise_by = helper.make_tensor("raise_by", TensorProto.FLOAT, [], [RAISE_M])
-    nodes = [
-        helper.make_node("Add", ["height_map", "raise_by"], ["height_out"]),
-        helper.make_node("Add", ["height_map", "raise_by"], ["height_coarse"]),
-        helper.make_node("Identity", ["offset_in"], ["offset_out"]),
-    ]
-    graph = helper.make_graph(nodes, "vgf_raise", inputs, outputs, initializer=[raise_by])
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    onnx.checker.check_model(model)
-    onnx.save(model, str(path))
-    return path
-
-
 @pytest.fixture
 def mapper_stack(tmp_path):
     """A router and the real mapper process (the stand-in model, frames mapped without keypoints)."""
-    model = raising_vgf_onnx(tmp_path / "raise.onnx")
+    model = identity_vgf_onnx(tmp_path / "raise.onnx", raise_m=RAISE_M)
     cfg = LauncherConfig(
         endpoint=f"tcp/127.0.0.1:{get_free_port()}",
         services=["mapper"],
