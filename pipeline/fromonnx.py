@@ -13,7 +13,8 @@ BatchNorms, where every folded initializer equals its parameter exactly (or its 
 random inputs of the contract shapes before it is returned.
 
 Fine-tuning such a model keeps its BatchNorm layers in eval mode (``vgf-train --init model.onnx`` does
-so; :func:`freeze_batchnorm`): their statistics were folded away and cannot be re-estimated from a batch.
+so; :func:`pipeline.train.train_mode`): their statistics were folded away and cannot be re-estimated
+from a batch.
 """
 
 from __future__ import annotations
@@ -171,14 +172,3 @@ def state_from_onnx(path: str | Path, tol: float = PARITY_TOL) -> tuple[dict, Mo
     if not diff <= tol:
         raise ValueError(f"{path}: the rebuilt torch model differs from onnxruntime by {diff:.2e} (> {tol})")
     return state, cfg, float(diff)
-
-
-def freeze_batchnorm(model: nn.Module) -> int:
-    """Put every BatchNorm of ``model`` in eval mode (statistics fixed; weights still trained); returns
-    how many. Call after every ``model.train()``."""
-    n = 0
-    for m in model.modules():
-        if isinstance(m, nn.modules.batchnorm._BatchNorm):
-            m.eval()
-            n += 1
-    return n
