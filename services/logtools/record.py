@@ -51,6 +51,7 @@ from proto import Path as PathMsg
 from proto.keys import validate_drone_id
 from services.logtools.frames import rigid
 from services.runtime.config import DEFAULT_ROUTER, RuntimeConfig, open_session
+from services.runtime.log import setup_logging
 from services.runtime.service import get_messages
 
 log = logging.getLogger("vgf.record")
@@ -414,7 +415,7 @@ def record(cfg: RecordConfig, session: zenoh.Session, stop: threading.Event) -> 
 def main_record(argv: list[str] | None = None) -> int:
     """``vgf record OUT.mcap DRONE [options]``; 0 when the file was written."""
     cfg = parse_config(RecordConfig, argv, prog="vgf record", description=(__doc__ or "").split("\n")[0])
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    setup_logging("record", cfg.drone)
     rc = RuntimeConfig(
         service="record",
         drone_id=cfg.drone,

@@ -63,6 +63,7 @@ from services.logtools.bag import Bag, BagError, BagImage, CameraModel
 from services.logtools.frames import ENU_T_NED, heading, mount_transform, ned_to_enu
 from services.runtime.config import DEFAULT_ROUTER, RuntimeConfig, open_session
 from services.runtime.delivery import Unconfirmed, declare_publisher
+from services.runtime.log import setup_logging
 
 log = logging.getLogger("vgf.replay")
 
@@ -643,7 +644,7 @@ def main_replay(argv: list[str] | None = None) -> int:
     """``vgf replay LOG [options]``; prints a summary (or ``--json``) and returns 0, 1 when no frame went
     out (no service subscribed within ``--wait-s``, or no image had a pose), 2 on a bad bag or option."""
     cfg = parse_config(ReplayConfig, argv, prog="vgf replay", description=(__doc__ or "").split("\n")[0])
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    setup_logging("replay", cfg.drone)
     rc = RuntimeConfig(
         service="replay",
         drone_id=cfg.drone,

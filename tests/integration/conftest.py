@@ -5,10 +5,9 @@ from __future__ import annotations
 import pytest
 
 from pipeline import episodes as E
-from services.launcher import Launcher, LauncherConfig
+from services.launcher import Launcher
 from sim import city as simcity
-from tests.conftest import get_free_port
-from tests.integration.models import LOOP_MAPPER_ARGS, identity_vgf_onnx
+from tests.integration.models import identity_vgf_onnx, loop_stack_config
 
 ALTITUDE = 20.0
 
@@ -22,14 +21,7 @@ def stand_in_model(tmp_path_factory):
 @pytest.fixture
 def stack(tmp_path, stand_in_model):
     """Router + SLAM (drone d1) + mapper + planner, each its own process, started by the launcher."""
-    cfg = LauncherConfig(
-        endpoint=f"tcp/127.0.0.1:{get_free_port()}",
-        log_dir=str(tmp_path / "logs"),
-        mapper=["--model", str(stand_in_model), *LOOP_MAPPER_ARGS],
-        planner=["--costmap.flight-altitude", f"{ALTITUDE:g}"],
-        ready_timeout_s=90.0,
-    )
-    launcher = Launcher(cfg)
+    launcher = Launcher(loop_stack_config(tmp_path, stand_in_model, ALTITUDE))
     try:
         launcher.start()
         yield launcher

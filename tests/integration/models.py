@@ -18,6 +18,21 @@ and SLAM's quality, measured by Table 3 and ``pipeline.live compare``, not the l
 ``test_demo`` flies the fusion as shipped."""
 
 
+def loop_stack_config(tmp: Path, model: Path, altitude: float):
+    """The launcher config of the loop tests' stack: router + SLAM (drone d1) + mapper (``model``, the
+    keypoint floor off: :data:`LOOP_MAPPER_ARGS`) + planner at ``altitude``, on a free loopback port."""
+    from services.launcher import LauncherConfig  # deferred: keeps this module light for the model builders
+    from tests.conftest import get_free_port  # deferred: as above
+
+    return LauncherConfig(
+        endpoint=f"tcp/127.0.0.1:{get_free_port()}",
+        log_dir=str(tmp / "logs"),
+        mapper=["--model", str(model), *LOOP_MAPPER_ARGS],
+        planner=["--costmap.flight-altitude", f"{altitude:g}"],
+        ready_timeout_s=90.0,
+    )
+
+
 def identity_vgf_onnx(
     path: Path, window: int = 20, n_keypoints: int = 50, depth: bool = False, raise_m: float = 0.0
 ) -> Path:

@@ -25,14 +25,14 @@ from mcap_ros2.decoder import DecoderFactory
 from common.geotiff import write_geotiff
 from common.ros2.msgs import heightmap_layers_from_gridmap, occupancy_values
 from proto import decode_image
-from services.launcher import Launcher, LauncherConfig
+from services.launcher import Launcher
 from services.logtools.bag import Bag
 from services.logtools.frames import mount_transform
 from services.logtools.replay import FrameMaker, ReplayConfig
 from services.slam.config import SlamNodeConfig
 from services.slam.core import SlamCore
-from tests.conftest import ROOT, child_env, get_free_port
-from tests.integration.models import LOOP_MAPPER_ARGS, identity_vgf_onnx
+from tests.conftest import ROOT, child_env
+from tests.integration.models import identity_vgf_onnx, loop_stack_config
 from tests.logtools.conftest import ALTITUDE
 from tests.logtools.flights import T0, write_bag
 
@@ -44,14 +44,7 @@ def stack(tmp_path_factory):
     """Router + SLAM (d1) + mapper (identity model, keypoint floor off) + planner, each a process."""
     tmp = tmp_path_factory.mktemp("stack")
     model = identity_vgf_onnx(tmp / "identity.onnx")
-    cfg = LauncherConfig(
-        endpoint=f"tcp/127.0.0.1:{get_free_port()}",
-        log_dir=str(tmp / "logs"),
-        mapper=["--model", str(model), *LOOP_MAPPER_ARGS],
-        planner=["--costmap.flight-altitude", f"{ALTITUDE:g}"],
-        ready_timeout_s=90.0,
-    )
-    launcher = Launcher(cfg)
+    launcher = Launcher(loop_stack_config(tmp, model, ALTITUDE))
     try:
         launcher.start()
         yield launcher
