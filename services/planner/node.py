@@ -226,7 +226,7 @@ class PlannerNode:
                 self.bus.count("tiles_stale")
                 self.bus._ratelog.warning(
                     f"stale:{d}",
-                    "tile of %s from mapper epoch %d dropped: the map is from epoch %d",
+                    "tile of %s from mapper epoch %s dropped: the map is from epoch %s",
                     d,
                     msg.epoch,
                     tr.map_epoch,
@@ -297,7 +297,7 @@ class PlannerNode:
                 tr.map_epoch, tr.map_version = reply.epoch or 0, reply.version
                 self.bus.count("maps_recovered")
                 self.bus.log.info(
-                    "map of %s (epoch %d, version %d) from map/height", drone_id, reply.epoch, reply.version
+                    "map of %s (epoch %s, version %d) from map/height", drone_id, reply.epoch, reply.version
                 )
                 return True
         return False

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -131,9 +132,11 @@ def test_serves_every_drone_without_a_drone_id() -> None:
     assert set(node.cores) == {"a1", "b2"}
 
 
-def test_a_planner_without_a_map_recovers_it_from_map_height() -> None:
+def test_a_planner_without_a_map_recovers_it_from_map_height(caplog) -> None:
     """A (re)started planner that gets a goal and poses but no prior asks map/height once per
-    map_query_s, plans on the reply (the mapper's refined map: a wall here) and stops asking."""
+    map_query_s, plans on the reply (the mapper's refined map: a wall here) and stops asking. At INFO
+    (what a service logs at), its log line takes a reply without an epoch."""
+    caplog.set_level(logging.INFO)
     bus, node = make()
     refined = prior()
     refined.heights[:, 20] = 50.0  # a wall across the map the prior did not have ...
