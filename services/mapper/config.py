@@ -8,7 +8,7 @@ from typing import Literal
 
 from common.window import DEFAULT_WINDOW, WindowSpec
 from services.mapper.fusion import FusionParams
-from services.runtime.config import RuntimeConfig
+from services.runtime.config import FleetConfig, RuntimeConfig
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_MODEL = REPO_ROOT / "models" / "vgfnet_lite.onnx"
@@ -21,6 +21,9 @@ class MapperConfig:
 
     runtime: RuntimeConfig = field(default_factory=lambda: RuntimeConfig(service="mapper"))
     """How to join Zenoh."""
+    fleet: FleetConfig = field(default_factory=FleetConfig)
+    """How several mapper instances share the drones (--fleet.shard: rendezvous hashing over the live
+    mappers; a drone's map moves with it to its new owner)."""
     model: str = ""
     """ONNX model file; empty = the shipped models/vgfnet_lite.onnx."""
     checkpoint: str = ""

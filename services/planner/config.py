@@ -6,7 +6,7 @@ import math
 from dataclasses import dataclass, field
 
 from services.planner.costmap import CostmapConfig
-from services.runtime.config import RuntimeConfig
+from services.runtime.config import FleetConfig, RuntimeConfig
 
 
 @dataclass
@@ -15,6 +15,9 @@ class PlannerConfig:
 
     runtime: RuntimeConfig = field(default_factory=lambda: RuntimeConfig(service="planner"))
     """How to join Zenoh; with --runtime.drone-id the planner serves that drone only, else every drone."""
+    fleet: FleetConfig = field(default_factory=FleetConfig)
+    """How several planner instances share the drones (--fleet.shard: rendezvous hashing over the live
+    planners; a drone's goal moves with it to its new owner)."""
     costmap: CostmapConfig = field(default_factory=CostmapConfig)
     """How heights become traversability (mode, flight altitude, clearance, drone radius, unknown cells)."""
     replan_on_pose: bool = True

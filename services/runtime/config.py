@@ -64,6 +64,41 @@ class RuntimeConfig:
                 raise ValueError(f"RuntimeConfig.{name}: endpoints look like tcp/host:port, got {value!r}")
 
 
+@dataclass
+class FleetConfig:
+    """How several instances of one service share a fleet of drones (docs/SCALING.md).
+
+    With ``shard`` on, every instance watches the liveliness tokens ``vgf/alive/<service>/*`` of its
+    service and serves exactly the drones it owns by rendezvous hashing of the drone id over the live
+    instances (:mod:`services.runtime.ownership`); ``assign`` pins drones to instances by name.
+    """
+
+    shard: bool = False
+    """Share the drones with the other live instances of this service (rendezvous hashing over their
+    liveliness tokens); off = this instance serves every drone that reaches it."""
+    assign: list[str] = field(default_factory=list)
+    """DRONE=INSTANCE entries that pin a drone to an instance while that instance lives (the hash
+    decides while it does not)."""
+    handoff_timeout_s: float = 1.0
+    """How long a new owner waits for the old owner's reply when it takes a drone over (seconds)."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.assign, str):
+            self.assign = [a for a in self.assign.split(",") if a]
+        for a in self.assign:
+            drone, sep, inst = a.partition("=")
+            if not sep:
+                raise ValueError(f"FleetConfig.assign entries are DRONE=INSTANCE, got {a!r}")
+            validate_drone_id(drone)
+            validate_name(inst, "instance")
+        if not (self.handoff_timeout_s > 0):
+            raise ValueError(f"FleetConfig.handoff_timeout_s must be > 0, got {self.handoff_timeout_s}")
+
+    def assignments(self) -> dict[str, str]:
+        """``{drone: instance}`` of :attr:`assign`."""
+        return dict(a.partition("=")[::2] for a in self.assign)
+
+
 def zenoh_config(cfg: RuntimeConfig) -> zenoh.Config:
     """Build the ``zenoh.Config`` for ``cfg``.
 
