@@ -608,6 +608,9 @@ class Status(Message):
     """Handler latency 95th percentile, milliseconds."""
     metrics: dict[str, float] = field(default_factory=dict)
     """Free-form finite gauges of the service (e.g. ``infer_ms``)."""
+    drones: dict[str, int] | None = None
+    """A service sharing a fleet (``--fleet.shard``): the drones it serves now, each with its map
+    version (mapper) or 0; at most 256, sorted by id (the ``drones_owned`` metric counts them all)."""
     stamp: float = field(default_factory=_stamp)
     """Time, seconds since the Unix epoch."""
 
@@ -622,6 +625,7 @@ class Status(Message):
         "latency_p50_ms": Float(0.0),
         "latency_p95_ms": Float(0.0),
         "metrics": Dict(Float()),
+        "drones": Opt(Dict(Int(0))),
     }
 
 

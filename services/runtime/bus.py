@@ -78,6 +78,10 @@ class BaseBus:
         self._metrics_lock = threading.Lock()
         self._state = "ok"
         self._t0 = time.monotonic()
+        self.key_filter: Callable[[str], bool] | None = None
+        """``key -> bool``: samples of subscriptions whose key it refuses are dropped on arrival, before
+        they are copied or decoded (counted ``not_owned``): a sharded service's drones of other owners."""
+        self._drones_source: Callable[[], dict[str, int]] | None = None
 
     # ----------------------------------------------------------- interface (implemented by subclasses)
     def subscribe(
@@ -112,6 +116,12 @@ class BaseBus:
         """Ask the queryables matching ``selector`` and decode their replies (``msg_type``: as)."""
         raise NotImplementedError
 
+    def watch_instances(self, service: str, on_change: Callable[[frozenset[str]], Any]) -> Any:
+        """Call ``on_change(instances)`` with the live instances of ``service`` (their liveliness tokens
+        ``vgf/alive/<service>/<instance>``, this one's included when it is of that service), now and at
+        every change, from a thread of the bus (never a Zenoh thread)."""
+        raise NotImplementedError
+
     # ----------------------------------------------------------------------------- common API
     def publish(self, key: str, msg: Message) -> None:
         """Encode ``msg`` and put it on the concrete ``key``. Raises ``ProtoError`` if it cannot encode."""
@@ -131,6 +141,19 @@ class BaseBus:
         with self._metrics_lock:
             self._metrics[name] = float(value)
 
+    def set_drones_source(self, fn: Callable[[], dict[str, int]] | None) -> None:
+        """``fn() -> {drone: version}``: the drones this instance serves, shown in Status ``drones``
+        (the first 256 by id) and counted in the ``drones_owned`` metric."""
+        self._drones_source = fn
+
+    def accepts(self, key: str) -> bool:
+        """Whether :attr:`key_filter` lets a sample on ``key`` through (counts ``not_owned`` when not)."""
+        f = self.key_filter
+        if f is None or f(key):
+            return True
+        self.counters.inc("not_owned")
+        return False
+
     def set_state(self, state: str) -> None:
         """``"ok"``, ``"degraded"`` or ``"error"``; shown in Status."""
         self._state = state
@@ -138,6 +161,11 @@ class BaseBus:
     def status(self) -> Status:
         """The Status message this instance answers on ``vgf/status/<service>/<instance>``."""
         p50, p95 = self.latency.percentiles_ms(50, 95)
+        drones = None
+        if self._drones_source is not None:
+            served = self._drones_source()
+            self.set_metric("drones_owned", float(len(served)))
+            drones = {d: int(max(0, served[d])) for d in sorted(served)[:256]}
         with self._metrics_lock:
             metrics = {k: v for k, v in self._metrics.items() if v == v and abs(v) != float("inf")}
         return Status(
@@ -150,6 +178,7 @@ class BaseBus:
             latency_p50_ms=p50,
             latency_p95_ms=p95,
             metrics=metrics,
+            drones=drones,
         )
 
     # -------------------------------------------------------------------------- delivery logic

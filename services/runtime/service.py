@@ -71,8 +71,10 @@ class Subscription:
         if sample.kind != zenoh.SampleKind.PUT:
             return
         key = str(sample.key_expr)
-        payload = sample.payload.to_bytes()
         self._bus.counters.inc("received")
+        if not self._bus.accepts(key):  # a drone another instance owns: no copy, no decode
+            return
+        payload = sample.payload.to_bytes()
         slot = key if self.spec.per_key else ""
         with self._cond:
             if self._closed:
@@ -302,6 +304,56 @@ class Service(BaseBus):
                 log = self._ratelog.info if err.startswith(ERROR_REPLY) else self._ratelog.warning
                 log(f"reply:{selector}", "bad reply to %s: %s", selector, err)
         return out
+
+    # ------------------------------------------------------------------------------ liveliness
+    def watch_instances(self, service: str, on_change: Callable[[frozenset[str]], Any]) -> threading.Thread:
+        """See :meth:`BaseBus.watch_instances`: a liveliness subscriber on ``vgf/alive/<service>/*``
+        (with history: the instances alive now come first) feeding one thread that calls ``on_change``."""
+        self._ensure_open()
+        prefix = alive_key(service, "x")[:-1]
+        members: set[str] = {self.instance} if service == self.service else set()
+        lock = threading.Lock()
+        changed = threading.Event()
+        changed.set()
+
+        def on_token(sample: zenoh.Sample) -> None:  # Zenoh thread: keep it short
+            key = str(sample.key_expr)
+            if not key.startswith(prefix):
+                return
+            name = key[len(prefix) :]
+            with lock:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    members.add(name)
+                elif name != self.instance or service != self.service:
+                    members.discard(name)
+            changed.set()
+
+        sub = self.session.liveliness().declare_subscriber(f"{prefix}*", on_token, history=True)
+        with self._lock:
+            self._queryables.append(sub)
+
+        def loop() -> None:
+            last: frozenset[str] | None = None
+            while not self._stop.is_set():
+                if not changed.wait(0.2):
+                    continue
+                changed.clear()
+                with lock:
+                    now = frozenset(members)
+                if now == last:
+                    continue
+                last = now
+                try:
+                    on_change(now)
+                except Exception as e:
+                    self.counters.inc("handler_errors")
+                    self.log.error("instances of %s: handler failed: %r", service, e, exc_info=True)
+
+        th = threading.Thread(target=loop, name=f"vgf-instances:{service}", daemon=True)
+        with self._lock:
+            self._threads.append(th)
+        th.start()
+        return th
 
     # ------------------------------------------------------------------------------ periodic work
     def every(self, period_s: float, fn: Callable[[], Any], name: str = "periodic") -> threading.Thread:

@@ -12,6 +12,7 @@ and passes every message through the real codec, so a test sees exactly what a p
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
@@ -36,6 +37,7 @@ class FakeBus(BaseBus):
         self.queryables: list[tuple[str, QueryHandler]] = []
         self.status_key = status_key(service, instance)
         self.queryables.append((self.status_key, lambda key, params: self.status()))
+        self.watchers: list[tuple[str, Callable[[frozenset[str]], Any]]] = []
 
     def subscribe(
         self,
@@ -74,7 +76,21 @@ class FakeBus(BaseBus):
         """Deliver a message (or raw bytes, e.g. garbage) as if a remote peer had put it on ``key``."""
         data = msg if isinstance(msg, bytes | bytearray) else encode(msg)
         self.counters.inc("received")
+        if not self.accepts(key):
+            return
         self._route(key, bytes(data))
+
+    def watch_instances(self, service: str, on_change: Callable[[frozenset[str]], Any]) -> None:
+        """Record the watcher and call it with this instance (when of ``service``) alone; tests change
+        the live instances with :meth:`set_instances`."""
+        self.watchers.append((service, on_change))
+        on_change(frozenset({self.instance}) if service == self.service else frozenset())
+
+    def set_instances(self, service: str, instances: set[str] | frozenset[str]) -> None:
+        """As if the liveliness tokens of ``service`` were now exactly ``instances``: calls its watchers."""
+        for svc, fn in list(self.watchers):
+            if svc == service:
+                fn(frozenset(instances))
 
     def query(self, selector: str, msg_type: type[Message] | None = None, timeout: float = 2.0) -> list[Any]:
         """Run matching queryables like ``session.get`` and decode the replies (``timeout`` unused)."""
