@@ -47,6 +47,7 @@ from services.planner.config import PlannerConfig
 from services.planner.core import PlannerCore, PlanResult, TileRejected
 from services.runtime.bus import BaseBus, Outputs
 from services.runtime.drones import Drones
+from services.runtime.ownership import FleetShare, handoff_requester
 
 GOALS_FILE = "goals.json"
 
@@ -115,10 +116,12 @@ class PlannerNode:
         self.bus = bus
         self.cfg = cfg
         only = cfg.runtime.drone_id
-        self.drones: Drones[PlannerDrone] = Drones(
-            lambda drone: PlannerDrone(PlannerCore(cfg.costmap)), count=bus.count, log=bus.log, only=only
-        )
+        self.drones: Drones[PlannerDrone] = Drones(self._new_drone, count=bus.count, log=bus.log, only=only)
         """Every drone's core and track, created on its first message (or saved goal)."""
+        self.share: FleetShare | None = FleetShare(bus, cfg.fleet, bus.service) if cfg.fleet.shard else None
+        """This instance's share of the fleet (``--fleet.shard``), else None: every drone is served here."""
+        if self.share is not None:
+            bus.set_drones_source(self.served)
         self._plan_seq = 0
         self._lock = threading.Lock()
         self._goal_store = GoalStore(cfg.state_dir) if cfg.state_dir else None
@@ -128,6 +131,8 @@ class PlannerNode:
             except (OSError, ValueError, KeyError, TypeError) as exc:
                 bus.log.warning("could not read the saved goals in %s: %r", self._goal_store.path, exc)
                 goals = {}
+            if self.share is not None:  # a shared fleet: the goals of the drones this instance owns
+                goals = {d: g for d, g in goals.items() if self.share.serves(d)}
             for drone, goal in goals.items():
                 self.core(drone).set_goal(goal.x, goal.y)
                 self.track(drone).goal = goal
@@ -143,6 +148,66 @@ class PlannerNode:
         bus.subscribe(key("pose"), Pose, route(self.on_pose), latest_only=True, with_key=True)
         bus.subscribe(key("prior"), HeightMap, route(self.on_prior), latest_only=True, with_key=True)
         bus.subscribe(key("update"), HeightMapTile, route(self.on_tile), with_key=True)
+        bus.declare_queryable(key("goal"), self.on_goal_query)
+
+    # ------------------------------------------------------------------ fleet
+    def _new_drone(self, drone_id: str) -> PlannerDrone:
+        """A new drone's state; in a shared fleet, with the goal of the instance that held it (handoff)."""
+        st = PlannerDrone(PlannerCore(self.cfg.costmap))
+        if self.share is not None and self.share.serves(drone_id):
+            goal = self._take_over(drone_id)
+            if goal is not None:
+                st.core.set_goal(goal.x, goal.y)
+                st.track.goal, st.track.goal_at = goal, time.monotonic()
+        return st
+
+    def _take_over(self, drone_id: str) -> Goal | None:
+        """Ask the instance that held ``drone_id`` for its goal (``plan/goal?handoff=<me>``; it releases
+        the drone as it answers). None when no live instance held one (the client re-sends its goal)."""
+        assert self.share is not None
+        sel = f"{keys.goal_key(drone_id)}?{self.share.handoff_params()}"
+        try:
+            replies = self.bus.query(sel, Goal, timeout=self.cfg.fleet.handoff_timeout_s)
+        except Exception as exc:  # no answer: the client's re-sent goal will do
+            self.bus.log.info("handoff query for %s failed: %r", drone_id, exc)
+            replies = []
+        goals = [g for g in replies if isinstance(g, Goal) and g.drone_id == drone_id]
+        if not goals:
+            self.bus.count("takeovers_without_state")
+            return None
+        goal = max(goals, key=lambda g: g.stamp)
+        self.bus.count("handoffs_in")
+        self.bus.log.info("took %s over with its goal %d", drone_id, goal.goal_id)
+        return goal
+
+    def served(self) -> dict[str, int]:
+        """The drones this instance serves now, each with its map version (Status ``drones``)."""
+        share = self.share
+        return {
+            d: max(st.track.map_version, 0)
+            for d, st in self.drones.items()
+            if share is None or share.serves(d)
+        }
+
+    def on_goal_query(self, key: str, params: dict[str, str]):
+        """``plan/goal``: the goal this instance holds for the drone. With ``handoff=<instance>`` (a new
+        owner taking the drone over) the drone is released: dropped here, its messages refused."""
+        if key.split("/")[1] in keys.RESERVED_DRONE_IDS:
+            return None
+        drone = self.drones.drone_of(key)
+        if drone is None:
+            raise ValueError(f"{key!r}: not a valid drone key")
+        with self._lock:
+            st = self.drones.states.get(drone)
+            goal = st.track.goal if st is not None else None
+            to = handoff_requester(params, self.bus.instance)
+            if to is not None and st is not None:
+                self.drones.pop(drone)
+                if self.share is not None:
+                    self.share.release(drone, to)
+        if goal is None:
+            raise LookupError(f"no goal for drone {drone!r}")
+        return goal
 
     def _drone(self, drone_id: str) -> PlannerDrone:
         st = self.drones.get(drone_id)

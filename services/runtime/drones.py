@@ -172,6 +172,11 @@ class Drones(Generic[S]):
 
         return handler
 
+    def pop(self, drone: str) -> S | None:
+        """Drop a drone's state (handed over to another instance); the state, or None if none was held."""
+        with self._lock:
+            return self.states.pop(drone, None)
+
     # ------------------------------------------------------------------------------ mapping view
     def __contains__(self, drone: object) -> bool:
         return drone in self.states

@@ -25,7 +25,9 @@ from __future__ import annotations
 
 import hashlib
 import threading
-from collections.abc import Iterable, Mapping
+import time
+from collections.abc import Callable, Iterable, Mapping
+from typing import Any
 
 from proto import ProtoError
 from proto.keys import parse_drone_key
@@ -107,3 +109,96 @@ class Ownership:
             if o is not None:
                 out[o].append(d)
         return out
+
+
+FENCE_S = 10.0
+"""How long a drone this instance released stays refused while its view of the instances has not changed
+(the instance it released to may not show here yet); Zenoh's default lease, the longest a token lags."""
+
+
+class FleetShare:
+    """A node's share of the fleet on a bus: the ownership view, the key filter, the handoff fence.
+
+    ``FleetShare(bus, cfg, "mapper")`` watches the service's instances (``bus.watch_instances``), sets
+    ``bus.key_filter`` so that messages of drones other instances own are refused on arrival
+    (``not_owned``), and keeps the drones this instance handed over (:meth:`release`) refused until its view
+    of the instances changes (or :data:`FENCE_S` passes): the new owner may have asked before this instance
+    saw it join. ``on_change(members)`` callbacks run after every change of the view.
+
+    Args:
+        bus: the node's bus (``Service`` or ``FakeBus``).
+        cfg: ``services.runtime.config.FleetConfig``.
+        service: whose instances share the fleet (the node's own service).
+        clock: monotonic seconds.
+    """
+
+    def __init__(self, bus: Any, cfg: Any, service: str, clock: Callable[[], float] = time.monotonic) -> None:
+        self.bus = bus
+        self.cfg = cfg
+        self.service = service
+        self.own = Ownership(bus.instance, cfg.assignments())
+        self.clock = clock
+        self._released: dict[str, tuple[str, int, float]] = {}
+        self._lock = threading.Lock()
+        self.on_change: list[Callable[[frozenset[str]], Any]] = []
+        bus.key_filter = self.accepts_key
+        bus.watch_instances(service, self._on_members)
+
+    @property
+    def me(self) -> str:
+        return self.own.me
+
+    def _on_members(self, members: frozenset[str]) -> None:
+        if not self.own.update(members):
+            return
+        with self._lock:
+            gen = self.own.generation
+            self._released = {d: r for d, r in self._released.items() if r[1] == gen}
+        self.bus.count("fleet_changes")
+        self.bus.set_metric("fleet_instances", float(len(self.own.members)))
+        self.bus.log.info("%s instances now %s", self.service, sorted(self.own.members))
+        for fn in list(self.on_change):
+            fn(self.own.members)
+
+    def serves(self, drone: str) -> bool:
+        """Whether this instance serves ``drone`` now: it owns it by the rule and has not just released it."""
+        if not self.own.owns(drone):
+            return False
+        with self._lock:
+            r = self._released.get(drone)
+            if r is None:
+                return True
+            if r[1] != self.own.generation or self.clock() - r[2] > FENCE_S:
+                del self._released[drone]
+                return True
+            return False
+
+    def accepts_key(self, key: str) -> bool:
+        """The bus key filter: False for a ``vgf/<drone>/...`` key of a drone this instance does not serve."""
+        try:
+            drone, _ = parse_drone_key(key)
+        except ProtoError:
+            return True
+        return self.serves(drone)
+
+    def release(self, drone: str, to: str) -> None:
+        """``drone`` was handed over to instance ``to``: refuse its messages (the fence above)."""
+        with self._lock:
+            self._released[drone] = (to, self.own.generation, self.clock())
+        self.bus.count("handoffs_out")
+        self.bus.log.info("drone %s handed over to %s/%s", drone, self.service, to)
+
+    def handoff_params(self) -> str:
+        """The selector parameters of a takeover query (``handoff=<this instance>``)."""
+        return f"{HANDOFF_PARAM}={self.me}"
+
+
+HANDOFF_PARAM = "handoff"
+"""Selector parameter of a takeover query: ``vgf/<drone>/map/height?handoff=<new owner>`` (and
+``plan/goal``): the instance holding the drone answers with its state and releases the drone."""
+
+
+def handoff_requester(params: Mapping[str, str], me: str) -> str | None:
+    """The instance asking to take a drone over (a query's ``handoff`` parameter), when it is not ``me``."""
+    who = params.get(HANDOFF_PARAM)
+    return who if who and who != me else None

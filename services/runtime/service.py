@@ -42,6 +42,8 @@ from services.runtime.log import setup_logging
 
 MAX_KEYS_PER_SUBSCRIPTION = 1024
 """Most concrete keys (drones) one wildcard subscription buffers at once; beyond, samples are dropped."""
+WATCH_SEED_TIMEOUT_S = 1.0
+"""Longest :meth:`Service.watch_instances` waits for the liveliness query of the instances alive now."""
 JOIN_BUDGET_S = 1.0
 """Total time ``close`` waits for worker threads; they are daemons, so a stuck handler cannot block exit."""
 
@@ -308,7 +310,8 @@ class Service(BaseBus):
     # ------------------------------------------------------------------------------ liveliness
     def watch_instances(self, service: str, on_change: Callable[[frozenset[str]], Any]) -> threading.Thread:
         """See :meth:`BaseBus.watch_instances`: a liveliness subscriber on ``vgf/alive/<service>/*``
-        (with history: the instances alive now come first) feeding one thread that calls ``on_change``."""
+        feeding one thread that calls ``on_change``; the first call, with the instances a liveliness
+        query finds alive now, is made here, before this returns."""
         self._ensure_open()
         prefix = alive_key(service, "x")[:-1]
         members: set[str] = {self.instance} if service == self.service else set()
@@ -331,9 +334,20 @@ class Service(BaseBus):
         sub = self.session.liveliness().declare_subscriber(f"{prefix}*", on_token, history=True)
         with self._lock:
             self._queryables.append(sub)
+        # the tokens alive now, before returning: a node's first view is settled before it subscribes
+        for reply in self.session.liveliness().get(f"{prefix}*", timeout=WATCH_SEED_TIMEOUT_S):
+            if reply.ok is not None:
+                key = str(reply.ok.key_expr)
+                if key.startswith(prefix):
+                    with lock:
+                        members.add(key[len(prefix) :])
+        changed.clear()  # before the snapshot: a token that comes after it wakes the thread
+        with lock:
+            first = frozenset(members)
+        on_change(first)
 
         def loop() -> None:
-            last: frozenset[str] | None = None
+            last: frozenset[str] | None = first
             while not self._stop.is_set():
                 if not changed.wait(0.2):
                     continue
