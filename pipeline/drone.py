@@ -99,7 +99,8 @@ class LiveDroneConfig:
     resend_s: float = 1.0
     """Re-send the prior until the mapper confirms it (a MapInfo naming its prior_id) and the goal until
     the planner does (a Path naming its goal_id), this often; both again whenever a planner or mapper
-    instance (re)appears, and the prior whenever the mapper says it has no map for the drone."""
+    instance appears or goes (a restart; a shared fleet moving the drone to another instance), and
+    the prior whenever the mapper says it has no map for the drone."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.runtime, RuntimeConfig):
@@ -225,8 +226,9 @@ class LiveDrone:
                 self._prior_wanted.set()  # the mapper holds another map, or none: the loop sends ours
 
         def on_alive(sample: zenoh.Sample) -> None:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self._reappeared.set()
+            # an instance appeared (a restart) or went (in a shared fleet another instance takes this
+            # drone over): either way the prior and the goal go out again until confirmed
+            self._reappeared.set()
 
         self._subs = [
             s.declare_subscriber(keys.path_key(d), on_path),
@@ -372,7 +374,7 @@ class LiveDrone:
                 outcome, reason = "stopped", "asked to stop"
                 break
             if self._reappeared.is_set():
-                # a service instance (re)appeared: send the prior and the goal again, until confirmed
+                # a service instance appeared or went: send the prior and the goal again, until confirmed
                 # (its token comes before its subscriptions: the re-sends cover the gap)
                 self._reappeared.clear()
                 self.send_prior_and_goal()
