@@ -38,6 +38,7 @@ class GridMap:
         res: cell size, metres.
         version: bumped at every change (prior set, write-back).
         prior_digest: :func:`heights_digest` of the prior this map started from ("" for none).
+        epoch: see the field.
         crs: the CRS ``origin`` and ``res`` are coordinates of (``EPSG:<code>`` or WKT, the prior's;
             "" for none: the local frame). Carried, never interpreted, by the mapper.
     """
@@ -50,6 +51,9 @@ class GridMap:
     version: int = 0
     prior_digest: str = ""
     crs: str = ""
+    epoch: int = 0
+    """The mapper epoch ``version`` was reached under (0: none recorded); saved with the map, so that the
+    instance that loads it (a restart, a new owner in a shared fleet) continues above it."""
 
     def __post_init__(self) -> None:
         self.heights = np.ascontiguousarray(self.heights, dtype=np.float32)
@@ -70,6 +74,7 @@ class GridMap:
         self.res = float(self.res)
         self.version = int(self.version)
         self.crs = str(self.crs or "")
+        self.epoch = int(self.epoch)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -141,6 +146,7 @@ class GridMap:
             self.version,
             self.prior_digest,
             self.crs,
+            self.epoch,
         )
 
     def crop(self, r0: int, r1: int, c0: int, c1: int) -> GridMap:
@@ -157,6 +163,7 @@ class GridMap:
             self.version,
             self.prior_digest,
             self.crs,
+            self.epoch,
         )
 
     def cells_of_bounds(self, x0: float, y0: float, x1: float, y1: float) -> tuple[int, int, int, int]:

@@ -78,6 +78,7 @@ def save_map(path: str | Path, gmap: GridMap, drone_id: str = "", weight_cap: fl
                 version=np.int64(gmap.version),
                 prior_digest=np.array(gmap.prior_digest),
                 crs=np.array(gmap.crs),
+                epoch=np.int64(gmap.epoch),
             )
             fh.flush()
             os.fsync(fh.fileno())
@@ -126,6 +127,7 @@ def load_map(path: str | Path) -> tuple[str, GridMap]:
                 version=int(z["version"]),
                 prior_digest=str(z["prior_digest"]),
                 crs=str(z["crs"]) if "crs" in z.files else "",
+                epoch=int(z["epoch"]) if "epoch" in z.files else 0,
             )
             return str(z["drone_id"]), gmap
     except (KeyError, OSError, EOFError, ValueError) as e:
