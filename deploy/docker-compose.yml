@@ -10,6 +10,7 @@
 # station's address. Each service command below is exactly what `vgf up --config deploy/vgf.toml`
 # runs (tests/deploy/test_compose.py checks it), with the router endpoint of this network.
 # For TLS + user/password + access control use deploy/zenoh/secure/ (see deploy/README.md).
+# Several drones with mapper and planner replicas sharing them: deploy/docker-compose.fleet.yml.
 
 services:
   ground:
