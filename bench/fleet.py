@@ -116,7 +116,7 @@ IMAGE = 224
 RATE_HZ = 2.0
 """Frames per second per drone in the fleet rows (the issue's rate)."""
 SAT_DRONES = 8
-SAT_RATE_HZ = {"lite": 40.0, "paper": 12.0}
+SAT_RATE_HZ = {"lite": 30.0, "paper": 6.0}
 """Frames per second per drone offered in the saturation rows: 2-3 times what a batched mapper maps."""
 SATURATED_SHARE = 0.3
 """A saturation row whose superseded share is below this did not keep the mapper busy (flagged)."""
@@ -478,6 +478,9 @@ class Row:
     put_lag_p95_ms: float = 0.0
     bench_cpu_share: float = 0.0
     per_instance_processed: dict[str, int] = field(default_factory=dict)
+    mapper_metrics: dict[str, float] = field(default_factory=dict)
+    """The mapper's own figures at the end of the row (recent moments, mean over instances):
+    ``batch_size_mean``, ``step_ms_p50`` and ``model_ms_p50`` (a moment's share of its batch)."""
     counters: dict[str, int] = field(default_factory=dict)
     failure: str = ""
 
@@ -559,6 +562,10 @@ def run_row(
     }
     row.counters = {k: delta.get(k, 0) for k in SHOWN_COUNTERS if delta.get(k, 0)}
     row.zenoh_lost = 2 * row.put * len(instances) - delta.get("received", 0)
+    for name in ("batch_size_mean", "step_ms_p50", "model_ms_p50"):
+        got = [st.metrics[name] for st in st_after.values() if name in st.metrics]
+        if got:
+            row.mapper_metrics[name] = round(float(np.mean(got)), 2)
     return row
 
 
@@ -628,8 +635,11 @@ def saturation_phase(args, tracks: list[Track], help_text: str, tmp: Path) -> tu
     if "--batch.max-size" not in help_text:
         notes.append("saturation rows skipped: vgf mapper has no --batch.max-size yet (batched vs unbatched)")
         return rows, notes
-    models = {"lite": SHIPPED_LITE}
-    if not args.no_paper:
+    models: dict[str, Path] = {}
+    for name in args.sat_models:
+        if name == "lite":
+            models["lite"] = SHIPPED_LITE
+            continue
         try:
             models["paper"] = paper_onnx(tmp)
         except ImportError as e:
@@ -733,7 +743,10 @@ def main(argv: list[str] | None = None) -> int:
         "--sat-rate-hz", type=float, default=None, help="frames/s per drone offered when saturating"
     )
     ap.add_argument("--no-saturation", action="store_true", help="skip the batched/unbatched saturation rows")
-    ap.add_argument("--no-paper", action="store_true", help="saturation rows with the lite model only")
+    ap.add_argument("--no-fleet", action="store_true", help="skip the 2 Hz fleet rows (saturation rows only)")
+    ap.add_argument(
+        "--sat-models", default="lite,paper", help="models of the saturation rows (default lite,paper)"
+    )
     ap.add_argument(
         "--frames-per-drone", type=int, default=None, help="pre-rendered views per drone (24; quick 12)"
     )
@@ -741,6 +754,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     n_list = [int(v) for v in (args.drones or ("2,16" if args.quick else "1,2,4,8,16")).split(",") if v]
     inst_counts = [int(v) for v in args.instances.split(",") if v]
+    args.sat_models = [m for m in args.sat_models.split(",") if m]
+    if any(m not in SAT_RATE_HZ for m in args.sat_models):
+        ap.error(f"--sat-models: choose from {sorted(SAT_RATE_HZ)}")
     if not n_list or min(n_list) < 1 or any(c not in (1, 2) for c in inst_counts):
         ap.error("--drones needs counts >= 1 and --instances 1 and/or 2")
     args.seconds = args.seconds or (6.0 if args.quick else 20.0)
@@ -751,7 +767,7 @@ def main(argv: list[str] | None = None) -> int:
     load0 = os.getloadavg()
 
     help_text = mapper_help()
-    n_tracks = max(max(n_list), 0 if args.no_saturation else SAT_DRONES)
+    n_tracks = max(0 if args.no_fleet else max(n_list), 0 if args.no_saturation else SAT_DRONES, 1)
     t = time.monotonic()
     tracks = prerender(n_tracks, frames_per_drone, WindowSpec(20, 2.0))
     render_s = time.monotonic() - t
@@ -760,7 +776,7 @@ def main(argv: list[str] | None = None) -> int:
         f"load average {load0[0]:.2f} on {os.cpu_count()} CPUs"
     )
     print(HEAD)
-    rows, notes = fleet_phase(args, tracks, n_list, inst_counts, help_text)
+    rows, notes = ([], []) if args.no_fleet else fleet_phase(args, tracks, n_list, inst_counts, help_text)
     if not args.no_saturation:
         with tempfile.TemporaryDirectory(prefix="vgf-fleet-bench-") as td:
             sat_rows, sat_notes = saturation_phase(args, tracks, help_text, Path(td))
