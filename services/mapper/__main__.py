@@ -3,7 +3,8 @@
 ::
 
     vgf-mapper --model models/vgfnet_lite.onnx --state-dir runs/mapper_state \\
-        --prior d1=maps/d1_prior.npz --runtime.connect tcp/127.0.0.1:7447 --fusion.blend raise
+        --prior d1=maps/d1_prior.npz --runtime.connect tcp/127.0.0.1:7447 --fusion.blend raise \\
+        --threads 2 --batch.max-size 4 --batch.max-wait-ms 0
 
 Prints ``ready <status key>`` once it serves; SIGINT / SIGTERM save every map and exit 0.
 """
@@ -79,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         store = MapStore(cfg.state_dir, cfg.fusion.weight_cap, max_maps=cfg.max_saved_maps)
     allowed = set(cfg.drones) if cfg.drones else None
     with Service(cfg.runtime, configure_logging=True, handle_signals=True) as svc:
-        node = MapperNode(svc, core, backend, store, cfg.save_interval_s, allowed)
+        node = MapperNode(svc, core, backend, store, cfg.save_interval_s, allowed, batch=cfg.batch)
         n = node.restore()
         # Explicit per-drone prior files; a saved map that started from the same prior is kept.
         for drone, path in cfg.prior_files().items():

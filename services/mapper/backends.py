@@ -1,7 +1,8 @@
 """Inference backends for VGF-Net: onnxruntime (the default) and torch (the fallback).
 
-Both run one mapping moment of the model over the contract's names (docs/CONTRACTS.md,
-"VGF-Net model inputs and outputs"):
+Both run the model over the contract's names (docs/CONTRACTS.md, "VGF-Net model inputs and outputs")
+on a batch of B mapping moments: B = 1 is one drone's moment, B > 1 several drones' moments in one
+call (:func:`services.mapper.fusion.step_batch`; the exported model's batch dimension is dynamic):
 
 * inputs: ``image`` float32 (B, 3, 224, 224) RGB in [0, 1], ``depth`` float32 (B, 1, 224, 224) metres
   (RGB-D models only), ``height_map`` float32 (B, 1, W, W) metres with unknown cells 0, ``known``
@@ -168,7 +169,10 @@ class OrtBackend(Backend):
         self.window = _static_dim(ins["height_map"].shape[-1]) if "height_map" in ins else None
 
     def _run(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        res = self._sess.run(self._out_names, inputs)
+        try:
+            res = self._sess.run(self._out_names, inputs)
+        except Exception as e:  # onnxruntime's errors (Fail, InvalidArgument, ...) are bare Exceptions
+            raise BackendError(f"onnxruntime: {e}") from e
         return dict(zip(self._out_names, res))
 
     def close(self) -> None:

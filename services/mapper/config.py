@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -16,6 +17,39 @@ DEFAULT_MODEL = REPO_ROOT / "models" / "vgfnet_lite.onnx"
 
 
 @dataclass
+class BatchConfig:
+    """How the mapper's worker runs several drones' pending moments through the model in one call.
+
+    Measured with ``python bench/mapper_batch.py`` (shipped lite model, a 2-core machine shared with
+    other work, 8 drones, whole moments in-process, four runs): with ``--threads 2`` batches of 2 / 4 / 8
+    ran 1.08-1.14x / 1.14-1.25x / 1.14-1.32x the moments per second of one call per moment; with
+    ``--threads 1`` (the default) 0.98-1.09x: one thread gains nothing from a batch, the gain is the
+    second thread put to use. A batch's tiles are all published once the batch is done, so a batch
+    adds the others' time to each moment's frame-to-tile latency.
+    """
+
+    max_size: int = 4
+    """Most moments (of different drones) in one model call; 1 = one moment at a time. 4: at 2 threads
+    most of the throughput of 8 (above), while the mean time to a drone's tile in a round of 8 drones
+    stays near that of one at a time (33-39 ms against 31-34; 41-52 ms in batches of 8); at 1 thread
+    it costs no throughput."""
+    max_wait_ms: float = 0.0
+    """How long (milliseconds) the worker may wait for more drones' pairs once one is ready, while
+    fewer than max_size are and it holds more drones, before it runs a partial batch: the bound on how
+    long a ready pair waits for others. 0 = never wait: a busy worker finds the pairs that arrived
+    during its last batch without waiting, and an idle one would buy at most one moment's share of a
+    batch (about 1.5 ms of model time with the lite model at 2 threads) with a wait that is longer
+    whenever the next drone's pair is not already on its way."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.max_size, bool) or not isinstance(self.max_size, int) or self.max_size < 1:
+            raise ValueError(f"BatchConfig.max_size must be an int >= 1, got {self.max_size!r}")
+        w = self.max_wait_ms
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
+            raise ValueError(f"BatchConfig.max_wait_ms must be a finite number >= 0, got {w!r}")
+
+
+@dataclass
 class MapperConfig:
     """VGF-Net height mapper: fuses camera frames and SLAM keypoints into one global map per drone."""
 
@@ -24,6 +58,8 @@ class MapperConfig:
     fleet: FleetConfig = field(default_factory=FleetConfig)
     """How several mapper instances share the drones (--fleet.shard: rendezvous hashing over the live
     mappers; a drone's map moves with it to its new owner)."""
+    batch: BatchConfig = field(default_factory=BatchConfig)
+    """How several drones' pending moments share one model call (--batch.max-size, --batch.max-wait-ms)."""
     model: str = ""
     """ONNX model file; empty = the shipped models/vgfnet_lite.onnx."""
     checkpoint: str = ""
@@ -77,6 +113,8 @@ class MapperConfig:
                 "MapperConfig.fusion.window is not set in the mapper: the window side comes from the model "
                 "(or --window) and the cell size from --cell"
             )
+        if not isinstance(self.batch, BatchConfig):
+            raise ValueError(f"MapperConfig.batch: expected BatchConfig, got {type(self.batch).__name__}")
         if self.threads < 1:
             raise ValueError(f"MapperConfig.threads must be >= 1, got {self.threads}")
         if self.save_interval_s <= 0:

@@ -15,11 +15,12 @@ falling behind.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -28,7 +29,7 @@ import numpy as np
 from common.window import UnsupportedResolution, check_map_res
 from proto.keys import validate_drone_id
 from services.mapper.backends import Backend
-from services.mapper.fusion import Fuser, FusionParams, StepResult
+from services.mapper.fusion import Fuser, FusionParams, Prepared, StepResult, infer_batch
 from services.mapper.gridmap import GridMap
 from services.mapper.raycast import CameraView
 
@@ -303,6 +304,8 @@ class MapperCore:
             "drones_evicted": 0,
             "drone_mismatch": 0,
             "bad_messages": 0,
+            "batches": 0,
+            "batch_fallbacks": 0,
         }
         self._lock = threading.Lock()
         self._rr = 0
@@ -456,20 +459,42 @@ class MapperCore:
                     return True
         return False
 
+    def ready_drones(self, now: float | None = None) -> int:
+        """How many drones have a pair ready (the node's worker decides from it whether to wait)."""
+        n = 0
+        for st in list(self.drones.values()):
+            with st.cache_lock:
+                n += st.cache.has_ready(now, self.unpaired_after_s)
+        return n
+
     def next_pair(self, now: float | None = None) -> tuple[DroneState, int, Any, Any] | None:
         """The newest pair of the next drone with work, round robin over drones (fair under load)."""
+        got = self.next_pairs(now, 1)
+        return got[0] if got else None
+
+    def next_pairs(self, now: float | None = None, max_n: int = 1) -> list[tuple[DroneState, int, Any, Any]]:
+        """The newest pair of each of up to ``max_n`` different drones with work, ``(state, seq, frame,
+        keypoints)``, round robin: the scan starts after the drone taken last, so under load the N
+        drones are served in turn, each once in any N pairs handed out in a row, whatever ``max_n``
+        (:meth:`next_pair` is ``max_n = 1``)."""
+        if max_n < 1:
+            raise ValueError(f"next_pairs max_n must be >= 1, got {max_n}")
         states = list(self.drones.values())
-        if not states:
-            return None
         n = len(states)
+        out: list[tuple[DroneState, int, Any, Any]] = []
         for k in range(n):
             st = states[(self._rr + k) % n]
             with st.cache_lock:
                 got = st.cache.pop_newest(st.counters, now, self.unpaired_after_s)
             if got is not None:
-                self._rr = (self._rr + k + 1) % n
-                return st, got[0], got[1], got[2]
-        return None
+                out.append((st, got[0], got[1], got[2]))
+                if len(out) == max_n:
+                    self._rr = (self._rr + k + 1) % n
+                    return out
+        if out:  # fewer than max_n had work: every one with work was taken, start after the last
+            last = next(i for i, s in enumerate(states) if s is out[-1][0])
+            self._rr = (last + 1) % n
+        return out
 
     def ensure_map(self, st: DroneState, pose: tuple[float, float, float]) -> bool:
         """Give a drone without map one from ``map_factory`` or ``empty_map``; False (``no_map``) if none."""
@@ -512,6 +537,97 @@ class MapperCore:
             st.counters["processed"] += 1
             st.dirty = True
             return res
+
+    def run_batch(
+        self, items: Sequence[tuple[DroneState, Moment]], backend: Backend
+    ) -> list[StepResult | None]:
+        """Mapping moments of several drones with one model call (:func:`services.mapper.fusion.infer_batch`).
+
+        The same per moment as :meth:`run`: the drone's lock held (here every drone's of the batch,
+        taken in drone-id order, for the whole batch), a drone without map is ``no_map``, a moment that
+        fails ``step_errors`` with its map left as it was, one that ran ``processed``. A moment whose
+        inputs cannot be made (a pose that is not finite, no depth for a depth model) fails alone; the
+        others run. When the batched model call itself fails, each moment is run on its own
+        (``batch_fallbacks``), so a moment the engine refuses fails alone too. ``batches`` counts the
+        batched model calls (one per call of this with a moment to run, whatever its size).
+
+        Args:
+            items: ``(drone state, moment)``, at most one per drone (:meth:`next_pairs` gives that).
+
+        Returns:
+            One result per item, in order; None where the moment did not run. A result's ``model_ms`` is
+            its share of the model call (call time / ``batch_size``).
+        """
+        if len({id(st) for st, _ in items}) < len(items):
+            raise ValueError("run_batch takes at most one moment per drone")
+        results: list[StepResult | None] = [None] * len(items)
+        with contextlib.ExitStack() as held:
+            for st in sorted((st for st, _ in items), key=lambda s: s.drone_id):
+                held.enter_context(st.lock)
+            todo: list[tuple[int, Prepared]] = []
+            for i, (st, moment) in enumerate(items):
+                if not self.ensure_map(st, moment.pose):
+                    continue
+                assert st.fuser is not None
+                m = moment
+                try:
+                    prep = st.fuser.begin(m.pose, m.image, m.kp_world, m.kp_sigma, m.depth, m.view)
+                except (ValueError, RuntimeError) as e:
+                    self._step_failed(st, moment, e)
+                    continue
+                todo.append((i, prep))
+            if not todo:
+                return results
+            self.count_service("batches")
+            ran = self._infer(todo, items, backend)
+            for (i, prep), got in zip(todo, ran):
+                if got is None:
+                    continue
+                st, moment = items[i]
+                out, model_ms, size = got
+                try:
+                    res = prep.fuser.finish(prep, out, model_ms, batch_size=size)
+                except (ValueError, RuntimeError) as e:
+                    self._step_failed(st, moment, e)
+                    continue
+                st.counters["processed"] += 1
+                st.dirty = True
+                results[i] = res
+        return results
+
+    def _infer(
+        self,
+        todo: Sequence[tuple[int, Prepared]],
+        items: Sequence[tuple[DroneState, Moment]],
+        backend: Backend,
+    ) -> list[tuple[dict[str, np.ndarray], float, int] | None]:
+        """The model outputs of ``todo`` (``(outputs, model_ms share, batch size)``, None for a moment
+        that failed, counted): one call for all, or one per moment when that call fails."""
+        preps = [p for _, p in todo]
+        n = len(preps)
+        try:
+            outs, ms = infer_batch(backend, preps)
+            return [(o, ms / n, n) for o in outs]
+        except (ValueError, RuntimeError) as e:
+            if n == 1:
+                self._step_failed(*items[todo[0][0]], e)
+                return [None]
+            self.count_service("batch_fallbacks")
+            log.warning("batched model call of %d moments failed (%r): one call per moment", n, e)
+        got: list[tuple[dict[str, np.ndarray], float, int] | None] = []
+        for i, prep in todo:
+            try:
+                one, ms = infer_batch(backend, [prep])
+                got.append((one[0], ms, 1))
+            except (ValueError, RuntimeError) as e:
+                self._step_failed(*items[i], e)
+                got.append(None)
+        return got
+
+    def _step_failed(self, st: DroneState, moment: Moment, e: Exception) -> None:
+        """A moment that did not run: counted (``step_errors``) and kept as ``last_error``."""
+        st.counters["step_errors"] += 1
+        self.last_error = f"{st.drone_id} seq {moment.seq}: {e}"
 
     # --- status ------------------------------------------------------------------------------
 

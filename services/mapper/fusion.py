@@ -24,6 +24,12 @@ One mapping moment (:meth:`Fuser.step`):
 7. raise the cells holding keypoints to their keypoint floor (below) and return the tile (bounding
    box of the changed cells).
 
+A moment is two halves around the model: :meth:`Fuser.begin` (1-3) and :meth:`Fuser.finish` (5-7).
+:func:`step_batch` runs several drones' moments (one per drone, each cut from its own map) through
+the model in one backend call: their inputs concatenated along the batch dimension (the exported
+model's is dynamic), the outputs split, each written back by its own fuser. The results are those of
+one :meth:`Fuser.step` per moment, to the float rounding of the engine's batched kernels.
+
 Blending rule (per global cell, documented in docs/CONTRACTS.md's mapper section). The default,
 ``blend="raise"``, takes a model output ``m`` above the cell's height at once and averages one below
 it with the running weighted mean; ``blend="mean"`` averages both ways; ``blend="replace"`` is the
@@ -71,7 +77,7 @@ it, which a real wall never lets them do.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -83,7 +89,7 @@ from common.window import (
     window_to_map,
     world_to_window,
 )
-from services.mapper.backends import Backend
+from services.mapper.backends import Backend, BackendError
 from services.mapper.gridmap import GridMap, Tile
 from services.mapper.inputs import prepare_depth, prepare_image, select_keypoints
 from services.mapper.raycast import CameraView, FreeSpace
@@ -198,7 +204,10 @@ class StepResult:
     """Keypoints that fell inside the window and were used."""
     prepare_ms: float
     model_ms: float
+    """The model call's time; of a batched call (:func:`step_batch`) its share, call time / batch size."""
     write_ms: float
+    batch_size: int = 1
+    """Moments in the model call that ran this one (1: alone)."""
 
 
 def visible_only(
@@ -456,31 +465,66 @@ class Fuser:
         rr, cc = np.nonzero(mask)
         return r0 + int(rr.min()), r0 + int(rr.max()) + 1, c0 + int(cc.min()), c0 + int(cc.max()) + 1
 
-    def step(
+    def begin(
         self,
-        backend: Backend,
         pose: tuple[float, float, float],
         image: np.ndarray,
         kp_world: np.ndarray | None,
         kp_sigma: np.ndarray | None = None,
         depth: np.ndarray | None = None,
         view: CameraView | None = None,
-    ) -> StepResult:
-        """One whole mapping moment: cut, model, write back, carve (see the module docstring).
+    ) -> Prepared:
+        """The first half of a mapping moment (steps 1-3 of the module docstring): the window cut and
+        the model inputs (batch 1), to be run by a backend and handed to :meth:`finish`.
 
-        ``view`` is the moment's camera (pose, intrinsics, image size); without it every window cell
-        is written and nothing is carved."""
+        Raises:
+            ValueError: a pose that is not finite, or no depth for a depth model (the map is untouched).
+        """
         t0 = time.perf_counter()
         inputs, win, n_used = self.prepare(pose, image, kp_world, kp_sigma, depth)
-        t1 = time.perf_counter()
-        out = backend.step(inputs)
+        return Prepared(
+            fuser=self,
+            inputs=inputs,
+            window_in=win,
+            n_keypoints=n_used,
+            pose=(float(pose[0]), float(pose[1]), float(pose[2])),
+            kp_world=kp_world,
+            kp_sigma=kp_sigma,
+            view=view,
+            version=self.map.version,
+            map_id=id(self.map),
+            prepare_ms=(time.perf_counter() - t0) * 1e3,
+        )
+
+    def finish(
+        self, prep: Prepared, out: Mapping[str, np.ndarray], model_ms: float = 0.0, batch_size: int = 1
+    ) -> StepResult:
+        """The second half of a mapping moment (steps 5-7): view mask, keypoint support, write-back,
+        carving and the keypoint floor, from the model's outputs for ``prep`` (batch 1: ``height_out``
+        (1, 1, W, W), ``offset_out`` (1, 3)).
+
+        ``model_ms`` and ``batch_size`` go into the result as they are (the share of one moment of a
+        batched model call, and the size of that call).
+
+        Raises:
+            ValueError: ``prep`` was made by another fuser, or the map changed since (another moment
+                or a new map in between: the window would be written where it was not cut).
+        """
+        if prep.fuser is not self:
+            raise ValueError("Fuser.finish: the moment was prepared by another fuser")
+        if prep.map_id != id(self.map) or prep.version != self.map.version:
+            raise ValueError(
+                f"Fuser.finish: the map changed since the moment was prepared (version {prep.version} "
+                f"then, {self.map.version} now)"
+            )
         t2 = time.perf_counter()
+        pose, view, kp_world, kp_sigma = prep.pose, prep.view, prep.kp_world, prep.kp_sigma
         refined = out["height_out"][0, 0]
         if self.params.view_mask and view is not None:
             refined = visible_only(refined, pose, view, self.params.window)
         if self.params.support_m > 0:
             r = self.params.support_m / self.params.window.cell
-            refined = supported_only(refined, inputs["keypoints"][0], inputs["kp_valid"][0], r)
+            refined = supported_only(refined, prep.inputs["keypoints"][0], prep.inputs["kp_valid"][0], r)
         tile = self.write_back(pose, refined, out["offset_out"][0])
         if self.params.carve and view is not None:
             written = None if tile is None else tile.box
@@ -496,11 +540,110 @@ class Fuser:
         t3 = time.perf_counter()
         return StepResult(
             tile=tile,
-            window_in=win,
+            window_in=prep.window_in,
             window_out=out["height_out"][0, 0],
             offset_out=self.offset.copy(),
-            n_keypoints=n_used,
-            prepare_ms=(t1 - t0) * 1e3,
-            model_ms=(t2 - t1) * 1e3,
+            n_keypoints=prep.n_keypoints,
+            prepare_ms=prep.prepare_ms,
+            model_ms=model_ms,
             write_ms=(t3 - t2) * 1e3,
+            batch_size=batch_size,
         )
+
+    def step(
+        self,
+        backend: Backend,
+        pose: tuple[float, float, float],
+        image: np.ndarray,
+        kp_world: np.ndarray | None,
+        kp_sigma: np.ndarray | None = None,
+        depth: np.ndarray | None = None,
+        view: CameraView | None = None,
+    ) -> StepResult:
+        """One whole mapping moment: cut, model, write back, carve (see the module docstring):
+        :meth:`begin`, the backend, :meth:`finish`.
+
+        ``view`` is the moment's camera (pose, intrinsics, image size); without it every window cell
+        is written and nothing is carved."""
+        prep = self.begin(pose, image, kp_world, kp_sigma, depth, view)
+        t1 = time.perf_counter()
+        out = backend.step(prep.inputs)
+        model_ms = (time.perf_counter() - t1) * 1e3
+        return self.finish(prep, out, model_ms)
+
+
+@dataclass
+class Prepared:
+    """One drone's moment cut and turned into model inputs (:meth:`Fuser.begin`), waiting for the model."""
+
+    fuser: Fuser
+    """The fuser (the drone) it belongs to; its :meth:`Fuser.finish` writes it back."""
+    inputs: dict[str, np.ndarray]
+    """The model inputs by contract name, batch 1 (``services.mapper.backends``)."""
+    window_in: np.ndarray
+    """float32 (W, W) the window cut from the map (NaN unknown)."""
+    n_keypoints: int
+    """Keypoints that fell inside the window and were used."""
+    pose: tuple[float, float, float]
+    kp_world: np.ndarray | None
+    kp_sigma: np.ndarray | None
+    view: CameraView | None
+    version: int
+    """The map version the window was cut at (:meth:`Fuser.finish` refuses a map changed since)."""
+    map_id: int
+    """``id`` of the map the window was cut from."""
+    prepare_ms: float
+
+
+def infer_batch(backend: Backend, prepared: Sequence[Prepared]) -> tuple[list[dict[str, np.ndarray]], float]:
+    """Run several drones' prepared moments through the model in ONE backend call.
+
+    The inputs are concatenated along the batch dimension (dim 0; the exported model's is dynamic),
+    the outputs split back into one batch-1 dict per moment, in the order given.
+
+    Returns:
+        ``(outputs, model_ms)``: per moment ``{"height_out" (1, 1, W, W), "height_coarse",
+        "offset_out" (1, 3)}`` (copies), and the wall time of the one call, milliseconds.
+
+    Raises:
+        ValueError: two moments of one fuser (the second would be cut before the first is written
+            back), or moments with different input names.
+        BackendError: the backend failed, or gave outputs whose batch is not ``len(prepared)``.
+        Nothing is written to any map here.
+    """
+    n = len(prepared)
+    if n == 0:
+        return [], 0.0
+    if len({id(p.fuser) for p in prepared}) < n:
+        raise ValueError("infer_batch takes at most one moment per fuser (drone)")
+    names = tuple(prepared[0].inputs)
+    for p in prepared[1:]:
+        if tuple(p.inputs) != names:
+            raise ValueError(
+                f"moments with different model inputs in one batch: {tuple(p.inputs)} != {names}"
+            )
+    if n == 1:
+        feed = prepared[0].inputs
+    else:
+        feed = {k: np.concatenate([p.inputs[k] for p in prepared], axis=0) for k in names}
+    t0 = time.perf_counter()
+    out = backend.step(feed)
+    model_ms = (time.perf_counter() - t0) * 1e3
+    for name, v in out.items():
+        if v.ndim == 0 or v.shape[0] != n:
+            raise BackendError(f"model output {name!r} has shape {v.shape} for a batch of {n}")
+    if n == 1:
+        return [out], model_ms
+    return [{k: v[i : i + 1].copy() for k, v in out.items()} for i in range(n)], model_ms
+
+
+def step_batch(backend: Backend, prepared: Sequence[Prepared]) -> list[StepResult]:
+    """Several drones' mapping moments with one model call: :func:`infer_batch`, then each drone's
+    :meth:`Fuser.finish` in the order given. Each result's ``model_ms`` is the call's time divided by
+    the batch size (the share of one moment), its ``batch_size`` that size.
+
+    The same results as one :meth:`Fuser.step` per moment, to the float rounding of the engine's
+    batched kernels (tests/mapper/test_batch.py: <= 1e-4 m on the shipped lite model)."""
+    outs, model_ms = infer_batch(backend, prepared)
+    n = len(prepared)
+    return [p.fuser.finish(p, o, model_ms / n, batch_size=n) for p, o in zip(prepared, outs)]

@@ -1,6 +1,6 @@
 """The mapper node: wires :class:`services.mapper.core.MapperCore` to a bus (Zenoh or the FakeBus).
 
-(A little over 600 lines: the handlers of its six streams, its queries and its persistence hooks share
+(About 700 lines: the handlers of its six streams, its queries and its persistence hooks share
 one drone state and its lock, and read best together; the logic is in ``core`` and ``fusion``.)
 
 Subscriptions (every drone at once; the runtime's per-drone dispatcher,
@@ -31,7 +31,14 @@ Outputs:
   (``vgf/*/map/height``) gets one reply per drone.
 
 One worker thread runs the mapping moments (the model is the slow part), always on the newest pair
-of the next drone with work; the subscription handlers only file messages into the pairing cache.
+of each drone with work; the subscription handlers only file messages into the pairing cache. The
+worker takes the pairs of up to ``batch.max_size`` different drones at once, round robin, and runs
+them through the model in one call (:meth:`MapperCore.run_batch`; a moment that fails does so alone);
+when fewer drones than that have a pair ready and it holds more, it may wait up to
+``batch.max_wait_ms`` for theirs (0, the default: it never waits). Each drone's tile is published once
+its batch is done. Status metrics: ``step_ms_p50`` and ``model_ms_p50`` (a moment's share of its
+batch), ``frame_to_tile_ms_p50``, ``batch_size_p50`` / ``batch_size_mean``; counters ``batches``
+(model calls) and ``batch_fallbacks`` (a batched call that failed and ran one call per moment).
 """
 
 from __future__ import annotations
@@ -47,7 +54,9 @@ import numpy as np
 
 from proto import Frame, HeightMap, HeightMapTile, Keypoints, MapInfo, Message, ProtoError, decode_image, keys
 from services.mapper.backends import Backend
+from services.mapper.config import BatchConfig
 from services.mapper.core import DroneState, MapperCore, Moment, parse_query_params, parse_region
+from services.mapper.fusion import StepResult
 from services.mapper.gridmap import GridMap, Tile
 from services.mapper.inputs import pose_from_camera
 from services.mapper.persist import MapStore, load_map, load_prior_file
@@ -226,8 +235,9 @@ class MapperNode:
         store: where maps are saved (None: no persistence).
         save_interval_s: seconds between saves of changed maps.
         allowed: serve only these drone ids (None: every valid id).
-        clock: wall-clock source (``time.time``), for pairing timeouts and latency figures.
+        clock: wall-clock source (``time.time``), for pairing timeouts, latency figures and the batch wait.
         epoch: the mapper epoch (default :func:`next_epoch` of the store's folder).
+        batch: how several drones' moments share one model call (default :class:`BatchConfig`'s).
     """
 
     def __init__(
@@ -240,6 +250,7 @@ class MapperNode:
         allowed: set[str] | None = None,
         clock: Callable[[], float] = time.time,
         epoch: int | None = None,
+        batch: BatchConfig | None = None,
     ) -> None:
         self.bus = bus
         self.core = core
@@ -276,6 +287,10 @@ class MapperNode:
         self._step_ms: deque[float] = deque(maxlen=256)
         self._model_ms: deque[float] = deque(maxlen=256)
         self._f2t_ms: deque[float] = deque(maxlen=256)
+        self.batch = batch if batch is not None else BatchConfig()
+        self._batch_sizes: deque[float] = deque(maxlen=256)
+        self._ready_since: float | None = None
+        """The node-clock time the worker first found a pair ready and waited for more (batch wait)."""
         self._declared = False
         self._ratelog = RateLimitedLog(log)
         self.drones: Drones[DroneState] = Drones(
@@ -527,27 +542,66 @@ class MapperNode:
             self._wake.notify()
 
     def process_pending(self, max_moments: int | None = None) -> int:
-        """Run mapping moments until no pair is ready (the worker's body; tests call it directly)."""
+        """Run mapping moments until no pair is ready (the worker's body; tests call it directly), in
+        batches of up to ``batch.max_size`` drones (:meth:`MapperCore.next_pairs`, round robin), one
+        model call each; ``max_moments`` bounds the moments run (the worker runs one batch)."""
         n = 0
         while max_moments is None or n < max_moments:
-            got = self.core.next_pair(self.clock())
-            if got is None:
+            k = self.batch.max_size if max_moments is None else min(self.batch.max_size, max_moments - n)
+            got = self.core.next_pairs(self.clock(), k)
+            if not got:
                 break
-            self._process(*got)
-            n += 1
+            self._ready_since = None
+            self._process(got)
+            n += len(got)
         self._sync_counters()
         return n
 
-    def _process(self, st: DroneState, seq: int, frame: Frame, kp: Keypoints | None) -> None:
-        try:
-            moment = moment_of(frame, kp)
-        except (ProtoError, ValueError) as e:
-            self.core.count_service("bad_messages")
-            self._ratelog.warning("bad-frame", "frame %s/%d dropped: %s", st.drone_id, seq, e)
+    def batch_wait_s(self) -> float | None:
+        """How long the worker may still wait for more drones' pairs before it runs a batch, seconds:
+        None when no pair is ready, 0 when a batch is due (``batch.max_size`` drones ready, every drone
+        held ready, or ``batch.max_wait_ms`` passed, by the node's clock, since the worker first found
+        a pair ready). The loop waits that long (woken early by each new pair) before
+        :meth:`process_pending`; tests drive it with a fake clock."""
+        now = self.clock()
+        ready = self.core.ready_drones(now)
+        if ready == 0:
+            self._ready_since = None
+            return None
+        b = self.batch
+        if b.max_wait_ms <= 0 or ready >= b.max_size or ready >= len(self.core.drones):
+            return 0.0
+        if self._ready_since is None:
+            self._ready_since = now
+        return max(0.0, self._ready_since + b.max_wait_ms / 1e3 - now)
+
+    def _process(self, pairs: list[tuple[DroneState, int, Frame, Keypoints | None]]) -> None:
+        """Decode the pairs, run their moments as one batch (:meth:`MapperCore.run_batch`), publish each
+        drone's tile. A pair that does not decode is dropped alone (``bad_messages``)."""
+        todo: list[tuple[DroneState, int, Moment]] = []
+        for st, seq, frame, kp in pairs:
+            try:
+                todo.append((st, seq, moment_of(frame, kp)))
+            except (ProtoError, ValueError) as e:
+                self.core.count_service("bad_messages")
+                self._ratelog.warning("bad-frame", "frame %s/%d dropped: %s", st.drone_id, seq, e)
+        if not todo:
             return
         t0 = time.perf_counter()
-        res = self.core.run(st, moment, self.backend)
-        step_ms = (time.perf_counter() - t0) * 1e3
+        results = self.core.run_batch([(st, m) for st, _, m in todo], self.backend)
+        step_ms = (time.perf_counter() - t0) * 1e3 / len(todo)  # a moment's share of the batch
+        ran = [r for r in results if r is not None]
+        if ran:
+            self._batch_sizes.append(float(max(r.batch_size for r in ran)))
+        for (st, seq, moment), res in zip(todo, results):
+            self._publish_moment(st, seq, moment, res, step_ms)
+        self._update_metrics()
+
+    def _publish_moment(
+        self, st: DroneState, seq: int, moment: Moment, res: StepResult | None, step_ms: float
+    ) -> None:
+        """One moment's outcome: its tile on ``map/update`` (an empty tile when it changed no cell), or
+        for a moment that did not run the no-map notice or the (rate-limited) error log."""
         if res is None:
             if st.map is None:
                 self._no_map(st.drone_id)
@@ -575,7 +629,6 @@ class MapperNode:
             return
         if moment.stamp > 0:
             self._f2t_ms.append((self.clock() - moment.stamp) * 1e3)
-        self._update_metrics()
 
     def _no_map(self, drone: str) -> None:
         """Frames of a drone without map: say so once at WARNING, and put a ``no-map`` MapInfo (at most
@@ -602,18 +655,22 @@ class MapperNode:
             ("step_ms", self._step_ms),
             ("model_ms", self._model_ms),
             ("frame_to_tile_ms", self._f2t_ms),
+            ("batch_size", self._batch_sizes),
         ):
             if values:
                 b.set_metric(f"{name}_p50", float(np.median(np.fromiter(values, float))))
+        if self._batch_sizes:
+            b.set_metric("batch_size_mean", float(np.mean(np.fromiter(self._batch_sizes, float))))
 
     def _loop(self) -> None:
         while not self._stop.is_set():
             try:
-                if self.core.has_work(self.clock()):
-                    self.process_pending(max_moments=1)
-                else:
+                wait = self.batch_wait_s()
+                if wait is not None and wait <= 0:
+                    self.process_pending(max_moments=self.batch.max_size)  # one batch
+                else:  # nothing ready, or waiting for more drones' pairs (woken by each new one)
                     with self._wake:
-                        self._wake.wait(timeout=0.05)
+                        self._wake.wait(timeout=0.05 if wait is None else min(wait, 0.05))
                 if time.monotonic() - self._last_save >= self.save_interval_s:
                     self.save_all()
             except Exception as e:  # the worker must survive anything
