@@ -27,17 +27,22 @@ A full run takes about 7 minutes on the 2-core machine (``--quick`` about 2). Wh
   tile. The tiles of ``vgf/*/map/update`` come back to this process: ``frame -> tile`` is the tile's
   arrival minus the frame's stamp (one clock).
 * **Fleet rows**: for each instance count, N = 1, 2, 4, 8, 16 drones at 2 Hz each with the mapper's
-  default settings (``--threads 1``), ``--warmup-s`` (2 s; the first row of a stack 4 s) and then
+  default settings (``--threads 1``, ``--batch.max-size`` left at its default), ``--warmup-s`` (2 s;
+  the first row of a stack 4 s) and then
   ``--seconds`` (20; quick 6) measured. ``moments/s`` = tiles that arrived in the measured window per
   second; the latencies are those of the frames put in the measured window.
-* **Saturation rows**: one mapper with ``--threads 2`` and 8 drones offering far more frames than it can
-  map (``--sat-rate-hz``: 40 Hz each with the lite model, 12 Hz each with the paper model), with
+* **Saturation rows**: one mapper with ``--threads 2`` and 8 drones offering more frames than it can
+  map (``--sat-rate-hz``: 30 Hz each with the lite model, 8 Hz each with the paper model), with
   ``--batch.max-size 1`` (one moment per model call) and ``--batch.max-size 8`` in the same run, each
   for ``--sat-seconds`` (15; quick 6) after the warm-up. ``batch_speedup_8`` = moments/s batched /
   unbatched for the shipped lite model, ``batch_speedup_8_paper`` for the ``paper`` config (ResNet-18,
   exported here with random weights: timing does not depend on the weights). A row is marked saturated
   when at least 30% of its frames were superseded, i.e. the mapper always had a newer frame waiting.
-  The phase is skipped, with the reason, while ``vgf mapper --help`` has no ``--batch.max-size``.
+  The rates are about 1.5 times what the batched mapper maps, the lowest that keep both rows saturated:
+  every frame offered costs the mapper's own threads (decoding, pairing) and the router CPU on these 2
+  cores, so a higher rate lowers both rows (lite, one at a time: 115 moments/s at 240 frames/s offered,
+  88 at 320, 83 at 640). The phase is skipped, with the reason, while ``vgf mapper --help`` has no
+  ``--batch.max-size``.
 
 Accounting (every row; the mapper's Status counters, summed over its instances, taken before and after
 the row once every tile has come back): every frame put ends as exactly one of
@@ -116,7 +121,7 @@ IMAGE = 224
 RATE_HZ = 2.0
 """Frames per second per drone in the fleet rows (the issue's rate)."""
 SAT_DRONES = 8
-SAT_RATE_HZ = {"lite": 30.0, "paper": 6.0}
+SAT_RATE_HZ = {"lite": 30.0, "paper": 8.0}
 """Frames per second per drone offered in the saturation rows: 2-3 times what a batched mapper maps."""
 SATURATED_SHARE = 0.3
 """A saturation row whose superseded share is below this did not keep the mapper busy (flagged)."""
@@ -721,6 +726,7 @@ def summarize(rows: list[Row]) -> dict[str, object]:
         res[f"moments_per_s_sat_{name}_b1"] = round(b1.moments_per_s, 2) if b1 else None
         res[f"moments_per_s_sat_{name}_b8"] = round(b8.moments_per_s, 2) if b8 else None
     res["unaccounted_frames"] = sum(abs(r.unaccounted) for r in rows)
+    res["zenoh_lost_samples"] = sum(r.zenoh_lost for r in rows)
     return res
 
 
