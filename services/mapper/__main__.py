@@ -80,7 +80,9 @@ def main(argv: list[str] | None = None) -> int:
         store = MapStore(cfg.state_dir, cfg.fusion.weight_cap, max_maps=cfg.max_saved_maps)
     allowed = set(cfg.drones) if cfg.drones else None
     with Service(cfg.runtime, configure_logging=True, handle_signals=True) as svc:
-        node = MapperNode(svc, core, backend, store, cfg.save_interval_s, allowed, batch=cfg.batch)
+        node = MapperNode(
+            svc, core, backend, store, cfg.save_interval_s, allowed, batch=cfg.batch, fleet=cfg.fleet
+        )
         n = node.restore()
         # Explicit per-drone prior files; a saved map that started from the same prior is kept.
         for drone, path in cfg.prior_files().items():

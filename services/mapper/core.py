@@ -218,6 +218,8 @@ class DroneState:
     """Changed since it was last saved."""
     last_active: float = 0.0
     """``time.monotonic()`` of the drone's last message (:meth:`MapperCore.drone`), for eviction."""
+    released: bool = False
+    """Handed over to another instance (a shared fleet): no moment runs on it any more."""
 
     @property
     def map(self) -> GridMap | None:
@@ -414,6 +416,7 @@ class MapperCore:
                 return False
             if old is not None:
                 gmap.version = max(gmap.version, old.version + 1)
+                gmap.epoch = max(gmap.epoch, old.epoch)  # (epoch, version) never goes back
                 if is_prior:
                     st.counters["priors_replaced"] += 1
             if st.fuser is None:
@@ -422,6 +425,19 @@ class MapperCore:
                 st.fuser.set_map(gmap)
             st.dirty = True
         return True
+
+    def release(self, drone_id: str) -> DroneState | None:
+        """Drop a drone handed over to another instance (a shared fleet): no moment runs on it after this
+        returns (a moment in flight finishes first: the drone's lock). Returns its state, or None."""
+        with self._lock:
+            st = self.drones.pop(drone_id, None)
+        if st is None:
+            return None
+        with st.lock:
+            st.released = True
+        with st.cache_lock:
+            st.cache.clear()
+        return st
 
     # --- messages -------------------------------------------------------------------------------
 
@@ -517,7 +533,7 @@ class MapperCore:
         as it was before a failed step.
         """
         with st.lock:
-            if not self.ensure_map(st, moment.pose):
+            if st.released or not self.ensure_map(st, moment.pose):
                 return None
             assert st.fuser is not None
             try:
@@ -566,6 +582,8 @@ class MapperCore:
                 held.enter_context(st.lock)
             todo: list[tuple[int, Prepared]] = []
             for i, (st, moment) in enumerate(items):
+                if st.released:  # handed over while the moment waited for the lock: the new owner maps it
+                    continue
                 if not self.ensure_map(st, moment.pose):
                     continue
                 assert st.fuser is not None

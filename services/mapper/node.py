@@ -62,9 +62,11 @@ from services.mapper.inputs import pose_from_camera
 from services.mapper.persist import MapStore, load_map, load_prior_file
 from services.mapper.raycast import CameraView
 from services.runtime.bus import BaseBus, Outputs
+from services.runtime.config import FleetConfig
 from services.runtime.drones import Drones
 from services.runtime.epochs import NEW_EPOCH, STALE, EpochTracker
 from services.runtime.log import RateLimitedLog
+from services.runtime.ownership import HANDOFF_PARAM, FleetShare, handoff_requester
 
 log = logging.getLogger("vgf.mapper")
 
@@ -238,6 +240,10 @@ class MapperNode:
         clock: wall-clock source (``time.time``), for pairing timeouts, latency figures and the batch wait.
         epoch: the mapper epoch (default :func:`next_epoch` of the store's folder).
         batch: how several drones' moments share one model call (default :class:`BatchConfig`'s).
+        fleet: how several mapper instances share the drones (``--fleet.shard``; default: this one serves
+            every drone). A drone this instance comes to own is taken over from the instance that held
+            it (its map by a ``map/height?handoff=<me>`` query, which releases it there), else from the
+            store, else from the client's prior.
     """
 
     def __init__(
@@ -251,6 +257,7 @@ class MapperNode:
         clock: Callable[[], float] = time.time,
         epoch: int | None = None,
         batch: BatchConfig | None = None,
+        fleet: FleetConfig | None = None,
     ) -> None:
         self.bus = bus
         self.core = core
@@ -298,6 +305,80 @@ class MapperNode:
         )
         """The runtime's per-drone dispatcher over the core's drones (``MapperCore.drone`` creates,
         limits and evicts them)."""
+        self.fleet = fleet if fleet is not None else FleetConfig()
+        self._takeover_lock = threading.Lock()
+        self.share: FleetShare | None = FleetShare(bus, self.fleet, bus.service) if self.fleet.shard else None
+        """This instance's share of the fleet (``--fleet.shard``), else None."""
+        if self.share is not None:
+            bus.set_drones_source(self.served)
+
+    # ------------------------------------------------------------------------------ epochs, fleet
+    def epoch_of(self, gmap: GridMap | None) -> int:
+        """The epoch a drone's tiles, replies and MapInfo carry: this start's, or the map's when that is
+        later (a map taken over from an instance that started later, or loaded from a store it wrote)."""
+        return max(self.epoch, gmap.epoch) if gmap is not None else self.epoch
+
+    def serves(self, drone: str) -> bool:
+        """Whether this instance serves ``drone`` (always, unless it shares a fleet)."""
+        return self.share is None or self.share.serves(drone)
+
+    def served(self) -> dict[str, int]:
+        """The drones this instance serves now, each with its map version (Status ``drones``)."""
+        out = {}
+        for d, st in list(self.core.drones.items()):
+            if self.serves(d):
+                gmap = st.map
+                out[d] = gmap.version if gmap is not None else 0
+        return out
+
+    def _take_over(self, drone: str) -> bool:
+        """A drone this instance now owns and does not hold: ask the other instances for its map
+        (``map/height?handoff=<me>``; the one holding it answers and releases it). True when a map came."""
+        assert self.share is not None
+        sel = f"{keys.height_key(drone)}?{self.share.handoff_params()}"
+        try:
+            replies = self.bus.query(sel, HeightMap, timeout=self.fleet.handoff_timeout_s)
+        except Exception as e:  # no answer: the store or the client's prior will do
+            log.info("handoff query for %s failed: %r", drone, e)
+            replies = []
+        maps = [m for m in replies if isinstance(m, HeightMap) and m.drone_id == drone]
+        if not maps:
+            self.bus.count("takeovers_without_state")
+            return False
+        best = max(maps, key=lambda m: (m.epoch or 0, m.version))
+        cap = self.core.params.weight_cap
+        weight = np.clip(best.confidence, 0, 1).astype(np.float32) * np.float32(cap)
+        gmap = GridMap(
+            best.heights,
+            weight,
+            (weight > 0).astype(np.int32),
+            (best.x0, best.y0),
+            best.res,
+            version=best.version,
+            prior_digest=f"id:{best.prior_id}" if best.prior_id is not None else "",
+            crs=best.crs or "",
+            epoch=best.epoch or 0,
+        )
+        if not self.core.set_map(drone, gmap, is_prior=False):
+            return False
+        self.bus.count("handoffs_in")
+        log.info(
+            "took %s over: map %dx%d, epoch %s, version %d", drone, *gmap.shape, best.epoch, best.version
+        )
+        return True
+
+    def _release(self, drone: str, to: str) -> None:
+        """Hand ``drone`` over to instance ``to`` (its handoff query was answered): save and drop it here."""
+        st = self.core.drones.get(drone)
+        if st is not None and self.store is not None and st.dirty:
+            try:
+                self._save_one(st)
+            except OSError as e:
+                log.error("saving the map of %s before its handoff failed: %r", drone, e)
+        self.core.release(drone)
+        self._epochs.forget(drone)
+        if self.share is not None:
+            self.share.release(drone, to)
 
     # ------------------------------------------------------------------------------ setup
     def restore(self) -> int:
@@ -310,8 +391,9 @@ class MapperNode:
             self.bus.count("bad_saved_maps")
         n = 0
         for drone, gmap in maps.items():
-            if self.allowed is not None and drone not in self.allowed:
+            if (self.allowed is not None and drone not in self.allowed) or not self.serves(drone):
                 continue
+            gmap.epoch += 1  # tiles after the last save may have been published at the saved epoch
             if self.core.set_map(drone, gmap, is_prior=False):
                 self.core.drones[drone].dirty = False
                 n += 1
@@ -330,6 +412,7 @@ class MapperNode:
         except (OSError, ValueError, KeyError) as e:
             log.warning("could not read the saved map of %s: %r", drone, e)
             return None
+        gmap.epoch += 1  # tiles after the last save may have been published at the saved epoch
         log.info("map of %s (version %d) reloaded from %s", drone, gmap.version, path)
         return gmap
 
@@ -384,7 +467,16 @@ class MapperNode:
         self._sync_counters()
 
     def _state(self, drone: str) -> DroneState | None:
-        """The core's state of ``drone`` (None, counted by the core, when it serves too many)."""
+        """The core's state of ``drone`` (None, counted by the core, when it serves too many; None,
+        counted ``not_owned``, for a drone another instance of a shared fleet serves). A drone this
+        instance comes to own is first taken over (:meth:`_take_over`)."""
+        if self.share is not None and drone not in self.core.drones:
+            if not self.share.serves(drone):
+                self.bus.count("not_owned")
+                return None
+            with self._takeover_lock:
+                if drone not in self.core.drones:
+                    self._take_over(drone)
         st = self.core.drone(drone)
         if st is None:
             self._sync_counters()
@@ -426,6 +518,7 @@ class MapperNode:
             msg.heights, (msg.x0, msg.y0), msg.res, p.prior_weight, msg.confidence, crs=msg.crs or ""
         )
         gmap.version = msg.version
+        gmap.epoch = self.epoch
         if msg.prior_id is not None:
             gmap.prior_digest = f"id:{msg.prior_id}"
         if st.map is None:  # a drone evicted from memory: its saved map, when it started from this prior
@@ -455,7 +548,8 @@ class MapperNode:
                 tile.version,
                 (crs[:40] + "...") if len(crs) > 40 else (crs or "none"),
             )
-            out.append((keys.update_key(drone), tile_message(drone, tile, self.epoch, prior_id=pid, crs=crs)))
+            ep = self.epoch_of(st.map)
+            out.append((keys.update_key(drone), tile_message(drone, tile, ep, prior_id=pid, crs=crs)))
         out.append((keys.info_key(drone), self.map_info(drone)))
         return out
 
@@ -475,7 +569,7 @@ class MapperNode:
             return MapInfo(
                 drone_id=drone,
                 state="mapping",
-                epoch=self.epoch,
+                epoch=self.epoch_of(gmap),
                 version=gmap.version,
                 prior_id=prior_id_of(gmap),
                 grid_rows=gmap.shape[0],
@@ -492,7 +586,7 @@ class MapperNode:
         if _is_service_key(key):
             return None
         if "*" in key:
-            return [(keys.info_key(d), self.map_info(d)) for d in list(self.core.drones)]
+            return [(keys.info_key(d), self.map_info(d)) for d in list(self.core.drones) if self.serves(d)]
         drone = self.drones.drone_of(key)
         if drone is None:
             raise ValueError(f"{key!r}: not a valid drone key")
@@ -504,9 +598,13 @@ class MapperNode:
             return None
         if any("&" in v for v in params.values()):  # "r0=1&c0=2" as well as Zenoh's "r0=1;c0=2"
             params = parse_query_params(";".join(f"{k}={v}" for k, v in params.items()))
+        to = handoff_requester(params, self.bus.instance)
+        params = {k: v for k, v in params.items() if k != HANDOFF_PARAM}
         if "*" in key:
             out = []
             for drone, st in list(self.core.drones.items()):
+                if not self.serves(drone):  # held until its new owner asks: not this instance's to answer
+                    continue
                 msg = self._answer(st, params)
                 if msg is not None:
                     out.append((keys.height_key(drone), msg))
@@ -515,7 +613,16 @@ class MapperNode:
         if drone is None:
             raise ValueError(f"{key!r}: not a valid drone key")
         st = self.core.drones.get(drone)
-        if st is None or st.map is None:
+        if to is not None and self.share is not None:  # a new owner takes the drone over
+            if st is None:
+                raise LookupError(f"drone {drone!r} is not held here")
+            with st.lock:  # the answer is the map as it is handed over: no moment runs in between
+                msg = self._answer(st, {}) if st.map is not None else None
+                self._release(drone, to)
+            if msg is None:
+                raise LookupError(f"no map for drone {drone!r} (released to {to})")
+            return msg
+        if st is None or st.map is None or not self.serves(drone):
             raise LookupError(f"no map for drone {drone!r}")
         return self._answer(st, params, strict=True)
 
@@ -534,7 +641,7 @@ class MapperNode:
                     raise
                 return None
             part = gmap.copy() if region is None else gmap.crop(*region)
-        return map_message(st.drone_id, part, cap, self.epoch)
+        return map_message(st.drone_id, part, cap, self.epoch_of(part))
 
     # ------------------------------------------------------------------------------ worker
     def _notify(self) -> None:
@@ -580,6 +687,9 @@ class MapperNode:
         drone's tile. A pair that does not decode is dropped alone (``bad_messages``)."""
         todo: list[tuple[DroneState, int, Moment]] = []
         for st, seq, frame, kp in pairs:
+            if not self.serves(st.drone_id):  # another instance owns it now: it maps the newer frames
+                self.bus.count("not_owned")
+                continue
             try:
                 todo.append((st, seq, moment_of(frame, kp)))
             except (ProtoError, ValueError) as e:
@@ -603,6 +713,8 @@ class MapperNode:
         """One moment's outcome: its tile on ``map/update`` (an empty tile when it changed no cell), or
         for a moment that did not run the no-map notice or the (rate-limited) error log."""
         if res is None:
+            if st.released:
+                return
             if st.map is None:
                 self._no_map(st.drone_id)
             elif self.core.last_error:
@@ -618,10 +730,11 @@ class MapperNode:
                 tile = empty_tile(st.map)
             pid = prior_id_of(st.map)
             crs = crs_of(st.map)
+            ep = self.epoch_of(st.map)
         try:
             self.bus.publish(
                 keys.update_key(st.drone_id),
-                tile_message(st.drone_id, tile, self.epoch, (seq, moment.stamp), pid, crs),
+                tile_message(st.drone_id, tile, ep, (seq, moment.stamp), pid, crs),
             )
         except Exception as e:  # closed session at shutdown, or an encode limit
             if not self._stop.is_set():
@@ -686,6 +799,7 @@ class MapperNode:
             if st.map is None:
                 return
             snapshot = st.map.copy()
+            snapshot.epoch = self.epoch_of(snapshot)
         self.store.save(st.drone_id, snapshot)
         st.dirty = False
         st.counters["saves"] += 1
@@ -701,6 +815,7 @@ class MapperNode:
                 if not st.dirty or st.map is None:
                     continue
                 snapshot = st.map.copy()
+                snapshot.epoch = self.epoch_of(snapshot)
                 st.dirty = False
             try:
                 self.store.save(drone, snapshot)

@@ -1,0 +1,235 @@
+"""Mapper instances sharing a fleet over real Zenoh (issue 20): real processes, one router, 6 drones.
+
+Two mappers with ``--fleet.shard`` split the drones by rendezvous hashing; one is killed (SIGKILL) and
+its drones move to the other, whose maps continue from the shared state folder ((epoch, version) never
+goes back); a third joins and takes its share over from the live owner by the handoff query, with no
+drone served by two instances at any status poll.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import defaultdict
+
+import numpy as np
+import pytest
+
+from proto import (
+    Frame,
+    HeightMap,
+    HeightMapTile,
+    Intrinsics,
+    MapInfo,
+    Status,
+    decode,
+    encode,
+    encode_image,
+    keys,
+)
+from services.runtime.config import open_session
+from services.runtime.ownership import rendezvous_owner
+from tests.conftest import client_config, wait_until
+from tests.integration.models import identity_vgf_onnx
+
+pytestmark = pytest.mark.integration
+
+A, B, C = "fleet-a", "fleet-b", "fleet-c"
+MOVE_BOUND_S = 10.0
+"""The stated longest time a killed instance's drone is without an owner (docs/SCALING.md)."""
+
+
+def pick_drones() -> list[str]:
+    """6 drone ids: 3 owned by each of A and B, and at least 2 moving to C when C joins B."""
+    cands = [f"d{i}" for i in range(400)]
+    on_a = [d for d in cands if rendezvous_owner(d, {A, B}) == A]
+    on_b = [d for d in cands if rendezvous_owner(d, {A, B}) == B]
+    to_c = lambda d: rendezvous_owner(d, {B, C}) == C  # noqa: E731
+    # of A's three, two go to C once A is gone and C joins; of B's, one does
+    pick = [d for d in on_a if to_c(d)][:2] + [d for d in on_a if not to_c(d)][:1]
+    pick += [d for d in on_b if to_c(d)][:1] + [d for d in on_b if not to_c(d)][:2]
+    assert len(pick) == 6
+    return pick
+
+
+def frame(drone: str, seq: int) -> Frame:
+    n = 224
+    rgb = np.random.default_rng(seq).integers(0, 256, (n, n, 3), dtype=np.uint8)
+    pose = np.eye(4)
+    pose[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking straight down
+    pose[:3, 3] = (24.0 + 0.1 * (seq % 50), 24.0, 20.0)
+    return Frame(
+        drone_id=drone,
+        seq=seq,
+        stamp=time.time(),
+        image=encode_image(rgb, "jpeg"),
+        intrinsics=Intrinsics(fx=112.0, fy=112.0, cx=111.5, cy=111.5),
+        world_T_camera=pose,
+        drone_pose=np.array([pose[0, 3], pose[1, 3], 20.0, 0.0]),
+    )
+
+
+def prior(drone: str, n: int = 24) -> HeightMap:
+    h = np.zeros((n, n), np.float32)
+    return HeightMap(
+        drone_id=drone, version=0, x0=0.0, y0=0.0, res=2.0, heights=h, confidence=h + 1, prior_id=5
+    )
+
+
+class Client:
+    """The drones' side: priors until confirmed, frames at a steady rate, every tile recorded."""
+
+    def __init__(self, endpoint: str, drones: list[str]) -> None:
+        self.session = open_session(client_config(endpoint, "test", "fleet-client"))
+        self.drones = drones
+        self.lock = threading.Lock()
+        self.tiles: dict[str, list[tuple[float, int, int]]] = defaultdict(list)
+        self.confirmed: set[str] = set()
+        self.stop = threading.Event()
+        self.seq = 0
+
+        def on_tile(sample) -> None:
+            t = decode(sample.payload.to_bytes(), HeightMapTile)
+            with self.lock:
+                self.tiles[t.drone_id].append((time.monotonic(), t.epoch, t.version))
+
+        def on_info(sample) -> None:
+            m = decode(sample.payload.to_bytes(), MapInfo)
+            if m.state == "mapping" and m.prior_id == 5:
+                with self.lock:
+                    self.confirmed.add(m.drone_id)
+
+        self.subs = [
+            self.session.declare_subscriber("vgf/*/map/update", on_tile),
+            self.session.declare_subscriber("vgf/*/map/info", on_info),
+        ]
+        self.thread = threading.Thread(target=self._fly, daemon=True)
+
+    def send_priors(self) -> None:
+        def done() -> bool:
+            with self.lock:
+                missing = [d for d in self.drones if d not in self.confirmed]
+            for d in missing:
+                self.session.put(keys.prior_key(d), encode(prior(d)))
+            return not missing
+
+        assert wait_until(done, 30, poll=0.5), f"priors not confirmed: {self.confirmed}"
+
+    def _fly(self) -> None:
+        while not self.stop.wait(0.2):
+            self.seq += 1
+            for d in self.drones:
+                self.session.put(keys.frame_key(d), encode(frame(d, self.seq)))
+
+    def statuses(self) -> dict[str, dict[str, int]]:
+        out = {}
+        for reply in self.session.get("vgf/status/mapper/*", timeout=2.0):
+            if reply.ok is not None:
+                st = decode(reply.ok.payload.to_bytes(), Status)
+                out[st.instance] = dict(st.drones or {})
+        return out
+
+    def tiles_after(self, drone: str, t: float) -> list[tuple[float, int, int]]:
+        with self.lock:
+            return [x for x in self.tiles[drone] if x[0] > t]
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(2)
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+
+
+def start_mapper(spawn, endpoint: str, instance: str, model, state) -> object:
+    return spawn(
+        [
+            "-m", "services.mapper", "--runtime.mode", "client", "--runtime.connect", endpoint,
+            "--runtime.instance", instance, "--fleet.shard", "--model", str(model), "--state-dir", str(state),
+            "--save-interval-s", "0.2", "--unpaired-after-s", "0.01", "--fusion.kp-floor", "0",
+            "--runtime.log-level", "INFO",
+        ],
+        ready="ready",
+        timeout=60,
+    )  # fmt: skip
+
+
+def assert_disjoint(st: dict[str, dict[str, int]]) -> None:
+    seen: dict[str, str] = {}
+    for inst, drones in st.items():
+        for d in drones:
+            assert d not in seen, f"{d} served by {seen[d]} and {inst}: {st}"
+            seen[d] = inst
+
+
+def assert_never_back(tiles: list[tuple[float, int, int]], drone: str) -> None:
+    ev = [(e, v) for _, e, v in tiles]
+    assert all(a <= b for a, b in zip(ev, ev[1:])), f"{drone}: (epoch, version) went back: {ev}"
+    assert ev[-1] > ev[0], f"{drone}: the map never changed: {ev}"
+
+
+def test_killed_instance_hands_its_drones_over_and_a_joiner_takes_its_share(zenoh_router, spawn, tmp_path):
+    model = identity_vgf_onnx(tmp_path / "raise.onnx", raise_m=0.5)
+    state = tmp_path / "state"
+    drones = pick_drones()
+    ma = start_mapper(spawn, zenoh_router, A, model, state)
+    start_mapper(spawn, zenoh_router, B, model, state)
+    cl = Client(zenoh_router, drones)
+    try:
+        cl.send_priors()
+        cl.thread.start()
+        t0 = time.monotonic()
+        assert wait_until(lambda: all(len(cl.tiles_after(d, t0)) >= 3 for d in drones), 30)
+        st = cl.statuses()
+        assert_disjoint(st)
+        assert {d: i for i, ds in st.items() for d in ds} == {d: rendezvous_owner(d, {A, B}) for d in drones}
+        time.sleep(0.6)  # two saves of every map
+
+        # --- A dies: its drones move to B, maps from the shared state folder
+        of_a = [d for d in drones if rendezvous_owner(d, {A, B}) == A]
+        ma.popen.kill()
+        t_kill = time.monotonic()
+        assert wait_until(lambda: set(cl.statuses().get(B, {})) == set(drones), MOVE_BOUND_S + 5)
+        assert wait_until(lambda: all(cl.tiles_after(d, t_kill) for d in of_a), MOVE_BOUND_S + 5)
+        moved_s = max(cl.tiles_after(d, t_kill)[0][0] - t_kill for d in of_a)
+        assert moved_s < MOVE_BOUND_S, moved_s
+        for d in of_a:
+            before = [x for x in cl.tiles[d] if x[0] <= t_kill][-1]
+            after = cl.tiles_after(d, t_kill)[0]
+            assert after[1:] > before[1:], (d, before, after)  # continues above the last tile
+
+        # --- C joins: it takes its share from the live B, never two owners at any status poll
+        want = {d: rendezvous_owner(d, {B, C}) for d in drones}
+        polls: list[dict[str, dict[str, int]]] = []
+        done = threading.Event()
+
+        def poll() -> None:  # from before C starts until the shares settle
+            while not done.wait(0.02):
+                polls.append(cl.statuses())
+
+        poller = threading.Thread(target=poll, daemon=True)
+        poller.start()
+        t_join = time.monotonic()
+        start_mapper(spawn, zenoh_router, C, model, state)
+        settled = lambda: polls and {d: i for i, ds in polls[-1].items() for d in ds} == want  # noqa: E731
+        assert wait_until(settled, 30, poll=0.1), polls[-1:]
+        done.set()
+        poller.join(5)
+        for st in polls:
+            assert_disjoint(st)
+        assert len(polls) >= 3
+        to_c = [d for d in drones if want[d] == C]
+        assert len(to_c) >= 2
+        assert wait_until(lambda: all(len(cl.tiles_after(d, time.monotonic() - 1.0)) for d in drones), 15)
+        t_settled = time.monotonic()
+        assert wait_until(lambda: all(cl.tiles_after(d, t_settled) for d in to_c), 15)
+        for d in to_c:  # handed over live: the version itself continues, not only the epoch
+            before = max(v for t, _, v in cl.tiles[d] if t <= t_join)
+            after = min(v for _, _, v in cl.tiles_after(d, t_settled))
+            assert after > before, (d, before, after)
+        print(f"killed instance's drones moved in {moved_s:.2f} s; {len(polls)} status polls during the join")
+        # the maps continued from the old owners' versions, on every drone, through both moves
+        for d in drones:
+            assert_never_back(cl.tiles[d], d)
+    finally:
+        cl.close()
