@@ -180,6 +180,7 @@ def _status(argv: list[str]) -> int:
                         "latency_p50_ms": st.latency_p50_ms,
                         "latency_p95_ms": st.latency_p95_ms,
                         "metrics": st.metrics,
+                        "drones": st.drones,
                     }
                 )
             )
@@ -189,6 +190,9 @@ def _status(argv: list[str]) -> int:
                 f"{st.service}/{st.instance} drone={st.drone_id or '-'} {st.state} up={st.uptime_s:.1f}s "
                 f"p50={st.latency_p50_ms:.2f}ms p95={st.latency_p95_ms:.2f}ms {counters}"
             )
+            if st.drones is not None:  # a shared fleet: the drones this instance serves, with versions
+                served = " ".join(f"{d}@{v}" for d, v in st.drones.items())
+                print(f"  serves {len(st.drones)}: {served or '-'}")
     if not replies:
         print(f"no status replies for {selector}", file=sys.stderr)
         return 1

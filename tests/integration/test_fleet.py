@@ -8,9 +8,11 @@ drone served by two instances at any status poll.
 
 from __future__ import annotations
 
+import io
 import threading
 import time
 from collections import defaultdict
+from contextlib import redirect_stdout
 
 import numpy as np
 import pytest
@@ -27,6 +29,7 @@ from proto import (
     encode_image,
     keys,
 )
+from services import cli
 from services.runtime.config import open_session
 from services.runtime.ownership import rendezvous_owner
 from tests.conftest import client_config, wait_until
@@ -227,6 +230,12 @@ def test_killed_instance_hands_its_drones_over_and_a_joiner_takes_its_share(zeno
             before = max(v for t, _, v in cl.tiles[d] if t <= t_join)
             after = min(v for _, _, v in cl.tiles_after(d, t_settled))
             assert after > before, (d, before, after)
+        out = io.StringIO()
+        with redirect_stdout(out):
+            assert cli.main(["status", "mapper", "--connect", zenoh_router]) == 0
+        serves = [line.split(": ", 1)[1].split() for line in out.getvalue().splitlines() if "serves" in line]
+        listed = sorted(x.split("@")[0] for line in serves for x in line)
+        assert len(serves) == 2 and listed == sorted(drones), out.getvalue()  # B and C, each drone once
         print(f"killed instance's drones moved in {moved_s:.2f} s; {len(polls)} status polls during the join")
         # the maps continued from the old owners' versions, on every drone, through both moves
         for d in drones:
