@@ -385,13 +385,16 @@ class MapperNode:
         """Load every saved map from the store (before :meth:`declare`); returns how many."""
         if self.store is None:
             return 0
+        if self.share is not None:  # a shared fleet: a drone's map is taken over when it is first heard
+            log.info("sharing a fleet: saved maps are loaded per drone at takeover, not at start")
+            return 0  # of (from its live holder first, whose map may be newer than the saved one)
         maps, problems = self.store.load_all()
         for p in problems:
             log.warning("skipped a saved map: %s", p)
             self.bus.count("bad_saved_maps")
         n = 0
         for drone, gmap in maps.items():
-            if (self.allowed is not None and drone not in self.allowed) or not self.serves(drone):
+            if self.allowed is not None and drone not in self.allowed:
                 continue
             gmap.epoch += 1  # tiles after the last save may have been published at the saved epoch
             if self.core.set_map(drone, gmap, is_prior=False):
