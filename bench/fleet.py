@@ -3,7 +3,7 @@
     python bench/fleet.py [--quick] [--json PATH] [--drones 1,2,4,8,16] [--instances 1,2] [--seconds 20]
         [--no-saturation] [--log-dir runs/bench_fleet]
 
-A full run takes about 7 minutes on the 2-core machine (``--quick`` about 2). What it does:
+A full run takes about 6 minutes on the 2-core machine (``--quick`` about 1.5). What it does:
 
 * **Pre-rendering** (before any timing): one procedural city (``downtown_mixed``, seed 9002, 1024 m at
   2 m cells) cut into 256 m regions, one per drone. Each drone flies a circle of 50 m radius at 30 m
@@ -48,8 +48,10 @@ Accounting (every row; the mapper's Status counters, summed over its instances, 
 the row once every tile has come back): every frame put ends as exactly one of
 
 * a **tile** received for its ``seq`` (counted here, per frame);
-* **superseded**: the frame subscription's latest-only queue dropped it for a newer one (``superseded``),
-  or its pair was dropped for a newer pair of the same drone (``dropped_superseded``);
+* **superseded**: the frame subscription's latest-only queue dropped it for a newer one (``superseded``;
+  that counter is service-wide and also counts superseded priors, which is why priors are put only when
+  a stack starts, outside the rows), or its pair was dropped for a newer pair of the same drone
+  (``dropped_superseded``);
 * **dropped** with a reason the mapper counts: ``no_map``, ``step_errors``, ``bad_messages``,
   ``decode_errors``, ``dropped_too_many_keys``, ``rejected_drone_id``, and ``unpaired`` = ``frames`` -
   ``pairs`` (frames the mapper filed that never met their keypoints; the mapper has no counter of its
