@@ -53,14 +53,15 @@ the row once every tile has come back): every frame put ends as exactly one of
   a stack starts, outside the rows), or its pair was dropped for a newer pair of the same drone
   (``dropped_superseded``);
 * **dropped** with a reason the mapper counts: ``no_map``, ``step_errors``, ``bad_messages``,
-  ``decode_errors``, ``dropped_too_many_keys``, ``rejected_drone_id``, and ``unpaired`` = ``frames`` -
-  ``pairs`` (frames the mapper filed that never met their keypoints; the mapper has no counter of its
-  own for them: its ``evicted_unpaired`` and ``dropped_stale`` count frames and keypoints together, and
-  it discards older unpaired frames without counting when it hands out a newer pair).
+  ``decode_errors``, ``dropped_too_many_keys``, ``rejected_drone_id``, ``frames_unpaired_dropped``
+  (filed, then dropped before its keypoints came), ``dropped_stale`` (at or below a seq already mapped),
+  and ``frames_missing`` (seqs the mapper never received: Zenoh dropped them on the way, frames being
+  put with congestion control DROP; counted by the gap at the drone's next frame).
 
 ``unaccounted`` = put - tiles - superseded - dropped; it must be 0 in every row (``unaccounted_frames``
-is the sum of its absolute values over all rows). A frame that Zenoh drops on the way (frames are put
-with congestion control DROP) reaches no counter of the mapper and shows here as unaccounted.
+is the sum of its absolute values over all rows). A frame lost on the way after the last frame of a row
+is counted only at the next frame of its drone: the rows end with a drain, so it shows here as
+unaccounted.
 
 JSON keys: ``moments_per_s_16``, ``frame_to_tile_p95_ms_16`` (one mapper, 16 drones; ``*_x2`` for two),
 ``batch_speedup_8``, ``batch_speedup_8_paper``, ``unaccounted_frames``, ``rows`` (every row with its
@@ -135,6 +136,9 @@ DROP_REASONS = (
     "decode_errors",
     "dropped_too_many_keys",
     "rejected_drone_id",
+    "frames_unpaired_dropped",
+    "dropped_stale",
+    "frames_missing",
 )
 """Mapper counters that each stand for one frame (or its pair) dropped, with that reason."""
 SHOWN_COUNTERS = (
@@ -147,7 +151,6 @@ SHOWN_COUNTERS = (
     "superseded",
     "dropped",
     "dropped_superseded",
-    "dropped_stale",
     "evicted_unpaired",
     "keypoints_mismatched",
     "moments_unchanged",
@@ -500,7 +503,6 @@ def account(put: int, tiles: int, delta: dict[str, int]) -> tuple[int, int, dict
     """``(superseded, dropped, dropped_reasons, unaccounted)`` of a row (module docstring, Accounting)."""
     superseded = delta.get("superseded", 0) + delta.get("dropped_superseded", 0)
     reasons = {r: delta.get(r, 0) for r in DROP_REASONS}
-    reasons["unpaired"] = delta.get("frames", 0) - delta.get("pairs", 0)
     reasons = {k: v for k, v in reasons.items() if v}
     dropped = sum(reasons.values())
     return superseded, dropped, reasons, put - tiles - superseded - dropped

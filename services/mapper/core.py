@@ -56,8 +56,18 @@ COUNTER_NAMES: tuple[str, ...] = (
     "priors_replaced",
     "priors_rejected",
     "moments_unchanged",
+    "frames_missing",
+    "frames_unpaired_dropped",
+    "keypoints_stale",
 )
-"""Per-drone counters (the node adds the service-wide ones: rejected drone ids, bad messages)."""
+"""Per-drone counters (the node adds the service-wide ones: rejected drone ids, bad messages).
+
+Every frame that reaches a drone's state ends in exactly one of: a moment run (``processed``, or
+``no_map`` / ``step_errors`` when it could not be), ``dropped_superseded`` (a newer pair went first),
+``dropped_stale`` (at or below the newest seq handed out), or ``frames_unpaired_dropped`` (dropped
+before its keypoints came: the cache was full, a newer pair was handed out, a new epoch, a handover).
+``frames_missing`` counts the seqs a drone skipped within an epoch (frames lost on the way, or never
+sent). The counters of a drone that leaves (evicted, handed over) stay in the service's sums."""
 
 
 class PairCache:
@@ -84,10 +94,10 @@ class PairCache:
     def __len__(self) -> int:
         return len(self._frames) + len(self._kps) + len(self._ready)
 
-    def _stale(self, seq: int, counters: dict[str, int]) -> bool:
+    def _stale(self, seq: int, counters: dict[str, int], name: str = "dropped_stale") -> bool:
         if self.last_seq is None or seq > self.last_seq:
             return False
-        counters["dropped_stale"] = counters.get("dropped_stale", 0) + 1
+        counters[name] = counters.get(name, 0) + 1
         return True
 
     def clear(self) -> None:
@@ -100,6 +110,15 @@ class PairCache:
         while len(od) > self.capacity:
             od.popitem(last=False)
             counters["evicted_unpaired"] = counters.get("evicted_unpaired", 0) + 1
+            if od is self._frames:
+                counters["frames_unpaired_dropped"] = counters.get("frames_unpaired_dropped", 0) + 1
+
+    def drop_all(self, counters: dict[str, int]) -> None:
+        """:meth:`clear`, counting the unpaired and ready frames it drops (``frames_unpaired_dropped``,
+        ``dropped_superseded``)."""
+        counters["frames_unpaired_dropped"] = counters.get("frames_unpaired_dropped", 0) + len(self._frames)
+        counters["dropped_superseded"] = counters.get("dropped_superseded", 0) + len(self._ready)
+        self.clear()
 
     def add_frame(self, seq: int, frame: Any, now: float, counters: dict[str, int]) -> bool:
         """Hold a frame; True when it completed a pair."""
@@ -118,7 +137,7 @@ class PairCache:
 
     def add_keypoints(self, seq: int, kp: Any, counters: dict[str, int]) -> bool:
         """Hold keypoints; True when they completed a pair."""
-        if self._stale(seq, counters):
+        if self._stale(seq, counters, "keypoints_stale"):
             return False
         if seq in self._frames and not self._matches(self._frames[seq][1], kp, counters):
             return False
@@ -174,8 +193,11 @@ class PairCache:
         counters["dropped_superseded"] = counters.get("dropped_superseded", 0) + len(self._ready)
         self._ready.clear()
         for od in (self._frames, self._kps):
-            for s in [s for s in od if s <= seq]:
+            gone = [s for s in od if s <= seq]
+            for s in gone:
                 del od[s]
+            if od is self._frames and gone:
+                counters["frames_unpaired_dropped"] = counters.get("frames_unpaired_dropped", 0) + len(gone)
         self.last_seq = seq
         return cand
 
@@ -312,6 +334,8 @@ class MapperCore:
         self._lock = threading.Lock()
         self._rr = 0
         self.last_error = ""
+        self._retired: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
+        """Counters of drones no longer held (evicted, handed over)."""
 
     # --- drones ---------------------------------------------------------------------------------
 
@@ -359,6 +383,8 @@ class MapperCore:
                         except Exception as e:  # noqa: BLE001 - evict anyway, but say so
                             log.error("saving the map of evicted drone %s failed: %r", gone.drone_id, e)
                     del self.drones[gone.drone_id]
+                    for name in COUNTER_NAMES:  # its counters stay in the sums (under self._lock here)
+                        self._retired[name] += gone.counters[name]
                     self.service_counters["drones_evicted"] += 1
                     log.warning(
                         "drone %s evicted (least recently active, idle %.1f s%s) to serve new drone %s: "
@@ -436,8 +462,15 @@ class MapperCore:
         with st.lock:
             st.released = True
         with st.cache_lock:
-            st.cache.clear()
+            st.cache.drop_all(st.counters)
+        self._retire(st)
         return st
+
+    def _retire(self, st: DroneState) -> None:
+        """Keep the counters of a drone that leaves in the service's sums."""
+        with self._lock:
+            for name in COUNTER_NAMES:
+                self._retired[name] += st.counters[name]
 
     # --- messages -------------------------------------------------------------------------------
 
@@ -448,7 +481,7 @@ class MapperCore:
             return
         with st.cache_lock:
             st.counters["epochs"] += 1
-            st.cache.clear()
+            st.cache.drop_all(st.counters)
 
     def on_frame(self, drone_id: str, seq: int, frame: Any, now: float) -> bool:
         """A camera frame arrived; True when it completed a pair."""
@@ -659,7 +692,7 @@ class MapperCore:
         out = dict(self.service_counters)
         out["drones"] = len(self.drones)
         for name in COUNTER_NAMES:
-            out[name] = sum(st.counters[name] for st in list(self.drones.values()))
+            out[name] = self._retired[name] + sum(st.counters[name] for st in list(self.drones.values()))
         return out
 
     def drone_counters(self) -> dict[str, dict[str, int]]:

@@ -487,6 +487,9 @@ class MapperNode:
 
     def on_frame(self, drone: str, st: DroneState, msg: Frame) -> Outputs:
         verdict = self._epochs.observe(drone, msg.seq, msg.session)
+        if verdict.gap > 0:
+            with st.cache_lock:  # seqs the drone skipped: lost on the way (frames go out droppable)
+                st.counters["frames_missing"] += verdict.gap
         if verdict.action == STALE:
             with st.cache_lock:
                 st.counters["dropped_stale"] += 1

@@ -55,7 +55,10 @@ def test_newest_pair_wins_and_the_rest_is_counted():
     assert (seq, frame, kp) == (4, "f4", "k4")
     assert k["dropped_superseded"] == 4
     # anything at or below the processed seq is stale from now on
+    assert k["frames_unpaired_dropped"] == 1  # "dup": below the pair handed out, never to be used
     assert not c.add_keypoints(3, "late", k)
+    assert k["keypoints_stale"] == 1 and "dropped_stale" not in k  # frames only
+    assert not c.add_frame(2, "late", 0.0, k)
     assert k["dropped_stale"] == 1
     assert c.add_keypoints(7, "k7", k)
     assert c.pop_newest(k)[0] == 7
@@ -66,7 +69,7 @@ def test_cache_is_bounded():
     for s in range(10):
         c.add_frame(s, s, 0.0, k)
     assert len(c) == 4
-    assert k["evicted_unpaired"] == 6
+    assert k["evicted_unpaired"] == 6 and k["frames_unpaired_dropped"] == 6
     assert not c.add_keypoints(0, "k0", k)  # its frame was evicted
     assert c.add_keypoints(9, "k9", k)
 

@@ -79,3 +79,20 @@ def test_a_saved_map_taken_over_from_the_store_continues_above_its_epoch(tmp_pat
     assert b1.status().counters["takeovers_without_state"] == 1
     assert (got[0].epoch, got[0].version) > (last.epoch, last.version)
     assert got[0].epoch == 5001
+
+
+def test_every_frame_a_drone_sends_is_accounted_for_through_a_handover():
+    b0, n0 = make("m0", 10.0, epoch=2000)
+    d = "d1"
+    b0.inject(keys.prior_key(d), prior_msg(d, prior_id=3))
+    for s in (1, 2, 5):  # seqs 3 and 4 never arrive
+        moment(b0, n0, d, s)
+    b0.inject(keys.frame_key(d), frame(d, 6))  # waits for its keypoints when the drone is handed over
+    before = b0.status().counters
+    assert before["frames_missing"] == 2 and before["processed"] == 3
+    n0.on_height_query(keys.height_key(d), {"handoff": "m1"})
+    n0._sync_counters()
+    after = b0.status().counters
+    assert after["processed"] == 3  # the drone's counters stay in the sums after it left
+    assert after["frames_unpaired_dropped"] == 1  # seq 6, dropped with the drone
+    assert after["frames"] == 4 == after["processed"] + after["frames_unpaired_dropped"]
