@@ -423,15 +423,19 @@ class MapperNode:
         """Subscribe and declare the queryable on the bus."""
         b = self.bus
         route = self.drones.route
-        b.subscribe(
+        owned = self.share is not None and self.fleet.subscribe == "owned"
+        frames = b.subscribe(
             keys.any_drone("frame"),
             Frame,
             route(self.on_frame),
             latest_only=True,
             queue=FRAME_QUEUE,
             with_key=True,
+            dynamic=owned,
         )
-        b.subscribe(keys.any_drone("keypoints"), Keypoints, route(self.on_keypoints), with_key=True)
+        kps = b.subscribe(
+            keys.any_drone("keypoints"), Keypoints, route(self.on_keypoints), with_key=True, dynamic=owned
+        )
         b.subscribe(
             keys.any_drone("prior"),
             HeightMap,
@@ -439,7 +443,22 @@ class MapperNode:
             latest_only=True,
             queue=PRIOR_QUEUE,
             with_key=True,
+            filtered=not owned,  # --fleet.subscribe owned: every drone's prior, to learn its id
         )
+        if owned:
+            assert self.share is not None
+
+            def gain(drone: str) -> None:
+                b.add_key(frames, keys.frame_key(drone))
+                b.add_key(kps, keys.keypoints_key(drone))
+                log.info("subscribed to the frames and keypoints of %s (owned here)", drone)
+
+            def lose(drone: str) -> None:
+                b.remove_key(frames, keys.frame_key(drone))
+                b.remove_key(kps, keys.keypoints_key(drone))
+                log.info("unsubscribed from %s (owned by another instance now)", drone)
+
+            self.share.watch_owned(gain, lose)
         b.declare_queryable(keys.any_drone("height"), self.on_height_query)
         b.declare_queryable(keys.any_drone("info"), self.on_info_query)
         b.set_metric("epoch", float(self.epoch))
@@ -473,13 +492,15 @@ class MapperNode:
         """The core's state of ``drone`` (None, counted by the core, when it serves too many; None,
         counted ``not_owned``, for a drone another instance of a shared fleet serves). A drone this
         instance comes to own is first taken over (:meth:`_take_over`)."""
-        if self.share is not None and drone not in self.core.drones:
+        if self.share is not None:
+            self.share.track(drone)  # --fleet.subscribe owned: the frames of a drone owned here
             if not self.share.serves(drone):
                 self.bus.count("not_owned")
                 return None
-            with self._takeover_lock:
-                if drone not in self.core.drones:
-                    self._take_over(drone)
+            if drone not in self.core.drones:
+                with self._takeover_lock:
+                    if drone not in self.core.drones:
+                        self._take_over(drone)
         st = self.core.drone(drone)
         if st is None:
             self._sync_counters()

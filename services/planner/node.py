@@ -144,17 +144,44 @@ class PlannerNode:
             return keys.drone_key(only, stream) if only else keys.any_drone(stream)
 
         route = self.drones.route
-        bus.subscribe(key("goal"), Goal, route(self.on_goal), with_key=True)
-        bus.subscribe(key("pose"), Pose, route(self.on_pose), latest_only=True, with_key=True)
-        bus.subscribe(key("prior"), HeightMap, route(self.on_prior), latest_only=True, with_key=True)
-        bus.subscribe(key("update"), HeightMapTile, route(self.on_tile), with_key=True)
+        owned = self.share is not None and cfg.fleet.subscribe == "owned"
+        # --fleet.subscribe owned: every drone's goals (to learn its id), the owned drones' other streams
+        bus.subscribe(key("goal"), Goal, route(self.on_goal), with_key=True, filtered=not owned)
+        streams = [
+            bus.subscribe(
+                key("pose"), Pose, route(self.on_pose), latest_only=True, with_key=True, dynamic=owned
+            ),
+            bus.subscribe(
+                key("prior"), HeightMap, route(self.on_prior), latest_only=True, with_key=True, dynamic=owned
+            ),
+            bus.subscribe(key("update"), HeightMapTile, route(self.on_tile), with_key=True, dynamic=owned),
+        ]
+        if owned:
+            assert self.share is not None
+            names = ("pose", "prior", "update")
+
+            def gain(d: str) -> None:
+                for sub, n in zip(streams, names):
+                    bus.add_key(sub, keys.drone_key(d, n))
+
+            def lose(d: str) -> None:
+                for sub, n in zip(streams, names):
+                    bus.remove_key(sub, keys.drone_key(d, n))
+
+            self.share.watch_owned(gain, lose)
         bus.declare_queryable(key("goal"), self.on_goal_query)
 
     # ------------------------------------------------------------------ fleet
-    def _new_drone(self, drone_id: str) -> PlannerDrone:
-        """A new drone's state; in a shared fleet, with the goal of the instance that held it (handoff)."""
+    def _new_drone(self, drone_id: str) -> PlannerDrone | None:
+        """A new drone's state; in a shared fleet, with the goal of the instance that held it (handoff),
+        and None (``not_owned``) for a drone another instance serves."""
+        if self.share is not None:
+            self.share.track(drone_id)
+            if not self.share.serves(drone_id):  # --fleet.subscribe owned: a goal of another's drone
+                self.bus.count("not_owned")
+                return None
         st = PlannerDrone(PlannerCore(self.cfg.costmap))
-        if self.share is not None and self.share.serves(drone_id):
+        if self.share is not None:
             goal = self._take_over(drone_id)
             if goal is not None:
                 st.core.set_goal(goal.x, goal.y)
@@ -232,6 +259,9 @@ class PlannerNode:
 
     # ------------------------------------------------------------------ handlers
     def on_goal(self, d: str, st: PlannerDrone, msg: Goal) -> Outputs:
+        if self.share is not None and not self.share.serves(d):  # held, but another instance's now
+            self.bus.count("not_owned")
+            return None
         with self._lock:
             tr, core = st.track, st.core
             g = tr.goal

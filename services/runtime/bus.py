@@ -45,6 +45,10 @@ class SubSpec:
     with_key: bool
     per_key: bool = False
     """One buffer per concrete key (drone), drained round robin."""
+    dynamic: bool = False
+    """``key`` is not subscribed itself: only the keys added with :meth:`BaseBus.add_key` (each within it)."""
+    filtered: bool = True
+    """Subject to the bus's :attr:`BaseBus.key_filter` (off for a stream that discovers drones)."""
 
 
 def _has_wildcard(key: str) -> bool:
@@ -94,6 +98,8 @@ class BaseBus:
         queue: int | None = None,
         with_key: bool = False,
         per_key: bool | None = None,
+        dynamic: bool = False,
+        filtered: bool = True,
     ) -> Any:
         """Run ``handler`` for every valid message on ``key`` (a key expression, wildcards allowed).
 
@@ -102,7 +108,18 @@ class BaseBus:
         (counted as ``dropped`` and ``superseded``); otherwise a FIFO of ``queue`` (default 256)
         samples, dropping new ones while full (counted as ``dropped`` and logged). ``per_key``
         (default: when ``key`` has a wildcard) gives every concrete key (drone) its own queue.
+        ``dynamic``: subscribe nothing yet; :meth:`add_key` adds concrete keys within ``key`` (a fleet
+        instance subscribes to its own drones' frames only). ``filtered=False``: the bus's
+        :attr:`key_filter` does not apply (the stream a fleet instance learns drone ids from).
         """
+        raise NotImplementedError
+
+    def add_key(self, sub: Any, key: str) -> None:
+        """Also deliver the samples on ``key`` to ``sub`` (what :meth:`subscribe` returned)."""
+        raise NotImplementedError
+
+    def remove_key(self, sub: Any, key: str) -> None:
+        """Stop delivering ``key`` (added with :meth:`add_key`) to ``sub``."""
         raise NotImplementedError
 
     def _put(self, key: str, data: bytes) -> None:

@@ -6,6 +6,7 @@ import json
 import os
 import socket
 from dataclasses import dataclass, field
+from typing import Literal
 
 import zenoh
 
@@ -81,6 +82,11 @@ class FleetConfig:
     decides while it does not)."""
     handoff_timeout_s: float = 1.0
     """How long a new owner waits for the old owner's reply when it takes a drone over (seconds)."""
+    subscribe: Literal["all", "owned"] = "all"
+    """all: subscribe to every drone's high-rate streams and refuse the others' on arrival (simple; each
+    instance receives the whole fleet's traffic); owned: subscribe to the drones this instance owns
+    only, learning drone ids from the low-rate stream every client sends first and re-sends (the
+    mapper: priors; the planner: goals), so Zenoh forwards each drone's frames to its owner alone."""
 
     def __post_init__(self) -> None:
         if isinstance(self.assign, str):
@@ -91,6 +97,8 @@ class FleetConfig:
                 raise ValueError(f"FleetConfig.assign entries are DRONE=INSTANCE, got {a!r}")
             validate_drone_id(drone)
             validate_name(inst, "instance")
+        if self.subscribe not in ("all", "owned"):
+            raise ValueError(f"FleetConfig.subscribe must be 'all' or 'owned', got {self.subscribe!r}")
         if not (self.handoff_timeout_s > 0):
             raise ValueError(f"FleetConfig.handoff_timeout_s must be > 0, got {self.handoff_timeout_s}")
 

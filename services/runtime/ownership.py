@@ -141,6 +141,12 @@ class FleetShare:
         self._released: dict[str, tuple[str, int, float]] = {}
         self._lock = threading.Lock()
         self.on_change: list[Callable[[frozenset[str]], Any]] = []
+        self.known: set[str] = set()
+        """Drone ids heard of (:meth:`track`)."""
+        self._owned: set[str] = set()
+        self._order = threading.RLock()
+        self._on_gain: list[Callable[[str], Any]] = []
+        self._on_lose: list[Callable[[str], Any]] = []
         bus.key_filter = self.accepts_key
         bus.watch_instances(service, self._on_members)
 
@@ -159,6 +165,39 @@ class FleetShare:
         self.bus.log.info("%s instances now %s", self.service, sorted(self.own.members))
         for fn in list(self.on_change):
             fn(self.own.members)
+        self._recompute()
+
+    # --------------------------------------------------------------------------- owned drones
+    def watch_owned(self, on_gain: Callable[[str], Any], on_lose: Callable[[str], Any]) -> None:
+        """Call ``on_gain(drone)`` for every drone heard of (:meth:`track`) that this instance comes to
+        own, and ``on_lose(drone)`` when it stops owning one (an instance joined, a pin's instance came
+        back); the caller subscribes to the owned drones' keys there (``FleetConfig.subscribe="owned"``).
+        Called from the thread of :meth:`track` or of the view change, never a Zenoh thread."""
+        self._on_gain.append(on_gain)
+        self._on_lose.append(on_lose)
+        self._recompute()
+
+    def track(self, drone: str) -> None:
+        """A drone was heard of (from a thread of the bus, not a Zenoh callback): learn it, and when this
+        instance owns it, gain it (:meth:`watch_owned`)."""
+        if drone in self.known:
+            return
+        with self._lock:
+            self.known.add(drone)
+        self._recompute()
+
+    def _recompute(self) -> None:
+        with self._order:  # one recompute at a time: a gain and a loss of one drone never cross
+            with self._lock:
+                now = {d for d in self.known if self.own.owns(d)}
+                gained, lost = now - self._owned, self._owned - now
+                self._owned = now
+            for d in sorted(lost):
+                for fn in list(self._on_lose):
+                    fn(d)
+            for d in sorted(gained):
+                for fn in list(self._on_gain):
+                    fn(d)
 
     def serves(self, drone: str) -> bool:
         """Whether this instance serves ``drone`` now: it owns it by the rule and has not just released it."""

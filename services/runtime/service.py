@@ -67,14 +67,48 @@ class Subscription:
         self.dropped = 0
         self._thread = threading.Thread(target=self._loop, name=f"vgf-sub:{spec.key}", daemon=True)
         self._thread.start()
-        self._zsub = bus.session.declare_subscriber(spec.key, self._on_sample)
+        self._zsubs: dict[str, Any] = {}
+        """Zenoh subscribers by key: the spec's own key, or (``dynamic``) the keys added."""
+        if not spec.dynamic:
+            self._zsubs[spec.key] = bus.session.declare_subscriber(spec.key, self._on_sample)
+
+    def add_key(self, key: str) -> None:
+        """Subscribe to ``key`` too (a ``dynamic`` subscription's keys; idempotent)."""
+        with self._cond:
+            if self._closed or key in self._zsubs:
+                return
+        zsub = self._bus.session.declare_subscriber(key, self._on_sample)
+        with self._cond:
+            if self._closed or key in self._zsubs:
+                keep = False
+            else:
+                self._zsubs[key] = zsub
+                keep = True
+        if not keep:
+            zsub.undeclare()
+
+    def remove_key(self, key: str) -> None:
+        """Stop subscribing to ``key`` (idempotent)."""
+        with self._cond:
+            zsub = self._zsubs.pop(key, None)
+        if zsub is not None:
+            try:
+                zsub.undeclare()
+            except Exception:  # session already closed
+                pass
+
+    @property
+    def keys(self) -> list[str]:
+        """The keys subscribed now."""
+        with self._cond:
+            return list(self._zsubs)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh callback thread: keep it short
         if sample.kind != zenoh.SampleKind.PUT:
             return
         key = str(sample.key_expr)
         self._bus.counters.inc("received")
-        if not self._bus.accepts(key):  # a drone another instance owns: no copy, no decode
+        if self.spec.filtered and not self._bus.accepts(key):  # another owner's drone: no copy, no decode
             return
         payload = sample.payload.to_bytes()
         slot = key if self.spec.per_key else ""
@@ -135,10 +169,13 @@ class Subscription:
             return self._n
 
     def close(self) -> None:
-        try:
-            self._zsub.undeclare()
-        except Exception:  # session already closed
-            pass
+        with self._cond:
+            zsubs, self._zsubs = list(self._zsubs.values()), {}
+        for zsub in zsubs:
+            try:
+                zsub.undeclare()
+            except Exception:  # session already closed
+                pass
         with self._cond:
             self._closed = True
             self._bufs.clear()
@@ -205,16 +242,25 @@ class Service(BaseBus):
         queue: int | None = None,
         with_key: bool = False,
         per_key: bool | None = None,
+        dynamic: bool = False,
+        filtered: bool = True,
     ) -> Subscription:
         depth = queue if queue is not None else (1 if latest_only else DEFAULT_FIFO)
         if depth < 1:
             raise ValueError(f"queue must be >= 1, got {depth}")
         self._ensure_open()
         per = _has_wildcard(key) if per_key is None else per_key
-        sub = Subscription(self, SubSpec(key, msg_type, handler, latest_only, depth, with_key, per))
+        spec = SubSpec(key, msg_type, handler, latest_only, depth, with_key, per, dynamic, filtered)
+        sub = Subscription(self, spec)
         with self._lock:
             self._subs.append(sub)
         return sub
+
+    def add_key(self, sub: Subscription, key: str) -> None:
+        sub.add_key(key)
+
+    def remove_key(self, sub: Subscription, key: str) -> None:
+        sub.remove_key(key)
 
     # ------------------------------------------------------------------------------ publishing
     def _put(self, key: str, data: bytes) -> None:

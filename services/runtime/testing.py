@@ -38,6 +38,8 @@ class FakeBus(BaseBus):
         self.status_key = status_key(service, instance)
         self.queryables.append((self.status_key, lambda key, params: self.status()))
         self.watchers: list[tuple[str, Callable[[frozenset[str]], Any]]] = []
+        self.sub_keys: dict[int, set[str]] = {}
+        """The keys added to each dynamic subscription (by ``id`` of its spec)."""
 
     def subscribe(
         self,
@@ -49,11 +51,20 @@ class FakeBus(BaseBus):
         queue: int | None = None,
         with_key: bool = False,
         per_key: bool | None = None,
+        dynamic: bool = False,
+        filtered: bool = True,
     ) -> SubSpec:
         depth = queue if queue is not None else (1 if latest_only else DEFAULT_FIFO)
-        spec = SubSpec(key, msg_type, handler, latest_only, depth, with_key, bool(per_key))
+        spec = SubSpec(key, msg_type, handler, latest_only, depth, with_key, bool(per_key), dynamic, filtered)
         self.subscriptions.append(spec)
+        self.sub_keys[id(spec)] = set()
         return spec
+
+    def add_key(self, sub: SubSpec, key: str) -> None:
+        self.sub_keys[id(sub)].add(key)
+
+    def remove_key(self, sub: SubSpec, key: str) -> None:
+        self.sub_keys[id(sub)].discard(key)
 
     def declare_queryable(self, key: str, handler: QueryHandler) -> tuple[str, QueryHandler]:
         entry = (key, handler)
@@ -66,19 +77,28 @@ class FakeBus(BaseBus):
         self.published.append((key, decode(data)))
         self._route(key, data)
 
-    def _route(self, key: str, data: bytes) -> None:
+    def _route(self, key: str, data: bytes, filtered: bool = False) -> None:
+        refused: bool | None = None
         for spec in list(self.subscriptions):
-            if key_matches(spec.key, key):
-                self._deliver(spec, key, data)
+            if spec.dynamic:
+                hit = any(key_matches(k, key) for k in self.sub_keys[id(spec)])
+            else:
+                hit = key_matches(spec.key, key)
+            if not hit:
+                continue
+            if filtered and spec.filtered:  # the key filter, once per sample (as on arrival in Zenoh)
+                if refused is None:
+                    refused = not self.accepts(key)
+                if refused:
+                    continue
+            self._deliver(spec, key, data)
 
     # ------------------------------------------------------------------------------ test driving
     def inject(self, key: str, msg: Message | bytes) -> None:
         """Deliver a message (or raw bytes, e.g. garbage) as if a remote peer had put it on ``key``."""
         data = msg if isinstance(msg, bytes | bytearray) else encode(msg)
         self.counters.inc("received")
-        if not self.accepts(key):
-            return
-        self._route(key, bytes(data))
+        self._route(key, bytes(data), filtered=True)
 
     def watch_instances(self, service: str, on_change: Callable[[frozenset[str]], Any]) -> None:
         """Record the watcher and call it with this instance (when of ``service``) alone; tests change

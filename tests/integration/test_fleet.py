@@ -90,6 +90,7 @@ class Client:
         self.confirmed: set[str] = set()
         self.stop = threading.Event()
         self.seq = 0
+        self.priors_put = 0
 
         def on_tile(sample) -> None:
             t = decode(sample.payload.to_bytes(), HeightMapTile)
@@ -102,9 +103,14 @@ class Client:
                 with self.lock:
                     self.confirmed.add(m.drone_id)
 
+        def on_alive(sample) -> None:  # a mapper came or went: priors again until confirmed (pipeline.drone)
+            with self.lock:
+                self.confirmed.clear()
+
         self.subs = [
             self.session.declare_subscriber("vgf/*/map/update", on_tile),
             self.session.declare_subscriber("vgf/*/map/info", on_info),
+            self.session.liveliness().declare_subscriber("vgf/alive/mapper/*", on_alive),
         ]
         self.thread = threading.Thread(target=self._fly, daemon=True)
 
@@ -113,23 +119,33 @@ class Client:
             with self.lock:
                 missing = [d for d in self.drones if d not in self.confirmed]
             for d in missing:
-                self.session.put(keys.prior_key(d), encode(prior(d)))
+                self.put_prior(d)
             return not missing
 
         assert wait_until(done, 30, poll=0.5), f"priors not confirmed: {self.confirmed}"
 
+    def put_prior(self, d: str) -> None:
+        self.priors_put += 1
+        self.session.put(keys.prior_key(d), encode(prior(d)))
+
     def _fly(self) -> None:
         while not self.stop.wait(0.2):
+            if self.seq % 5 == 0:  # every second, the priors no mapper has confirmed since the last change
+                with self.lock:
+                    missing = [d for d in self.drones if d not in self.confirmed]
+                for d in missing:
+                    self.put_prior(d)
             self.seq += 1
             for d in self.drones:
                 self.session.put(keys.frame_key(d), encode(frame(d, self.seq)))
 
-    def statuses(self) -> dict[str, dict[str, int]]:
+    def statuses(self, what: str = "drones") -> dict[str, dict[str, int]]:
+        """Each mapper's ``Status.drones`` (or its ``counters``)."""
         out = {}
         for reply in self.session.get("vgf/status/mapper/*", timeout=2.0):
             if reply.ok is not None:
                 st = decode(reply.ok.payload.to_bytes(), Status)
-                out[st.instance] = dict(st.drones or {})
+                out[st.instance] = dict(st.drones or {}) if what == "drones" else dict(st.counters)
         return out
 
     def tiles_after(self, drone: str, t: float) -> list[tuple[float, int, int]]:
@@ -144,10 +160,11 @@ class Client:
         self.session.close()
 
 
-def start_mapper(spawn, endpoint: str, instance: str, model, state) -> object:
+def start_mapper(spawn, endpoint: str, instance: str, model, state, subscribe: str) -> object:
     return spawn(
         [
-            "-m", "services.mapper", "--runtime.mode", "client", "--runtime.connect", endpoint,
+            "-m", "services.mapper", "--fleet.subscribe", subscribe,
+            "--runtime.mode", "client", "--runtime.connect", endpoint,
             "--runtime.instance", instance, "--fleet.shard", "--model", str(model), "--state-dir", str(state),
             "--save-interval-s", "0.2", "--unpaired-after-s", "0.01", "--fusion.kp-floor", "0",
             "--runtime.log-level", "INFO",
@@ -171,12 +188,15 @@ def assert_never_back(tiles: list[tuple[float, int, int]], drone: str) -> None:
     assert ev[-1] > ev[0], f"{drone}: the map never changed: {ev}"
 
 
-def test_killed_instance_hands_its_drones_over_and_a_joiner_takes_its_share(zenoh_router, spawn, tmp_path):
+@pytest.mark.parametrize("subscribe", ["all", "owned"])
+def test_killed_instance_hands_its_drones_over_and_a_joiner_takes_its_share(
+    zenoh_router, spawn, tmp_path, subscribe
+):
     model = identity_vgf_onnx(tmp_path / "raise.onnx", raise_m=0.5)
     state = tmp_path / "state"
     drones = pick_drones()
-    ma = start_mapper(spawn, zenoh_router, A, model, state)
-    start_mapper(spawn, zenoh_router, B, model, state)
+    ma = start_mapper(spawn, zenoh_router, A, model, state, subscribe)
+    start_mapper(spawn, zenoh_router, B, model, state, subscribe)
     cl = Client(zenoh_router, drones)
     try:
         cl.send_priors()
@@ -213,7 +233,7 @@ def test_killed_instance_hands_its_drones_over_and_a_joiner_takes_its_share(zeno
         poller = threading.Thread(target=poll, daemon=True)
         poller.start()
         t_join = time.monotonic()
-        start_mapper(spawn, zenoh_router, C, model, state)
+        start_mapper(spawn, zenoh_router, C, model, state, subscribe)
         settled = lambda: polls and {d: i for i, ds in polls[-1].items() for d in ds} == want  # noqa: E731
         assert wait_until(settled, 30, poll=0.1), polls[-1:]
         done.set()
@@ -236,6 +256,14 @@ def test_killed_instance_hands_its_drones_over_and_a_joiner_takes_its_share(zeno
         serves = [line.split(": ", 1)[1].split() for line in out.getvalue().splitlines() if "serves" in line]
         listed = sorted(x.split("@")[0] for line in serves for x in line)
         assert len(serves) == 2 and listed == sorted(drones), out.getvalue()  # B and C, each drone once
+        # --fleet.subscribe owned: a mapper receives its own drones' frames only (others' priors aside)
+        refused = sum(c.get("not_owned", 0) for c in cl.statuses("counters").values())
+        frames_put = cl.seq * len(drones)
+        if subscribe == "owned":  # only priors, each refused by the other (at most two) instances
+            assert refused <= 2 * cl.priors_put, (refused, cl.priors_put, frames_put)
+        else:
+            assert refused > frames_put / 4, (refused, frames_put)
+        print(f"{subscribe}: {refused} messages refused as not owned of {frames_put} frames put; ", end="")
         print(f"killed instance's drones moved in {moved_s:.2f} s; {len(polls)} status polls during the join")
         # the maps continued from the old owners' versions, on every drone, through both moves
         for d in drones:

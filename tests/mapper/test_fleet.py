@@ -96,3 +96,33 @@ def test_every_frame_a_drone_sends_is_accounted_for_through_a_handover():
     assert after["processed"] == 3  # the drone's counters stay in the sums after it left
     assert after["frames_unpaired_dropped"] == 1  # seq 6, dropped with the drone
     assert after["frames"] == 4 == after["processed"] + after["frames_unpaired_dropped"]
+
+
+def test_subscribe_owned_takes_only_the_owned_drones_frames_and_follows_the_view():
+    bus = FakeBus("mapper", "m0")
+    core = MapperCore(PARAMS, n_keypoints=6)
+    node = MapperNode(
+        bus, core, ConstBackend(10.0, n=6, w=SPEC.size), clock=lambda: 100.0,
+        fleet=FleetConfig(shard=True, subscribe="owned"),
+    )  # fmt: skip
+    node.declare()
+    bus.set_instances("mapper", {"m0", "m1"})
+    mine = next(x for x in (f"d{i}" for i in range(200)) if rendezvous_owner(x, {"m0", "m1"}) == "m0")
+    theirs = next(x for x in (f"d{i}" for i in range(200)) if rendezvous_owner(x, {"m0", "m1"}) == "m1")
+    (frames,) = [s for s in bus.subscriptions if s.key == keys.any_drone("frame")]
+    assert bus.sub_keys[id(frames)] == set()  # no drone heard of yet: no frame subscribed
+    for d in (mine, theirs):
+        bus.inject(keys.prior_key(d), prior_msg(d, prior_id=1))  # every prior arrives: drones learnt
+    assert bus.sub_keys[id(frames)] == {keys.frame_key(mine)}
+    assert set(node.served()) == {mine} and bus.status().counters["not_owned"] == 1  # their prior
+    got = moment(bus, node, mine, 1)
+    assert len(got) == 1
+    assert moment(bus, node, theirs, 1) == [] and theirs not in core.drones  # never subscribed
+    bus.set_instances("mapper", {"m0"})  # m1 gone: its drone is subscribed here now
+    assert bus.sub_keys[id(frames)] == {keys.frame_key(mine), keys.frame_key(theirs)}
+    assert moment(bus, node, theirs, 2) == []  # no map yet: m1 held it (here no handoff reply) ...
+    assert bus.messages(keys.info_key(theirs))[-1].state == "no-map"  # ... so the client is asked
+    bus.inject(keys.prior_key(theirs), prior_msg(theirs, prior_id=1))  # the client's re-send
+    assert len(moment(bus, node, theirs, 3)) == 1
+    bus.set_instances("mapper", {"m0", "m1"})  # m1 back: its drone goes again
+    assert bus.sub_keys[id(frames)] == {keys.frame_key(mine)}
