@@ -23,9 +23,12 @@ A full run takes about 6 minutes on the 2-core machine (``--quick`` about 1.5). 
   (multicast scouting off by the runtime's default config; no state dir). With 2 instances each gets
   ``--fleet.shard`` and its own ``--runtime.instance`` (``fleet-a``, ``fleet-b``); the two rows run only
   when the mapper says it shares a fleet (its Status carries ``drones``), otherwise they are skipped
-  with the reason. Priors are put once per drone when a stack starts, and confirmed by the whole-map
-  tile. The tiles of ``vgf/*/map/update`` come back to this process: ``frame -> tile`` is the tile's
-  arrival minus the frame's stamp (one clock).
+  with the reason. The 2-mapper rows run twice: with ``--fleet.subscribe all`` (every mapper receives
+  every drone's frames and refuses the others' on arrival) and ``owned`` (each subscribes to its own
+  drones' keys: Zenoh forwards a frame to its owner only); ``fan-out`` = samples the mappers received
+  together per sample put (2.0 and 1.0 expected). Priors are put once per drone when a stack starts,
+  and confirmed by the whole-map tile. The tiles of ``vgf/*/map/update`` come back to this process:
+  ``frame -> tile`` is the tile's arrival minus the frame's stamp (one clock).
 * **Fleet rows**: for each instance count, N = 1, 2, 4, 8, 16 drones at 2 Hz each with the mapper's
   default settings (``--threads 1``, ``--batch.max-size`` left at its default), ``--warmup-s`` (2 s;
   the first row of a stack 4 s) and then
@@ -368,9 +371,12 @@ class Fleet:
         finally:
             self.session.close()
 
-    def wait_matching(self, timeout: float = 30.0) -> None:
+    def wait_matching(self, drones: Iterable[int] | None = None, timeout: float = 30.0) -> None:
+        """Wait until the mappers subscribe to the priors and (for ``drones``, default the first) the
+        frames and keypoints (with ``--fleet.subscribe owned`` only once they have a drone's prior)."""
         deadline = time.monotonic() + timeout
-        pubs = [self._pub_frame[0], self._pub_kp[0], self._pub_prior[0]]
+        ids = [0] if drones is None else list(drones)
+        pubs = [self._pub_prior[0], *(self._pub_frame[i] for i in ids), *(self._pub_kp[i] for i in ids)]
         while not all(getattr(p.matching_status, "matching", False) for p in pubs):
             if time.monotonic() > deadline:
                 raise RuntimeError("the mapper never subscribed to frames, keypoints and priors")
@@ -478,7 +484,12 @@ class Row:
     duplicates: int = 0
     zenoh_lost: int = 0
     """Frames and keypoints put that reached no mapper's subscriber (``received``): a hint for unaccounted
-    frames (with two mappers every instance receives every frame; the key filter refuses it after)."""
+    frames (with two mappers subscribing to all, every instance receives every frame and the key filter
+    refuses it after; with ``--fleet.subscribe owned`` only the owner receives it)."""
+    subscribe: str = "all"
+    """The mappers' ``--fleet.subscribe`` (2-mapper rows)."""
+    received_per_put: float = 0.0
+    """Samples (frames and keypoints) the mappers received together per sample put: the fan-out."""
     offered_per_s: float = 0.0
     moments_per_s: float = 0.0
     frame_to_tile_p50_ms: float | None = None
@@ -570,7 +581,9 @@ def run_row(
         for inst in instances
     }
     row.counters = {k: delta.get(k, 0) for k in SHOWN_COUNTERS if delta.get(k, 0)}
-    row.zenoh_lost = 2 * row.put * len(instances) - delta.get("received", 0)
+    fan_out = len(instances) if row.subscribe == "all" else 1
+    row.zenoh_lost = 2 * row.put * fan_out - delta.get("received", 0)
+    row.received_per_put = delta.get("received", 0) / (2 * row.put) if row.put else 0.0
     for name in ("batch_size_mean", "step_ms_p50", "model_ms_p50"):
         got = [st.metrics[name] for st in st_after.values() if name in st.metrics]
         if got:
@@ -590,16 +603,20 @@ def fleet_phase(
 ) -> tuple[list[Row], list[str]]:
     rows: list[Row] = []
     notes: list[str] = []
-    for n_inst in inst_counts:
+    modes = [(n, "all") for n in inst_counts]
+    if 2 in inst_counts and "--fleet.subscribe" in help_text:
+        modes.append((2, "owned"))
+    for n_inst, subscribe in modes:
         if n_inst == 2 and "--fleet.shard" not in help_text:
             notes.append("2-mapper rows skipped: vgf mapper has no --fleet.shard yet")
             continue
         instances = INSTANCE_NAMES[:n_inst]
-        extra = ["--fleet.shard"] if n_inst > 1 else []
-        with Stack(args.log_dir, f"fleet-x{n_inst}", SHIPPED_LITE, instances, extra) as stack:
+        extra = ["--fleet.shard", "--fleet.subscribe", subscribe] if n_inst > 1 else []
+        name = f"fleet-x{n_inst}" + ("-owned" if subscribe == "owned" else "")
+        with Stack(args.log_dir, name, SHIPPED_LITE, instances, extra) as stack:
             fleet = Fleet(stack.endpoint, tracks)
             try:
-                fleet.wait_matching()
+                fleet.wait_matching([] if subscribe == "owned" else None)
                 if n_inst > 1:
                     time.sleep(1.0)  # both mappers see each other's liveliness token
                     if not shares_fleet(fleet, instances):
@@ -609,14 +626,17 @@ def fleet_phase(
                         )
                         continue
                 fleet.send_priors(range(max(n_list)))
+                fleet.wait_matching(range(max(n_list)))  # owned: each drone's owner subscribed to it
                 for k, n in enumerate(n_list):
                     row = Row(
                         "fleet",
-                        f"{n_inst} mapper{'s' if n_inst > 1 else ''}",
+                        f"{n_inst} mapper{'s' if n_inst > 1 else ''}"
+                        + (" owned" if subscribe == "owned" else ""),
                         n_inst,
                         n,
                         RATE_HZ,
                         args.seconds,
+                        subscribe=subscribe,
                     )
                     warm = args.warmup_s * (2 if k == 0 else 1)
                     rows.append(run_row(fleet, row, list(range(n)), instances, warm))
@@ -686,17 +706,18 @@ def _ms(v: float | None) -> str:
 
 
 HEAD = (
-    f"{'phase':<10} {'config':<14} {'drones':>6} {'offer/s':>8} {'moments/s':>9} {'p50 ms':>7} {'p95 ms':>7} "
+    f"{'phase':<10} {'config':<16} {'drones':>6} {'offer/s':>8} {'moments/s':>9} {'p50 ms':>7} {'p95 ms':>7} "
     f"{'put':>6} {'tiles':>6} {'supers':>6} {'dropped':>7} {'unacc':>5} {'lag95':>6} {'CPU':>5}"
 )
 
 
 def print_row(r: Row) -> None:
     print(
-        f"{r.phase:<10} {r.label:<14} {r.drones:>6} {r.offered_per_s:8.1f} {r.moments_per_s:9.1f} "
+        f"{r.phase:<10} {r.label:<16} {r.drones:>6} {r.offered_per_s:8.1f} {r.moments_per_s:9.1f} "
         f"{_ms(r.frame_to_tile_p50_ms):>7} {_ms(r.frame_to_tile_p95_ms):>7} {r.put:>6} {r.tiles:>6} "
         f"{r.superseded:>6} {r.dropped:>7} {r.unaccounted:>5} {r.put_lag_p95_ms:6.1f} "
         f"{100 * r.bench_cpu_share:4.0f}%"
+        + (f"  fan-out {r.received_per_put:.2f}" if r.phase == "fleet" and r.instances > 1 else "")
         + (f"  FAILED: {r.failure}" if r.failure else "")
         + (f"  dropped: {r.dropped_reasons}" if r.dropped_reasons else "")
         + (f"  {r.duplicates} duplicate tiles" if r.duplicates else "")
@@ -715,8 +736,9 @@ def _find(rows: list[Row], **kw) -> Row | None:
 
 def summarize(rows: list[Row]) -> dict[str, object]:
     res: dict[str, object] = {}
-    for n_inst, suffix in ((1, ""), (2, "_x2")):
-        r16 = _find(rows, phase="fleet", instances=n_inst, drones=16)
+    for n_inst, sub, suffix in ((1, "all", ""), (2, "all", "_x2"), (2, "owned", "_x2_owned")):
+        r16 = _find(rows, phase="fleet", instances=n_inst, drones=16, subscribe=sub)
+        res[f"received_per_put_16{suffix}"] = round(r16.received_per_put, 3) if r16 else None
         res[f"moments_per_s_16{suffix}"] = round(r16.moments_per_s, 2) if r16 and not r16.failure else None
         res[f"frame_to_tile_p95_ms_16{suffix}"] = (
             round(r16.frame_to_tile_p95_ms, 1) if r16 and r16.frame_to_tile_p95_ms is not None else None
