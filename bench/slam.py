@@ -98,7 +98,7 @@ def bench_vo_sim(n_frames: int, size=DEFAULT_SLAM_SIZE):
 def bench_vo_kitti(max_frames: int | None):
     images, intr, poses = load_kitti(KITTI, max_frames)
     t0 = time.perf_counter()
-    est, gt, ids = run_vo(images, intr, poses, TrackerConfig(mode="vo", n_features=2000))
+    est, gt, ids = run_vo(images, intr, poses, TrackerConfig(mode="vo", n_features=2000, world_up="-y"))
     dt = time.perf_counter() - t0
     return geo.ate_rmse(est, gt), len(ids), len(images), len(images) / dt
 

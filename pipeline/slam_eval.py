@@ -55,7 +55,7 @@ def run_vo(images, intrinsics, gt_poses, config: TrackerConfig | None = None, an
         out = core.process(im, intrinsics, pose)
         if out.world_T_camera is not None:
             est.append(out.world_T_camera[:3, 3])
-            gt.append(gt_poses[i][:3, 3])
+            gt.append((core.up_T_world @ gt_poses[i])[:3, 3])
             ids.append(i)
     return np.array(est).reshape(-1, 3), np.array(gt).reshape(-1, 3), np.array(ids, np.int64)
 

@@ -13,6 +13,7 @@ from common.window import DEFAULT_WINDOW, WindowSpec
 from services.runtime.config import RuntimeConfig
 
 MODES = ("mapping", "vo")
+WORLD_UPS = ("z", "-y")
 REFERENCE_WIDTH = 640.0
 """Image width (pixels) for which the pixel thresholds below are given."""
 
@@ -24,6 +25,14 @@ class TrackerConfig:
     mode: str = "mapping"
     """``mapping``: triangulate with the poses that come with the frames (GPS/IMU, the default).
     ``vo``: estimate the poses (essential-matrix initialisation, PnP tracking)."""
+    world_up: str = "z"
+    """The world axis that points up in the poses given with the frames. ``z``: the contract's world
+    (x east, y north, z up); a given pose whose camera looks more than 30 deg above the horizon, is
+    rolled past 55 deg or is upside down is rejected with a message, since a y-down world's poses look
+    like that (:func:`services.slam.geometry.upright_problem`). ``-y``: a y-down world (KITTI, or the
+    first camera's frame as world): given poses are turned into the z-up world ``(x, z, -y)`` on the way
+    in, and all outputs (keypoints, ``world_T_camera``) are in that z-up world
+    (``SlamCore.up_T_world`` maps input-world points to it)."""
     n_features: int = 1000
     """ORB features per frame (ORB-SLAM practice: 1000-2000; a 224x224 image rarely gives more than 1000)."""
     scale_factor: float = 1.2
@@ -95,6 +104,8 @@ class TrackerConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"TrackerConfig.mode must be one of {MODES}, got {self.mode!r}")
+        if self.world_up not in WORLD_UPS:
+            raise ValueError(f"TrackerConfig.world_up must be one of {WORLD_UPS}, got {self.world_up!r}")
         if not 100 <= self.n_features <= 20000:
             raise ValueError(f"TrackerConfig.n_features must be in [100, 20000], got {self.n_features}")
         if not 0.5 <= self.ratio <= 1.0:

@@ -47,7 +47,8 @@ log = logging.getLogger(__name__)
 
 
 class FrameRejected(ValueError):
-    """A frame that cannot be used (bad intrinsics, non-rigid pose, bad image); the message says why."""
+    """A frame that cannot be used (bad image, intrinsics or pose, a pose of the wrong world frame); the
+    message says why."""
 
 
 class SlamCore:
@@ -70,6 +71,11 @@ class SlamCore:
         )
         self._bf = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=False)
         self._level_sigma = c.pixel_sigma * c.scale_factor ** np.arange(c.n_levels)
+        self.up_T_world = geo.UP_T_YDOWN.copy() if c.world_up == "-y" else np.eye(4)
+        """float64 (4, 4): from the world of the given poses to the z-up world of every output."""
+        self.counters = {"frames": 0, "rejected": 0, "vo_lost": 0, "solver_failed": 0}
+        """Totals since construction: frames processed, frames rejected, VO losses, and solver
+        failures (OpenCV errors on degenerate input, turned into a failed initialisation)."""
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -109,22 +115,44 @@ class SlamCore:
                 (:func:`services.slam.geometry.drone_pose_from_camera`).
 
         Raises:
-            FrameRejected: the image, intrinsics or pose cannot be used; the state is unchanged.
+            FrameRejected: the image, intrinsics or pose cannot be used; the state is unchanged. Nothing
+                else is raised for any image sequence (``tests/slam/test_robust.py``).
+
+        Poses (given and returned) and keypoints are in the z-up world of the contract; with
+        ``config.world_up == "-y"`` the given poses are in a y-down world and are turned into it first.
         """
+        try:
+            return self._process(image, intrinsics, world_T_camera, drone_pose)
+        except FrameRejected:
+            self.counters["rejected"] += 1
+            raise
+
+    def _process(self, image, intrinsics, world_T_camera, drone_pose) -> KeypointSet:
         c = self.config
         gray = self._check_image(image)
         h, w = gray.shape
-        why = geo.intrinsics_problem(np.asarray(intrinsics, dtype=np.float64).reshape(-1), w, h)
+        intr = _as_float(intrinsics, "intrinsics").reshape(-1)
+        why = geo.intrinsics_problem(intr, w, h)
         if why:
             raise FrameRejected(why)
         if world_T_camera is not None:
+            world_T_camera = _as_float(world_T_camera, "world_T_camera")
             why = geo.pose_problem(world_T_camera)
             if why:
                 raise FrameRejected(why)
-            world_T_camera = np.asarray(world_T_camera, dtype=np.float64)
+            world_T_camera = self.up_T_world @ world_T_camera
+            why = geo.upright_problem(world_T_camera)
+            if why:
+                raise FrameRejected(f"world_up={c.world_up!r}: {why}")
         elif c.mode == "mapping":
             raise FrameRejected("mapping mode needs the frame's world_T_camera")
-        K = geo.camera_matrix(intrinsics)
+        if drone_pose is not None:
+            dp = _as_float(drone_pose, "drone_pose").reshape(-1)
+            if dp.shape != (3,) or not np.all(np.isfinite(dp)):
+                raise FrameRejected(f"drone_pose must be 3 finite values (x, y, yaw), got {dp.tolist()}")
+            drone_pose = (float(dp[0]), float(dp[1]), float(dp[2]))
+        self.counters["frames"] += 1
+        K = geo.camera_matrix(intr)
         feats = self._detect(gray)
         frame = self._frame
         self._frame += 1
@@ -145,7 +173,9 @@ class SlamCore:
 
     @staticmethod
     def _check_image(image: np.ndarray) -> np.ndarray:
-        a = np.asarray(image)
+        if not isinstance(image, np.ndarray):
+            raise FrameRejected(f"image must be a numpy array, got {type(image).__name__}")
+        a = image
         if a.dtype != np.uint8:
             raise FrameRejected(f"image must be uint8, got {a.dtype}")
         if a.ndim == 3 and a.shape[2] == 3:
@@ -511,7 +541,8 @@ class SlamCore:
                 "VO lost at frame %d (%s PnP inliers); reinitialising", frame, stats.get("pnp_inliers", 0)
             )
             stats["vo_lost"] = 1
-            last = given_pose if given_pose is not None else np.eye(4)
+            self.counters["vo_lost"] += 1
+            last = given_pose if given_pose is not None else geo.LEVEL_CAMERA
             self._start_vo_init(feats, K, pred if self._motion.poses else last, frame, given_pose)
             return None
         self._motion.push(pose)
@@ -527,7 +558,7 @@ class SlamCore:
         w, h = size
         ref = self._vo_ref
         if ref is None:
-            anchor = given_pose if given_pose is not None else np.eye(4)
+            anchor = given_pose if given_pose is not None else geo.LEVEL_CAMERA
             self._start_vo_init(feats, K, anchor, frame, given_pose)
             stats["vo_init"] = "reference"
             return None
@@ -546,6 +577,9 @@ class SlamCore:
         motion = vo.essential_motion(p0, p1, K, max(1.0, 1.5 * w / REFERENCE_WIDTH))
         if isinstance(motion, str):
             stats["vo_init"] = motion
+            if motion.startswith("solver failed"):
+                self.counters["solver_failed"] += 1
+                log.warning("VO initialisation at frame %d: %s", frame, motion)
             return None
         R, t, inl = motion
         stats["init_inliers"] = int(len(inl))
@@ -557,8 +591,8 @@ class SlamCore:
         cur_T_ref[:3, :3], cur_T_ref[:3, 3] = R, t * scale
         world_T_ref = np.asarray(ref["pose"], dtype=np.float64)
         pose = world_T_ref @ np.linalg.inv(cur_T_ref)
-        # Fresh map from the two views.
-        self._t = Tracks(c.max_tracks, c.obs_slots)
+        # Fresh map from the two views (the old one comes back if too few points triangulate).
+        old_tracks, self._t = self._t, Tracks(c.max_tracks, c.obs_slots)
         P0 = geo.projection_matrix(ref["K"], world_T_ref)
         P1 = geo.projection_matrix(K, pose)
         slots = self._new_tracks(qi[inl], rf, P0, world_T_ref, ref["frame"])
@@ -567,12 +601,25 @@ class SlamCore:
         used[fi[inl]] = True
         self._new_tracks(np.flatnonzero(~used), feats, P1, pose, frame)
         self._triangulate(slots, stats)
+        if stats["triangulated"] < c.vo_min_inliers // 2:
+            # ORB-SLAM's check of an initialisation: enough points with parallax in front of both views.
+            self._t = old_tracks
+            stats["vo_init"] = f"too few triangulated points ({stats['triangulated']})"
+            return None
         self._motion.restart(world_T_ref, pose, scale / max(frame - ref["frame"], 1))
         self._vo_state = "tracking"
         self._vo_ref = None
         stats["vo_init"] = "initialised"
         stats["points"] = self.n_points
         return pose
+
+
+def _as_float(a, name: str) -> np.ndarray:
+    """``a`` as a float64 array, or FrameRejected naming the field."""
+    try:
+        return np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise FrameRejected(f"{name} is not numeric: {e}") from None
 
 
 def _rays(P: np.ndarray, pose: np.ndarray, uv: np.ndarray) -> np.ndarray:

@@ -21,6 +21,23 @@ CHI2_2DOF_95 = 5.991
 PARALLAX_COS_MAX = 0.9998
 """ORB-SLAM rejects a triangulation whose largest ray parallax has cos above this (about 1.15 deg)."""
 
+MAX_LOOK_UP_DEG = 30.0
+"""A camera of a drone (or car) in a z-up world looks at most this far above the horizon."""
+MAX_ROLL_DEG = 55.0
+"""... and is rolled at most this far. With 30 deg above, every camera of a y-down world (a car's,
+driving level with any heading) breaks one of the two: ``sin^2 30 + sin^2 55 < 1``."""
+
+UP_T_YDOWN = np.array(
+    [[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+)
+"""Rigid 4x4 from a y-down world (x right, y down, z forward: KITTI's) to a z-up one ``(x, z, -y)``."""
+
+LEVEL_CAMERA = np.array(
+    [[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+)
+"""``world_T_camera`` of a level camera at the origin looking east (x) in the z-up world: the anchor of
+visual odometry when no pose comes with the first frame."""
+
 RIGID_TOL = 1e-3
 """Tolerance on ``R^T R = I``, ``det R = 1`` and the last row ``[0, 0, 0, 1]`` of a rigid pose."""
 
@@ -64,6 +81,26 @@ def pose_problem(world_T_camera: np.ndarray, tol: float = RIGID_TOL) -> str | No
     det = np.linalg.det(R)
     if abs(det - 1.0) > tol:
         return f"pose rotation has det {det:.4f}, expected 1 (reflection or scale)"
+    return None
+
+
+def upright_problem(world_T_camera: np.ndarray) -> str | None:
+    """Why a rigid camera pose cannot be a drone camera's in a z-up world, or None when it can.
+
+    Checks the camera's optical axis (camera z) is at most :data:`MAX_LOOK_UP_DEG` above the horizon,
+    its x axis at most :data:`MAX_ROLL_DEG` out of the horizontal (roll), and that it is not upside down
+    (image down, camera y, pointing up). A y-down world's level camera looks straight up.
+    """
+    R = np.asarray(world_T_camera, dtype=np.float64)[:3, :3]
+    up_deg = float(np.degrees(np.arcsin(np.clip(R[2, 2], -1.0, 1.0))))
+    roll_deg = float(np.degrees(np.arcsin(np.clip(abs(R[2, 0]), 0.0, 1.0))))
+    hint = " (a y-down world such as KITTI's? set TrackerConfig.world_up='-y')"
+    if up_deg > MAX_LOOK_UP_DEG:
+        return f"camera looks {up_deg:.0f} deg above the horizon of a z-up world{hint}"
+    if roll_deg > MAX_ROLL_DEG:
+        return f"camera is rolled {roll_deg:.0f} deg in a z-up world{hint}"
+    if R[2, 1] > 0.5:
+        return f"camera is upside down in a z-up world{hint}"
     return None
 
 

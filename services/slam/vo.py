@@ -16,6 +16,10 @@ PNP_ITERATIONS = 100
 """RANSAC iterations of PnP (the prior guess from the motion model makes few enough)."""
 MIN_PNP_MATCHES = 6
 """Fewest 3D-2D matches PnP is tried on (EPnP needs 4; 6 leaves RANSAC a choice)."""
+MIN_ESSENTIAL_MATCHES = 8
+"""Fewest distinct matches the essential matrix is tried on (the five-point minimal set plus slack)."""
+ESSENTIAL_ITERATIONS = 1000
+"""Most MAGSAC++ iterations of the essential matrix (OpenCV's default)."""
 SPEED_SMOOTHING = 0.3
 """Weight of the newest step in the motion model's running speed (metres per frame)."""
 
@@ -100,14 +104,38 @@ def essential_motion(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | str:
     """The relative motion of two views from matched pixels ``p0, p1`` (float64 ``(M, 2)``).
 
+    USAC MAGSAC++ (``cv2.USAC_MAGSAC``) rather than plain RANSAC: OpenCV's RANSAC five-point solver
+    asserts (``solvePoly``) on degenerate minimal samples, which a static camera produces (many
+    zero-flow matches, a few wrong ones): 668 of 3,000 adversarial match sets crashed it, none crashed
+    MAGSAC++, whose start on KITTI 06 is as good or better. Pairs that cannot inform the motion (not
+    finite, or the same pixel matched twice) are dropped first. A ``cv2.error`` that still escapes is
+    returned as a reason (``"solver failed: ..."``), never raised.
+
     Returns ``(R (3, 3), t (3,) unit length, inlier indices)`` with ``x1 = R x0 + t`` (camera 1 from
     camera 0), or the reason it failed.
     """
-    E, emask = cv2.findEssentialMat(p0, p1, K, method=cv2.RANSAC, prob=0.999, threshold=threshold_px)
-    if E is None or E.shape != (3, 3):
-        return "essential matrix failed"
-    _, R, t, pmask = cv2.recoverPose(E, p0, p1, K, mask=emask.copy())
-    return R, t[:, 0], np.flatnonzero(pmask.ravel() > 0)
+    p0 = np.asarray(p0, dtype=np.float64).reshape(-1, 2)
+    p1 = np.asarray(p1, dtype=np.float64).reshape(-1, 2)
+    idx = np.flatnonzero(np.all(np.isfinite(p0), axis=1) & np.all(np.isfinite(p1), axis=1))
+    # One pair per pixel on either side (duplicates make the minimal samples degenerate).
+    for p in (p0, p1):
+        _, first = np.unique(np.round(p[idx] * 4.0), axis=0, return_index=True)
+        idx = idx[np.sort(first)]
+    if len(idx) < MIN_ESSENTIAL_MATCHES:
+        return f"too few distinct matches for the essential matrix ({len(idx)})"
+    a, b = np.ascontiguousarray(p0[idx]), np.ascontiguousarray(p1[idx])
+    try:
+        E, emask = cv2.findEssentialMat(
+            a, b, K, method=cv2.USAC_MAGSAC, prob=0.999, threshold=threshold_px, maxIters=ESSENTIAL_ITERATIONS
+        )
+        if E is None or E.shape != (3, 3) or emask is None or not np.all(np.isfinite(E)):
+            return "essential matrix failed"
+        _, R, t, pmask = cv2.recoverPose(E, a, b, K, mask=emask.copy())
+    except cv2.error as e:  # a degenerate sample the checks above did not foresee
+        return "solver failed: " + str(e).strip().splitlines()[-1][:160]
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        return "essential matrix gave a non-finite motion"
+    return R, t[:, 0], idx[np.flatnonzero(pmask.ravel() > 0)]
 
 
 def start_scale(

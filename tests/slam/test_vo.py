@@ -18,7 +18,7 @@ KITTI = Path(__file__).resolve().parents[3] / "shared" / "data" / "real" / "kitt
 @pytest.mark.skipif(not KITTI.exists(), reason="KITTI frames not present")
 def test_vo_ate_on_kitti_first_25_frames():
     images, intr, poses = load_kitti(KITTI, 25)
-    est, gt, ids = run_vo(images, intr, poses, TrackerConfig(mode="vo", n_features=2000))
+    est, gt, ids = run_vo(images, intr, poses, TrackerConfig(mode="vo", n_features=2000, world_up="-y"))
     assert len(ids) >= 22  # initialised within the first 3 frames, never lost
     # Measured 0.19 m Sim(3) ATE over 26 m (bench/slam.py gives the 51-frame figure).
     assert geo.ate_rmse(est, gt) < 0.5
