@@ -3,8 +3,11 @@
 * :func:`keypoint_errors`: 3D error of published keypoints against the true surface, given the exact
   depth map of the frame (error = distance from the keypoint to the back-projection of the depth at
   the pixel it reprojects to).
-* :func:`run_vo` + :func:`services.slam.geometry.ate_rmse`: visual-odometry trajectory error after
-  Umeyama Sim(3) alignment.
+* :func:`run_vo_poses` + :func:`trajectory_metrics`: visual odometry against ground truth with the
+  field's tool, ``evo`` (Grupp 2017): ATE and RPE over all frames (untracked frames are failures: the
+  tracked fraction, and an ATE in which an untracked frame holds the last estimate), after Umeyama
+  Sim(3) or SE(3) alignment (named in the result), and the per-frame step ratio (estimated / true)
+  that shows a drifting scale or a freezing trajectory. :func:`run_vo` gives positions only.
 * :func:`load_kitti`: the KITTI odometry frames in ``../shared/data/real/kitti_06_frames_000_050/``.
 """
 
@@ -38,6 +41,119 @@ def load_kitti(folder: str | Path, max_frames: int | None = None):
     return images, intr, poses[:n]
 
 
+SCALE_WINDOW = 5
+"""Steps per window of the windowed scale ratio (sum of estimated over sum of true step lengths)."""
+
+
+def run_vo_poses(
+    images, intrinsics, gt_poses, config: TrackerConfig | None = None, anchor_with_gt: bool = True
+) -> tuple[list[np.ndarray | None], np.ndarray, SlamCore]:
+    """Run the core in VO mode over every frame.
+
+    Returns ``(estimates, gt, core)``: one float64 ``(4, 4)`` world_T_camera or None (untracked) per
+    frame; the ground-truth poses ``(F, 4, 4)`` in the core's output (z-up) world; the core (its
+    ``counters``). The poses are handed over as in :func:`run_vo`.
+    """
+    cfg = config or TrackerConfig(mode="vo")
+    if cfg.mode != "vo":
+        raise ValueError("run_vo needs a TrackerConfig with mode='vo'")
+    core = SlamCore(cfg)
+    est: list[np.ndarray | None] = []
+    for i, im in enumerate(images):
+        out = core.process(im, intrinsics, gt_poses[i] if anchor_with_gt else None)
+        est.append(None if out.world_T_camera is None else np.array(out.world_T_camera, dtype=np.float64))
+    gt = np.array([core.up_T_world @ p for p in gt_poses], dtype=np.float64).reshape(-1, 4, 4)
+    return est, gt, core
+
+
+def trajectory_metrics(est: list[np.ndarray | None], gt: np.ndarray, align: str = "sim3") -> dict:
+    """Trajectory error of per-frame estimates (None = untracked) against ``gt (F, 4, 4)`` with ``evo``.
+
+    Args:
+        align: ``sim3`` (Umeyama with scale: monocular VO, whose scale is unobservable) or ``se3``
+            (rigid: scale taken as given, e.g. from the GPS baseline).
+
+    Returns a dict: ``alignment``; ``frames``, ``tracked``, ``tracked_fraction``, ``untracked`` (frame
+    ids); ``ate_rmse_m`` (evo APE, translation, RMSE over the tracked frames); ``ate_rmse_m_all`` (the
+    same over all frames, an untracked frame holding the last estimate, the first estimate before
+    any); ``rpe_trans_m`` / ``rpe_rot_deg`` (evo RPE RMSE, 1 frame apart, consecutive tracked frames,
+    on the aligned trajectory); ``align_scale`` (the Sim(3) factor, 1 for SE(3)); ``step_ratio``
+    (per frame, unaligned estimated / true step from the previous frame, NaN where either is
+    untracked); ``scale_ratio_min`` / ``scale_ratio_max`` / ``scale_ratio_last`` (over windows of
+    :data:`SCALE_WINDOW` steps, unaligned); ``min_step_ratio``.
+    """
+    from evo.core import lie_algebra, metrics
+    from evo.core.geometry import GeometryException
+    from evo.core.trajectory import PosePath3D
+
+    if align not in ("sim3", "se3"):
+        raise ValueError(f"align must be 'sim3' or 'se3', got {align!r}")
+    F = len(gt)
+    ids = [i for i, e in enumerate(est) if e is not None]
+    res: dict = {
+        "alignment": align,
+        "frames": F,
+        "tracked": len(ids),
+        "tracked_fraction": len(ids) / max(F, 1),
+        "untracked": [i for i in range(F) if est[i] is None],
+    }
+    nan = float("nan")
+    if len(ids) < 3:
+        return res | {"ate_rmse_m": nan, "ate_rmse_m_all": nan, "rpe_trans_m": nan, "rpe_rot_deg": nan}
+    ref = PosePath3D(poses_se3=[gt[i] for i in ids])
+    path = PosePath3D(poses_se3=[est[i] for i in ids])
+    try:
+        r, t, s = path.align(ref, correct_scale=align == "sim3")
+    except GeometryException:
+        # evo refuses a rank-deficient point set (a straight flight); Umeyama's SVD still has the
+        # answer (the rotation about the line does not move the positions).
+        s, r, t = geo.umeyama(path.positions_xyz, ref.positions_xyz, with_scale=align == "sim3")
+        path.scale(s)
+        path.transform(lie_algebra.se3(r, t))
+        res["alignment_note"] = "collinear path: Umeyama by SVD (evo refused the rank)"
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, path))
+    res["ate_rmse_m"] = float(ape.get_statistic(metrics.StatisticsType.rmse))
+    held, last = [], est[ids[0]]
+    for e in est:
+        last = e if e is not None else last
+        held.append(last)
+    full = PosePath3D(poses_se3=held)
+    if align == "sim3":
+        full.scale(s)
+    full.transform(lie_algebra.se3(r, t))
+    ape_all = metrics.APE(metrics.PoseRelation.translation_part)
+    ape_all.process_data((PosePath3D(poses_se3=list(gt)), full))
+    res["ate_rmse_m_all"] = float(ape_all.get_statistic(metrics.StatisticsType.rmse))
+    for key, rel in (
+        ("rpe_trans_m", metrics.PoseRelation.translation_part),
+        ("rpe_rot_deg", metrics.PoseRelation.rotation_angle_deg),
+    ):
+        rpe = metrics.RPE(rel, delta=1, delta_unit=metrics.Unit.frames)
+        rpe.process_data((ref, path))
+        res[key] = float(rpe.get_statistic(metrics.StatisticsType.rmse))
+    res["align_scale"] = float(s)
+    ratio = np.full(F, np.nan)
+    for i in range(1, F):
+        if est[i] is not None and est[i - 1] is not None:
+            true = np.linalg.norm(gt[i][:3, 3] - gt[i - 1][:3, 3])
+            if true > 1e-6:
+                ratio[i] = np.linalg.norm(est[i][:3, 3] - est[i - 1][:3, 3]) / true
+    res["step_ratio"] = [None if not np.isfinite(v) else round(float(v), 4) for v in ratio]
+    ok = np.flatnonzero(np.isfinite(ratio))
+    res["min_step_ratio"] = float(ratio[ok].min()) if ok.size else nan
+    wins = []
+    for j in range(0, max(len(ok) - SCALE_WINDOW + 1, 0)):
+        sel = ok[j : j + SCALE_WINDOW]
+        e_len = sum(np.linalg.norm(est[i][:3, 3] - est[i - 1][:3, 3]) for i in sel)  # type: ignore[index]
+        g_len = sum(np.linalg.norm(gt[i][:3, 3] - gt[i - 1][:3, 3]) for i in sel)
+        wins.append(e_len / max(g_len, 1e-9))
+    res["scale_ratio_min"] = float(min(wins)) if wins else nan
+    res["scale_ratio_max"] = float(max(wins)) if wins else nan
+    res["scale_ratio_last"] = float(wins[-1]) if wins else nan
+    return res
+
+
 def run_vo(images, intrinsics, gt_poses, config: TrackerConfig | None = None, anchor_with_gt: bool = True):
     """Run the core in VO mode. Returns ``(est_positions (M, 3), gt_positions (M, 3), frame ids)``.
 
@@ -45,19 +161,10 @@ def run_vo(images, intrinsics, gt_poses, config: TrackerConfig | None = None, an
     to anchor the first frame and to scale the initialisation baseline (``vo_scale=None``); every
     later pose is estimated by PnP. ``anchor_with_gt=False`` withholds them (scale 1, identity start).
     """
-    cfg = config or TrackerConfig(mode="vo")
-    if cfg.mode != "vo":
-        raise ValueError("run_vo needs a TrackerConfig with mode='vo'")
-    core = SlamCore(cfg)
-    est, gt, ids = [], [], []
-    for i, im in enumerate(images):
-        pose = gt_poses[i] if anchor_with_gt else None
-        out = core.process(im, intrinsics, pose)
-        if out.world_T_camera is not None:
-            est.append(out.world_T_camera[:3, 3])
-            gt.append((core.up_T_world @ gt_poses[i])[:3, 3])
-            ids.append(i)
-    return np.array(est).reshape(-1, 3), np.array(gt).reshape(-1, 3), np.array(ids, np.int64)
+    poses, gt_all, _ = run_vo_poses(images, intrinsics, gt_poses, config, anchor_with_gt)
+    ids = [i for i, p in enumerate(poses) if p is not None]
+    est = np.array([poses[i][:3, 3] for i in ids]).reshape(-1, 3)  # type: ignore[index]
+    return est, gt_all[ids, :3, 3].reshape(-1, 3), np.array(ids, np.int64)
 
 
 def keypoint_errors(

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.slam_eval import load_kitti, run_vo
+from pipeline.slam_eval import load_kitti, run_vo, trajectory_metrics
 from services.slam import geometry as geo
 from services.slam.config import TrackerConfig
 
@@ -30,3 +30,26 @@ def test_vo_ate_on_kitti_first_25_frames():
 def test_vo_needs_vo_config():
     with pytest.raises(ValueError, match="mode='vo'"):
         run_vo([], np.ones(4), np.zeros((0, 4, 4)), TrackerConfig())
+
+
+def test_trajectory_metrics_counts_untracked_and_scale():
+    """evo figures on a known answer: a trajectory at 80% scale, one frame lost, one frozen."""
+    F = 20
+    gt = np.tile(np.eye(4), (F, 1, 1))
+    gt[:, 0, 3] = np.arange(F) * 1.0
+    gt[:, 1, 3] = 0.1 * np.arange(F) ** 1.5
+    est = [None if i in (0, 7) else gt[i].copy() for i in range(F)]
+    for e in est:
+        if e is not None:
+            e[:3, 3] *= 0.8
+    m = trajectory_metrics(est, gt, "sim3")
+    assert m["alignment"] == "sim3" and m["frames"] == F and m["tracked"] == F - 2
+    assert m["untracked"] == [0, 7]
+    assert m["ate_rmse_m"] < 1e-9 and m["align_scale"] == pytest.approx(1.25)
+    assert m["ate_rmse_m_all"] > 0.1  # frame 7 holds frame 6's pose
+    assert m["step_ratio"][0] is None and m["step_ratio"][7] is None and m["step_ratio"][8] is None
+    assert m["scale_ratio_min"] == pytest.approx(0.8) and m["scale_ratio_max"] == pytest.approx(0.8)
+    se3 = trajectory_metrics(est, gt, "se3")
+    assert se3["ate_rmse_m"] > 0.5 and se3["align_scale"] == 1.0
+    frozen = [gt[i] if i < 10 else gt[10] for i in range(F)]
+    assert trajectory_metrics(frozen, gt)["min_step_ratio"] == 0.0
