@@ -12,7 +12,7 @@ $(VENV)/.stamp-base: pyproject.toml
 	touch $@
 
 $(VENV)/.stamp-full: pyproject.toml $(VENV)/.stamp-base
-	$(PY) -m pip install -q -e '.[train,dev,ros2,view]'
+	$(PY) -m pip install -q -e '.[train,dev,ros2,view,slam]'
 	touch $@
 
 demo: $(VENV)/.stamp-base

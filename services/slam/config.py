@@ -96,14 +96,30 @@ class TrackerConfig:
     vo_scale: float | None = None
     """VO: length (metres) of the initialisation baseline. None: take it from the poses of the two
     initialisation frames when the frames carry them (first GPS baseline), else 1.0."""
-    vo_min_init_flow_frac: float = 0.02
+    vo_min_init_flow_frac: float = 0.01
     """VO: median image motion (share of the width) needed before the essential matrix is tried."""
     vo_min_inliers: int = 40
     """VO: inliers needed to initialise (essential matrix) or to track (PnP)."""
+    ba: bool = True
+    """VO: windowed bundle adjustment (:mod:`services.slam.ba`) of the latest ``ba_window`` frames'
+    poses and their points after every ``ba_every`` tracked frames, older frames that see the points
+    held fixed (gauge and scale). Needs pycolmap (the ``slam`` extra); without it the core runs without
+    BA and says so once in the log."""
+    ba_window: int = 8
+    """VO: frames whose poses the bundle adjustment refines."""
+    ba_every: int = 1
+    """VO: run the bundle adjustment after this many tracked frames."""
+    ba_iterations: int = 5
+    """Levenberg-Marquardt iterations per bundle adjustment."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"TrackerConfig.mode must be one of {MODES}, got {self.mode!r}")
+        if self.ba_window < 2 or self.ba_every < 1 or self.ba_iterations < 1:
+            raise ValueError(
+                "TrackerConfig.ba_window must be >= 2, ba_every and ba_iterations >= 1, got "
+                f"{self.ba_window}, {self.ba_every}, {self.ba_iterations}"
+            )
         if self.world_up not in WORLD_UPS:
             raise ValueError(f"TrackerConfig.world_up must be one of {WORLD_UPS}, got {self.world_up!r}")
         if not 100 <= self.n_features <= 20000:

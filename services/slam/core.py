@@ -38,6 +38,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from common.window import world_to_window
+from services.slam import ba as bundle
 from services.slam import geometry as geo
 from services.slam import vo
 from services.slam.config import REFERENCE_WIDTH, TrackerConfig
@@ -73,9 +74,23 @@ class SlamCore:
         self._level_sigma = c.pixel_sigma * c.scale_factor ** np.arange(c.n_levels)
         self.up_T_world = geo.UP_T_YDOWN.copy() if c.world_up == "-y" else np.eye(4)
         """float64 (4, 4): from the world of the given poses to the z-up world of every output."""
-        self.counters = {"frames": 0, "rejected": 0, "vo_lost": 0, "solver_failed": 0}
-        """Totals since construction: frames processed, frames rejected, VO losses, and solver
-        failures (OpenCV errors on degenerate input, turned into a failed initialisation)."""
+        self.counters = {
+            "frames": 0,
+            "rejected": 0,
+            "vo_lost": 0,
+            "solver_failed": 0,
+            "ba_runs": 0,
+            "ba_failed": 0,
+        }
+        """Totals since construction: frames processed, frames rejected, VO losses, solver failures
+        (OpenCV errors on degenerate input, turned into a failed initialisation), bundle adjustments
+        run and failed (a failed one leaves the poses and points as they were)."""
+        self.ba_enabled = c.mode == "vo" and c.ba and bundle.AVAILABLE
+        """Whether VO runs the windowed bundle adjustment (``config.ba`` and pycolmap importable)."""
+        if c.mode == "vo" and c.ba and not bundle.AVAILABLE:
+            log.warning(
+                "TrackerConfig.ba is on but pycolmap is not installed: VO runs without bundle adjustment"
+            )
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -89,6 +104,10 @@ class SlamCore:
         self._vo_state = "init"
         self._vo_ref: dict | None = None
         self._motion = vo.MotionModel()  # recent estimated/used poses (VO)
+        self._frames: dict[int, np.ndarray] = {}  # VO: poses of the recent tracked frames (BA)
+        self._K: np.ndarray | None = None
+        self._last_ba = -(10**9)
+        self._anchor_out: np.ndarray | None = None
 
     @property
     def n_points(self) -> int:
@@ -158,9 +177,10 @@ class SlamCore:
         self._frame += 1
         stats = {"features": int(len(feats.uv))}
         if c.mode == "vo":
+            self._anchor_out = None
             pose = self._vo_step(feats, K, world_T_camera, (w, h), frame, stats)
-            if pose is None:
-                return KeypointSet.empty(c.n_keypoints, None, drone_pose, stats)
+            if pose is None:  # initialising; the very first frame has its anchor as pose
+                return KeypointSet.empty(c.n_keypoints, self._anchor_out, drone_pose, stats)
         else:
             pose = world_T_camera
             self._map_step(feats, K, pose, (w, h), frame, stats)
@@ -386,6 +406,7 @@ class SlamCore:
         T.obs_sig[ti, slot] = self._level_sigma[feats.octave[fi]]
         T.obs_C[ti, slot] = pose[:3, 3]
         T.obs_ok[ti, slot] = True
+        T.obs_frame[ti, slot] = frame
         T.n_added[ti] += 1
         T.desc[ti] = feats.desc[fi]
         T.last_uv[ti] = feats.uv[fi]
@@ -547,7 +568,80 @@ class SlamCore:
             return None
         self._motion.push(pose)
         self._map_step(feats, K, pose, size, frame, stats, pairs=(ti, fi, dist))
+        self._remember(frame, pose, K)
+        if self.ba_enabled and frame - self._last_ba >= c.ba_every:
+            pose = self._bundle_adjust(frame, size, stats)
         return pose
+
+    def _remember(self, frame: int, pose: np.ndarray, K: np.ndarray) -> None:
+        """Keep the pose of a tracked frame for the bundle adjustment (as many frames as observation
+        slots can reach back)."""
+        self._frames[frame] = pose
+        self._K = K
+        keep = sorted(self._frames)[-(self.config.ba_window + 2 * self.config.obs_slots) :]
+        self._frames = {f: self._frames[f] for f in keep}
+
+    def _bundle_adjust(self, frame: int, size, stats: dict) -> np.ndarray:
+        """Windowed BA: the latest ``ba_window`` frames' poses and their points are refined, older
+        frames that see those points are held (at least two are: gauge and scale). Writes the result
+        back into the map (points, observation matrices, rays, the motion model); returns this frame's
+        pose."""
+        c, T = self.config, self._t
+        self._last_ba = frame
+        known = np.array(sorted(self._frames), np.int64)
+        window = known[-c.ba_window :]
+        pts = np.flatnonzero(T.alive & T.has_X)
+        in_win = T.obs_ok[pts] & np.isin(T.obs_frame[pts], window)
+        pts = pts[in_win.sum(axis=1) >= 2]
+        obs = T.obs_ok[pts] & np.isin(T.obs_frame[pts], known)
+        pi, si = np.nonzero(obs)
+        if len(pts) < 10 or self._K is None:
+            return self._frames[frame]
+        used = np.unique(T.obs_frame[pts[pi], si])
+        fixed = ~np.isin(used, window)
+        for j in range(len(used)):  # hold at least the two oldest frames
+            if fixed.sum() >= 2:
+                break
+            fixed[j] = True
+        if fixed.all():
+            return self._frames[frame]
+        fidx = np.searchsorted(used, T.obs_frame[pts[pi], si])
+        poses = np.stack([self._frames[int(f)] for f in used])
+        res = bundle.window_ba(
+            poses, self._K, size, T.X[pts], fidx, pi, T.obs_uv[pts[pi], si], fixed, c.ba_iterations
+        )
+        self.counters["ba_runs"] += 1
+        stats["ba_frames"], stats["ba_points"], stats["ba_obs"] = int(len(used)), int(len(pts)), int(len(pi))
+        if res.iterations < 0:
+            self.counters["ba_failed"] += 1
+            stats["ba"] = "failed"
+            return self._frames[frame]
+        # Poses back into the frames, the observation matrices, the rays and the motion model.
+        alive = np.flatnonzero(T.alive)
+        for j in np.flatnonzero(~fixed):
+            f, pose = int(used[j]), res.poses[j]
+            self._frames[f] = pose
+            P = geo.projection_matrix(self._K, pose)
+            a, b = np.nonzero(T.obs_frame[alive] == f)
+            T.obs_P[alive[a], b] = P
+            T.obs_C[alive[a], b] = pose[:3, 3]
+            last = alive[T.last_seen[alive] == f]
+            if last.size:
+                T.last_C[last] = pose[:3, 3]
+                T.last_ray[last] = _rays(P, pose, T.last_uv[last])
+        self._motion.poses = [self._frames[int(f)] for f in known[-2:]]  # the last two tracked frames
+        # Points, with the observations the solve leaves outside the chi2 gate dropped.
+        out = res.chi2 > c.chi2_max * np.square(T.obs_sig[pts[pi], si])
+        T.obs_ok[pts[pi[out]], si[out]] = False
+        T.X[pts] = res.points
+        P, uv, sig, mask = T.obs_P[pts], T.obs_uv[pts], T.obs_sig[pts], T.obs_ok[pts]
+        _, z, cov = geo.point_residuals(P, uv, sig, mask, T.X[pts])
+        sigma = np.sqrt(np.clip(np.trace(cov, axis1=1, axis2=2), 0, np.inf))
+        good = (mask.sum(axis=1) >= 2) & np.isfinite(sigma) & ~(mask & (z <= 0)).any(axis=1)
+        T.has_X[pts] = good
+        T.sigma[pts] = np.where(good, sigma, np.inf)
+        stats["ba_outliers"] = int(out.sum())
+        return self._frames[frame]
 
     def _start_vo_init(self, feats, K, ref_pose, frame, given_pose) -> None:
         self._vo_state = "init"
@@ -561,6 +655,7 @@ class SlamCore:
             anchor = given_pose if given_pose is not None else geo.LEVEL_CAMERA
             self._start_vo_init(feats, K, anchor, frame, given_pose)
             stats["vo_init"] = "reference"
+            self._anchor_out = np.array(anchor, dtype=np.float64)  # the world is defined by it
             return None
         rf: Features = ref["feats"]
         qi, fi, _ = self._knn(rf.desc, feats.desc)
@@ -607,6 +702,9 @@ class SlamCore:
             stats["vo_init"] = f"too few triangulated points ({stats['triangulated']})"
             return None
         self._motion.restart(world_T_ref, pose, scale / max(frame - ref["frame"], 1))
+        self._frames = {}
+        self._remember(ref["frame"], world_T_ref, K)
+        self._remember(frame, pose, K)
         self._vo_state = "tracking"
         self._vo_ref = None
         stats["vo_init"] = "initialised"

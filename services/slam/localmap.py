@@ -88,6 +88,7 @@ class Tracks:
         self.obs_sig = np.ones((C, S))
         self.obs_C = np.zeros((C, S, 3))
         self.obs_ok = np.zeros((C, S), bool)
+        self.obs_frame = np.full((C, S), -1, np.int64)  # frame index of each observation (BA)
         self.last_uv = np.zeros((C, 2))
         self.last_oct = np.zeros(C, np.int64)
         self.last_C = np.zeros((C, 3))

@@ -6,7 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.slam_eval import load_kitti, run_vo, trajectory_metrics
+from pipeline.slam_eval import load_kitti, run_vo, run_vo_poses, trajectory_metrics
+from services.slam import ba
 from services.slam import geometry as geo
 from services.slam.config import TrackerConfig
 
@@ -19,12 +20,27 @@ KITTI = Path(__file__).resolve().parents[3] / "shared" / "data" / "real" / "kitt
 def test_vo_ate_on_kitti_first_25_frames():
     images, intr, poses = load_kitti(KITTI, 25)
     est, gt, ids = run_vo(images, intr, poses, TrackerConfig(mode="vo", n_features=2000, world_up="-y"))
-    assert len(ids) >= 22  # initialised within the first 3 frames, never lost
-    # Measured 0.19 m Sim(3) ATE over 26 m (bench/slam.py gives the 51-frame figure).
+    assert len(ids) == 25  # the first frame is the anchor, the second initialises, never lost
+    # Measured 0.05 m Sim(3) ATE over 26 m with BA, 0.19 m without.
     assert geo.ate_rmse(est, gt) < 0.5
     # Scale from the first GPS baseline: the SE(3) error stays small too (measured 0.65 m).
     assert geo.ate_rmse(est, gt, with_scale=False) < 1.5
     assert np.allclose(est[0], gt[0], atol=0.5)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not KITTI.exists(), reason="KITTI frames not present")
+@pytest.mark.skipif(not ba.AVAILABLE, reason="pycolmap not installed (pip install '.[slam]'): no BA")
+def test_vo_with_ba_on_kitti_51_frames():
+    """Issue 17's target: ATE <= 0.5 m over all 51 frames, every frame tracked, the scale held."""
+    images, intr, poses = load_kitti(KITTI)
+    est, gt, core = run_vo_poses(
+        images, intr, poses, TrackerConfig(mode="vo", n_features=2000, world_up="-y")
+    )
+    m = trajectory_metrics(est, gt, "sim3")
+    assert m["tracked_fraction"] == 1.0 and core.counters["ba_runs"] >= 45
+    assert m["ate_rmse_m_all"] < 0.5  # measured 0.066 m (2.0 m without BA)
+    assert 0.9 < m["scale_ratio_min"] and m["scale_ratio_max"] < 1.1  # measured 0.99..1.03 (0.45 without)
 
 
 def test_vo_needs_vo_config():
