@@ -1,7 +1,10 @@
-"""Procedural indoor scenes: rooms, doors, furniture under a ceiling (S3DIS-like floor plans).
+"""Procedural indoor scenes: rooms, doors, furniture under a ceiling.
 
-:func:`generate_indoor` is deterministic in ``(style, seed)``; the corridor graph joins room centres
-through the doors. Called through :func:`sim.city.generate`.
+:func:`generate_indoor` is deterministic in ``(style, seed)`` and builds any indoor style: ``indoor``
+(the first floor plan, S3DIS-like rooms from a binary partition, kept byte for byte) or one of the
+layout families of :mod:`sim.indoor_layouts` (offices with corridors, apartments, pillar halls,
+warehouses; :data:`INDOOR_GENERATORS`). The corridor graph joins room centres through the doors.
+Called through :func:`sim.city.generate`.
 """
 
 from __future__ import annotations
@@ -9,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from sim.canvas import Canvas, rng_for
+from sim.indoor_layouts import LAYOUTS
 from sim.scene import (
     FLOOR,
     FURNITURE,
@@ -20,17 +24,26 @@ from sim.scene import (
     City,
 )
 
+INDOOR_GENERATORS = {"indoor": None, **LAYOUTS}
+"""Indoor style -> generator (``indoor``: :func:`generate_indoor`'s own floor plan)."""
+
 
 def generate_indoor(
     style: str, seed: int, size_m: float | None = None, render_res: float | None = None
 ) -> City:
-    """A floor plan: rooms from a binary space partition, doors, furniture along the walls.
+    """An indoor scene of ``style`` (a key of :data:`INDOOR_GENERATORS`).
 
     ``size_m`` defaults to 32 m, ``render_res`` (the fine cell) to 0.05 m; it must divide the
-    navigation cell (0.25 m). Walls and the ceiling are 2.8 m high.
+    navigation cell (0.25 m). ``indoor``: rooms from a binary space partition, doors, furniture along
+    the walls; walls and the ceiling 2.8 m high (the other families draw their own ceiling height).
     """
+    if style not in INDOOR_GENERATORS:
+        raise ValueError(f"unknown indoor style {style!r}; choose one of {tuple(INDOOR_GENERATORS)}")
     size_m = size_m or INDOOR_SIZE_M
     res = render_res or INDOOR_RENDER_RES
+    gen = INDOOR_GENERATORS[style]
+    if gen is not None:
+        return gen(style, seed, size_m, res)
     k = int(round(INDOOR_NAV_RES / res))
     if k < 1 or abs(k * res - INDOOR_NAV_RES) > 1e-9:
         raise ValueError(f"indoor render_res must divide {INDOOR_NAV_RES} m, got {res}")
