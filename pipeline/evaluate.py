@@ -303,11 +303,17 @@ def redisturb_sequence(shard: dict, s: int, share: float, seed: int, spec: Windo
 # ------------------------------------------------------------------------------------------------
 
 
-class Acc:
-    """Accumulates L1 and accuracies per style."""
+def acc_key(th: float) -> str:
+    """The row key of the accuracy within ``th`` metres: ``acc_3m``, ``acc_0.5m``."""
+    return f"acc_{th:g}m"
 
-    def __init__(self) -> None:
-        self.d: dict = defaultdict(lambda: np.zeros(6 + len(THRESHOLDS)))
+
+class Acc:
+    """Accumulates L1 and accuracies (within each of ``thresholds`` metres) per style."""
+
+    def __init__(self, thresholds: tuple[float, ...] = THRESHOLDS) -> None:
+        self.thresholds = tuple(float(t) for t in thresholds)
+        self.d: dict = defaultdict(lambda: np.zeros(6 + len(self.thresholds)))
 
     def add(self, pred: np.ndarray, batch: dict) -> None:
         err = np.abs(pred - batch["gt"])
@@ -319,7 +325,7 @@ class Acc:
             ev = e[v]
             rv = right[b][v]
             row = [ev.sum(), v.sum(), 1, T, rv.sum(), (rv & (ev <= KEEP_TOL_M)).sum()]
-            row += [(ev <= th).sum() for th in THRESHOLDS]
+            row += [(ev <= th).sum() for th in self.thresholds]
             for key in (style, "all"):
                 self.d[key] += np.array(row, dtype=np.float64)
 
@@ -337,8 +343,8 @@ class Acc:
                 "l1_m": a[0] / n,
                 "kept_3m": a[5] / max(a[4], 1.0),
             }
-            for th, c in zip(THRESHOLDS, a[6:]):
-                r[f"acc_{int(th)}m"] = c / n
+            for th, c in zip(self.thresholds, a[6:]):
+                r[acc_key(th)] = c / n
             out.append(r)
         return out
 
@@ -363,8 +369,10 @@ def evaluate(
     baselines: bool = True,
     prior_override: dict | None = None,
     threads: int = 1,
+    thresholds: tuple[float, ...] = THRESHOLDS,
 ) -> tuple[list[dict], dict]:
-    """Table 2 rows for every model and the baselines; ``prior_override[(shard, s)] = (T, W, W)``.
+    """Table 2 rows for every model and the baselines; ``prior_override[(shard, s)] = (T, W, W)``;
+    accuracies within each of ``thresholds`` metres (keys :func:`acc_key`).
 
     ``models``: ``(name, path, kind)`` with kind ``onnx`` (onnxruntime) or ``torch`` (imports torch)."""
     paths = shards.list_shards(data, split)
@@ -376,9 +384,9 @@ def evaluate(
         steps.append((name, step))
     n_kp = max([s.cfg.n_keypoints for _, s in steps] + [50])
     with_depth = any(s.cfg.depth for _, s in steps)
-    accs = {name: Acc() for name, _ in steps}
+    accs = {name: Acc(thresholds) for name, _ in steps}
     if baselines:
-        accs["prior"], accs["kp-raster"] = Acc(), Acc()
+        accs["prior"], accs["kp-raster"] = Acc(thresholds), Acc(thresholds)
     kp_sources = set()
     done = 0
     for pi, p in enumerate(paths):
@@ -480,33 +488,23 @@ def sensitivity(
     return rows, source
 
 
-def write_table(rows: list[dict], out: Path) -> str:
-    keys = [
-        "method",
-        "paper_row",
-        "style",
-        "sequences",
-        "moments",
-        "samples",
-        "l1_m",
-        "acc_3m",
-        "acc_5m",
-        "acc_10m",
-        "kept_3m",
-    ]
+def write_table(rows: list[dict], out: Path, thresholds: tuple[float, ...] = THRESHOLDS) -> str:
+    accs = [acc_key(th) for th in thresholds]
+    keys = ["method", "paper_row", "style", "sequences", "moments", "samples", "l1_m", *accs, "kept_3m"]
     with (out / "table2.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
+    heads = " | ".join(f"<{th:g} m" for th in thresholds)
     lines = [
-        "| method | paper row | style | seqs | cells | L1 (m) | <3 m | <5 m | <10 m | right kept |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        f"| method | paper row | style | seqs | cells | L1 (m) | {heads} | right kept |",
+        "|---|---|---|---:|---:|---:|" + "---:|" * len(thresholds) + "---:|",
     ]
     for r in rows:
+        cells = " | ".join(f"{100 * r[k]:.1f}%" for k in accs)
         lines.append(
             f"| {r['method']} | {r['paper_row']} | {r['style']} | {r['sequences']} | {r['samples']} | "
-            f"{r['l1_m']:.2f} | {100 * r['acc_3m']:.1f}% | {100 * r['acc_5m']:.1f}% | "
-            f"{100 * r['acc_10m']:.1f}% | {100 * r['kept_3m']:.1f}% |"
+            f"{r['l1_m']:.2f} | {cells} | {100 * r['kept_3m']:.1f}% |"
         )
     md = "\n".join(lines) + "\n"
     (out / "table2.md").write_text(md)
@@ -559,8 +557,12 @@ class EvalConfig:
     sim_disturb: bool = True
     """Disturb with the simulator's own disturber (``--no-sim-disturb``: always the mapper's)."""
     seed: int = 0
+    thresholds: list[float] = field(default_factory=lambda: list(THRESHOLDS))
+    """Accuracy thresholds in metres (Table 2's "within"; indoors ``--thresholds 0.5 1 2``)."""
 
     def __post_init__(self) -> None:
+        if not self.thresholds or not all(t > 0 for t in self.thresholds):
+            raise ValueError(f"thresholds must be positive metres, got {self.thresholds}")
         if self.keypoints not in D.KP_SOURCES:
             raise ValueError(f"keypoints must be one of {D.KP_SOURCES}, got {self.keypoints!r}")
         for name in ("max_seqs", "sens_seqs"):
@@ -576,15 +578,22 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     models = _parse_models(args.model, "torch") + _parse_models(args.onnx, "onnx")
     rows, info = evaluate(
-        args.data, models, args.keypoints, args.max_seqs, args.batch_size, args.split, threads=args.threads
+        args.data,
+        models,
+        args.keypoints,
+        args.max_seqs,
+        args.batch_size,
+        args.split,
+        threads=args.threads,
+        thresholds=tuple(args.thresholds),
     )
-    print(write_table(rows, out))
+    print(write_table(rows, out, tuple(args.thresholds)))
     config = {
         "data": args.data,
         "split": args.split,
         "keypoints": args.keypoints,
         "max_seqs": args.max_seqs,
-        "thresholds_m": list(THRESHOLDS),
+        "thresholds_m": list(args.thresholds),
         "command": " ".join(["vgf-eval"] + (argv or sys.argv[1:])),
         **info,
     }
