@@ -652,7 +652,7 @@ def paper_onnx(tmp: Path) -> Path:
 
     from pipeline.export import export_onnx  # deferred: imports torch
     from services.mapper.model import build_model  # deferred: imports torch
-    from services.mapper.model_config import make_config
+    from services.mapper.model_config import make_config  # deferred: beside the torch imports
 
     torch.manual_seed(0)
     return export_onnx(build_model(make_config("paper")).eval(), tmp / "paper.onnx")
