@@ -50,6 +50,9 @@ class MethodOptions:
     """Inference threads of a learned method."""
     fusion: FusionParams | None = None
     """The mapper fusion of a learned method (its ``window`` comes from the model); None = the mapper's."""
+    cell: float | None = None
+    """Window cell (m) of a learned method's model; None = :data:`common.window.DEFAULT_WINDOW`'s 2 m
+    (0.25 m for the indoor models)."""
 
 
 class MappingMethod(abc.ABC):
@@ -390,7 +393,7 @@ class VgfMethod(MappingMethod):
             raise FileNotFoundError(
                 f"{name}: no {'RGB-D' if depth else 'RGB'} ONNX model in {opts.models_dir}"
             )
-        return cls(path, threads=opts.threads, name=name, fusion=opts.fusion)
+        return cls(path, threads=opts.threads, name=name, fusion=opts.fusion, cell=opts.cell)
 
     def reset(self, episode: Episode) -> None:
         spec = WindowSpec(
@@ -450,14 +453,16 @@ def make_method(
     model: str | Path | None = None,
     threads: int = 1,
     fusion: FusionParams | None = None,
+    cell: float | None = None,
 ) -> MappingMethod:
     """Build a method of :data:`REGISTRY` by name. ``vgf_*`` need an ONNX file (``model`` or found in
     ``models_dir``); a missing model raises ``FileNotFoundError``; ``fusion`` is their
-    :class:`services.mapper.fusion.FusionParams` (default: the mapper's)."""
+    :class:`services.mapper.fusion.FusionParams` (default: the mapper's) and ``cell`` their model's
+    window cell in metres (default 2 m)."""
     if name not in REGISTRY:
         raise ValueError(f"unknown mapping method {name!r}; choose one of {METHODS}")
     cls, kwargs = REGISTRY[name]
-    return cls.build(name, MethodOptions(models_dir, model, threads, fusion), **kwargs)
+    return cls.build(name, MethodOptions(models_dir, model, threads, fusion, cell), **kwargs)
 
 
 __all__ = [

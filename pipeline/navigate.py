@@ -78,6 +78,8 @@ log = logging.getLogger("vgf.pipeline.navigate")
 OUTDOOR_ALTITUDES = (10.0, 20.0, 30.0)
 CITY_SEED_BASE = 9000
 """Seeds of the evaluation cities (the dataset's training cities use other styles, and other seeds)."""
+INDOOR_ALL = "indoor_all"
+"""Style of the rows pooled over the indoor styles of a run that flies more than one."""
 ROW_KEYS = ("method", "style", "altitude", "episodes", "success", "collisions", "timeouts", "no_path")
 
 
@@ -115,7 +117,7 @@ def _get_city(style: str, seed: int, size_m: float | None, cfg: NavigateConfig |
 def _get_method(name: str, cfg: NavigateConfig) -> M.MappingMethod:
     if name not in _METHODS:
         _METHODS[name] = M.make_method(
-            name, models_dir=cfg.models_dir, model=cfg.model_for(name), fusion=cfg.fusion
+            name, models_dir=cfg.models_dir, model=cfg.model_for(name), fusion=cfg.fusion, cell=cfg.model_cell
         )
     return _METHODS[name]
 
@@ -180,7 +182,9 @@ def run_task(task: tuple[str, int, float, int], methods: list[str], cfg: Navigat
 
 def aggregate(ep_rows: list[dict], methods: list[str]) -> list[dict]:
     """One row per (method, style, altitude), plus pooled ``outdoor`` rows per (method, altitude) and
-    per method over all outdoor altitudes (``altitude`` = ``"10-30"``)."""
+    per method over all outdoor altitudes (``altitude`` = ``"10-30"``), and pooled :data:`INDOOR_ALL` rows
+    when the episodes fly more than one indoor style."""
+    indoor = {r["style"] for r in ep_rows if r["style"] in simcity.INDOOR_STYLES}
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for r in ep_rows:
         if r["outcome"] == "skipped":
@@ -189,6 +193,8 @@ def aggregate(ep_rows: list[dict], methods: list[str]) -> list[dict]:
         if r["style"] not in simcity.INDOOR_STYLES:
             groups[(r["method"], "outdoor", r["altitude"])].append(r)
             groups[(r["method"], "outdoor", "10-30")].append(r)
+        elif len(indoor) > 1:
+            groups[(r["method"], INDOOR_ALL, r["altitude"])].append(r)
     order = {m: i for i, m in enumerate(methods)}
     out = []
     for (m, style, alt), rs in groups.items():
@@ -227,8 +233,12 @@ def markdown(
     alts = sorted({r["altitude"] for r in rows if r["style"] == "outdoor" and r["altitude"] != "10-30"})
     cols = [(s, "10-30", s) for s in outdoor] + [("outdoor", "10-30", "outdoor all")]
     cols += [("outdoor", str(a), f"outdoor {a:g} m") for a in alts]
-    if any(r["style"] == "indoor" for r in rows):
-        cols.append(("indoor", str(INDOOR_ALTITUDE), "indoor 0.5 m"))
+    present = {r["style"] for r in rows}
+    for s in dict.fromkeys([*styles, "indoor"]):
+        if s in simcity.INDOOR_STYLES and s in present:
+            cols.append((s, str(INDOOR_ALTITUDE), "indoor 0.5 m" if s == "indoor" else f"{s} 0.5 m"))
+    if INDOOR_ALL in present:
+        cols.append((INDOOR_ALL, str(INDOOR_ALTITUDE), "indoor all 0.5 m"))
     pooled = {}
     for r in rows:  # per style pooled over altitudes
         if r["style"] in outdoor:
@@ -393,6 +403,9 @@ class NavigateConfig:
     """ONNX file for vgf_rgb (default: found in --models-dir)."""
     model_rgbd: str | None = None
     """ONNX file for vgf_rgbd (default: found in --models-dir)."""
+    model_cell: float | None = None
+    """Window cell (m) of the learned methods' models (default 2 m, the outdoor models'; 0.25 with the
+    indoor models, models/vgfnet_lite_indoor*.onnx)."""
     workers: int = 1
     """Worker processes (in-process episodes)."""
     live: bool = False
