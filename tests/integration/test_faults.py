@@ -118,6 +118,7 @@ def textured_frame(seq: int) -> Frame:
     rgb = np.repeat(np.repeat(rgb, 8, axis=0), 8, axis=1)
     rgb = np.roll(rgb, 2 * seq, axis=1)
     pose = np.eye(4)
+    pose[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking straight down (a z-up world, as SLAM requires)
     pose[:3, 3] = (0.2 * seq, 0.0, 20.0)
     return Frame(
         drone_id=DRONE,

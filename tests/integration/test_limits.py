@@ -41,6 +41,10 @@ BIG_PRIOR_SIDE = 5000  # heights + confidence, float32: 200 MB
 
 
 # ----------------------------------------------------------------------------------- helpers
+DOWN = np.diag([1.0, -1.0, -1.0, 1.0])
+"""A camera looking straight down at the origin (SLAM refuses poses that look up)."""
+
+
 def start_limited_router(spawn):
     """``vgf router`` with the shipped deploy/zenoh/router.json5 (its transport limit) on a free port:
     ``(endpoint, process)``."""
@@ -178,7 +182,7 @@ def frame_with(image: Image, seq: int) -> Frame:
         seq=seq,
         image=image,
         intrinsics=Intrinsics(fx=200.0, fy=200.0, cx=112.0, cy=112.0),
-        world_T_camera=np.eye(4),
+        world_T_camera=DOWN,
     )
 
 
