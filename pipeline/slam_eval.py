@@ -82,9 +82,9 @@ def trajectory_metrics(est: list[np.ndarray | None], gt: np.ndarray, align: str 
     untracked); ``scale_ratio_min`` / ``scale_ratio_max`` / ``scale_ratio_last`` (over windows of
     :data:`SCALE_WINDOW` steps, unaligned); ``min_step_ratio``.
     """
-    from evo.core import lie_algebra, metrics
-    from evo.core.geometry import GeometryException
-    from evo.core.trajectory import PosePath3D
+    from evo.core import lie_algebra, metrics  # deferred: evo, a dev extra
+    from evo.core.geometry import GeometryException  # deferred: evo, a dev extra
+    from evo.core.trajectory import PosePath3D  # deferred: evo, a dev extra
 
     if align not in ("sim3", "se3"):
         raise ValueError(f"align must be 'sim3' or 'se3', got {align!r}")
