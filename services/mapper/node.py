@@ -617,6 +617,8 @@ class MapperNode:
         drone = self.drones.drone_of(key)
         if drone is None:
             raise ValueError(f"{key!r}: not a valid drone key")
+        if not self.serves(drone):  # a shared fleet: the owner answers for it
+            raise LookupError(f"drone {drone!r} is served by another instance")
         return self.map_info(drone)
 
     def on_height_query(self, key: str, params: dict[str, str]):

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from proto import HeightMapTile, keys
+from proto import HeightMap, HeightMapTile, MapInfo, keys
 from services.mapper.core import MapperCore
 from services.mapper.node import MapperNode
 from services.runtime.config import FleetConfig
@@ -126,3 +126,19 @@ def test_subscribe_owned_takes_only_the_owned_drones_frames_and_follows_the_view
     assert len(moment(bus, node, theirs, 3)) == 1
     bus.set_instances("mapper", {"m0", "m1"})  # m1 back: its drone goes again
     assert bus.sub_keys[id(frames)] == {keys.frame_key(mine)}
+
+
+def test_only_the_owner_answers_map_queries():
+    b0, n0 = make("m0", 10.0, epoch=1)
+    b0.set_instances("mapper", {"m0", "m1"})
+    theirs = next(x for x in (f"d{i}" for i in range(200)) if rendezvous_owner(x, {"m0", "m1"}) == "m1")
+    mine = next(x for x in (f"d{i}" for i in range(200)) if rendezvous_owner(x, {"m0", "m1"}) == "m0")
+    b0.inject(keys.prior_key(mine), prior_msg(mine, prior_id=1))
+    assert [m.drone_id for m in b0.query(keys.any_drone("info"), MapInfo)] == [mine]
+    assert [m.drone_id for m in b0.query(keys.any_drone("height"), HeightMap)] == [mine]
+    for q in (keys.info_key(theirs), keys.height_key(theirs)):
+        try:
+            b0.query(q)
+        except LookupError:
+            continue
+        raise AssertionError(f"{q} answered by a non-owner")
