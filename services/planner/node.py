@@ -224,10 +224,12 @@ class PlannerNode:
         drone = self.drones.drone_of(key)
         if drone is None:
             raise ValueError(f"{key!r}: not a valid drone key")
+        to = handoff_requester(params, self.bus.instance)
+        if to is None and self.share is not None and not self.share.serves(drone):
+            raise LookupError(f"drone {drone!r} is served by another instance")
         with self._lock:
             st = self.drones.states.get(drone)
             goal = st.track.goal if st is not None else None
-            to = handoff_requester(params, self.bus.instance)
             if to is not None and st is not None:
                 self.drones.pop(drone)
                 if self.share is not None:
