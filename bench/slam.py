@@ -15,7 +15,9 @@ Run: ``python bench/slam.py [--quick] [--json PATH]``.
   last estimate), ``vo_rpe_trans_m_<run>`` / ``vo_rpe_rot_deg_<run>`` (RPE, 1 frame),
   ``vo_tracked_fraction_<run>``, ``vo_scale_ratio_min/max_<run>`` (estimated over true path length in
   5-step windows, unaligned: a drifting scale or a freezing trajectory shows), ``vo_fps_<run>``; the
-  per-frame step ratios are under ``vo.<run>.step_ratio`` in the JSON.
+  per-frame step ratios are under ``vo.<run>.step_ratio`` in the JSON. The runs ``turn_noba`` and
+  ``kitti_noba`` are the same without the bundle adjustment (the baseline, same run):
+  ``vo_ba_fps_ratio_<run>`` is the fps with BA over the fps without.
 
 In VO mode the true poses are handed over only as a GPS would: to anchor the first frame and scale
 the initial baseline; every later pose is estimated.
@@ -147,21 +149,22 @@ def bench_vo_sim(n_frames: int, size=DEFAULT_SLAM_SIZE):
     return m
 
 
-def bench_vo_turn(n_frames: int, size=DEFAULT_SLAM_SIZE):
+def bench_vo_turn(n_frames: int, size=DEFAULT_SLAM_SIZE, ba: bool = True):
     """VO on a rendered flight with a 90 degree turn: does the scale hold through it?"""
     city = simcity.generate("sprawl_blocks", 2)
     poses, alt = turn_flight(city, n_frames)
     w, h = size
     intr = render.camera_intrinsics(w, h)
     images = [render.render(city, p, intr, w, h)[0] for p in poses]
-    m = _vo(images, intr, poses, TrackerConfig(mode="vo", n_features=1500), "sim3")
+    m = _vo(images, intr, poses, TrackerConfig(mode="vo", n_features=1500, ba=ba), "sim3")
     m["altitude_m"] = alt
     return m
 
 
-def bench_vo_kitti(max_frames: int | None):
+def bench_vo_kitti(max_frames: int | None, ba: bool = True):
     images, intr, poses = load_kitti(KITTI, max_frames)
-    return _vo(images, intr, poses, TrackerConfig(mode="vo", n_features=2000, world_up="-y"), "sim3")
+    cfg = TrackerConfig(mode="vo", n_features=2000, world_up="-y", ba=ba)
+    return _vo(images, intr, poses, cfg, "sim3")
 
 
 def main(argv=None) -> int:
@@ -192,7 +195,12 @@ def main(argv=None) -> int:
         "sim": bench_vo_sim(32 if args.quick else 64),
         "turn": bench_vo_turn(40 if args.quick else 90),
         "kitti": bench_vo_kitti(25 if args.quick else None),
+        # The baseline of the bundle adjustment, in the same run: VO with ba=False.
+        "turn_noba": bench_vo_turn(40 if args.quick else 90, ba=False),
+        "kitti_noba": bench_vo_kitti(25 if args.quick else None, ba=False),
     }
+    res["vo_ba_fps_ratio_kitti"] = vo_runs["kitti"]["fps"] / vo_runs["kitti_noba"]["fps"]
+    res["vo_ba_fps_ratio_turn"] = vo_runs["turn"]["fps"] / vo_runs["turn_noba"]["fps"]
     for tag, m in vo_runs.items():
         res[f"vo_ate_rmse_m_{tag}"] = m["ate_rmse_m"]
         res[f"vo_ate_rmse_m_{tag}_all"] = m["ate_rmse_m_all"]
@@ -221,17 +229,21 @@ def main(argv=None) -> int:
     print()
     print("VO (evo; ATE/RPE after Umeyama Sim(3) alignment; untracked frames are failures)")
     print(
-        f"{'run':>6} {'frames':>6} {'tracked':>7} {'ATE m':>7} {'ATE all':>7} {'RPE m':>6} {'RPE deg':>7} "
+        f"{'run':>10} {'frames':>6} {'tracked':>7} {'ATE m':>7} {'ATE all':>7} {'RPE m':>6} {'RPE deg':>7} "
         f"{'scale min':>9} {'max':>5} {'last':>5} {'fps':>5}"
     )
     for tag, m in vo_runs.items():
         print(
-            f"{tag:>6} {m['frames']:6d} {m['tracked_fraction']:7.0%} {m['ate_rmse_m']:7.3f} "
+            f"{tag:>10} {m['frames']:6d} {m['tracked_fraction']:7.0%} {m['ate_rmse_m']:7.3f} "
             f"{m['ate_rmse_m_all']:7.3f} {m['rpe_trans_m']:6.3f} {m['rpe_rot_deg']:7.3f} "
             f"{m['scale_ratio_min']:9.2f} {m['scale_ratio_max']:5.2f} {m['scale_ratio_last']:5.2f} "
             f"{m['fps']:5.1f}"
         )
-    print("  (scale: estimated / true path length over 5-step windows, no alignment)")
+    print("  (scale: estimated / true path length over 5-step windows, no alignment; *_noba: without BA)")
+    print(
+        f"  fps with BA / without: KITTI {res['vo_ba_fps_ratio_kitti']:.2f}, "
+        f"turn {res['vo_ba_fps_ratio_turn']:.2f}"
+    )
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(res, indent=2))

@@ -98,6 +98,10 @@ class TrackerConfig:
     initialisation frames when the frames carry them (first GPS baseline), else 1.0."""
     vo_min_init_flow_frac: float = 0.01
     """VO: median image motion (share of the width) needed before the essential matrix is tried."""
+    vo_search_radius_px: float = 30.0
+    """VO: when descriptor matching alone gives under ``vo_min_inliers`` PnP inliers, map points are
+    searched this far (pixels at 640 px width, times the octave scale) around their projection from
+    the motion model, as ORB-SLAM tracks."""
     vo_min_inliers: int = 40
     """VO: inliers needed to initialise (essential matrix) or to track (PnP)."""
     ba: bool = True
@@ -106,7 +110,10 @@ class TrackerConfig:
     held fixed (gauge and scale). Needs pycolmap (the ``slam`` extra); without it the core runs without
     BA and says so once in the log."""
     ba_window: int = 8
-    """VO: frames whose poses the bundle adjustment refines."""
+    """VO: keyframes whose poses the bundle adjustment refines (with the current frame)."""
+    ba_keyframe_gap: int = 1
+    """VO: a frame is a keyframe after this many frames since the last, or when it tracks under 90% of
+    the last keyframe's PnP inliers (ORB-SLAM's rule, simplified)."""
     ba_every: int = 1
     """VO: run the bundle adjustment after this many tracked frames."""
     ba_iterations: int = 5
@@ -115,10 +122,10 @@ class TrackerConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"TrackerConfig.mode must be one of {MODES}, got {self.mode!r}")
-        if self.ba_window < 2 or self.ba_every < 1 or self.ba_iterations < 1:
+        if self.ba_window < 2 or self.ba_every < 1 or self.ba_iterations < 1 or self.ba_keyframe_gap < 1:
             raise ValueError(
-                "TrackerConfig.ba_window must be >= 2, ba_every and ba_iterations >= 1, got "
-                f"{self.ba_window}, {self.ba_every}, {self.ba_iterations}"
+                "TrackerConfig.ba_window must be >= 2, ba_every, ba_iterations and ba_keyframe_gap >= 1, "
+                f"got {self.ba_window}, {self.ba_every}, {self.ba_iterations}, {self.ba_keyframe_gap}"
             )
         if self.world_up not in WORLD_UPS:
             raise ValueError(f"TrackerConfig.world_up must be one of {WORLD_UPS}, got {self.world_up!r}")

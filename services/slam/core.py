@@ -107,6 +107,7 @@ class SlamCore:
         self._frames: dict[int, np.ndarray] = {}  # VO: poses of the recent tracked frames (BA)
         self._K: np.ndarray | None = None
         self._last_ba = -(10**9)
+        self._last_kf = (-(10**9), 0)  # frame and PnP inliers of the last keyframe
         self._anchor_out: np.ndarray | None = None
 
     @property
@@ -557,6 +558,17 @@ class SlamCore:
                 out[inl] = False
                 keep[hx_idx[out]] = False
                 ti, fi, dist = ti[keep], fi[keep], dist[keep]
+        if stats.get("pnp_inliers", 0) < c.vo_min_inliers and self._motion.poses:
+            # Weak or lost: search the map points around their projection from the motion model (as
+            # ORB-SLAM tracks), and keep that pose when it has more inliers.
+            g = self._pnp_from_projection(feats, K, pred, sw, ti[~T.has_X[ti]], fi[~T.has_X[ti]])
+            if g is not None and g[1] > stats.get("pnp_inliers", 0):
+                pose, n_g, (gt_, gf_) = g
+                stats["pnp_inliers"], stats["pnp_guided"] = n_g, True
+                cand = ~T.has_X[ti] & ~np.isin(fi, gf_)
+                ti = np.concatenate([gt_, ti[cand]])
+                fi = np.concatenate([gf_, fi[cand]])
+                dist = np.concatenate([np.zeros(len(gt_)), dist[cand]])
         if pose is None:
             log.info(
                 "VO lost at frame %d (%s PnP inliers); reinitialising", frame, stats.get("pnp_inliers", 0)
@@ -568,14 +580,75 @@ class SlamCore:
             return None
         self._motion.push(pose)
         self._map_step(feats, K, pose, size, frame, stats, pairs=(ti, fi, dist))
+        keyframe = self._is_keyframe(frame, stats)
         self._remember(frame, pose, K)
         if self.ba_enabled and frame - self._last_ba >= c.ba_every:
             pose = self._bundle_adjust(frame, size, stats)
+        if not keyframe:
+            self._frames.pop(frame, None)  # kept for this frame's adjustment only
         return pose
 
+    def _pnp_from_projection(self, feats: Features, K, pred, sw: float, cand_t, cand_f):
+        """PnP on map points matched by a radius search around their projection from ``pred``:
+        ``(pose, inliers, (track indices, feature indices) of the inlier matches)`` or None."""
+        c, T = self.config, self._t
+        pts = np.flatnonzero(T.alive & T.has_X)
+        if pts.size < vo.MIN_PNP_MATCHES:
+            return None
+        P = geo.projection_matrix(K, pred)
+        uvp, z = geo.project(P, T.X[pts])
+        lo, hi = feats.uv.min(axis=0) - 1, feats.uv.max(axis=0) + 1 if len(feats.uv) else (0, 0)
+        vis = (z > 0) & np.all((uvp >= lo) & (uvp <= hi), axis=1)
+        if vis.sum() < vo.MIN_PNP_MATCHES:
+            return None
+        pts, uvp = pts[vis], uvp[vis]
+        rad = c.vo_search_radius_px * sw * c.scale_factor ** T.last_oct[pts]
+        nbrs = cKDTree(feats.uv).query_ball_point(uvp, rad) if len(feats.uv) else []
+        counts = np.fromiter((len(n) for n in nbrs), np.int64, len(nbrs))
+        if counts.sum() == 0:
+            return None
+        q = np.repeat(np.arange(len(pts)), counts)
+        f = np.fromiter((j for n in nbrs for j in n), np.int64, int(counts.sum()))
+        d = hamming(T.desc[pts[q]], feats.desc[f]).astype(np.float64)
+        order = np.lexsort((d, q))
+        q, f, d = q[order], f[order], d[order]
+        first = np.searchsorted(q, np.arange(len(pts)))[counts > 0]
+        nxt = np.minimum(first + 1, len(d) - 1)
+        second = np.where(counts[counts > 0] > 1, d[nxt], np.inf)
+        ok = (d[first] <= c.max_hamming) & (d[first] < c.ratio * second)
+        gi, gf, gd = pts[np.flatnonzero(counts > 0)[ok]], f[first[ok]], d[first[ok]]
+        o = np.argsort(gd, kind="stable")  # one point per feature, best distance first
+        gi, gf = gi[o], gf[o]
+        _, u = np.unique(gf, return_index=True)
+        gi, gf = gi[u], gf[u]
+        if len(gi) < vo.MIN_PNP_MATCHES:
+            return None
+        pose, inl, n_inl = vo.pnp_pose(
+            T.X[gi].astype(np.float64),
+            feats.uv[gf].astype(np.float64),
+            K,
+            pred,
+            max(2.0, 3.0 * sw),
+            max(c.vo_min_inliers // 2, vo.MIN_PNP_MATCHES),
+        )
+        if pose is None:
+            return None
+        return pose, int(n_inl), (gi[inl], gf[inl])
+
+    def _is_keyframe(self, frame: int, stats: dict) -> bool:
+        """ORB-SLAM's rule, simplified: a frame is a keyframe when ``ba_keyframe_gap`` frames have passed
+        since the last one, or when it tracks under 90% of the last keyframe's PnP inliers."""
+        n = int(stats.get("pnp_inliers", 0))
+        last, n_last = self._last_kf
+        if frame - last >= self.config.ba_keyframe_gap or n < 0.9 * n_last:
+            self._last_kf = (frame, n)
+            stats["keyframe"] = True
+            return True
+        return False
+
     def _remember(self, frame: int, pose: np.ndarray, K: np.ndarray) -> None:
-        """Keep the pose of a tracked frame for the bundle adjustment (as many frames as observation
-        slots can reach back)."""
+        """Keep the pose of a keyframe for the bundle adjustment (as many as observation slots can
+        reach back)."""
         self._frames[frame] = pose
         self._K = K
         keep = sorted(self._frames)[-(self.config.ba_window + 2 * self.config.obs_slots) :]
@@ -629,7 +702,7 @@ class SlamCore:
             if last.size:
                 T.last_C[last] = pose[:3, 3]
                 T.last_ray[last] = _rays(P, pose, T.last_uv[last])
-        self._motion.poses = [self._frames[int(f)] for f in known[-2:]]  # the last two tracked frames
+        self._motion.poses[-1] = self._frames[frame]
         # Points, with the observations the solve leaves outside the chi2 gate dropped.
         out = res.chi2 > c.chi2_max * np.square(T.obs_sig[pts[pi], si])
         T.obs_ok[pts[pi[out]], si[out]] = False
@@ -705,6 +778,7 @@ class SlamCore:
         self._frames = {}
         self._remember(ref["frame"], world_T_ref, K)
         self._remember(frame, pose, K)
+        self._last_kf = (frame, 0)
         self._vo_state = "tracking"
         self._vo_ref = None
         stats["vo_init"] = "initialised"
