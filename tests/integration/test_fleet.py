@@ -19,10 +19,13 @@ import pytest
 
 from proto import (
     Frame,
+    Goal,
     HeightMap,
     HeightMapTile,
     Intrinsics,
     MapInfo,
+    Path,
+    Pose,
     Status,
     decode,
     encode,
@@ -270,3 +273,95 @@ def test_killed_instance_hands_its_drones_over_and_a_joiner_takes_its_share(
             assert_never_back(cl.tiles[d], d)
     finally:
         cl.close()
+
+
+# ------------------------------------------------------------------------------------------ planners
+PA, PB, PC = "plan-a", "plan-b", "plan-c"
+
+
+def start_planner(spawn, endpoint: str, instance: str) -> object:
+    return spawn(
+        [
+            "-m", "services.planner", "--runtime.mode", "client", "--runtime.connect", endpoint,
+            "--runtime.instance", instance, "--fleet.shard", "--costmap.flight-altitude", "20",
+            "--goal-min-interval-s", "0",
+        ],
+        ready="ready",
+        timeout=60,
+    )  # fmt: skip
+
+
+def test_planners_share_the_fleet_and_a_goal_moves_with_its_drone(zenoh_router, spawn):
+    """Two planners split 4 drones; a third joins and takes its drones' goals from the live owner by the
+    handoff query: the client sends each goal once, and paths for it keep coming from the new owner."""
+    cands = [f"p{i}" for i in range(400)]
+    to_c = [d for d in cands if rendezvous_owner(d, {PA, PB, PC}) == PC]
+    stay = [d for d in cands if rendezvous_owner(d, {PA, PB, PC}) != PC]
+    drones = to_c[:2] + stay[:2]
+    start_planner(spawn, zenoh_router, PA)
+    start_planner(spawn, zenoh_router, PB)
+    session = open_session(client_config(zenoh_router, "test", "planner-client"))
+    lock = threading.Lock()
+    paths: dict[str, list[tuple[float, int, str]]] = defaultdict(list)
+
+    def on_path(sample) -> None:
+        p = decode(sample.payload.to_bytes(), Path)
+        with lock:
+            paths[p.drone_id].append((time.monotonic(), p.goal_id, p.status))
+
+    def planner_status() -> dict[str, Status]:
+        out = {}
+        for reply in session.get("vgf/status/planner/*", timeout=2.0):
+            if reply.ok is not None:
+                st = decode(reply.ok.payload.to_bytes(), Status)
+                out[st.instance] = st
+        return out
+
+    sub = session.declare_subscriber("vgf/*/plan/path", on_path)
+    try:
+        assert wait_until(lambda: {PA, PB} <= set(planner_status()), 20)
+        for d in drones:  # prior and goal until a path names the goal (the client's usual re-sends)
+            session.put(keys.prior_key(d), encode(prior(d, n=40)))
+
+            def named(d: str = d) -> bool:
+                session.put(keys.goal_key(d), encode(Goal(drone_id=d, goal_id=9, x=70.0, y=70.0, z=20.0)))
+                with lock:
+                    return any(g == 9 for _, g, _ in paths[d])
+
+            assert wait_until(named, 20, poll=0.5), d
+        st = planner_status()
+        owners = {d: i for i, s in st.items() for d in (s.drones or {})}
+        assert owners == {d: rendezvous_owner(d, {PA, PB}) for d in drones}
+
+        start_planner(spawn, zenoh_router, PC)
+        want = {d: rendezvous_owner(d, {PA, PB, PC}) for d in drones}
+        seq = 0
+
+        def settled() -> bool:  # poses keep coming (the planner replans on them); no goal is sent again
+            nonlocal seq
+            seq += 1
+            for d in drones:
+                pose = Pose(drone_id=d, seq=seq, x=5.0 + 0.1 * seq, y=5.0, z=20.0, yaw=0.0)
+                session.put(keys.pose_key(d), encode(pose))
+                if seq % 5 == 1:  # the prior again, as a client does when a token appears (there is no
+                    session.put(keys.prior_key(d), encode(prior(d, n=40)))  # mapper to ask for the map)
+            st = planner_status()
+            return {d: i for i, s in st.items() for d in (s.drones or {})} == want
+
+        assert wait_until(settled, 30, poll=0.3)
+        t_settled = time.monotonic()  # from here only the new owners serve these drones
+        for k in range(5):  # the drones move on, a cell at a time: the owners replan and say so
+            for d in drones:
+                pose = Pose(drone_id=d, seq=seq + 1 + k, x=8.0 + 2.0 * k, y=8.0 + 2.0 * k, z=20.0, yaw=0.0)
+                session.put(keys.pose_key(d), encode(pose))
+            time.sleep(0.3)
+        st = planner_status()
+        assert st[PC].counters.get("handoffs_in", 0) == 2
+        assert sum(s.counters.get("handoffs_out", 0) for s in st.values()) == 2
+        for d in to_c[:2]:  # the new owner plans to the goal it was handed (never sent to it)
+            with lock:
+                after = [(g, status) for t, g, status in paths[d] if t > t_settled]
+            assert (9, "ok") in after, (d, after[-3:])
+    finally:
+        sub.undeclare()
+        session.close()
