@@ -597,7 +597,9 @@ class SlamCore:
             return None
         P = geo.projection_matrix(K, pred)
         uvp, z = geo.project(P, T.X[pts])
-        lo, hi = feats.uv.min(axis=0) - 1, feats.uv.max(axis=0) + 1 if len(feats.uv) else (0, 0)
+        if len(feats.uv) < vo.MIN_PNP_MATCHES:
+            return None
+        lo, hi = feats.uv.min(axis=0) - 1, feats.uv.max(axis=0) + 1
         vis = (z > 0) & np.all((uvp >= lo) & (uvp <= hi), axis=1)
         if vis.sum() < vo.MIN_PNP_MATCHES:
             return None

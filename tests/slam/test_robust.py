@@ -220,3 +220,55 @@ def test_y_down_world_is_converted():
     assert np.allclose(ob.world_T_camera, poses[-1], atol=1e-9)
     with pytest.raises(ValueError, match="world_up"):
         TrackerConfig(world_up="y")
+
+
+flight_st = st.fixed_dictionaries(
+    {
+        "size": st.sampled_from(((96, 96), (160, 120))),
+        "hfov": st.floats(30.0, 120.0),
+        "altitude": st.floats(3.0, 30.0),
+        "pitch": st.floats(0.3, 1.5),
+        "n_features": st.sampled_from((300, 1000)),
+        "steps": st.lists(
+            st.tuples(
+                st.sampled_from(("fly", "fly", "fly", "static", "spin", "black", "noise")),
+                st.floats(0.2, 3.0),
+                st.booleans(),  # the frame carries its pose (GPS)
+            ),
+            min_size=6,
+            max_size=14,
+        ),
+    }
+)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(flight_st, st.integers(0, 2**16))
+def test_vo_flights_with_faults_return_or_reject(fl, seed):
+    """Longer VO flights over textured ground, so that tracking, loss, re-initialisation and the bundle
+    adjustment run, with static spells, spins, black and noise frames between them."""
+    rng = np.random.default_rng(seed)
+    size = fl["size"]
+    intr = intrinsics_for(size, hfov_deg=fl["hfov"])
+    core = SlamCore(TrackerConfig(mode="vo", n_features=fl["n_features"]))
+    pose = look_pose([0.0, 0.0, fl["altitude"]], 0.3, fl["pitch"])
+    for i, (kind, step, gps) in enumerate(fl["steps"]):
+        pose = pose.copy()
+        if kind == "spin":
+            pose[:3, :3] = _rotation(rng)
+        elif kind != "static":
+            pose[:3, 3] += pose[:3, 2] * step + rng.normal(scale=0.2, size=3)
+        if kind == "black":
+            img = np.zeros((size[1], size[0]), np.uint8)
+        elif kind == "noise":
+            img = rng.integers(0, 256, (size[1], size[0]), dtype=np.uint8)
+        else:
+            img = _SCENE.render(pose, intr, size)[0]
+        try:
+            out = core.process(img, intr, pose if (i == 0 or gps) else None)
+        except FrameRejected:
+            continue
+        if out.world_T_camera is not None:
+            assert np.all(np.isfinite(out.world_T_camera))
+        assert np.all(np.isfinite(out.world[out.valid]))
+    assert core.counters["ba_failed"] <= core.counters["ba_runs"]
