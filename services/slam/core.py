@@ -534,11 +534,13 @@ class SlamCore:
         if self._vo_state == "init":
             return self._vo_init(feats, K, given_pose, size, frame, stats)
         T = self._t
-        alive = np.flatnonzero(T.alive)
+        pred = self._motion.predict()
+        # Only the tracks that could be in view of the predicted pose (see _matchable): the same
+        # matches for points well inside the view, a smaller brute-force search.
+        alive = self._matchable(np.flatnonzero(T.alive), geo.projection_matrix(K, pred), w, h, sw)
         qi, fi, dist = self._knn(T.desc[alive], feats.desc)
         ti = alive[qi]
         hx = T.has_X[ti]
-        pred = self._motion.predict()
         pose = None
         if hx.sum() >= vo.MIN_PNP_MATCHES:
             pose, inl, n_inl = vo.pnp_pose(
