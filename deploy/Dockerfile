@@ -19,7 +19,7 @@ COPY common common
 COPY services services
 COPY sim sim
 COPY pipeline pipeline
-RUN pip install -e '.[ros2]'
+RUN pip install -e '.[ros2,slam]'
 
 COPY models models
 COPY deploy deploy

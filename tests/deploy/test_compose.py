@@ -113,13 +113,14 @@ def test_profiles_split_drone_and_ground(compose):
 def test_dockerfile_installs_the_vgf_command_and_ships_the_configs():
     text = (DEPLOY / "Dockerfile").read_text()
     assert re.search(r"^FROM python:3\.1[1-9]", text, re.M)
-    # the console script `vgf` and the repo-relative model path; the ros2 extra for `vgf ros2` / replay
-    assert "pip install -e '.[ros2]'" in text
+    # the console script `vgf` and the repo-relative model path; the ros2 extra for `vgf ros2` / replay,
+    # the slam extra (pycolmap) for the SLAM service's bundle adjustment
+    assert "pip install -e '.[ros2,slam]'" in text
     assert "/etc/vgf/zenoh" in text and "COPY models models" in text
     assert "WORKDIR /opt/vgf" in text
     # every package the project installs is copied in before `pip install -e .`
     packages = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]
-    install = text.index("pip install -e '.[ros2]'")
+    install = text.index("pip install -e '.[ros2,slam]'")
     for pattern in packages["include"]:
         name = pattern.rstrip("*")
         at = text.find(f"COPY {name} {name}")
